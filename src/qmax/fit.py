@@ -1,0 +1,106 @@
+"""Supervised regression of the Q-network on targets: Adam, mini-batches, MSE, early stopping.
+
+``fit`` is the plain algorithm a user would write with ``torch.optim.Adam`` and a shuffled
+DataLoader (fresh Adam state per call, a new permutation per epoch, the last batch possibly
+smaller), written on the network's flat parameter vector so that one step is a handful of
+tensor ops. Early stopping: after every epoch the validation MSE is measured; training stops
+when it has not improved for ``patience`` epochs, and the best parameters (possibly the starting
+ones, "epoch 0") are restored.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from qmax.networks import QNetwork
+
+
+@dataclass(frozen=True)
+class FitResult:
+    train_mse: float  # MSE of the returned network on the training part
+    val_mse: float  # MSE of the returned network on the validation part (the best seen)
+    best_epoch: int  # epoch whose parameters were returned (0: the starting parameters)
+    epochs: int  # epochs run
+    steps: int  # Adam steps taken
+
+
+def split_indices(n: int, val_fraction: float, generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+    """A seeded random train/validation split of ``range(n)``: (n_train,), (n_val,) int64."""
+    perm = torch.randperm(n, generator=generator)
+    n_val = max(1, round(n * val_fraction))
+    return perm[n_val:].sort().values, perm[:n_val].sort().values
+
+
+def mse(net: QNetwork, x: torch.Tensor, y: torch.Tensor) -> float:
+    """``mean((Q(x) - y)^2)`` for x (N, 5), y (N,)."""
+    return float(torch.nn.functional.mse_loss(net(x), y))
+
+
+def fit(
+    net: QNetwork,
+    x_train: torch.Tensor,
+    y_train: torch.Tensor,
+    x_val: torch.Tensor,
+    y_val: torch.Tensor,
+    *,
+    lr: float,
+    betas: tuple[float, float],
+    eps: float,
+    batch_size: int,
+    patience: int,
+    max_epochs: int,
+    generator: torch.Generator,
+) -> FitResult:
+    """Fit ``net`` in place to ``y`` by Adam on the MSE with early stopping.
+
+    x_*: (N, 5) float32 inputs ``[s, a]``; y_*: (N,) float32 targets.
+    Adam (as ``torch.optim.Adam``): ``m <- b1 m + (1-b1) g``, ``v <- b2 v + (1-b2) g^2``,
+    ``p <- p - lr (m / (1-b1^t)) / (sqrt(v / (1-b2^t)) + eps)``.
+    """
+    flat = net.flat
+    grad = torch.zeros_like(flat)
+    grad_w, grad_b = net.views(grad)
+    m = torch.zeros_like(flat)
+    v = torch.zeros_like(flat)
+    denom = torch.empty_like(flat)
+    beta1, beta2 = betas
+    n = x_train.shape[0]
+    y_train_col = y_train.unsqueeze(1)
+    t = 0
+
+    best_flat = flat.clone()
+    best_val = mse(net, x_val, y_val)
+    best_epoch = 0
+    epoch = 0
+    while epoch < max_epochs:
+        epoch += 1
+        perm = torch.randperm(n, generator=generator)
+        xs = x_train[perm]
+        ys = y_train_col[perm]
+        for j in range(0, n, batch_size):
+            xb = xs[j : j + batch_size]
+            yb = ys[j : j + batch_size]
+            acts = net.forward_train(xb)
+            d = torch.sub(acts[-1], yb).mul_(2.0 / xb.shape[0])  # dL/dQ for L = mean((Q - y)^2)
+            net.backward(acts, d, grad_w, grad_b)
+            t += 1
+            m.lerp_(grad, 1.0 - beta1)
+            v.mul_(beta2).addcmul_(grad, grad, value=1.0 - beta2)
+            torch.sqrt(v, out=denom).div_((1.0 - beta2**t) ** 0.5).add_(eps)
+            flat.addcdiv_(m, denom, value=-lr / (1.0 - beta1**t))
+        val = mse(net, x_val, y_val)
+        if val < best_val:
+            best_val, best_epoch = val, epoch
+            best_flat.copy_(flat)
+        elif epoch - best_epoch >= patience:
+            break
+    flat.copy_(best_flat)
+    return FitResult(
+        train_mse=mse(net, x_train, y_train),
+        val_mse=best_val,
+        best_epoch=best_epoch,
+        epochs=epoch,
+        steps=t,
+    )

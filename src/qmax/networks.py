@@ -1,0 +1,153 @@
+"""The Q-network: an MLP on ``(state, action)`` with one output, on one flat parameter vector.
+
+The parameters live in one flat float32 tensor with per-layer views, so that the fit can run
+Adam on a single tensor and copy the best parameters with one ``clone``; forward and backward
+are written out by hand (the network is tiny: per-op overhead, not arithmetic, is the cost).
+``state_dict()`` is that of the equivalent ``nn.Sequential(Linear, act, ..., Linear)``, so a
+checkpoint loads into plain PyTorch with ``torch.load(path, weights_only=True)``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import torch
+
+DTYPE = torch.float32  # network arithmetic; dynamics and rollout sums stay float64
+STATE_DIM = 4
+N_ACTIONS = 2
+
+ACTIVATIONS = {"relu": torch.nn.ReLU, "tanh": torch.nn.Tanh}
+
+
+def _act_forward_(h: torch.Tensor, activation: str) -> torch.Tensor:
+    return h.relu_() if activation == "relu" else h.tanh_()
+
+
+def _act_backward_(d: torch.Tensor, h: torch.Tensor, activation: str) -> torch.Tensor:
+    """``d <- d * act'(pre)`` given the activation's output ``h``."""
+    if activation == "relu":
+        return torch.ops.aten.threshold_backward(d, h, 0.0)
+    return d.mul_(1.0 - h.square())
+
+
+class QNetwork:
+    """``Q(s, a)`` as an MLP with input ``[s, a]`` (4 + 1 inputs) and one output.
+
+    Layer ``l`` computes ``h_{l+1} = act(h_l W_l + b_l)`` (no activation on the last layer),
+    with ``W_l`` stored as ``(in, out)``.
+    """
+
+    def __init__(self, hidden: Sequence[int], activation: str, generator: torch.Generator):
+        if activation not in ACTIVATIONS:
+            raise ValueError(f"network.activation must be one of {sorted(ACTIVATIONS)}, got {activation!r}")
+        self.hidden = tuple(int(h) for h in hidden)
+        self.activation = activation
+        self.sizes = (STATE_DIM + 1, *self.hidden, 1)
+        n = sum(i * o + o for i, o in zip(self.sizes[:-1], self.sizes[1:], strict=True))
+        self.flat = torch.empty(n, dtype=DTYPE)
+        self.weights, self.biases = self.views(self.flat)
+        # nn.Linear's default initialisation: U(-1/sqrt(fan_in), 1/sqrt(fan_in)) for W and b.
+        for w, b in zip(self.weights, self.biases, strict=True):
+            bound = 1.0 / math.sqrt(w.shape[0])
+            w.copy_((torch.rand(w.shape, generator=generator, dtype=torch.float64) * 2 - 1) * bound)
+            b.copy_((torch.rand(b.shape, generator=generator, dtype=torch.float64) * 2 - 1) * bound)
+
+    def views(self, flat: torch.Tensor) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
+        """Per-layer ``(in, out)`` weight and ``(out,)`` bias views into a flat vector."""
+        weights, biases, o = [], [], 0
+        for i, j in zip(self.sizes[:-1], self.sizes[1:], strict=True):
+            weights.append(flat[o : o + i * j].view(i, j))
+            o += i * j
+            biases.append(flat[o : o + j])
+            o += j
+        return weights, biases
+
+    # -- evaluation -------------------------------------------------------------------------
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        """``Q`` on inputs ``x = [s, a]``: (N, 5) float32 -> (N,)."""
+        h = x
+        last = len(self.weights) - 1
+        for layer, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
+            h = torch.addmm(b, h, w)
+            if layer < last:
+                h = _act_forward_(h, self.activation)
+        return h.squeeze(-1)
+
+    def q_values(self, s: torch.Tensor) -> torch.Tensor:
+        """``Q(s, a)`` for both actions: (N, 4) -> (N, 2) float32.
+
+        The first layer is shared: ``s W_s + b`` once, plus ``a * w_a`` for a in {0, 1}.
+        """
+        w0, b0 = self.weights[0], self.biases[0]
+        base = torch.addmm(b0, s.to(DTYPE), w0[:STATE_DIM])  # (N, H)
+        h = torch.stack((base, base + w0[STATE_DIM]))  # (2, N, H)
+        for w, b in zip(self.weights[1:], self.biases[1:], strict=True):
+            h = torch.baddbmm(b, _act_forward_(h, self.activation), w.expand(2, *w.shape))
+        return h.squeeze(-1).T  # (N, 2)
+
+    def greedy(self, s: torch.Tensor) -> torch.Tensor:
+        """``pi(s) = argmax_a Q(s, a)``, ties to action 0: (N, 4) -> (N,) int64."""
+        q = self.q_values(s)
+        return (q[:, 1] > q[:, 0]).long()
+
+    def max_q(self, s: torch.Tensor) -> torch.Tensor:
+        """``max_a Q(s, a)``: (N, 4) -> (N,) float32."""
+        return self.q_values(s).amax(dim=1)
+
+    # -- training ---------------------------------------------------------------------------
+    def forward_train(self, x: torch.Tensor, flat: torch.Tensor | None = None) -> list[torch.Tensor]:
+        """All layer outputs for ``x`` (B, 5), the last one (B, 1) being Q."""
+        weights, biases = (self.weights, self.biases) if flat is None else self.views(flat)
+        acts = [x]
+        last = len(weights) - 1
+        for layer, (w, b) in enumerate(zip(weights, biases, strict=True)):
+            h = torch.addmm(b, acts[-1], w)
+            if layer < last:
+                h = _act_forward_(h, self.activation)
+            acts.append(h)
+        return acts
+
+    def backward(
+        self,
+        acts: list[torch.Tensor],
+        d_out: torch.Tensor,
+        grad_w: list[torch.Tensor],
+        grad_b: list[torch.Tensor],
+    ) -> None:
+        """Write ``dL/dW_l``, ``dL/db_l`` into the given views, from ``d_out = dL/dQ`` (B, 1)."""
+        d = d_out
+        for layer in range(len(self.weights) - 1, -1, -1):
+            torch.mm(acts[layer].T, d, out=grad_w[layer])
+            torch.sum(d, 0, out=grad_b[layer])
+            if layer > 0:
+                d = _act_backward_(torch.mm(d, self.weights[layer].T), acts[layer], self.activation)
+
+    # -- persistence ------------------------------------------------------------------------
+    def state_dict(self) -> dict[str, torch.Tensor]:
+        """Keys and shapes of ``to_module().state_dict()`` (``"{2l}.weight"`` is (out, in))."""
+        out = {}
+        for layer, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
+            out[f"{2 * layer}.weight"] = w.T.clone()
+            out[f"{2 * layer}.bias"] = b.clone()
+        return out
+
+    def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
+        for layer, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
+            w.copy_(state[f"{2 * layer}.weight"].T)
+            b.copy_(state[f"{2 * layer}.bias"])
+
+    def to_module(self) -> torch.nn.Sequential:
+        """The same function as a plain ``nn.Module`` (input (N, 5), output (N, 1))."""
+        layers: list[torch.nn.Module] = []
+        for i, o in zip(self.sizes[:-1], self.sizes[1:], strict=True):
+            layers += [torch.nn.Linear(i, o), ACTIVATIONS[self.activation]()]
+        module = torch.nn.Sequential(*layers[:-1])
+        module.load_state_dict(self.state_dict())
+        return module
+
+
+def inputs(s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+    """Network inputs ``[s, a]``: (N, 4), (N,) -> (N, 5) float32."""
+    return torch.cat((s.to(DTYPE), a.to(DTYPE).unsqueeze(-1)), dim=-1)

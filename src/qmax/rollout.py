@@ -1,0 +1,42 @@
+"""Model-based rollout values of a policy (the paper's Eq. 4).
+
+``V_MB^pi(s) = sum_{k=0}^{K-1} gamma^k R(s_k, pi(s_k), s_{k+1})``, ``s_0 = s``,
+``s_{k+1} = M(s_k, pi(s_k))``. Termination is absorbing: the reward of the transition into a
+terminal state counts, every reward after it is 0. The model is any callable
+``model(s_t, a_t) -> Transition`` (true equations or a learned model); this module does not know
+which.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import torch
+
+from qmax.cartpole import Transition
+
+Policy = Callable[[torch.Tensor], torch.Tensor]  # (N, 4) float64 -> (N,) int64
+Model = Callable[[torch.Tensor, torch.Tensor], Transition]
+
+
+def rollout_values(model: Model, policy: Policy, s_0: torch.Tensor, horizon: int, gamma: float) -> torch.Tensor:
+    """``V_MB^pi(s_0)`` for every row of ``s_0`` (N, 4) float64 -> (N,) float64.
+
+    Rows that reached a terminal state are dropped from the batch, so they cost no more work.
+    """
+    value = torch.zeros(s_0.shape[0], dtype=torch.float64)
+    alive = torch.arange(s_0.shape[0])  # rows of `value` still running
+    s = s_0
+    discount = 1.0
+    for _ in range(horizon):
+        if alive.numel() == 0:
+            break
+        tr = model(s, policy(s))
+        value.index_add_(0, alive, tr.r_t, alpha=discount)
+        discount *= gamma
+        keep = ~tr.terminal_t
+        if bool(keep.all()):
+            s = tr.s_tp1
+        else:
+            alive, s = alive[keep], tr.s_tp1[keep]
+    return value
