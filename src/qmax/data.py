@@ -110,9 +110,7 @@ def _cache_problem(npz: Path, meta_path: Path, expected: dict) -> str | None:
         meta = json.loads(meta_path.read_text())
     except (OSError, ValueError) as err:
         return f"metadata {meta_path} is unreadable ({err})"
-    differing = sorted(
-        k for k in expected if meta.get("metadata", {}).get(k) != expected[k]
-    )
+    differing = sorted(k for k in expected if meta.get("metadata", {}).get(k) != expected[k])
     if differing:
         got = {k: meta.get("metadata", {}).get(k) for k in differing}
         want = {k: expected[k] for k in differing}

@@ -105,7 +105,9 @@ def probe_states(points: int, theta_max: float) -> torch.Tensor:
 def _probe_transitions(model: Model, probe: torch.Tensor) -> Transitions:
     """Both actions from every probe state, as transitions (2P rows, action 0 first)."""
     s_t = torch.cat((probe, probe))
-    a_t = torch.cat((torch.zeros(len(probe), dtype=torch.int64), torch.ones(len(probe), dtype=torch.int64)))
+    a_t = torch.cat(
+        (torch.zeros(len(probe), dtype=torch.int64), torch.ones(len(probe), dtype=torch.int64))
+    )
     tr = model(s_t, a_t)
     return Transitions(s_t=s_t, a_t=a_t, r_t=tr.r_t, s_tp1=tr.s_tp1, terminal_t=tr.terminal_t)
 
@@ -119,7 +121,12 @@ def _values(model: Model, net: QNetwork, tr: Transitions, rollout: RolloutSettin
 
 
 def _target(
-    mode: str, tr: Transitions, v: torch.Tensor | None, m_prev: torch.Tensor | None, net: QNetwork, gamma: float
+    mode: str,
+    tr: Transitions,
+    v: torch.Tensor | None,
+    m_prev: torch.Tensor | None,
+    net: QNetwork,
+    gamma: float,
 ) -> tuple[torch.Tensor, torch.Tensor | None]:
     """The mode's target ``y_i`` for ``tr`` and the new running max (max mode only)."""
     if mode == "baseline":
@@ -156,7 +163,9 @@ def run_loop(
     x = inputs(data.s_t, data.a_t)  # (N, 5) float32
     x_train, x_val = x[train_idx], x[val_idx]
     net = QNetwork(network.hidden, network.activation, generator)
-    start_states = cartpole.reset_states(evaluation.episodes, torch.Generator().manual_seed(evaluation.seed))
+    start_states = cartpole.reset_states(
+        evaluation.episodes, torch.Generator().manual_seed(evaluation.seed)
+    )
     probe_tr = _probe_transitions(model, probe_states(probe.points, probe.theta_max))
     gamma = rollout.gamma
 

@@ -26,7 +26,9 @@ class FitResult:
     steps: int  # Adam steps taken
 
 
-def split_indices(n: int, val_fraction: float, generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+def split_indices(
+    n: int, val_fraction: float, generator: torch.Generator
+) -> tuple[torch.Tensor, torch.Tensor]:
     """A seeded random train/validation split of ``range(n)``: (n_train,), (n_val,) int64."""
     perm = torch.randperm(n, generator=generator)
     n_val = max(1, round(n * val_fraction))

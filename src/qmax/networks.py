@@ -41,7 +41,9 @@ class QNetwork:
 
     def __init__(self, hidden: Sequence[int], activation: str, generator: torch.Generator):
         if activation not in ACTIVATIONS:
-            raise ValueError(f"network.activation must be one of {sorted(ACTIVATIONS)}, got {activation!r}")
+            raise ValueError(
+                f"network.activation must be one of {sorted(ACTIVATIONS)}, got {activation!r}"
+            )
         self.hidden = tuple(int(h) for h in hidden)
         self.activation = activation
         self.sizes = (STATE_DIM + 1, *self.hidden, 1)
@@ -97,7 +99,9 @@ class QNetwork:
         return self.q_values(s).amax(dim=1)
 
     # -- training ---------------------------------------------------------------------------
-    def forward_train(self, x: torch.Tensor, flat: torch.Tensor | None = None) -> list[torch.Tensor]:
+    def forward_train(
+        self, x: torch.Tensor, flat: torch.Tensor | None = None
+    ) -> list[torch.Tensor]:
         """All layer outputs for ``x`` (B, 5), the last one (B, 1) being Q."""
         weights, biases = (self.weights, self.biases) if flat is None else self.views(flat)
         acts = [x]

@@ -16,12 +16,16 @@ import torch
 MODES = ("baseline", "max", "fqi")
 
 
-def bootstrap(r_t: torch.Tensor, value_tp1: torch.Tensor, terminal_t: torch.Tensor, gamma: float) -> torch.Tensor:
+def bootstrap(
+    r_t: torch.Tensor, value_tp1: torch.Tensor, terminal_t: torch.Tensor, gamma: float
+) -> torch.Tensor:
     """``r_t + gamma * value_tp1``, and ``r_t`` where ``terminal_t``. All (N,)."""
     return torch.where(terminal_t, r_t, r_t + gamma * value_tp1.to(r_t.dtype))
 
 
-def baseline_target(r_t: torch.Tensor, v_tp1: torch.Tensor, terminal_t: torch.Tensor, gamma: float) -> torch.Tensor:
+def baseline_target(
+    r_t: torch.Tensor, v_tp1: torch.Tensor, terminal_t: torch.Tensor, gamma: float
+) -> torch.Tensor:
     """Eq. 5: ``y_i = r_t + gamma v_i`` (``r_t`` if terminal)."""
     return bootstrap(r_t, v_tp1, terminal_t, gamma)
 
@@ -32,7 +36,11 @@ def running_max(m_prev: torch.Tensor | None, v_tp1: torch.Tensor) -> torch.Tenso
 
 
 def max_target(
-    r_t: torch.Tensor, v_tp1: torch.Tensor, m_prev: torch.Tensor | None, terminal_t: torch.Tensor, gamma: float
+    r_t: torch.Tensor,
+    v_tp1: torch.Tensor,
+    m_prev: torch.Tensor | None,
+    terminal_t: torch.Tensor,
+    gamma: float,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Eq. 6: ``m_i = max(m_{i-1}, v_i)``, ``y_i = r_t + gamma m_i`` (``r_t`` if terminal).
 
@@ -42,6 +50,8 @@ def max_target(
     return bootstrap(r_t, m, terminal_t, gamma), m
 
 
-def fqi_target(r_t: torch.Tensor, max_q_tp1: torch.Tensor, terminal_t: torch.Tensor, gamma: float) -> torch.Tensor:
+def fqi_target(
+    r_t: torch.Tensor, max_q_tp1: torch.Tensor, terminal_t: torch.Tensor, gamma: float
+) -> torch.Tensor:
     """Eq. 2: ``y_i = r_t + gamma max_a Q_i(s_tp1, a)`` (``r_t`` if terminal)."""
     return bootstrap(r_t, max_q_tp1, terminal_t, gamma)

@@ -1,0 +1,27 @@
+# qmax: one Hydra job = one experiment = one MLflow run.
+# Defaults: the paper's cart-pole experiment in max mode. Every value lives once, here in conf/;
+# the schema (src/qmax/config.py) gives the types, and the ranges are checked before any work.
+defaults:
+  - qmax_schema  # the structured schema, registered by src/main.py
+  - mode: max  # target mode: baseline (Eq. 5), max (Eq. 6), fqi (Eq. 2)
+  - dynamics: equations  # rollout model: equations (the true cart-pole) or learned
+  - network: mlp  # Q-network architecture
+  - optimizer: adam  # optimizer of every fit
+  - fit: early_stopping  # regression of Q on the targets
+  - rollout: model_based  # horizon K and discount gamma of the rollout targets
+  - eval: paper  # success-rate evaluation and the Figure 1 probe
+  - dataset: random_policy  # the offline dataset
+  - tracking: local  # where MLflow runs go
+  - _self_
+  - experiment: paper  # bundle of values that differ from the above (paper: none; smoke: tiny)
+
+seed: 0  # run seed: train/validation split, network initialisation, mini-batch order
+iterations: 100  # Q-iterations; policies pi_0 .. pi_{iterations-1} are evaluated
+resume: auto  # auto: skip a FINISHED run of the same config, continue an interrupted one; never: always a new run
+threads: 1  # torch intra-op threads per job (1: the tiny network gains nothing from more; run jobs in parallel instead)
+
+hydra:
+  job:
+    config:
+      override_dirname:
+        exclude_keys: [tracking.uri, tracking.experiment, resume, threads]  # not part of a run's name

@@ -1,0 +1,171 @@
+"""The configuration schema, its range checks, and its translation into the loop's settings.
+
+The dataclasses are the structured schema that ``src/main.py`` registers in Hydra's ConfigStore:
+Hydra rejects a wrong type, an unknown key or an unknown enum value while composing. Ranges
+(a positive horizon, gamma in (0, 1], ...) are checked by :func:`validate`, before any work and
+before any MLflow run exists. The values themselves live in ``conf/``; ``MISSING`` here means
+"the YAML must set it". This module does not import Hydra.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from enum import Enum
+from typing import Any
+
+from omegaconf import MISSING, DictConfig, OmegaConf
+
+
+class Mode(str, Enum):
+    baseline = "baseline"
+    max = "max"
+    fqi = "fqi"
+
+
+class Activation(str, Enum):
+    relu = "relu"
+    tanh = "tanh"
+
+
+class Resume(str, Enum):
+    auto = "auto"
+    never = "never"
+
+
+@dataclass
+class DynamicsConfig:
+    name: str = MISSING
+
+
+@dataclass
+class NetworkConfig:
+    hidden: list[int] = MISSING
+    activation: Activation = MISSING
+
+
+@dataclass
+class OptimizerConfig:
+    lr: float = MISSING
+    betas: list[float] = MISSING
+    eps: float = MISSING
+
+
+@dataclass
+class FitConfig:
+    batch_size: int = MISSING
+    val_fraction: float = MISSING
+    patience: int = MISSING
+    max_epochs: int = MISSING
+    warm_start: bool = MISSING
+
+
+@dataclass
+class RolloutConfig:
+    horizon: int = MISSING
+    gamma: float = MISSING
+
+
+@dataclass
+class EvalConfig:
+    episodes: int = MISSING
+    steps: int = MISSING
+    seed: int = MISSING
+    probe_points: int = MISSING
+    probe_theta_max: float = MISSING
+
+
+@dataclass
+class DatasetConfig:
+    size: int = MISSING
+    seed: int = MISSING
+    cache_dir: str = MISSING
+
+
+@dataclass
+class TrackingConfig:
+    uri: str | None = None
+    experiment: str = MISSING
+
+
+@dataclass
+class QmaxConfig:
+    mode: Mode = MISSING
+    dynamics: DynamicsConfig = field(default_factory=DynamicsConfig)
+    network: NetworkConfig = field(default_factory=NetworkConfig)
+    optimizer: OptimizerConfig = field(default_factory=OptimizerConfig)
+    fit: FitConfig = field(default_factory=FitConfig)
+    rollout: RolloutConfig = field(default_factory=RolloutConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
+    dataset: DatasetConfig = field(default_factory=DatasetConfig)
+    tracking: TrackingConfig = field(default_factory=TrackingConfig)
+    seed: int = MISSING
+    iterations: int = MISSING
+    resume: Resume = MISSING
+    threads: int = MISSING
+
+
+DYNAMICS = ("equations",)  # the rollout models this version knows
+
+
+class ConfigError(ValueError):
+    """A configuration value outside its allowed range; the message names key and range."""
+
+
+# (key, predicate, allowed values in words)
+_RULES: list[tuple[str, Any, str]] = [
+    ("iterations", lambda v: v >= 1, "an integer >= 1"),
+    ("threads", lambda v: v >= 1, "an integer >= 1"),
+    ("dynamics.name", lambda v: v in DYNAMICS, f"one of {list(DYNAMICS)}"),
+    (
+        "network.hidden",
+        lambda v: len(v) >= 1 and all(h >= 1 for h in v),
+        "a non-empty list of sizes >= 1",
+    ),
+    ("optimizer.lr", lambda v: v > 0, "a number > 0"),
+    (
+        "optimizer.betas",
+        lambda v: len(v) == 2 and all(0 <= b < 1 for b in v),
+        "two numbers in [0, 1)",
+    ),
+    ("optimizer.eps", lambda v: v > 0, "a number > 0"),
+    ("fit.batch_size", lambda v: v >= 1, "an integer >= 1"),
+    ("fit.val_fraction", lambda v: 0 < v < 1, "a number in (0, 1)"),
+    ("fit.patience", lambda v: v >= 1, "an integer >= 1"),
+    ("fit.max_epochs", lambda v: v >= 1, "an integer >= 1"),
+    ("rollout.horizon", lambda v: v >= 1, "an integer >= 1"),
+    ("rollout.gamma", lambda v: 0 < v <= 1, "a number in (0, 1]"),
+    ("eval.episodes", lambda v: v >= 1, "an integer >= 1"),
+    ("eval.steps", lambda v: v >= 1, "an integer >= 1"),
+    ("eval.probe_points", lambda v: v >= 2, "an integer >= 2"),
+    ("eval.probe_theta_max", lambda v: v > 0, "a number > 0"),
+    ("dataset.size", lambda v: v >= 10, "an integer >= 10"),
+    ("tracking.experiment", lambda v: bool(v), "a non-empty name"),
+]
+
+
+def validate(cfg: DictConfig) -> None:
+    """Raise :class:`ConfigError` naming every key whose value is outside its allowed range."""
+    problems = []
+    for key, ok, allowed in _RULES:
+        value = OmegaConf.select(cfg, key)
+        if not ok(value):
+            problems.append(f"{key}={value!r} is invalid: must be {allowed}")
+    if problems:
+        raise ConfigError("invalid configuration:\n  " + "\n  ".join(problems))
+
+
+def as_plain(cfg: DictConfig) -> dict:
+    """The resolved config as plain Python (enums as their names)."""
+    return OmegaConf.to_container(cfg, resolve=True, enum_to_str=True)
+
+
+def flatten(tree: dict, prefix: str = "") -> dict[str, Any]:
+    """``{"a": {"b": 1}} -> {"a.b": 1}`` (lists stay values)."""
+    out: dict[str, Any] = {}
+    for key, value in tree.items():
+        name = f"{prefix}{key}"
+        if isinstance(value, dict):
+            out.update(flatten(value, name + "."))
+        else:
+            out[name] = value
+    return out

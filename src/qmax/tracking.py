@@ -1,0 +1,215 @@
+"""MLflow tracking: the only module on the training path that talks to MLflow.
+
+One experiment run is one MLflow run. The store is an embedded SQLite file in the project by
+default (artifacts beside it); ``tracking.uri`` or ``MLFLOW_TRACKING_URI`` points elsewhere, e.g.
+at an MLflow server. Writes to SQLite are retried when another job holds the database lock, and
+the database and experiment are created under a file lock, so that parallel jobs do not race.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import logging
+import os
+import random
+import tempfile
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any, TypeVar
+
+import numpy as np
+import torch
+from mlflow.entities import Metric, Param, RunTag
+from mlflow.exceptions import MlflowException
+from mlflow.tracking import MlflowClient
+
+log = logging.getLogger(__name__)
+
+T = TypeVar("T")
+FINISHED, RUNNING, FAILED, KILLED = "FINISHED", "RUNNING", "FAILED", "KILLED"
+RESUME_ARTIFACT = "resume/state.pt"
+
+
+class TrackingError(RuntimeError):
+    """The tracking store cannot be used; the message names the URI and the cause."""
+
+
+def default_uri(project_root: Path) -> str:
+    return f"sqlite:///{(project_root / 'mlflow.db').resolve()}"
+
+
+def resolve_uri(uri: str | None, project_root: Path) -> str:
+    """Config value, else ``$MLFLOW_TRACKING_URI``, else the embedded SQLite store."""
+    return uri or os.environ.get("MLFLOW_TRACKING_URI") or default_uri(project_root)
+
+
+def _retry(fn: Callable[..., T], *args: Any, attempts: int = 30, **kwargs: Any) -> T:
+    """Call ``fn``, retrying while SQLite reports that another process holds the lock."""
+    for attempt in range(attempts):
+        try:
+            return fn(*args, **kwargs)
+        except Exception as err:  # sqlalchemy's OperationalError arrives wrapped in MlflowException
+            if "database is locked" not in str(err) or attempt == attempts - 1:
+                raise
+            time.sleep(0.05 * (attempt + 1) + random.random() * 0.1)
+    raise AssertionError("unreachable")
+
+
+@contextlib.contextmanager
+def _store_lock(uri: str) -> Iterator[None]:
+    """An exclusive file lock beside a SQLite store (no-op for other stores)."""
+    if not uri.startswith("sqlite:///"):
+        yield
+        return
+    db = Path(uri.removeprefix("sqlite:///"))
+    if not db.parent.is_dir():
+        raise TrackingError(f"tracking store {uri}: folder {db.parent} does not exist")
+    with open(db.with_name(db.name + ".lock"), "w") as fh:
+        fcntl.flock(fh, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(fh, fcntl.LOCK_UN)
+
+
+@contextlib.contextmanager
+def _fail_fast_http() -> Iterator[None]:
+    """While checking a server, fail in seconds instead of MLflow's minutes of retries."""
+    saved = {
+        k: os.environ.get(k)
+        for k in ("MLFLOW_HTTP_REQUEST_MAX_RETRIES", "MLFLOW_HTTP_REQUEST_TIMEOUT")
+    }
+    os.environ["MLFLOW_HTTP_REQUEST_MAX_RETRIES"] = "0"
+    os.environ["MLFLOW_HTTP_REQUEST_TIMEOUT"] = "10"
+    try:
+        yield
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+def connect(uri: str, experiment: str) -> tuple[MlflowClient, str]:
+    """A client on ``uri`` and the id of ``experiment`` (created if missing), or TrackingError.
+
+    With a SQLite store, a new experiment's artifacts go to ``mlartifacts/`` beside the database
+    file; with a server, the server decides.
+    """
+    try:
+        with _store_lock(uri), _fail_fast_http():
+            client = MlflowClient(tracking_uri=uri)
+            exp = _retry(client.get_experiment_by_name, experiment)
+            if exp is None:
+                location = None
+                if uri.startswith("sqlite:///"):
+                    db = Path(uri.removeprefix("sqlite:///"))
+                    location = (db.parent / "mlartifacts" / experiment).resolve().as_uri()
+                return client, _retry(
+                    client.create_experiment, experiment, artifact_location=location
+                )
+            if exp.lifecycle_stage != "active":
+                raise TrackingError(
+                    f"MLflow experiment {experiment!r} in {uri} is deleted; restore it or pick another name"
+                )
+            return client, exp.experiment_id
+    except TrackingError:
+        raise
+    except Exception as err:
+        raise TrackingError(
+            f"cannot use tracking store {uri!r}: {type(err).__name__}: {err}"
+        ) from err
+
+
+class RunLog:
+    """Writes one experiment run: params and tags once, metrics and artifacts per iteration."""
+
+    def __init__(self, client: MlflowClient, run_id: str, last_logged_step: int = -1):
+        self.client = client
+        self.run_id = run_id
+        self.last_logged_step = last_logged_step
+
+    @classmethod
+    def create(
+        cls,
+        client: MlflowClient,
+        experiment_id: str,
+        name: str,
+        tags: dict[str, str],
+        params: dict[str, Any],
+    ) -> RunLog:
+        run = _retry(client.create_run, experiment_id, run_name=name, tags=tags)
+        rl = cls(client, run.info.run_id)
+        items = [Param(k, str(v)) for k, v in params.items()]
+        for j in range(0, len(items), 100):  # MLflow takes at most 100 params per batch
+            _retry(client.log_batch, rl.run_id, params=items[j : j + 100])
+        return rl
+
+    @classmethod
+    def reopen(cls, client: MlflowClient, run_id: str, tags: dict[str, str]) -> RunLog:
+        """Continue an interrupted run: status RUNNING again, metrics after the last logged step."""
+        _retry(client.update_run, run_id, status=RUNNING)
+        _retry(client.log_batch, run_id, tags=[RunTag(k, v) for k, v in tags.items()])
+        history = _retry(client.get_metric_history, run_id, "target_mean")
+        return cls(client, run_id, max((m.step for m in history), default=-1))
+
+    def log_iteration(self, step: int, metrics: dict[str, float]) -> None:
+        """All of one iteration's metrics in one call (skipped if a previous attempt logged them)."""
+        if step <= self.last_logged_step:
+            return
+        ts = int(time.time() * 1000)
+        _retry(
+            self.client.log_batch,
+            self.run_id,
+            metrics=[Metric(k, float(v), ts, step) for k, v in metrics.items()],
+        )
+        self.last_logged_step = step
+
+    def log_file(self, local: Path, artifact_dir: str | None = None) -> None:
+        _retry(self.client.log_artifact, self.run_id, str(local), artifact_dir)
+
+    def log_dir(self, local: Path, artifact_dir: str) -> None:
+        _retry(self.client.log_artifacts, self.run_id, str(local), artifact_dir)
+
+    def log_tensors(self, obj: dict, artifact_path: str) -> None:
+        """``torch.save`` a dict of tensors / numbers and log it as ``artifact_path``."""
+        with tempfile.TemporaryDirectory() as tmp:
+            local = Path(tmp) / Path(artifact_path).name
+            torch.save(obj, local)
+            self.log_file(local, str(Path(artifact_path).parent))
+
+    def log_arrays(self, arrays: dict[str, np.ndarray], artifact_path: str) -> None:
+        with tempfile.TemporaryDirectory() as tmp:
+            local = Path(tmp) / Path(artifact_path).name
+            np.savez(local, **arrays)
+            self.log_file(local, str(Path(artifact_path).parent))
+
+    def load_tensors(self, artifact_path: str) -> dict | None:
+        """A dict saved by :meth:`log_tensors`, or None if the run has no such artifact."""
+        with tempfile.TemporaryDirectory() as tmp:
+            try:
+                local = _retry(self.client.download_artifacts, self.run_id, artifact_path, tmp)
+            except (MlflowException, OSError):
+                return None
+            return torch.load(local, weights_only=True)
+
+    def end(self, status: str) -> None:
+        _retry(self.client.set_terminated, self.run_id, status)
+
+
+def find_run(client: MlflowClient, experiment_id: str, run_key: str) -> tuple[str, str] | None:
+    """``(run_id, status)`` of the run with this key: a FINISHED one first, else the newest."""
+    runs = _retry(
+        client.search_runs,
+        [experiment_id],
+        filter_string=f"tags.run_key = '{run_key}'",
+        order_by=["attributes.start_time DESC"],
+    )
+    if not runs:
+        return None
+    finished = [r for r in runs if r.info.status == FINISHED]
+    run = finished[0] if finished else runs[0]
+    return run.info.run_id, run.info.status
