@@ -16,18 +16,18 @@ from typing import Any
 from omegaconf import MISSING, DictConfig, OmegaConf
 
 
-class Mode(str, Enum):
+class Mode(Enum):
     baseline = "baseline"
     max = "max"
     fqi = "fqi"
 
 
-class Activation(str, Enum):
+class Activation(Enum):
     relu = "relu"
     tanh = "tanh"
 
 
-class Resume(str, Enum):
+class Resume(Enum):
     auto = "auto"
     never = "never"
 
