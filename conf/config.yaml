@@ -18,6 +18,7 @@ defaults:
 seed: 0  # run seed: train/validation split, network initialisation, mini-batch order
 iterations: 100  # Q-iterations; policies pi_0 .. pi_{iterations-1} are evaluated
 resume: auto  # auto: skip a FINISHED run of the same config, continue an interrupted one; never: always a new run
+backend: numba  # numba: compiled kernels for the fit, rollouts and evaluation of a 1-hidden-layer network on the true equations (torch elsewhere); torch: plain tensor ops throughout
 threads: 1  # torch intra-op threads per job (1: the tiny network gains nothing from more; run jobs in parallel instead)
 
 hydra:

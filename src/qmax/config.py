@@ -27,14 +27,57 @@ class Activation(Enum):
     tanh = "tanh"
 
 
+class Backend(Enum):
+    torch = "torch"
+    numba = "numba"
+
+
 class Resume(Enum):
     auto = "auto"
     never = "never"
 
 
+class ModelActivation(Enum):
+    relu = "relu"
+    tanh = "tanh"
+    silu = "silu"
+
+
+class ModelReward(Enum):
+    known = "known"
+    learned = "learned"
+
+
+class MembersUse(Enum):
+    mean = "mean"
+    random_step = "random_step"
+    random_rollout = "random_rollout"
+
+
+class Pessimism(Enum):
+    none = "none"
+    min_members = "min_members"
+    penalty = "penalty"
+
+
 @dataclass
 class DynamicsConfig:
     name: str = MISSING
+    # dynamics=learned only (None under dynamics=equations; conf/dynamics/learned.yaml sets them)
+    seed: int | None = None
+    members: int | None = None
+    hidden: list[int] | None = None
+    activation: ModelActivation | None = None
+    lr: float | None = None
+    batch_size: int | None = None
+    max_epochs: int | None = None
+    patience: int | None = None
+    val_fraction: float | None = None
+    reward: ModelReward | None = None
+    members_use: MembersUse | None = None
+    pessimism: Pessimism | None = None
+    penalty: float | None = None
+    error_horizon: int | None = None
 
 
 @dataclass
@@ -101,10 +144,32 @@ class QmaxConfig:
     seed: int = MISSING
     iterations: int = MISSING
     resume: Resume = MISSING
+    backend: Backend = MISSING
     threads: int = MISSING
 
 
-DYNAMICS = ("equations",)  # the rollout models this version knows
+DYNAMICS = ("equations", "learned")  # the rollout models this version knows
+# dynamics=learned: keys that must be set, with their ranges (under equations they stay None)
+_LEARNED_RULES: list[tuple[str, Any, str]] = [
+    ("dynamics.seed", lambda v: v is not None, "an integer"),
+    ("dynamics.members", lambda v: v >= 1, "an integer >= 1"),
+    (
+        "dynamics.hidden",
+        lambda v: len(v) >= 1 and all(h >= 1 for h in v),
+        "a non-empty list of sizes >= 1",
+    ),
+    ("dynamics.activation", lambda v: v is not None, "one of relu, tanh, silu"),
+    ("dynamics.lr", lambda v: v > 0, "a number > 0"),
+    ("dynamics.batch_size", lambda v: v >= 1, "an integer >= 1"),
+    ("dynamics.max_epochs", lambda v: v >= 1, "an integer >= 1"),
+    ("dynamics.patience", lambda v: v >= 1, "an integer >= 1"),
+    ("dynamics.val_fraction", lambda v: 0 < v < 1, "a number in (0, 1)"),
+    ("dynamics.reward", lambda v: v is not None, "one of known, learned"),
+    ("dynamics.members_use", lambda v: v is not None, "one of mean, random_step, random_rollout"),
+    ("dynamics.pessimism", lambda v: v is not None, "one of none, min_members, penalty"),
+    ("dynamics.penalty", lambda v: v >= 0, "a number >= 0"),
+    ("dynamics.error_horizon", lambda v: v >= 1, "an integer >= 1"),
+]
 
 
 class ConfigError(ValueError):

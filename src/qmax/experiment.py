@@ -22,9 +22,9 @@ from dataclasses import dataclass, field
 
 import torch
 
-from qmax import cartpole, targets
+from qmax import cartpole, kernels, targets
 from qmax.data import Transitions
-from qmax.evaluate import evaluate
+from qmax.evaluate import EvalResult, evaluate
 from qmax.fit import FitResult, fit, split_indices
 from qmax.networks import QNetwork, inputs
 from qmax.rollout import Model, rollout_values
@@ -112,11 +112,37 @@ def _probe_transitions(model: Model, probe: torch.Tensor) -> Transitions:
     return Transitions(s_t=s_t, a_t=a_t, r_t=tr.r_t, s_tp1=tr.s_tp1, terminal_t=tr.terminal_t)
 
 
-def _values(model: Model, net: QNetwork, tr: Transitions, rollout: RolloutSettings) -> torch.Tensor:
+def greedy_rollout_values(
+    model: Model, net: QNetwork, s_0: torch.Tensor, rollout: RolloutSettings, backend: str
+) -> torch.Tensor:
+    """``V_MB^{greedy(net)}(s_0)`` (Eq. 4), through the compiled kernel where it applies."""
+    if backend == "numba" and kernels.applies(net, model):
+        return kernels.rollout_values_true(net, s_0, rollout.horizon, rollout.gamma)
+    return rollout_values(model, net.greedy, s_0, rollout.horizon, rollout.gamma)
+
+
+def evaluate_greedy(
+    net: QNetwork, start_states: torch.Tensor, steps: int, backend: str
+) -> EvalResult:
+    """Success rate and mean episode length of ``greedy(net)`` on the true cart-pole."""
+    model = cartpole.TrueModel()
+    if backend == "numba" and kernels.applies(net, model):
+        lengths, success = kernels.episode_lengths_true(net, start_states, steps)
+        return EvalResult(
+            success_rate=float(success.double().mean()),
+            mean_episode_length=float(lengths.double().mean()),
+            lengths=lengths,
+        )
+    return evaluate(net.greedy, model, start_states, steps)
+
+
+def _values(
+    model: Model, net: QNetwork, tr: Transitions, rollout: RolloutSettings, backend: str
+) -> torch.Tensor:
     """``v_i = V_MB^{pi_i}(s_tp1)`` on the non-terminal rows, 0 on the terminal ones. (N,)."""
     v = torch.zeros(len(tr), dtype=torch.float64)
     live = ~tr.terminal_t
-    v[live] = rollout_values(model, net.greedy, tr.s_tp1[live], rollout.horizon, rollout.gamma)
+    v[live] = greedy_rollout_values(model, net, tr.s_tp1[live], rollout, backend)
     return v
 
 
@@ -153,11 +179,15 @@ def run_loop(
     seed: int,
     on_iteration: Callable[[IterationResult, LoopState], None] | None = None,
     resume: LoopState | None = None,
+    backend: str = "torch",
 ) -> list[IterationResult]:
-    """Run (or continue, from ``resume``) the iterations; returns their results in order."""
+    """Run (or continue, from ``resume``) the iterations; returns their results in order.
+
+    ``backend``: ``"torch"`` (plain tensor ops) or ``"numba"`` (compiled kernels for the fit,
+    rollouts and evaluation where they apply; see :mod:`qmax.kernels`).
+    """
     if mode not in targets.MODES:
         raise ValueError(f"mode must be one of {targets.MODES}, got {mode!r}")
-    true_model = cartpole.TrueModel()
     generator = torch.Generator().manual_seed(seed)
     train_idx, val_idx = split_indices(len(data), fit_settings.val_fraction, generator)
     x = inputs(data.s_t, data.a_t)  # (N, 5) float32
@@ -179,7 +209,7 @@ def run_loop(
             net, x_train, y32[train_idx], x_val, y32[val_idx],
             lr=fit_settings.lr, betas=fit_settings.betas, eps=fit_settings.eps,
             batch_size=fit_settings.batch_size, patience=fit_settings.patience,
-            max_epochs=fit_settings.max_epochs, generator=generator,
+            max_epochs=fit_settings.max_epochs, generator=generator, backend=backend,
         )  # fmt: skip
         return result, time.perf_counter() - t0
 
@@ -198,8 +228,8 @@ def run_loop(
     for i in range(first, iterations):
         t_start = time.perf_counter()
         t0 = time.perf_counter()
-        v = _values(model, net, data, rollout)
-        v_probe = None if mode == "fqi" else _values(model, net, probe_tr, rollout)
+        v = _values(model, net, data, rollout, backend)
+        v_probe = None if mode == "fqi" else _values(model, net, probe_tr, rollout, backend)
         t_rollout = time.perf_counter() - t0
 
         policy_value = float(targets.bootstrap(data.r_t, v, data.terminal_t, gamma).mean())
@@ -207,7 +237,7 @@ def run_loop(
         y_probe, m_probe = _target(mode, probe_tr, v_probe, m_probe, net, gamma)
 
         t0 = time.perf_counter()
-        ev = evaluate(net.greedy, true_model, start_states, evaluation.steps)
+        ev = evaluate_greedy(net, start_states, evaluation.steps, backend)
         t_eval = time.perf_counter() - t0
 
         q = net.q_values(data.s_t)

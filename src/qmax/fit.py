@@ -10,11 +10,14 @@ ones, "epoch 0") are restored.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
 
 from qmax.networks import QNetwork
+
+BACKENDS = ("torch", "numba")
 
 
 @dataclass(frozen=True)
@@ -54,13 +57,39 @@ def fit(
     patience: int,
     max_epochs: int,
     generator: torch.Generator,
+    backend: str = "torch",
 ) -> FitResult:
     """Fit ``net`` in place to ``y`` by Adam on the MSE with early stopping.
 
     x_*: (N, 5) float32 inputs ``[s, a]``; y_*: (N,) float32 targets.
     Adam (as ``torch.optim.Adam``): ``m <- b1 m + (1-b1) g``, ``v <- b2 v + (1-b2) g^2``,
     ``p <- p - lr (m / (1-b1^t)) / (sqrt(v / (1-b2^t)) + eps)``.
+
+    ``backend="numba"`` runs the epochs through :mod:`qmax.kernels` when the network has one
+    hidden layer (the same algorithm, compiled); otherwise, and with ``"torch"``, the tensor ops
+    below run them.
     """
+    if backend not in BACKENDS:
+        raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+    if backend == "numba" and len(net.hidden) == 1:
+        from qmax import kernels
+
+        runner = kernels.EpochRunner(
+            net, x_train, y_train, lr=lr, betas=betas, eps=eps, batch_size=batch_size
+        )
+        return _early_stopping(
+            net,
+            x_train,
+            y_train,
+            x_val,
+            y_val,
+            runner.epoch,
+            lambda: runner.t,
+            patience,
+            max_epochs,
+            generator,
+        )
+
     flat = net.flat
     grad = torch.zeros_like(flat)
     grad_w, grad_b = net.views(grad)
@@ -72,13 +101,8 @@ def fit(
     y_train_col = y_train.unsqueeze(1)
     t = 0
 
-    best_flat = flat.clone()
-    best_val = mse(net, x_val, y_val)
-    best_epoch = 0
-    epoch = 0
-    while epoch < max_epochs:
-        epoch += 1
-        perm = torch.randperm(n, generator=generator)
+    def epoch(perm: torch.Tensor) -> None:
+        nonlocal t
         xs = x_train[perm]
         ys = y_train_col[perm]
         for j in range(0, n, batch_size):
@@ -92,6 +116,34 @@ def fit(
             v.mul_(beta2).addcmul_(grad, grad, value=1.0 - beta2)
             torch.sqrt(v, out=denom).div_((1.0 - beta2**t) ** 0.5).add_(eps)
             flat.addcdiv_(m, denom, value=-lr / (1.0 - beta1**t))
+
+    return _early_stopping(
+        net, x_train, y_train, x_val, y_val, epoch, lambda: t, patience, max_epochs, generator
+    )
+
+
+def _early_stopping(
+    net: QNetwork,
+    x_train: torch.Tensor,
+    y_train: torch.Tensor,
+    x_val: torch.Tensor,
+    y_val: torch.Tensor,
+    run_epoch: Callable[[torch.Tensor], None],
+    steps_taken: Callable[[], int],
+    patience: int,
+    max_epochs: int,
+    generator: torch.Generator,
+) -> FitResult:
+    """Epochs (a fresh permutation each) until the validation MSE has not improved for
+    ``patience`` epochs or ``max_epochs`` ran; then the best parameters are restored."""
+    flat = net.flat
+    best_flat = flat.clone()
+    best_val = mse(net, x_val, y_val)
+    best_epoch = 0
+    epoch = 0
+    while epoch < max_epochs:
+        epoch += 1
+        run_epoch(torch.randperm(x_train.shape[0], generator=generator))
         val = mse(net, x_val, y_val)
         if val < best_val:
             best_val, best_epoch = val, epoch
@@ -104,5 +156,5 @@ def fit(
         val_mse=best_val,
         best_epoch=best_epoch,
         epochs=epoch,
-        steps=t,
+        steps=steps_taken(),
     )

@@ -55,13 +55,23 @@ class JobInfo:
     hydra_dir: Path | None = None  # the job's .hydra folder, logged as an artifact
 
 
+# The modules whose code determines a run's numbers; editing one of them gives a new code
+# version, so old runs are neither skipped nor resumed. (Tracking, config and analysis code
+# can change without invalidating finished runs.)
+NUMERICS_MODULES = (
+    "cartpole", "data", "networks", "fit", "kernels", "rollout", "targets", "evaluate",
+    "experiment", "learned",
+)  # fmt: skip
+
+
 def code_version() -> str:
-    """SHA-256 (12 hex) of the package's training-path source: a new version never resumes an old run."""
+    """SHA-256 (12 hex) of the numerics modules' source."""
     h = hashlib.sha256()
     pkg = Path(qmax.__file__).parent
-    for path in sorted(pkg.glob("*.py")):
-        if path.name != "analysis.py":
-            h.update(path.name.encode() + path.read_bytes())
+    for name in NUMERICS_MODULES:
+        path = pkg / f"{name}.py"
+        if path.exists():
+            h.update(name.encode() + path.read_bytes())
     return h.hexdigest()[:12]
 
 
@@ -114,6 +124,7 @@ def settings(c: dict) -> dict:
         ),
         "iterations": c["iterations"],
         "seed": c["seed"],
+        "backend": c["backend"],
     }
 
 
