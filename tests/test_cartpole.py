@@ -58,7 +58,9 @@ def test_batched_model_replays_gymnasium_episodes(seed):
         tr = model(s, torch.from_numpy(actions))
         for k in np.flatnonzero(alive):
             _, _, terminated, truncated, _ = envs[k].step(int(actions[k]))
-            np.testing.assert_allclose(tr.s_tp1[k].numpy(), envs[k].unwrapped.state, rtol=0, atol=1e-12)
+            np.testing.assert_allclose(
+                tr.s_tp1[k].numpy(), envs[k].unwrapped.state, rtol=0, atol=1e-12
+            )
             assert bool(tr.terminal_t[k]) == terminated
             assert not truncated
             alive[k] = not terminated
@@ -101,7 +103,9 @@ def test_reward_hand_values(state, expected):
 def test_reward_is_batched():
     s = torch.zeros(2, 3, 4, dtype=torch.float64)
     s[1, :, 0] = 2.4
-    assert torch.equal(cartpole.reward(s), torch.tensor([[1.0] * 3, [0.5] * 3], dtype=torch.float64))
+    assert torch.equal(
+        cartpole.reward(s), torch.tensor([[1.0] * 3, [0.5] * 3], dtype=torch.float64)
+    )
 
 
 def test_terminal_bounds_are_strict():

@@ -22,7 +22,11 @@ def assert_same(a: data.Transitions, b: data.Transitions) -> None:
 
 
 def data_warnings(caplog) -> list[str]:
-    return [r.getMessage() for r in caplog.records if r.name == "qmax.data" and r.levelno == logging.WARNING]
+    return [
+        r.getMessage()
+        for r in caplog.records
+        if r.name == "qmax.data" and r.levelno == logging.WARNING
+    ]
 
 
 def test_collect_shapes_and_dtypes(collected):
@@ -86,7 +90,9 @@ def test_cache_is_written_then_used(tmp_path, caplog, collected):
 def test_cache_for_another_request_is_a_different_file(tmp_path):
     data.load_or_collect(tmp_path, SIZE, 0)
     assert data.cache_paths(tmp_path, SIZE, 1)[0] != data.cache_paths(tmp_path, SIZE, 0)[0]
-    assert not data.load_or_collect(tmp_path, SIZE, 1).s_t.equal(data.load_or_collect(tmp_path, SIZE, 0).s_t)
+    assert not data.load_or_collect(tmp_path, SIZE, 1).s_t.equal(
+        data.load_or_collect(tmp_path, SIZE, 0).s_t
+    )
 
 
 def test_corrupt_npz_is_rebuilt_with_checksum_reason(tmp_path, caplog, collected):
@@ -108,7 +114,9 @@ def test_corrupt_npz_is_rebuilt_with_checksum_reason(tmp_path, caplog, collected
     assert "using cache" in caplog.text and data_warnings(caplog) == []
 
 
-@pytest.mark.parametrize(("key", "value"), [("size", 499), ("seed", 7), ("gymnasium_version", "0.0.1")])
+@pytest.mark.parametrize(
+    ("key", "value"), [("size", 499), ("seed", 7), ("gymnasium_version", "0.0.1")]
+)
 def test_metadata_mismatch_is_rebuilt_naming_the_key(tmp_path, caplog, collected, key, value):
     data.load_or_collect(tmp_path, SIZE, 0)
     _, meta_path = data.cache_paths(tmp_path, SIZE, 0)

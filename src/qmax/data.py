@@ -110,6 +110,8 @@ def _cache_problem(npz: Path, meta_path: Path, expected: dict) -> str | None:
         meta = json.loads(meta_path.read_text())
     except (OSError, ValueError) as err:
         return f"metadata {meta_path} is unreadable ({err})"
+    if not isinstance(meta, dict):
+        return f"metadata {meta_path} is not a JSON object"
     differing = sorted(k for k in expected if meta.get("metadata", {}).get(k) != expected[k])
     if differing:
         got = {k: meta.get("metadata", {}).get(k) for k in differing}

@@ -9,8 +9,8 @@
 5. ``Q_{i+1}`` fitted to ``y_i`` (skipped after the last iteration: it would not be evaluated).
 
 Every iteration's numbers (all about ``Q_i`` / ``pi_i``) go to ``on_iteration`` together with the
-state needed to continue from iteration ``i + 1``, so a caller can log and checkpoint without
-this module knowing about MLflow.
+state needed to continue from iteration ``i + 1`` (None after the last iteration), so a caller
+can log and checkpoint without this module knowing about MLflow.
 """
 
 from __future__ import annotations
@@ -118,6 +118,8 @@ def greedy_rollout_values(
     """``V_MB^{greedy(net)}(s_0)`` (Eq. 4), through the compiled kernel where it applies."""
     if backend == "numba" and kernels.applies(net, model):
         return kernels.rollout_values_true(net, s_0, rollout.horizon, rollout.gamma)
+    if hasattr(model, "rollout_values"):  # a model with its own rollouts (qmax.learned ensembles)
+        return model.rollout_values(net.greedy, s_0, rollout.horizon, rollout.gamma)
     return rollout_values(model, net.greedy, s_0, rollout.horizon, rollout.gamma)
 
 
@@ -177,7 +179,7 @@ def run_loop(
     probe: ProbeSettings,
     iterations: int,
     seed: int,
-    on_iteration: Callable[[IterationResult, LoopState], None] | None = None,
+    on_iteration: Callable[[IterationResult, LoopState | None], None] | None = None,
     resume: LoopState | None = None,
     backend: str = "torch",
 ) -> list[IterationResult]:
@@ -276,16 +278,20 @@ def run_loop(
             ev.mean_episode_length, metrics["fit_val_mse"], int(metrics["fit_epochs"]),
             metrics["time_iteration_s"],
         )  # fmt: skip
-        state = LoopState(
-            next_iteration=i + 1,
-            q_flat=net.flat.clone(),
-            fit=fit_result,
-            fit_seconds=fit_seconds,
-            m_data=m_data,
-            m_probe=m_probe,
-            greedy_prev=greedy_prev,
-            generator_state=generator.get_state(),
+        state = (
+            None  # after the last iteration there is nothing to continue (Q_{i+1} is not fitted)
         )
+        if i + 1 < iterations:
+            state = LoopState(
+                next_iteration=i + 1,
+                q_flat=net.flat.clone(),
+                fit=fit_result,
+                fit_seconds=fit_seconds,
+                m_data=m_data,
+                m_probe=m_probe,
+                greedy_prev=greedy_prev,
+                generator_state=generator.get_state(),
+            )
         if on_iteration is not None:
             on_iteration(result, state)
         results.append(result)

@@ -22,7 +22,7 @@ import torch
 from omegaconf import DictConfig
 
 import qmax
-from qmax import cartpole, tracking
+from qmax import cartpole, learned, tracking
 from qmax.config import as_plain, flatten, validate
 from qmax.data import load_or_collect
 from qmax.experiment import (
@@ -128,10 +128,16 @@ def settings(c: dict) -> dict:
     }
 
 
-def make_model(name: str):
-    """The rollout model ``M``/``R`` named by ``dynamics.name``."""
-    models = {"equations": cartpole.TrueModel}
-    return models[name]()
+def make_model(dynamics: dict, data, cache_dir: str, seed: int):
+    """The rollout model ``M``/``R`` of ``dynamics.name``; a learned one is fitted on ``data``
+    (or read from its cache in ``cache_dir``), its rollouts drawing members with ``seed``."""
+    models = {
+        "equations": cartpole.TrueModel,
+        "learned": lambda: learned.build(
+            data, dynamics, cache_dir, torch.Generator().manual_seed(seed)
+        ),
+    }
+    return models[dynamics["name"]]()
 
 
 def _state_to_dict(state: LoopState) -> dict:
@@ -199,7 +205,9 @@ def run(cfg: DictConfig, job: JobInfo = JobInfo()) -> str | None:
 
     ds = plain["dataset"]
     data = load_or_collect(ds["cache_dir"], ds["size"], ds["seed"])
-    model = make_model(plain["dynamics"]["name"])
+    model = make_model(plain["dynamics"], data, ds["cache_dir"], plain["seed"])
+    is_learned = isinstance(model, learned.LearnedModel)
+    model_metrics = learned.quality_metrics(model, data, model.seed) if is_learned else {}
 
     resume_state = None
     if found is not None:
@@ -216,14 +224,22 @@ def run(cfg: DictConfig, job: JobInfo = JobInfo()) -> str | None:
         run_log = tracking.RunLog.create(client, experiment_id, job.name, tags, flatten(plain))
         log.info("run %s: MLflow run %s in %s", job.name, run_log.run_id, uri)
 
-    def on_iteration(result: IterationResult, state: LoopState) -> None:
+    def on_iteration(result: IterationResult, state: LoopState | None) -> None:
         i = result.iteration
-        run_log.log_iteration(i, result.metrics)
+        metrics = result.metrics
+        if is_learned:  # model quality: once (at step 0), and the policy-value gap per iteration
+            extra = learned.iteration_metrics(
+                model, result.q_state, kwargs["network"], data, metrics["policy_value"],
+                kwargs["rollout"].horizon, kwargs["rollout"].gamma,
+            )  # fmt: skip
+            metrics = {**metrics, **extra, **(model_metrics if i == 0 else {})}
+        run_log.log_iteration(i, metrics)
         run_log.log_tensors(result.q_state, f"checkpoints/q_iter_{i:03d}.pt")
         run_log.log_arrays(
             {"targets": result.probe_targets.float().numpy()}, f"probe/probe_iter_{i:03d}.npz"
         )
-        run_log.log_tensors(_state_to_dict(state), tracking.RESUME_ARTIFACT)
+        if state is not None:
+            run_log.log_tensors(_state_to_dict(state), tracking.RESUME_ARTIFACT)
 
     in_main_thread = threading.current_thread() is threading.main_thread()
     previous = signal.signal(signal.SIGTERM, _raise_terminated) if in_main_thread else None

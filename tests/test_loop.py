@@ -1,0 +1,197 @@
+"""qmax.experiment.run_loop on a small real dataset: determinism, the modes' invariants, the
+per-iteration callback, resuming, and that max-mode targets learn to balance."""
+
+import dataclasses
+import math
+
+import pytest
+import torch
+
+from qmax import cartpole, data
+from qmax import experiment as ex
+from qmax.evaluate import evaluate
+
+SMALL = {
+    "model": cartpole.TrueModel(),
+    "network": ex.NetworkSettings(hidden=(64,), activation="relu"),
+    "fit_settings": ex.FitSettings(
+        lr=0.01,
+        betas=(0.9, 0.999),
+        eps=1e-8,
+        batch_size=100,
+        patience=5,
+        max_epochs=30,
+        val_fraction=0.3,
+        warm_start=True,
+    ),  # fmt: skip
+    "rollout": ex.RolloutSettings(horizon=50, gamma=0.99),
+    "evaluation": ex.EvalSettings(episodes=50, steps=500, seed=0),
+    "probe": ex.ProbeSettings(points=101, theta_max=0.2095),
+}
+
+
+@pytest.fixture(scope="module")
+def small_data(tmp_path_factory) -> data.Transitions:
+    return data.load_or_collect(tmp_path_factory.mktemp("data"), 2000, 0)
+
+
+def run(d, *, mode="max", seed=0, iterations=3, **overrides):
+    kwargs = {**SMALL, **overrides}
+    return ex.run_loop(d, mode=mode, seed=seed, iterations=iterations, **kwargs)
+
+
+def untimed(metrics: dict[str, float]) -> dict[str, float]:
+    return {k: v for k, v in metrics.items() if not k.startswith("time_")}
+
+
+def assert_same_results(a: ex.IterationResult, b: ex.IterationResult) -> None:
+    assert a.iteration == b.iteration
+    assert untimed(a.metrics) == untimed(b.metrics)
+    assert a.q_state.keys() == b.q_state.keys()
+    assert all(torch.equal(a.q_state[k], b.q_state[k]) for k in a.q_state)
+    assert torch.equal(a.probe_targets, b.probe_targets)
+
+
+@pytest.fixture(scope="module")
+def max_run(small_data):
+    return run(small_data, mode="max", seed=0)
+
+
+def test_results_have_the_documented_shape(max_run):
+    assert [r.iteration for r in max_run] == [0, 1, 2]
+    for r in max_run:
+        assert r.probe_targets.shape == (2, 101) and r.probe_targets.dtype == torch.float64
+        assert set(r.q_state) == {"0.weight", "0.bias", "2.weight", "2.bias"}
+        assert all(math.isfinite(v) for v in r.metrics.values())
+        assert 0.0 <= r.metrics["success_rate"] <= 1.0
+        assert 1.0 <= r.metrics["mean_episode_length"] <= 500.0
+    assert "greedy_changed" not in max_run[0].metrics
+    assert all("greedy_changed" in r.metrics for r in max_run[1:])
+
+
+def test_same_seed_same_results(small_data, max_run):
+    again = run(small_data, mode="max", seed=0)
+    for a, b in zip(max_run, again, strict=True):
+        assert_same_results(a, b)
+
+
+def test_different_seed_different_results(small_data, max_run):
+    other = run(small_data, mode="max", seed=1)
+    # Another seed: another split and another initialisation, hence another Q_0.
+    assert max_run[0].metrics["fit_val_mse"] != other[0].metrics["fit_val_mse"]
+    assert not torch.equal(max_run[0].q_state["0.weight"], other[0].q_state["0.weight"])
+    assert untimed(max_run[-1].metrics) != untimed(other[-1].metrics)
+
+
+def test_baseline_policy_value_equals_target_mean(small_data):
+    results = run(small_data, mode="baseline")
+    for r in results:
+        assert r.metrics["policy_value"] == r.metrics["target_mean"]
+
+
+def test_max_mode_targets_never_decrease(max_run):
+    means = [r.metrics["target_mean"] for r in max_run]
+    print("max mode target_mean:", means)
+    assert all(a <= b for a, b in zip(means, means[1:], strict=False))
+    for r in max_run:
+        assert r.metrics["policy_value"] <= r.metrics["target_mean"]
+    # The running max is kept for the probe states too.
+    for a, b in zip(max_run, max_run[1:], strict=False):
+        assert bool((b.probe_targets >= a.probe_targets).all())
+    # Iteration 0's max is the baseline: m_0 = v_0.
+    assert max_run[0].metrics["policy_value"] == max_run[0].metrics["target_mean"]
+
+
+def test_probe_end_points_are_terminal_and_get_their_reward(max_run):
+    probe = ex.probe_states(101, 0.2095)
+    tr = cartpole.TrueModel()(torch.cat((probe, probe)), torch.tensor([0] * 101 + [1] * 101))
+    y = max_run[-1].probe_targets.reshape(-1)
+    assert bool(tr.terminal_t[[0, 100, 101, 201]].all())
+    assert torch.equal(y[tr.terminal_t], tr.r_t[tr.terminal_t])
+
+
+def test_fqi_mode_runs(small_data):
+    results = run(small_data, mode="fqi")
+    assert len(results) == 3
+    for r in results:
+        assert all(math.isfinite(v) for v in r.metrics.values())
+    # Targets bootstrap from Q, not from the rollouts: they differ from the rollout value.
+    assert results[-1].metrics["target_mean"] != results[-1].metrics["policy_value"]
+
+
+def test_unknown_mode_is_rejected(small_data):
+    with pytest.raises(ValueError, match="mode"):
+        run(small_data, mode="maximum")
+
+
+def test_on_iteration_gets_each_result_with_the_state_to_continue(small_data):
+    calls = []
+    results = run(
+        small_data, mode="max", iterations=3, on_iteration=lambda r, s: calls.append((r, s))
+    )
+    assert len(calls) == 3
+    for i, (r, s) in enumerate(calls[:-1]):
+        assert r is results[i] and r.iteration == i
+        assert isinstance(s, ex.LoopState) and s.next_iteration == i + 1
+        assert s.m_data is not None and s.m_data.shape == (len(small_data),)
+    assert calls[-1][0] is results[-1] and calls[-1][1] is None
+
+
+@pytest.mark.parametrize(
+    ("mode", "warm_start"), [("max", True), ("baseline", False), ("fqi", True)]
+)
+def test_resume_from_a_checkpoint_of_an_interrupted_run(small_data, mode, warm_start):
+    fit_settings = dataclasses.replace(SMALL["fit_settings"], warm_start=warm_start)
+    full = run(small_data, mode=mode, iterations=4, fit_settings=fit_settings)
+    states = []
+    run(
+        small_data,
+        mode=mode,
+        iterations=4,
+        fit_settings=fit_settings,
+        on_iteration=lambda r, s: states.append(s),
+    )
+    resumed = run(small_data, mode=mode, iterations=4, fit_settings=fit_settings, resume=states[1])
+    assert [r.iteration for r in resumed] == [2, 3]
+    for a, b in zip(full[2:], resumed, strict=True):
+        assert_same_results(a, b)
+
+
+def test_last_iteration_hands_no_continuation_state(small_data):
+    # Q_{i+1} is not fitted after the last iteration, so there is no state to continue from.
+    states = []
+    run(small_data, mode="max", iterations=3, on_iteration=lambda r, s: states.append(s))
+    assert states[-1] is None
+    assert [s.next_iteration for s in states[:-1]] == [1, 2]
+
+
+def test_max_mode_learns_to_balance(tmp_path):
+    # Settings checked on seeds 0-5: every run's best iteration reaches the 1000-step cap and the
+    # policy-value selection balances >= 650 steps on average (a random policy: ~23).
+    d = data.load_or_collect(tmp_path, 4000, 0)
+    settings = {
+        **SMALL,
+        "fit_settings": dataclasses.replace(SMALL["fit_settings"], patience=10, max_epochs=100),
+        "rollout": ex.RolloutSettings(horizon=150, gamma=0.99),
+        "evaluation": ex.EvalSettings(episodes=100, steps=1000, seed=0),
+    }
+    results = ex.run_loop(d, mode="max", seed=0, iterations=8, **settings)
+    lengths = [r.metrics["mean_episode_length"] for r in results]
+    success = [r.metrics["success_rate"] for r in results]
+    values = [r.metrics["policy_value"] for r in results]
+    selected = max(range(len(results)), key=lambda i: values[i])  # the design's policy selection
+
+    g = torch.Generator().manual_seed(0)
+    starts = cartpole.reset_states(100, torch.Generator().manual_seed(0))
+    random_len = evaluate(
+        lambda s: torch.randint(0, 2, (len(s),), generator=g), cartpole.TrueModel(), starts, 1000
+    ).mean_episode_length
+    print(f"\nrandom policy mean length {random_len:.1f}")
+    print("mean_episode_length per iteration:", [round(x, 1) for x in lengths])
+    print("success_rate per iteration:", success)
+    print("policy_value per iteration:", [round(x, 2) for x in values], "selected", selected)
+
+    assert random_len < 40
+    assert max(lengths) >= 500  # best iteration balances for hundreds of steps
+    assert lengths[selected] >= 300  # and so does the policy-value selection
+    assert max(success) >= 0.5
