@@ -1,0 +1,144 @@
+"""Analyse a sweep from the MLflow store: Figure 1, Figure 2, correlations, policy selection.
+
+python src/analyze.py                          # the newest sweep in <project>/mlflow.db
+python src/analyze.py --sweep /abs/multirun/2026-01-01/12-00-00 --mode baseline --mode max
+python src/analyze.py --tracking-uri sqlite:////tmp/x/mlflow.db --group-by rollout.horizon
+
+Writes a report folder (figures as PNG and PDF, CSV tables, summary.md) and logs it back to the
+same MLflow experiment as an analysis run (tag qmax.analysis=true). Exit status 2 with a message
+when the selection or the store is unusable.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # run from a checkout without installing
+
+from qmax import analysis  # noqa: E402
+
+PROJECT_ROOT = Path(__file__).resolve().parents[1]
+
+
+def _default_experiment() -> str:
+    """The experiment name of conf/tracking/local.yaml (the value lives once, in conf/)."""
+    from omegaconf import OmegaConf
+
+    return str(OmegaConf.load(PROJECT_ROOT / "conf" / "tracking" / "local.yaml").experiment)
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python src/analyze.py",
+        description=__doc__,
+        epilog=(
+            "Files written: figure1_probe_targets.{png,pdf}, figure2_targets_success.{png,pdf}, "
+            "iterations.csv (one row per run and iteration), selection.csv, "
+            "selection_summary.csv, correlations.csv, convergence.csv, selection.json, "
+            "summary.md. Errors (no runs, missing metric, mixed settings, unreadable store) "
+            "exit with status 2."
+        ),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    sel = p.add_argument_group("which runs")
+    sel.add_argument(
+        "--tracking-uri",
+        default=None,
+        help="MLflow store to read (never created). Default: $MLFLOW_TRACKING_URI, else "
+        f"sqlite:///{PROJECT_ROOT}/mlflow.db",
+    )
+    sel.add_argument(
+        "--experiment", default=None, help="MLflow experiment (default: tracking.experiment of "
+        "conf/tracking/local.yaml, i.e. qmax-cartpole)"
+    )  # fmt: skip
+    sel.add_argument(
+        "--sweep",
+        default=None,
+        help="value of the runs' `sweep` tag (the absolute Hydra sweep folder). Default: the "
+        "sweep of the most recently started run that is not an analysis run",
+    )
+    sel.add_argument(
+        "--mode", action="append", default=None, metavar="MODE",
+        help="keep runs with this mode tag (repeat for several: --mode baseline --mode max)",
+    )  # fmt: skip
+    sel.add_argument(
+        "--dynamics", action="append", default=None, metavar="NAME",
+        help="keep runs with this dynamics tag (repeatable)",
+    )  # fmt: skip
+    sel.add_argument(
+        "--filter", action="append", default=[], metavar="KEY=VALUE",
+        help="keep runs whose tag KEY equals VALUE, or param KEY with params.KEY=VALUE "
+        "(e.g. --filter params.rollout.horizon=30); repeatable, a key given twice matches "
+        "either value",
+    )  # fmt: skip
+    sel.add_argument(
+        "--group-by", nargs="+", default=[], metavar="PARAM",
+        help="param keys allowed to differ between the selected runs; they become extra "
+        "columns of the tables and separate series of the figures. Without it, runs that differ "
+        "in any param other than seed, mode, tracking.*, dataset.cache_dir, resume, threads are "
+        "refused",
+    )  # fmt: skip
+    sel.add_argument(
+        "--include-unfinished", action="store_true",
+        help="also analyse runs that are not FINISHED (running, failed, killed)",
+    )  # fmt: skip
+    out = p.add_argument_group("what to write")
+    out.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        help=f"report folder (default: {PROJECT_ROOT}/reports/<sweep folder name>/)",
+    )
+    out.add_argument(
+        "--seed", default=None,
+        help="Figure 1: the run seed whose probe targets are drawn (default: the smallest seed)",
+    )  # fmt: skip
+    out.add_argument(
+        "--iterations", type=int, nargs="+", default=None, metavar="I",
+        help="Figure 1: the iterations drawn as columns (default: 4 evenly chosen, first and "
+        "last included)",
+    )  # fmt: skip
+    out.add_argument(
+        "--no-log", action="store_true",
+        help="do not log the report back to MLflow as an analysis run",
+    )  # fmt: skip
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parser().parse_args(argv)
+    uri = args.tracking_uri or analysis.default_uri(PROJECT_ROOT)
+    try:
+        filters = analysis.parse_filters(args.filter)
+        if args.mode:
+            filters["mode"] = args.mode
+        if args.dynamics:
+            filters["dynamics"] = args.dynamics
+        client = analysis.open_store(uri)
+        selection = analysis.select_runs(
+            client,
+            uri,
+            args.experiment or _default_experiment(),
+            args.sweep,
+            filters=filters,
+            group_by=args.group_by,
+            include_unfinished=args.include_unfinished,
+        )
+        out_dir = args.out or PROJECT_ROOT / "reports" / Path(selection.sweep).name
+        report = analysis.write_report(
+            client, selection, out_dir, seed=args.seed, iterations=args.iterations
+        )
+        print(f"report: {report.out_dir.resolve()} ({len(report.files)} files)")
+        if not args.no_log:
+            run_id = analysis.log_report(selection, report)
+            print(f"logged as MLflow run {run_id} (experiment {selection.experiment!r}, {uri})")
+    except analysis.AnalysisError as err:
+        print(f"analyze: error: {err}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,285 @@
+"""The analysis module on stores filled by real runs: a real Hydra multirun subprocess into a
+temporary SQLite store, the analysis CLI as a subprocess, numbers checked against the metric
+histories read straight from MLflow, and every error a person can run into."""
+
+from __future__ import annotations
+
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import matplotlib.image as mpimg
+import numpy as np
+import pandas as pd
+import pytest
+from mlflow.tracking import MlflowClient
+
+from qmax import analysis
+
+ROOT = Path(__file__).resolve().parents[1]
+EXPERIMENT = "qmax-cartpole"
+METRICS = ("target_mean", "policy_value", "fit_val_mse", "success_rate")
+
+pytestmark = pytest.mark.slow
+
+
+def _sweep(tmp: Path, *overrides: str) -> tuple[str, str]:
+    """A real multirun of src/main.py into ``tmp``; returns (tracking URI, sweep dir)."""
+    uri = f"sqlite:///{tmp}/mlflow.db"
+    sweep = tmp / "sweep"
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "src" / "main.py"), "-m", "experiment=smoke", *overrides,
+         f"tracking.uri={uri}", f"hydra.sweep.dir={sweep}", f"dataset.cache_dir={tmp}/cache"],
+        cwd=ROOT, capture_output=True, text=True, timeout=180,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return uri, str(sweep.resolve())
+
+
+def _analyze(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, str(ROOT / "src" / "analyze.py"), *args],
+        cwd=ROOT, capture_output=True, text=True, timeout=180,
+    )  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory):
+    """baseline, max x seeds 0, 1 (3 iterations each), analysed once by the CLI."""
+    tmp = tmp_path_factory.mktemp("ana")
+    uri, sweep = _sweep(tmp, "mode=baseline,max", "seed=0,1")
+    out = tmp / "report"
+    proc = _analyze("--tracking-uri", uri, "--out", str(out))  # default: the newest sweep
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return {"uri": uri, "sweep": sweep, "out": out, "tmp": tmp, "stdout": proc.stdout}
+
+
+def _histories(uri: str, sweep: str) -> dict[str, dict]:
+    """run_id -> {"mode", "seed", metric -> {step: value}}, straight from MlflowClient."""
+    client = MlflowClient(tracking_uri=uri)
+    exp = client.get_experiment_by_name(EXPERIMENT)
+    runs = client.search_runs([exp.experiment_id], f"tags.sweep = '{sweep}'")
+    out = {}
+    for r in runs:
+        if r.data.tags.get("qmax.analysis") == "true":
+            continue
+        out[r.info.run_id] = {
+            "mode": r.data.tags["mode"],
+            "seed": int(r.data.tags["seed"]),
+            **{
+                m: {h.step: h.value for h in client.get_metric_history(r.info.run_id, m)}
+                for m in METRICS
+            },
+        }
+    return out
+
+
+def _avg_rank(a: np.ndarray) -> np.ndarray:
+    """1-based average ranks: (# smaller) + (# equal + 1) / 2."""
+    return np.array([(a < v).sum() + ((a == v).sum() + 1) / 2 for v in a])
+
+
+def test_report_files_are_valid(store):
+    out = store["out"]
+    for stem in ("figure1_probe_targets", "figure2_targets_success"):
+        png = out / f"{stem}.png"
+        assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+        img = mpimg.imread(png)
+        assert img.ndim == 3 and img.shape[0] > 400 and img.shape[1] > 600
+        assert img[..., :3].std() > 0.01  # something is drawn
+        assert (out / f"{stem}.pdf").read_bytes()[:4] == b"%PDF"
+    table = pd.read_csv(out / "iterations.csv")
+    assert list(table.columns[:6]) == [
+        "run_id",
+        "run_name",
+        "mode",
+        "seed",
+        "dynamics",
+        "iteration",
+    ]
+    assert set(METRICS) <= set(table.columns)
+    assert len(table) == 4 * 3  # runs x iterations
+    assert sorted(table.groupby(["mode", "seed"]).size().to_dict().items()) == [
+        (("baseline", 0), 3), (("baseline", 1), 3), (("max", 0), 3), (("max", 1), 3),
+    ]  # fmt: skip
+    assert table["greedy_changed"].isna().sum() == 4  # not defined at iteration 0
+    sel = pd.read_csv(out / "selection.csv")
+    assert len(sel) == 4
+    summ = pd.read_csv(out / "selection_summary.csv")
+    assert list(summ["mode"]) == ["baseline", "max"] and list(summ["runs"]) == [2, 2]
+    corr = pd.read_csv(out / "correlations.csv")
+    assert {"mode", "x", "n", "pearson", "spearman", "note"} <= set(corr.columns)
+    conv = pd.read_csv(out / "convergence.csv")
+    assert len(conv) == 4
+    summary = (out / "summary.md").read_text()
+    assert store["sweep"] in summary
+    for phrase in ("Policy selection", "selected policy succeeds", "Correlations", "Pearson"):
+        assert phrase in summary
+
+
+def test_correlations_equal_direct_computation(store):
+    hist = _histories(store["uri"], store["sweep"])
+    corr = pd.read_csv(store["out"] / "correlations.csv")
+    for mode in ("baseline", "max", "all"):
+        runs = [h for h in hist.values() if mode in ("all", h["mode"])]
+        for x_name in ("fit_val_mse", "target_mean", "policy_value"):
+            xs, ys = [], []
+            for h in runs:
+                for step, y in h["success_rate"].items():
+                    xs.append(h[x_name][step])
+                    ys.append(y)
+            x, y = np.array(xs), np.array(ys)
+            with np.errstate(invalid="ignore", divide="ignore"):
+                want_p = np.corrcoef(x, y)[0, 1]
+                want_s = np.corrcoef(_avg_rank(x), _avg_rank(y))[0, 1]
+            row = corr[(corr["mode"] == mode) & (corr["x"] == x_name)].iloc[0]
+            assert row["n"] == len(x) == len(runs) * 3
+            np.testing.assert_allclose(row["pearson"], want_p, rtol=1e-9, equal_nan=True)
+            np.testing.assert_allclose(row["spearman"], want_s, rtol=1e-9, equal_nan=True)
+
+
+def test_selection_is_argmax_of_policy_value(store):
+    hist = _histories(store["uri"], store["sweep"])
+    sel = pd.read_csv(store["out"] / "selection.csv").set_index("run_id")
+    assert set(sel.index) == set(hist)
+    for run_id, h in hist.items():
+        steps = sorted(h["policy_value"])
+        pv = np.array([h["policy_value"][s] for s in steps])
+        succ = np.array([h["success_rate"][s] for s in steps])
+        pick = steps[int(np.argmax(pv))]  # np.argmax: the first maximum
+        row = sel.loc[run_id]
+        assert row["selected_iteration"] == pick
+        assert row["selected_success"] == pytest.approx(h["success_rate"][pick])
+        assert row["best_success"] == pytest.approx(succ.max())
+        assert row["final_success"] == pytest.approx(succ[-1])
+        assert bool(row["selected_within"]) == (succ.max() - h["success_rate"][pick] <= 0.01)
+
+
+def test_max_mode_target_mean_never_decreases(store):
+    conv = pd.read_csv(store["out"] / "convergence.csv")
+    assert (conv.loc[conv["mode"] == "max", "decreases"] == 0).all()
+    hist = _histories(store["uri"], store["sweep"])
+    for run_id, h in hist.items():
+        tm = np.array([h["target_mean"][s] for s in sorted(h["target_mean"])])
+        assert conv.set_index("run_id").loc[run_id, "decreases"] == (np.diff(tm) < 0).sum()
+
+
+def test_analysis_run_is_logged_and_excluded(store):
+    client = MlflowClient(tracking_uri=store["uri"])
+    exp = client.get_experiment_by_name(EXPERIMENT)
+    found = client.search_runs([exp.experiment_id], "tags.`qmax.analysis` = 'true'")
+    assert len(found) == 1
+    run = found[0]
+    assert run.data.tags["sweep"] == store["sweep"] and run.info.status == "FINISHED"
+    assert run.info.run_id in store["stdout"]
+    arts = {a.path for a in client.list_artifacts(run.info.run_id)}
+    expected = {p.name for p in store["out"].iterdir()}
+    assert expected <= arts and "figure2_targets_success.png" in arts
+    assert run.data.metrics["max/runs"] == 2
+    # The analysis run is the newest run and carries the sweep tag, but is never data:
+    table = analysis.load_runs(store["uri"], EXPERIMENT)
+    assert table.attrs["sweep"] == store["sweep"]
+    assert run.info.run_id not in set(table["run_id"]) and table["run_id"].nunique() == 4
+
+
+def test_empty_sweep_names_what_was_searched(store):
+    with pytest.raises(analysis.NoRunsError) as err:
+        analysis.load_runs(store["uri"], EXPERIMENT, sweep="/no/such/sweep")
+    msg = str(err.value)
+    assert "/no/such/sweep" in msg and store["sweep"] in msg and "available sweeps" in msg
+    with pytest.raises(analysis.NoRunsError, match="none matches the filters"):
+        analysis.load_runs(store["uri"], EXPERIMENT, filters={"mode": ["fqi"]})
+
+
+def test_missing_metric_names_metric_and_run(store, tmp_path):
+    # A copy of the sweep's store (a new SQLite store costs seconds of schema migrations) plus
+    # a run made by hand that logged only some metrics.
+    shutil.copy(store["tmp"] / "mlflow.db", tmp_path / "mlflow.db")
+    uri = f"sqlite:///{tmp_path}/mlflow.db"
+    client = MlflowClient(tracking_uri=uri)
+    exp_id = client.get_experiment_by_name(EXPERIMENT).experiment_id
+    tags = {"sweep": "/hand/made", "mode": "max", "seed": "0", "dynamics": "equations"}
+    run = client.create_run(exp_id, run_name="by-hand", tags=tags)
+    for step in range(3):
+        client.log_metric(run.info.run_id, "target_mean", 1.0 + step, step=step)
+        client.log_metric(run.info.run_id, "success_rate", 0.5, step=step)
+    client.set_terminated(run.info.run_id)
+    with pytest.raises(analysis.MissingMetricError) as err:
+        analysis.load_runs(uri, EXPERIMENT)  # the newest sweep: the hand-made one
+    msg = str(err.value)
+    assert "policy_value" in msg and "fit_val_mse" in msg
+    assert "by-hand" in msg and run.info.run_id in msg
+
+
+def test_mixed_settings_refused_unless_grouped(tmp_path):
+    uri, sweep = _sweep(tmp_path, "mode=max", "seed=0", "rollout.horizon=10,30", "iterations=2")
+    with pytest.raises(analysis.MixedSettingsError) as err:
+        analysis.load_runs(uri, EXPERIMENT)
+    msg = str(err.value)
+    assert "rollout.horizon" in msg and "'10'" in msg and "'30'" in msg
+    assert "--group-by rollout.horizon" in msg
+    # A filter narrows it to one setting; --group-by compares the settings side by side.
+    one = analysis.load_runs(uri, EXPERIMENT, filters={"params.rollout.horizon": ["10"]})
+    assert one["run_id"].nunique() == 1
+    client = analysis.open_store(uri)
+    sel = analysis.select_runs(client, uri, EXPERIMENT, group_by=["rollout.horizon"])
+    report = analysis.write_report(client, sel, tmp_path / "report")
+    assert sorted(report.table["rollout.horizon"].unique()) == ["10", "30"]
+    assert list(report.selection["rollout.horizon"]) == ["10", "30"]
+    assert [r.label for r in report.probe_rows] == [
+        "max, rollout.horizon=10",
+        "max, rollout.horizon=30",
+    ]
+    assert (tmp_path / "report" / "figure1_probe_targets.png").is_file()
+    assert sel.sweep == sweep
+
+
+def test_unreachable_store_is_not_created(tmp_path):
+    missing = tmp_path / "absent.db"
+    with pytest.raises(analysis.StoreError, match="no database file"):
+        analysis.load_runs(f"sqlite:///{missing}", EXPERIMENT)
+    assert not missing.exists()
+    proc = _analyze("--tracking-uri", f"sqlite:///{missing}", "--no-log")
+    assert proc.returncode == 2
+    assert "no database file" in proc.stderr and str(missing) in proc.stderr
+    assert "Traceback" not in proc.stderr
+    assert not missing.exists()
+
+
+# -- the pure statistics on hand-made tables ------------------------------------------------------
+def _table(rows: list[tuple]) -> pd.DataFrame:
+    cols = ["run_id", "run_name", "mode", "seed", "dynamics", "iteration", *METRICS]
+    return pd.DataFrame(rows, columns=cols)
+
+
+def test_correlation_undefined_for_constant_input():
+    t = _table([("a", "a", "max", 0, "eq", i, 1.0 + i, 1.0, 0.1, 0.0) for i in range(4)])
+    corr = analysis.correlations(t)
+    row = corr[corr["x"] == "target_mean"].iloc[0]
+    assert np.isnan(row["pearson"]) and np.isnan(row["spearman"]) and row["n"] == 4
+    assert "success_rate is constant" in row["note"]
+    # Spearman with ties: average ranks, by hand.
+    x, y = [1.0, 2.0, 2.0, 3.0], [0.0, 0.5, 0.5, 0.25]
+    rx, ry = np.array([1, 2.5, 2.5, 4]), np.array([1, 3.5, 3.5, 2])
+    assert analysis.spearman(x, y) == pytest.approx(np.corrcoef(rx, ry)[0, 1])
+    assert analysis.pearson([1, 2, 3], [2, 4, 6]) == pytest.approx(1.0)
+
+
+def test_selection_ties_go_to_earliest_iteration():
+    pv, succ = [1.0, 3.0, 3.0, 2.0], [0.0, 0.4, 0.9, 1.0]
+    t = _table([("r", "r", "max", 0, "eq", i, pv[i], pv[i], 0.1, succ[i]) for i in range(4)])
+    sel = analysis.select_policies(t).iloc[0]
+    assert sel["selected_iteration"] == 1 and sel["selected_success"] == 0.4
+    assert sel["best_success"] == 1.0 and sel["best_iteration"] == 3
+    assert sel["final_success"] == 1.0 and not sel["selected_within"]
+    assert sel["regret"] == pytest.approx(0.6)
+
+
+def test_settle_iteration():
+    assert analysis.settle_iteration([10.0, 20.0, 20.001, 20.002]) == 1
+    assert analysis.settle_iteration([10.0, 10.0, 10.0]) == 0
+    assert analysis.settle_iteration([10.0, 11.0, 12.0]) is None  # still rising at the end
+    assert analysis.settle_iteration([5.0]) is None
+    assert analysis.probe_iterations(range(100)) == [0, 33, 66, 99]
+    assert analysis.probe_iterations(range(3)) == [0, 1, 2]
