@@ -25,4 +25,4 @@ hydra:
   job:
     config:
       override_dirname:
-        exclude_keys: [tracking.uri, tracking.experiment, resume, threads]  # not part of a run's name
+        exclude_keys: [tracking, tracking.uri, tracking.experiment, resume, threads, dataset.cache_dir]  # where results go, not what they are: not part of a run's name

@@ -178,6 +178,7 @@ class ConfigError(ValueError):
 
 # (key, predicate, allowed values in words)
 _RULES: list[tuple[str, Any, str]] = [
+    ("seed", lambda v: v >= 0, "an integer >= 0"),
     ("iterations", lambda v: v >= 1, "an integer >= 1"),
     ("threads", lambda v: v >= 1, "an integer >= 1"),
     ("dynamics.name", lambda v: v in DYNAMICS, f"one of {list(DYNAMICS)}"),
@@ -201,20 +202,45 @@ _RULES: list[tuple[str, Any, str]] = [
     ("rollout.gamma", lambda v: 0 < v <= 1, "a number in (0, 1]"),
     ("eval.episodes", lambda v: v >= 1, "an integer >= 1"),
     ("eval.steps", lambda v: v >= 1, "an integer >= 1"),
+    ("eval.seed", lambda v: v >= 0, "an integer >= 0"),
     ("eval.probe_points", lambda v: v >= 2, "an integer >= 2"),
     ("eval.probe_theta_max", lambda v: v > 0, "a number > 0"),
     ("dataset.size", lambda v: v >= 10, "an integer >= 10"),
+    ("dataset.seed", lambda v: v >= 0, "an integer >= 0"),
     ("tracking.experiment", lambda v: bool(v), "a non-empty name"),
 ]
 
 
+def _unknown_keys(node: dict, schema: dict, prefix: str = "") -> list[str]:
+    """Keys of ``node`` that the schema does not have (Hydra's ``+key=value`` can add them)."""
+    out = []
+    for key, value in node.items():
+        if key not in schema:
+            out.append(f"{prefix}{key} (known here: {', '.join(schema)})")
+        elif isinstance(value, dict) and isinstance(schema[key], dict):
+            out += _unknown_keys(value, schema[key], f"{prefix}{key}.")
+    return out
+
+
 def validate(cfg: DictConfig) -> None:
     """Raise :class:`ConfigError` naming every key whose value is outside its allowed range."""
+    missing = sorted(OmegaConf.missing_keys(cfg))
+    if missing:
+        raise ConfigError(f"invalid configuration: no value for {missing} (set them in conf/)")
+    schema = OmegaConf.to_container(OmegaConf.structured(QmaxConfig))
+    unknown = _unknown_keys(OmegaConf.to_container(cfg), schema)
+    if unknown:
+        raise ConfigError("invalid configuration: unknown keys\n  " + "\n  ".join(unknown))
     problems = []
     for key, ok, allowed in _RULES:
         value = OmegaConf.select(cfg, key)
         if not ok(value):
             problems.append(f"{key}={value!r} is invalid: must be {allowed}")
+    if OmegaConf.select(cfg, "dynamics.name") == "learned":
+        for key, ok, allowed in _LEARNED_RULES:
+            value = OmegaConf.select(cfg, key)
+            if value is None or not ok(value):
+                problems.append(f"{key}={value!r} is invalid: dynamics=learned needs {allowed}")
     if problems:
         raise ConfigError("invalid configuration:\n  " + "\n  ".join(problems))
 

@@ -171,7 +171,7 @@ class _Terminated(KeyboardInterrupt):
 
 
 def _raise_terminated(signum, frame):
-    raise _Terminated(f"signal {signum}")
+    raise _Terminated(f"terminated by {signal.Signals(signum).name}")
 
 
 def run(cfg: DictConfig, job: JobInfo = JobInfo()) -> str | None:
@@ -252,11 +252,16 @@ def run(cfg: DictConfig, job: JobInfo = JobInfo()) -> str | None:
                 {"theta": probe[:, 2].numpy(), "actions": np.array([0, 1])}, "probe/grid.npz"
             )
         run_loop(data, model=model, on_iteration=on_iteration, resume=resume_state, **kwargs)
-    except KeyboardInterrupt:
-        run_log.end(tracking.KILLED)
-        raise
-    except BaseException:
-        run_log.end(tracking.FAILED)
+    except BaseException as err:
+        # Ctrl-C, SIGTERM, or submitit's exit after requeueing a preempted job: KILLED; an
+        # error: FAILED. Either way the next launch continues the run from its last iteration.
+        interrupted = isinstance(err, KeyboardInterrupt | SystemExit)
+        status = tracking.KILLED if interrupted else tracking.FAILED
+        log.error(
+            "%s: MLflow run %s ends %s: %s: %s",
+            job.name, run_log.run_id, status, type(err).__name__, err,
+        )  # fmt: skip
+        run_log.end(status)
         raise
     finally:
         if in_main_thread:

@@ -15,6 +15,7 @@ import os
 import random
 import tempfile
 import time
+import urllib.parse
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any, TypeVar
@@ -65,7 +66,7 @@ def _store_lock(uri: str) -> Iterator[None]:
         return
     db = Path(uri.removeprefix("sqlite:///"))
     if not db.parent.is_dir():
-        raise TrackingError(f"tracking store {uri}: folder {db.parent} does not exist")
+        raise TrackingError(f"cannot use tracking store {uri!r}: folder {db.parent} does not exist")
     with open(db.with_name(db.name + ".lock"), "w") as fh:
         fcntl.flock(fh, fcntl.LOCK_EX)
         try:
@@ -93,12 +94,28 @@ def _fail_fast_http() -> Iterator[None]:
                 os.environ[k] = v
 
 
+# Tracking-store schemes MLflow knows (a database URI may name its driver: postgresql+psycopg2).
+SCHEMES = ("sqlite", "http", "https", "postgresql", "mysql", "mssql", "file", "databricks")
+
+
+def check_scheme(uri: str) -> None:
+    """TrackingError for a URI whose scheme no MLflow store handles (a plain path is a file store)."""
+    scheme = urllib.parse.urlparse(uri).scheme
+    if scheme and scheme.split("+")[0] not in SCHEMES:
+        raise TrackingError(
+            f"cannot use tracking store {uri!r}: unknown scheme {scheme!r}; use e.g. "
+            "sqlite:////abs/path/mlflow.db or http://host:port (an MLflow server); "
+            f"known schemes: {', '.join(SCHEMES)}"
+        )
+
+
 def connect(uri: str, experiment: str) -> tuple[MlflowClient, str]:
     """A client on ``uri`` and the id of ``experiment`` (created if missing), or TrackingError.
 
     With a SQLite store, a new experiment's artifacts go to ``mlartifacts/`` beside the database
     file; with a server, the server decides.
     """
+    check_scheme(uri)
     try:
         with _store_lock(uri), _fail_fast_http():
             client = MlflowClient(tracking_uri=uri)
@@ -144,8 +161,12 @@ class RunLog:
         run = _retry(client.create_run, experiment_id, run_name=name, tags=tags)
         rl = cls(client, run.info.run_id)
         items = [Param(k, str(v)) for k, v in params.items()]
-        for j in range(0, len(items), 100):  # MLflow takes at most 100 params per batch
-            _retry(client.log_batch, rl.run_id, params=items[j : j + 100])
+        try:
+            for j in range(0, len(items), 100):  # MLflow takes at most 100 params per batch
+                _retry(client.log_batch, rl.run_id, params=items[j : j + 100])
+        except BaseException:
+            rl.end(FAILED)  # never leave a half-created run RUNNING
+            raise
         return rl
 
     @classmethod
@@ -194,7 +215,11 @@ class RunLog:
                 local = _retry(self.client.download_artifacts, self.run_id, artifact_path, tmp)
             except (MlflowException, OSError):
                 return None
-            return torch.load(local, weights_only=True)
+            try:
+                return torch.load(local, weights_only=True)
+            except Exception as err:  # e.g. a copy cut short by SIGKILL: start the run over
+                log.warning("run %s: cannot read %s (%s)", self.run_id, artifact_path, err)
+                return None
 
     def end(self, status: str) -> None:
         _retry(self.client.set_terminated, self.run_id, status)

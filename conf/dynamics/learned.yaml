@@ -1,0 +1,25 @@
+# Transition model M (and optionally reward R) learned from the offline dataset alone: an ensemble
+# of MLPs predicting the state change s_tp1 - s_t from [s_t, a_t], inputs and outputs standardised
+# on the model's training part; fitted once per run before the Q-iterations and cached on disk
+# (beside the dataset, keyed by the dataset's contents and the settings from `seed` to `reward`).
+name: learned  # which transition model the rollouts use
+seed: 0  # model seed (split, init, mini-batch order); separate from the run seed, so a seed sweep fits one model
+members: 5  # ensemble size E
+hidden: [64, 64]  # hidden layer sizes of every member: 4+1 -> 64 -> 64 -> 4
+activation: silu  # relu | tanh | silu (smooth dynamics: silu fits ~5x better than relu at equal epochs)
+lr: 0.001  # Adam learning rate
+batch_size: 256  # mini-batch size
+max_epochs: 500  # epoch cap of the fit
+patience: 20  # a member stops when its validation MSE has not improved for this many epochs
+val_fraction: 0.2  # the model's own validation share (held-out states of the error metrics too)
+# known: the known reward formula and termination bounds on the predicted s_tp1 (the reward is a
+# stated function of the state, so only M is learned); learned: the ensemble also predicts r_t
+# (a fifth output), termination stays the known bounds on the predicted s_tp1.
+reward: known
+members_use: mean  # next state in rollouts: mean (ensemble mean) | random_step (random member per step) | random_rollout (one random member per rollout row); draws use the run seed
+# none: plain rollouts; penalty: every reward is r - penalty * u, u = mean over the 4 state
+# variables of the members' std of the standardised predicted state change; min_members: the
+# value of a rollout is the minimum over the E members' own rollouts (members_use unused then).
+pessimism: none
+penalty: 1.0  # c of pessimism=penalty (u is in standard deviations of the data's state change)
+error_horizon: 20  # K of the open-loop K-step model error metrics (random and greedy actions)

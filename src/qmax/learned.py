@@ -1,0 +1,658 @@
+"""Learned transition and reward models: an ensemble of MLPs fitted to the offline dataset alone.
+
+The ensemble has ``E`` members; member ``e`` predicts the state change
+``delta_e(s_t, a_t) ~ s_tp1 - s_t`` (and, with ``reward=learned``, the reward ``r_t``) from the
+input ``[s_t, a_t]``. Inputs and outputs are standardised with the mean and standard deviation of
+the model's training part: ``z = (y - mu_y) / sigma_y``. Every member is the MLP
+``h_{l+1} = act(h_l W_l + b_l)`` (no activation on the last layer), trained by Adam on the MSE of
+the standardised outputs, each with its own initialisation and mini-batch order, on one seeded
+train/validation split (``dynamics.seed``, not the run seed: a sweep over run seeds reuses one
+fitted model), with early stopping per member (the best-validation parameters are restored). All
+members train at once as one batched network (``torch.baddbmm`` over the member dimension); Adam
+is element-wise, so this is exactly ``E`` independent fits.
+
+As a rollout model (``model(s_t, a_t) -> Transition``, the interface of :mod:`qmax.rollout`):
+
+* next state ``s_tp1 = s_t + delta``, with ``delta`` from the members as ``members_use`` says:
+  ``mean`` (the ensemble mean), ``random_step`` (a random member per row and step),
+  ``random_rollout`` (a random member per rollout row, fixed for its whole rollout);
+* reward and termination: ``reward=known`` applies the known formula
+  (:func:`qmax.cartpole.reward`) to the predicted ``s_tp1``; ``reward=learned`` uses the
+  ensemble's reward output (mean, or the chosen member's). Termination is always the known bounds
+  (:func:`qmax.cartpole.terminal`) on the predicted ``s_tp1``;
+* pessimism: ``penalty`` subtracts ``c * u`` from every reward, with the disagreement
+  ``u = mean_j std_e(z_e,j)``: the members' standard deviation of the standardised predicted
+  state change, averaged over the 4 state variables; ``min_members`` makes the value of a rollout
+  ``min_e V_MB^{pi}(s; M_e)``, the minimum over the ``E`` rollouts of the members (``members_use``
+  is then not used in rollouts; one-step calls use the mean). ``none``: neither.
+
+The fitted ensemble is cached on disk: a ``.pt`` file (loaded with ``weights_only=True``) and a
+``.json`` beside it with the metadata and the file's SHA-256, keyed by a hash of the dataset's
+contents and the model settings (the seed included). A cache that does not match, cannot be read
+or fails its checksum is rebuilt, and the log says why.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import math
+import os
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import torch
+
+from qmax import cartpole, targets
+from qmax.cartpole import Transition
+from qmax.data import Transitions
+from qmax.experiment import NetworkSettings
+from qmax.fit import split_indices
+from qmax.networks import QNetwork
+from qmax.rollout import Policy, rollout_values
+
+log = logging.getLogger(__name__)
+
+CACHE_FORMAT = 1
+STATE_NAMES = ("x", "x_dot", "theta", "theta_dot")
+STATE_DIM = 4
+DTYPE = torch.float32  # network arithmetic; states and rewards stay float64
+ACTIVATIONS = {"relu": torch.relu, "tanh": torch.tanh, "silu": torch.nn.functional.silu}
+REWARDS = ("known", "learned")
+MEMBERS_USE = ("mean", "random_step", "random_rollout")
+PESSIMISM = ("none", "min_members", "penalty")
+
+
+# -- settings (filled once from the config) -----------------------------------------------------
+@dataclass(frozen=True)
+class EnsembleSettings:
+    """What the fitted ensemble depends on (all of it is in the cache key)."""
+
+    members: int
+    hidden: tuple[int, ...]
+    activation: str
+    lr: float
+    batch_size: int
+    max_epochs: int
+    patience: int
+    val_fraction: float
+    reward: str  # known | learned: does the ensemble also predict r_t
+    seed: int  # the model's split, initialisation and mini-batch order
+
+
+@dataclass(frozen=True)
+class UseSettings:
+    """How the fitted ensemble is used in rollouts (not part of the cache key)."""
+
+    members_use: str  # mean | random_step | random_rollout
+    pessimism: str  # none | min_members | penalty
+    penalty: float  # c of pessimism=penalty
+    error_horizon: int  # K of the open-loop K-step error metrics
+
+
+def settings(dynamics: dict) -> tuple[EnsembleSettings, UseSettings]:
+    """The learned model's settings from the plain ``dynamics`` config dict."""
+    d = dynamics
+    fit = EnsembleSettings(
+        members=d["members"],
+        hidden=tuple(d["hidden"]),
+        activation=d["activation"],
+        lr=d["lr"],
+        batch_size=d["batch_size"],
+        max_epochs=d["max_epochs"],
+        patience=d["patience"],
+        val_fraction=d["val_fraction"],
+        reward=d["reward"],
+        seed=d["seed"],
+    )
+    use = UseSettings(
+        members_use=d["members_use"],
+        pessimism=d["pessimism"],
+        penalty=d["penalty"],
+        error_horizon=d["error_horizon"],
+    )
+    return fit, use
+
+
+# -- the batched ensemble -----------------------------------------------------------------------
+@dataclass(frozen=True)
+class Normaliser:
+    """Standardisation of inputs ``[s, a]`` and outputs ``[delta (, r)]``, from the training part."""
+
+    x_mean: torch.Tensor  # (5,) float64
+    x_std: torch.Tensor  # (5,)
+    y_mean: torch.Tensor  # (out,) float64
+    y_std: torch.Tensor  # (out,)
+
+
+class Ensemble:
+    """``E`` MLPs as one batched network: ``W_l`` (E, in, out), ``b_l`` (E, 1, out), float32."""
+
+    def __init__(
+        self,
+        weights: list[torch.Tensor],
+        biases: list[torch.Tensor],
+        activation: str,
+        norm: Normaliser,
+    ):
+        self.weights, self.biases = weights, biases
+        self.activation = activation
+        self.act = ACTIVATIONS[activation]
+        self.norm = norm
+        self.members = weights[0].shape[0]
+        self.outputs = weights[-1].shape[-1]
+
+    @staticmethod
+    def init(
+        members: int, sizes: tuple[int, ...], generator: torch.Generator
+    ) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
+        """nn.Linear's initialisation, U(-1/sqrt(fan_in), 1/sqrt(fan_in)), for every member."""
+        weights, biases = [], []
+        for i, o in zip(sizes[:-1], sizes[1:], strict=True):
+            bound = 1.0 / math.sqrt(i)
+            u_w = torch.rand((members, i, o), generator=generator, dtype=torch.float64)
+            u_b = torch.rand((members, 1, o), generator=generator, dtype=torch.float64)
+            weights.append(((u_w * 2 - 1) * bound).to(DTYPE))
+            biases.append(((u_b * 2 - 1) * bound).to(DTYPE))
+        return weights, biases
+
+    def forward(
+        self,
+        z_x: torch.Tensor,
+        weights: list[torch.Tensor] | None = None,
+        biases: list[torch.Tensor] | None = None,
+    ) -> torch.Tensor:
+        """Standardised outputs for standardised inputs: (N, 5) or (E', N, 5) -> (E', N, out).
+
+        ``weights``/``biases`` default to all members; pass a member slice to evaluate fewer.
+        """
+        weights = self.weights if weights is None else weights
+        biases = self.biases if biases is None else biases
+        e = weights[0].shape[0]
+        # A contiguous copy: baddbmm on a stride-0 expanded input is several times slower.
+        h = z_x.expand(e, *z_x.shape).contiguous() if z_x.dim() == 2 else z_x
+        last = len(weights) - 1
+        for layer, (w, b) in enumerate(zip(weights, biases, strict=True)):
+            h = torch.baddbmm(b, h, w)
+            if layer < last:
+                h = self.act(h)
+        return h
+
+    def standardise_inputs(self, s_t: torch.Tensor, a_t: torch.Tensor) -> torch.Tensor:
+        """``z_x = ([s_t, a_t] - mu_x) / sigma_x``: (N, 4), (N,) -> (N, 5) float32."""
+        x = torch.cat((s_t, a_t.to(s_t.dtype).unsqueeze(-1)), dim=-1)
+        return ((x - self.norm.x_mean) / self.norm.x_std).to(DTYPE)
+
+    def predict_z(
+        self, s_t: torch.Tensor, a_t: torch.Tensor, member: int | None = None
+    ) -> torch.Tensor:
+        """Standardised outputs of all members (E, N, out), or of one member (1, N, out)."""
+        z_x = self.standardise_inputs(s_t, a_t)
+        if member is None:
+            return self.forward(z_x)
+        sl = slice(member, member + 1)
+        return self.forward(z_x, [w[sl] for w in self.weights], [b[sl] for b in self.biases])
+
+    def unstandardise(self, z_y: torch.Tensor) -> torch.Tensor:
+        """``y = mu_y + sigma_y z_y``: (..., out) float32 -> float64."""
+        return z_y.double() * self.norm.y_std + self.norm.y_mean
+
+    def state(self) -> dict:
+        """Plain tensors and lists, for ``torch.save`` / ``torch.load(weights_only=True)``."""
+        return {
+            "weights": [w.detach().clone() for w in self.weights],
+            "biases": [b.detach().clone() for b in self.biases],
+            "activation": self.activation,
+            "norm": asdict(self.norm),
+        }
+
+    @classmethod
+    def from_state(cls, state: dict) -> Ensemble:
+        return cls(
+            state["weights"], state["biases"], state["activation"], Normaliser(**state["norm"])
+        )
+
+
+# -- fitting ------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class FitReport:
+    """How the ensemble's fit went (per member where it says so)."""
+
+    val_mse: list[float]  # per member: best validation MSE of the standardised outputs
+    best_epoch: list[int]  # per member: epoch of the restored parameters (0: initialisation)
+    epochs: int  # epochs run (until every member stopped, or the cap)
+    seconds: float  # wall time of the fit
+
+
+def _targets(data: Transitions, reward: str) -> torch.Tensor:
+    """What the ensemble predicts: ``delta = s_tp1 - s_t`` (N, 4), with ``r_t`` appended if learned."""
+    delta = data.s_tp1 - data.s_t
+    return torch.cat((delta, data.r_t.unsqueeze(-1)), dim=-1) if reward == "learned" else delta
+
+
+def fit_ensemble(
+    data: Transitions, fit: EnsembleSettings
+) -> tuple[Ensemble, FitReport, torch.Tensor]:
+    """Fit the ensemble to ``data``; returns it, its report and the validation indices (N_val,).
+
+    All members see the same training part; member ``e`` draws its own initialisation and its own
+    permutation every epoch. A member stops when its validation MSE has not improved for
+    ``patience`` epochs (its best parameters are kept); the fit ends when all have stopped.
+    """
+    t0 = time.perf_counter()
+    generator = torch.Generator().manual_seed(fit.seed)
+    train_idx, val_idx = split_indices(len(data), fit.val_fraction, generator)
+    x = torch.cat((data.s_t, data.a_t.double().unsqueeze(-1)), dim=-1)  # (N, 5) float64
+    y = _targets(data, fit.reward)  # (N, out) float64
+    x_tr, y_tr = x[train_idx], y[train_idx]
+    norm = Normaliser(
+        x_mean=x_tr.mean(0),
+        x_std=x_tr.std(0).clamp_min(1e-12),
+        y_mean=y_tr.mean(0),
+        y_std=y_tr.std(0).clamp_min(1e-12),
+    )
+    z_x = ((x - norm.x_mean) / norm.x_std).to(DTYPE)
+    z_y = ((y - norm.y_mean) / norm.y_std).to(DTYPE)
+    zx_tr, zy_tr, zx_val, zy_val = z_x[train_idx], z_y[train_idx], z_x[val_idx], z_y[val_idx]
+
+    e = fit.members
+    sizes = (STATE_DIM + 1, *fit.hidden, y.shape[1])
+    weights, biases = Ensemble.init(e, sizes, generator)
+    params = [*weights, *biases]
+    for p in params:
+        p.requires_grad_(True)
+    ens = Ensemble(weights, biases, fit.activation, norm)
+    opt = torch.optim.Adam(params, lr=fit.lr)
+
+    def val_mse() -> torch.Tensor:
+        with torch.no_grad():
+            return (ens.forward(zx_val) - zy_val).square().mean(dim=(1, 2))  # (E,)
+
+    best = [p.detach().clone() for p in params]
+    best_val = val_mse()
+    best_epoch = torch.zeros(e, dtype=torch.int64)
+    stopped = torch.zeros(e, dtype=torch.bool)
+    n = len(train_idx)
+    epoch = 0
+    while epoch < fit.max_epochs and not bool(stopped.all()):
+        epoch += 1
+        perm = torch.rand((e, n), generator=generator).argsort(dim=1)  # (E, n): own order each
+        xs, ys = zx_tr[perm], zy_tr[perm]  # (E, n, 5), (E, n, out)
+        for j in range(0, n, fit.batch_size):
+            pred = ens.forward(xs[:, j : j + fit.batch_size])
+            # Sum over members of each member's mean loss: the members' gradients are independent.
+            loss = (pred - ys[:, j : j + fit.batch_size]).square().mean(dim=(1, 2)).sum()
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+        val = val_mse()
+        improved = (val < best_val) & ~stopped
+        if bool(improved.any()):
+            best_val = torch.where(improved, val, best_val)
+            best_epoch[improved] = epoch
+            for b, p in zip(best, params, strict=True):
+                b[improved] = p.detach()[improved]
+        stopped |= (epoch - best_epoch) >= fit.patience
+    nw = len(weights)
+    fitted = Ensemble(best[:nw], best[nw:], fit.activation, norm)
+    report = FitReport(
+        val_mse=best_val.tolist(),
+        best_epoch=best_epoch.tolist(),
+        epochs=epoch,
+        seconds=time.perf_counter() - t0,
+    )
+    log.info(
+        "learned model: %d members fitted in %.1fs, %d epochs, val MSE (standardised) %s",
+        e, report.seconds, epoch, " ".join(f"{v:.2e}" for v in report.val_mse),
+    )  # fmt: skip
+    return fitted, report, val_idx
+
+
+# -- the on-disk cache --------------------------------------------------------------------------
+def dataset_digest(data: Transitions) -> str:
+    """SHA-256 of the dataset's arrays: the cache key depends on the data, not only its name."""
+    h = hashlib.sha256()
+    for f in ("s_t", "a_t", "r_t", "s_tp1", "terminal_t"):
+        h.update(getattr(data, f).contiguous().numpy().tobytes())
+    return h.hexdigest()
+
+
+def cache_metadata(data: Transitions, fit: EnsembleSettings) -> dict:
+    """What a cached model must have been built from to be used for this request."""
+    return {
+        "format": CACHE_FORMAT,
+        "model": "ensemble of MLPs predicting s_tp1 - s_t (and r_t if reward=learned)",
+        "dataset_sha256": dataset_digest(data),
+        "dataset_size": len(data),
+        "settings": {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(fit).items()},
+    }
+
+
+def cache_paths(cache_dir: str | Path, metadata: dict) -> tuple[Path, Path]:
+    key = hashlib.sha256(json.dumps(metadata, sort_keys=True).encode()).hexdigest()[:16]
+    stem = Path(cache_dir) / f"learned_model_{key}"
+    return stem.with_suffix(".pt"), stem.with_suffix(".json")
+
+
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def _cache_problem(pt: Path, meta_path: Path, expected: dict) -> str | None:
+    """Why the cache cannot be used, or None when it can."""
+    if not pt.exists() or not meta_path.exists():
+        return "no cache yet"
+    try:
+        meta = json.loads(meta_path.read_text())
+    except (OSError, ValueError) as err:
+        return f"metadata {meta_path} is unreadable ({err})"
+    if meta.get("metadata") != expected:
+        return f"metadata in {meta_path} differs from the request"
+    if _sha256(pt) != meta.get("sha256"):
+        return f"checksum of {pt} does not match its metadata (corrupt or edited file)"
+    return None
+
+
+def _write(obj: dict, pt: Path, meta_path: Path, metadata: dict) -> None:
+    pt.parent.mkdir(parents=True, exist_ok=True)
+    tmp = pt.with_name(pt.name + f".tmp{os.getpid()}")
+    torch.save(obj, tmp)
+    digest = _sha256(tmp)
+    os.replace(tmp, pt)  # atomic: a concurrent reader sees the old or the new file, never half
+    tmp_meta = meta_path.with_name(meta_path.name + f".tmp{os.getpid()}")
+    tmp_meta.write_text(json.dumps({"metadata": metadata, "sha256": digest}, indent=2))
+    os.replace(tmp_meta, meta_path)
+
+
+def load_or_fit(
+    data: Transitions, fit: EnsembleSettings, cache_dir: str | Path
+) -> tuple[Ensemble, FitReport, torch.Tensor, bool]:
+    """The fitted ensemble for ``(data, fit)``: from the cache when valid, else fitted and cached.
+
+    Returns ``(ensemble, report, val_idx, from_cache)``.
+    """
+    expected = cache_metadata(data, fit)
+    pt, meta_path = cache_paths(cache_dir, expected)
+    problem = _cache_problem(pt, meta_path, expected)
+    if problem is None:
+        try:
+            saved = torch.load(pt, weights_only=True)
+            ens = Ensemble.from_state(saved["ensemble"])
+            if ens.members == fit.members:
+                log.info("learned model: using cache %s", pt)
+                return ens, FitReport(**saved["report"]), saved["val_idx"], True
+            problem = f"cache holds {ens.members} members, not {fit.members}"
+        except Exception as err:  # any unreadable content means: rebuild
+            problem = f"cache {pt} is unreadable ({type(err).__name__}: {err})"
+    if problem != "no cache yet":
+        log.warning("learned model: rebuilding %s because %s", pt, problem)
+    ens, report, val_idx = fit_ensemble(data, fit)
+    obj = {"ensemble": ens.state(), "report": asdict(report), "val_idx": val_idx}
+    _write(obj, pt, meta_path, expected)
+    return ens, report, val_idx, False
+
+
+# -- the ensemble as a rollout model ------------------------------------------------------------
+class StepModel:
+    """One step of the ensemble as a transition model ``model(s_t, a_t) -> Transition``.
+
+    ``select``: ``"mean"`` (ensemble mean), ``"random_step"`` (a random member per row, drawn
+    from ``generator`` at every call) or a member index. ``penalty`` ``c >= 0``: the reward is
+    ``r - c u`` with the members' disagreement ``u = mean_j std_e(z_e,j)`` (needs all members).
+    """
+
+    def __init__(
+        self,
+        ens: Ensemble,
+        *,
+        select: str | int,
+        reward: str,
+        penalty: float = 0.0,
+        generator: torch.Generator | None = None,
+    ):
+        if select == "random_step" and generator is None:
+            raise ValueError("select='random_step' needs a generator")
+        self.ens, self.select, self.reward = ens, select, reward
+        self.penalty, self.generator = penalty, generator
+
+    def __call__(self, s_t: torch.Tensor, a_t: torch.Tensor) -> Transition:
+        n = s_t.shape[0]
+        if isinstance(self.select, int) and self.penalty == 0:
+            z = self.ens.predict_z(s_t, a_t, self.select)[0]  # (N, out): this member only
+            u = None
+        else:
+            z_all = self.ens.predict_z(s_t, a_t)  # (E, N, out)
+            if self.select == "mean":
+                z = z_all.mean(0)
+            elif self.select == "random_step":
+                e = torch.randint(self.ens.members, (n,), generator=self.generator)
+                z = z_all[e, torch.arange(n)]
+            else:
+                z = z_all[self.select]
+            u = z_all[..., :STATE_DIM].std(0, correction=0).mean(-1).double()  # (N,)
+        y = self.ens.unstandardise(z)  # (N, out) float64
+        s_tp1 = s_t + y[:, :STATE_DIM]
+        r_t = cartpole.reward(s_tp1) if self.reward == "known" else y[:, STATE_DIM]
+        if self.penalty > 0:
+            r_t = r_t - self.penalty * u
+        return Transition(s_tp1=s_tp1, r_t=r_t, terminal_t=cartpole.terminal(s_tp1))
+
+
+class LearnedModel:
+    """The learned ``M`` and ``R``: a one-step model and the rollout values of a policy on it.
+
+    ``model(s_t, a_t)`` is one step (the ensemble mean, or a random member per row for the random
+    member uses); :meth:`rollout_values` is ``V_MB^pi(s_0)`` with members used as configured.
+    """
+
+    name = "learned"
+
+    def __init__(
+        self,
+        ens: Ensemble,
+        use: UseSettings,
+        *,
+        reward: str,
+        generator: torch.Generator,
+        seed: int = 0,
+        report: FitReport | None = None,
+        val_idx: torch.Tensor | None = None,
+        from_cache: bool = False,
+    ):
+        if use.members_use not in MEMBERS_USE:
+            raise ValueError(f"members_use must be one of {MEMBERS_USE}, got {use.members_use!r}")
+        if use.pessimism not in PESSIMISM:
+            raise ValueError(f"pessimism must be one of {PESSIMISM}, got {use.pessimism!r}")
+        self.ens, self.use, self.reward, self.generator = ens, use, reward, generator
+        self.report, self.val_idx, self.from_cache = report, val_idx, from_cache
+        self.seed = seed  # the model seed (the random actions of the K-step error metrics)
+        self.penalty = use.penalty if use.pessimism == "penalty" else 0.0
+        one_step = {"mean": "mean", "random_step": "random_step", "random_rollout": "random_step"}
+        select = "mean" if use.pessimism == "min_members" else one_step[use.members_use]
+        self.step = self._step(select, self.penalty)
+        self.mean = self._step("mean", 0.0)  # the ensemble's point prediction (error metrics)
+
+    def _step(self, select: str | int, penalty: float) -> StepModel:
+        return StepModel(
+            self.ens, select=select, reward=self.reward, penalty=penalty, generator=self.generator
+        )
+
+    def __call__(self, s_t: torch.Tensor, a_t: torch.Tensor) -> Transition:
+        return self.step(s_t, a_t)
+
+    def rollout_values(
+        self, policy: Policy, s_0: torch.Tensor, horizon: int, gamma: float
+    ) -> torch.Tensor:
+        """``V_MB^pi(s_0)`` (N, 4) -> (N,) on the learned model (Eq. 4 with ``M``, ``R`` learned).
+
+        ``min_members``: ``min_e V_MB^pi(s_0; M_e)``; ``random_rollout``: row ``n`` rolls out on
+        member ``e_n`` drawn once; else one rollout on :attr:`step`.
+        """
+        e_count = self.ens.members
+        if self.use.pessimism == "min_members":
+            v = [
+                rollout_values(self._step(e, 0.0), policy, s_0, horizon, gamma)
+                for e in range(e_count)
+            ]
+            return torch.stack(v).amin(0)
+        if self.use.members_use == "random_rollout":
+            member = torch.randint(e_count, (s_0.shape[0],), generator=self.generator)
+            v = torch.zeros(s_0.shape[0], dtype=torch.float64)
+            for e in range(e_count):
+                rows = (member == e).nonzero().squeeze(-1)
+                if rows.numel():
+                    v[rows] = rollout_values(
+                        self._step(e, self.penalty), policy, s_0[rows], horizon, gamma
+                    )
+            return v
+        return rollout_values(self.step, policy, s_0, horizon, gamma)
+
+
+def build(
+    data: Transitions,
+    dynamics: dict,
+    cache_dir: str | Path,
+    generator: torch.Generator,
+) -> LearnedModel:
+    """The learned model of the ``dynamics`` config, fitted on ``data`` (or from the cache)."""
+    fit, use = settings(dynamics)
+    ens, report, val_idx, cached = load_or_fit(data, fit, cache_dir)
+    return LearnedModel(
+        ens,
+        use,
+        reward=fit.reward,
+        generator=generator,
+        seed=fit.seed,
+        report=report,
+        val_idx=val_idx,
+        from_cache=cached,
+    )
+
+
+# -- model quality ------------------------------------------------------------------------------
+def one_step_errors(model: LearnedModel, data: Transitions) -> dict[str, float]:
+    """One-step error of the ensemble mean on ``data`` (e.g. the model's validation part).
+
+    Per state variable ``j``: ``model_val_rmse_j = sqrt(mean((s_hat_tp1,j - s_tp1,j)^2))`` and
+    ``model_val_nmse_j = mean(err^2) / var(s_tp1,j - s_t,j)``, the share of the variance of the
+    state change that the model does not explain; with a learned reward also ``_r``.
+    """
+    tr = model.mean(data.s_t, data.a_t)
+    err = tr.s_tp1 - data.s_tp1  # (N, 4)
+    var = (data.s_tp1 - data.s_t).var(0)
+    out = {}
+    for j, name in enumerate(STATE_NAMES):
+        mse = float(err[:, j].square().mean())
+        out[f"model_val_rmse_{name}"] = math.sqrt(mse)
+        out[f"model_val_nmse_{name}"] = mse / float(var[j])
+    if model.reward == "learned":
+        r_err = tr.r_t - data.r_t
+        out["model_val_rmse_r"] = float(r_err.square().mean().sqrt())
+        out["model_val_nmse_r"] = float(r_err.square().mean() / data.r_t.var())
+    return out
+
+
+def open_loop_errors(
+    model: Callable[[torch.Tensor, torch.Tensor], Transition],
+    s_0: torch.Tensor,
+    horizon: int,
+    actions: Callable[[torch.Tensor], torch.Tensor],
+) -> tuple[torch.Tensor, float]:
+    """Open-loop ``K``-step error of ``model`` against the true equations.
+
+    From ``s_0`` (N, 4), the true trajectory runs ``s_{k+1} = step(s_k, a_k)`` with
+    ``a_k = actions(s_k)`` chosen on the *true* states, and the model runs
+    ``s_hat_{k+1} = M(s_hat_k, a_k)`` on the same actions, never corrected. Returns the RMSE per
+    state variable of ``s_hat_K - s_K`` (4,) over the rows whose true trajectory stayed
+    non-terminal through step ``K - 1`` (a rollout would have stopped the others), and the
+    fraction of rows counted.
+    """
+    s_true = s_hat = s_0
+    counted = torch.ones(s_0.shape[0], dtype=torch.bool)
+    for k in range(horizon):
+        a = actions(s_true)
+        s_true = cartpole.step(s_true, a)
+        s_hat = model(s_hat, a).s_tp1
+        if k < horizon - 1:
+            counted &= ~cartpole.terminal(s_true)
+    err = (s_hat - s_true)[counted]
+    rmse = err.square().mean(0).sqrt() if len(err) else torch.full((STATE_DIM,), math.nan)
+    return rmse, float(counted.double().mean())
+
+
+def _kstep_metrics(prefix: str, rmse: torch.Tensor, counted: float) -> dict[str, float]:
+    out = {f"{prefix}_rmse_{name}": float(rmse[j]) for j, name in enumerate(STATE_NAMES)}
+    out[f"{prefix}_counted"] = counted
+    return out
+
+
+def quality_metrics(model: LearnedModel, data: Transitions, seed: int) -> dict[str, float]:
+    """The once-per-run model metrics: fit report, one-step and random-action K-step errors.
+
+    The start states of the K-step errors are the model's held-out (validation) states; random
+    actions come from a generator seeded with ``seed``.
+    """
+    held_out = data.subset(model.val_idx)
+    out = one_step_errors(model, held_out)
+    generator = torch.Generator().manual_seed(seed)
+
+    def random_actions(s: torch.Tensor) -> torch.Tensor:
+        return torch.randint(2, (s.shape[0],), generator=generator)
+
+    rmse, counted = open_loop_errors(
+        model.mean, held_out.s_t, model.use.error_horizon, random_actions
+    )
+    out.update(_kstep_metrics("model_kstep_random", rmse, counted))
+    report = model.report
+    out.update(
+        {
+            "model_fit_val_mse": sum(report.val_mse) / len(report.val_mse),
+            "model_fit_epochs": float(report.epochs),
+            "model_fit_best_epoch": sum(report.best_epoch) / len(report.best_epoch),
+            "model_fit_s": report.seconds,
+            "model_from_cache": float(model.from_cache),
+        }
+    )
+    return out
+
+
+def true_policy_value(policy: Policy, data: Transitions, horizon: int, gamma: float) -> float:
+    """``mean(r_t + gamma V_MB^pi(s_tp1))`` with the rollouts on the true equations."""
+    v = torch.zeros(len(data), dtype=torch.float64)
+    live = ~data.terminal_t
+    v[live] = rollout_values(cartpole.TrueModel(), policy, data.s_tp1[live], horizon, gamma)
+    return float(targets.bootstrap(data.r_t, v, data.terminal_t, gamma).mean())
+
+
+def iteration_metrics(
+    model: LearnedModel,
+    q_state: dict[str, torch.Tensor],
+    network: NetworkSettings,
+    data: Transitions,
+    policy_value: float,
+    horizon: int,
+    gamma: float,
+) -> dict[str, float]:
+    """Per-iteration metrics of a learned-model run about ``pi_i = greedy(Q_i)``, Q_i's state dict.
+
+    ``policy_value_true``: the policy value of ``pi_i`` with rollouts on the true equations (same
+    states, horizon and gamma); ``policy_value_gap = policy_value - policy_value_true``; the
+    open-loop K-step error of the ensemble mean under the greedy actions of ``pi_i``.
+    """
+    t0 = time.perf_counter()
+    net = QNetwork(network.hidden, network.activation, torch.Generator())
+    net.load_state_dict(q_state)
+    policy = net.greedy
+    true_value = true_policy_value(policy, data, horizon, gamma)
+    held_out = data.subset(model.val_idx)
+    rmse, counted = open_loop_errors(model.mean, held_out.s_t, model.use.error_horizon, policy)
+    out = {
+        "policy_value_true": true_value,
+        "policy_value_gap": policy_value - true_value,
+        **_kstep_metrics("model_kstep_greedy", rmse, counted),
+    }
+    out["time_model_check_s"] = time.perf_counter() - t0
+    return out
