@@ -55,9 +55,11 @@ def parser() -> argparse.ArgumentParser:
     )  # fmt: skip
     sel.add_argument(
         "--sweep",
+        action="append",
         default=None,
-        help="value of the runs' `sweep` tag (the absolute Hydra sweep folder). Default: the "
-        "sweep of the most recently started run that is not an analysis run",
+        help="value of the runs' `sweep` tag (the absolute Hydra sweep folder); repeat to analyse "
+        "several sweeps together. Default: the sweep of the most recently started run that is "
+        "not an analysis run",
     )
     sel.add_argument(
         "--mode", action="append", default=None, metavar="MODE",
@@ -126,7 +128,7 @@ def main(argv: list[str] | None = None) -> int:
             group_by=args.group_by,
             include_unfinished=args.include_unfinished,
         )
-        out_dir = args.out or PROJECT_ROOT / "reports" / Path(selection.sweep).name
+        out_dir = args.out or PROJECT_ROOT / "reports" / Path(selection.sweep.split(" + ")[0]).name
         report = analysis.write_report(
             client, selection, out_dir, seed=args.seed, iterations=args.iterations
         )

@@ -122,10 +122,12 @@ def ref_fit(model, x_tr, y_tr, x_va, y_va, patience, max_epochs, seed):
     return {"val_mse": best, "epochs": epoch, "steps": steps}
 
 
-def ref_rollout(policy, s, horizon, gamma):
+def ref_rollout(policy, s, horizon, gamma, counter=None):
     value = torch.zeros(len(s), dtype=torch.float64)
     alive = torch.ones(len(s), dtype=torch.bool)
     for k in range(horizon):
+        if counter is not None:
+            counter[0] += int(alive.sum())
         s_next = cartpole.step(s, policy(s))
         value += torch.where(alive, gamma**k * cartpole.reward(s_next), 0.0)
         alive &= ~cartpole.terminal(s_next)
@@ -135,11 +137,13 @@ def ref_rollout(policy, s, horizon, gamma):
     return value
 
 
-def ref_evaluate(policy, start, steps):
+def ref_evaluate(policy, start, steps, counter=None):
     s = start
     alive = torch.ones(len(s), dtype=torch.bool)
     lengths = torch.full((len(s),), steps)
     for t in range(1, steps + 1):
+        if counter is not None:
+            counter[0] += int(alive.sum())
         s = cartpole.step(s, policy(s))
         ended = alive & cartpole.terminal(s)
         lengths[ended] = t
@@ -158,7 +162,10 @@ def timed(fn):
 
 
 def setup(w):
-    """The dataset, a split, a good policy (3 of our iterations) and its max-mode state."""
+    """The dataset and a policy that balances: the most successful of our first 6 iterations.
+
+    A policy that balances is the expensive case: its rollouts and episodes run to the end.
+    """
     data = collect(w["size"], 0)
     results = run_loop(
         data,
@@ -176,12 +183,12 @@ def setup(w):
         rollout=RolloutSettings(w["horizon"], w["gamma"]),
         evaluation=EvalSettings(w["episodes"], w["steps"], 0),
         probe=ProbeSettings(w["probe"], 0.2095),
-        iterations=3,
+        iterations=6,
         seed=0,
         backend="numba",
     )
     net = QNetwork((64,), "relu", torch.Generator().manual_seed(0))
-    net.load_state_dict(results[-1].q_state)
+    net.load_state_dict(max(results, key=lambda r: r.metrics["success_rate"]).q_state)
     return data, net
 
 
@@ -239,11 +246,12 @@ def one_iteration_ours(data, net, w, backend, start, probe_s):
 
 def one_iteration_ref(data, net, w, start, probe_s):
     t = {}
+    counts = ([0], [0])  # state-steps simulated by the data rollouts and by the evaluation
     ref = ref_from(net)
     live = ~data.terminal_t
     v = torch.zeros(len(data), dtype=torch.float64)
     v_live, t["rollout"] = timed(
-        lambda: ref_rollout(ref.greedy, data.s_tp1[live], w["horizon"], w["gamma"])
+        lambda: ref_rollout(ref.greedy, data.s_tp1[live], w["horizon"], w["gamma"], counts[0])
     )
     v[live] = v_live
     probe_next = torch.cat([cartpole.step(probe_s, torch.full((len(probe_s),), a)) for a in (0, 1)])
@@ -253,7 +261,7 @@ def one_iteration_ref(data, net, w, start, probe_s):
         )
     )
     y = torch.where(data.terminal_t, data.r_t, data.r_t + w["gamma"] * v)
-    (success, _), t["eval"] = timed(lambda: ref_evaluate(ref.greedy, start, w["steps"]))
+    (success, _), t["eval"] = timed(lambda: ref_evaluate(ref.greedy, start, w["steps"], counts[1]))
     g = torch.Generator().manual_seed(0)
     tr, va = split_indices(len(data), 0.3, g)
     x = inputs(data.s_t, data.a_t)
@@ -261,7 +269,13 @@ def one_iteration_ref(data, net, w, start, probe_s):
     res, t["fit"] = timed(
         lambda: ref_fit(ref, x[tr], y32[tr], x[va], y32[va], w["patience"], w["max_epochs"], 0)
     )
-    out = {"target_mean": float(y.mean()), "success_rate": success, **res}
+    out = {
+        "target_mean": float(y.mean()),
+        "success_rate": success,
+        **res,
+        "rollout_steps": counts[0][0],
+        "eval_steps": counts[1][0],
+    }
     return out, t
 
 
@@ -307,28 +321,15 @@ def main() -> None:
     ours_t, t_ours_t = one_iteration_ours(data, net, w, "torch", start, probe_s)
     ref, t_ref = one_iteration_ref(data, net, w, start, probe_s)
 
-    n_live = int((~data.terminal_t).sum())
+    # State-steps actually simulated, counted by the reference (the same policy from the same
+    # states takes the same steps, up to rare near-tie decisions).
+    n_roll, n_eval = ref["rollout_steps"], ref["eval_steps"]
     rows = [
-        (
-            "fit: Adam steps/s",
-            ref["steps"] / t_ref["fit"],
-            ours_t["steps"] / t_ours_t["fit"],
-            ours["steps"] / t_ours["fit"],
-        ),
-        (
-            "rollout: state-steps/s (upper bound K x N)",
-            n_live * w["horizon"] / t_ref["rollout"],
-            n_live * w["horizon"] / t_ours_t["rollout"],
-            n_live * w["horizon"] / t_ours["rollout"],
-        ),
-        ("evaluation: seconds", t_ref["eval"], t_ours_t["eval"], t_ours["eval"]),
-        (
-            "one iteration: seconds",
-            sum(t_ref.values()),
-            sum(t_ours_t.values()),
-            sum(t_ours.values()),
-        ),
-    ]
+        ("fit: Adam steps/s", ref["steps"] / t_ref["fit"], ours_t["steps"] / t_ours_t["fit"], ours["steps"] / t_ours["fit"]),
+        ("rollout (data): state-steps/s", n_roll / t_ref["rollout"], n_roll / t_ours_t["rollout"], n_roll / t_ours["rollout"]),
+        ("evaluation: episode-steps/s", n_eval / t_ref["eval"], n_eval / t_ours_t["eval"], n_eval / t_ours["eval"]),
+        ("one iteration: seconds", sum(t_ref.values()), sum(t_ours_t.values()), sum(t_ours.values())),
+    ]  # fmt: skip
     print(
         f"\n{'figure':44s} {'reference':>12s} {'ours(torch)':>12s} {'ours(numba)':>12s} {'ratio numba/ref':>16s}"
     )
@@ -339,6 +340,7 @@ def main() -> None:
     for k in t_ref:
         print(f"  {k:8s} {t_ref[k]:8.2f} | {t_ours_t[k]:8.2f} | {t_ours[k]:8.2f}")
     print("\nsame computation? (reference | ours torch | ours numba)")
+    print(f"  simulated: {n_roll} data-rollout state-steps, {n_eval} evaluation episode-steps")
     for k in ("target_mean", "success_rate", "val_mse", "epochs", "steps"):
         print(f"  {k:12s} {ref[k]:12.5g} | {ours_t[k]:12.5g} | {ours[k]:12.5g}")
     mem = peak_memory_mib(args.quick)

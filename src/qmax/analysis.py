@@ -369,13 +369,14 @@ def select_runs(
     client,
     uri: str,
     experiment: str,
-    sweep: str | None = None,
+    sweep: str | Sequence[str] | None = None,
     *,
     filters: Mapping[str, Sequence[str]] | None = None,
     group_by: Sequence[str] = (),
     include_unfinished: bool = False,
 ) -> Selection:
-    """The runs of ``sweep`` (default: the newest) matching ``filters``, checked for mixed settings.
+    """The runs of ``sweep`` (default: the newest; several sweeps: their union) matching
+    ``filters``, checked for mixed settings.
 
     Analysis runs are never selected. Only FINISHED runs unless ``include_unfinished``.
     """
@@ -385,11 +386,13 @@ def select_runs(
         sweep = latest_sweep(client, exp_id)
         if sweep is None:
             raise NoRunsError(f"experiment {experiment!r} in {uri} has no runs with a sweep tag")
-    quoted = _quote(sweep)
+    sweeps = [sweep] if isinstance(sweep, str) else list(sweep)
+    sweep = " + ".join(sweeps)
+    quoted = _quote(sweeps[0]) if len(sweeps) == 1 else ""
     candidates = _all_runs(
         client, [exp_id], f"tags.sweep = {quoted}" if quoted else "", ["attributes.start_time ASC"]
     )
-    in_sweep = [r for r in candidates if r.data.tags.get("sweep") == sweep and not is_analysis(r)]
+    in_sweep = [r for r in candidates if r.data.tags.get("sweep") in sweeps and not is_analysis(r)]
     matching = [r for r in in_sweep if _matches(r, filters)]
     runs = [r for r in matching if include_unfinished or r.info.status == "FINISHED"]
     if not runs:
