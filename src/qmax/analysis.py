@@ -26,7 +26,6 @@ import os
 import re
 import tempfile
 from collections.abc import Iterable, Mapping, Sequence
-from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -117,22 +116,6 @@ def default_uri(project_root: Path = PROJECT_ROOT) -> str:
     return os.environ.get("MLFLOW_TRACKING_URI") or f"sqlite:///{(project_root / 'mlflow.db')}"
 
 
-@contextmanager
-def _fail_fast_http():
-    """While probing a server, fail in seconds instead of MLflow's minutes of retries."""
-    keys = ("MLFLOW_HTTP_REQUEST_MAX_RETRIES", "MLFLOW_HTTP_REQUEST_TIMEOUT")
-    saved = {k: os.environ.get(k) for k in keys}
-    os.environ.update({keys[0]: "0", keys[1]: "10"})
-    try:
-        yield
-    finally:
-        for k, v in saved.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
-
-
 def open_store(uri: str):
     """An ``MlflowClient`` on an existing store, or :class:`StoreError`.
 
@@ -141,6 +124,8 @@ def open_store(uri: str):
     answer.
     """
     from mlflow.tracking import MlflowClient
+
+    from qmax.tracking import fail_fast_http
 
     if uri.startswith("sqlite:"):
         from sqlalchemy.engine import make_url
@@ -164,7 +149,7 @@ def open_store(uri: str):
             raise StoreError(f"tracking store {uri!r}: folder {path} does not exist")
     client = MlflowClient(tracking_uri=uri)
     try:
-        with _fail_fast_http():
+        with fail_fast_http():
             client.search_experiments(max_results=1)
     except Exception as err:
         raise StoreError(

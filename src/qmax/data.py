@@ -7,10 +7,7 @@ checksum fails is never used: it is rebuilt, and the log says why.
 
 from __future__ import annotations
 
-import hashlib
-import json
 import logging
-import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -18,7 +15,7 @@ import gymnasium
 import numpy as np
 import torch
 
-from qmax import cartpole
+from qmax import cache, cartpole
 
 log = logging.getLogger(__name__)
 
@@ -98,51 +95,16 @@ def cache_paths(cache_dir: str | Path, size: int, seed: int) -> tuple[Path, Path
     return stem.with_suffix(".npz"), stem.with_suffix(".json")
 
 
-def _sha256(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
-
-
-def _cache_problem(npz: Path, meta_path: Path, expected: dict) -> str | None:
-    """Why the cache cannot be used, or None when it can."""
-    if not npz.exists() or not meta_path.exists():
-        return "no cache yet"
-    try:
-        meta = json.loads(meta_path.read_text())
-    except (OSError, ValueError) as err:
-        return f"metadata {meta_path} is unreadable ({err})"
-    if not isinstance(meta, dict):
-        return f"metadata {meta_path} is not a JSON object"
-    differing = sorted(k for k in expected if meta.get("metadata", {}).get(k) != expected[k])
-    if differing:
-        got = {k: meta.get("metadata", {}).get(k) for k in differing}
-        want = {k: expected[k] for k in differing}
-        return f"metadata differs in {differing}: cache has {got}, request is {want}"
-    if _sha256(npz) != meta.get("sha256"):
-        return f"checksum of {npz} does not match its metadata (corrupt or edited file)"
-    return None
-
-
 def _read(npz: Path) -> Transitions:
     with np.load(npz, allow_pickle=False) as f:
         return Transitions(*(torch.from_numpy(np.array(f[k])) for k in _FIELDS))
-
-
-def _write(data: Transitions, npz: Path, meta_path: Path, metadata: dict) -> None:
-    npz.parent.mkdir(parents=True, exist_ok=True)
-    tmp = npz.with_name(npz.name + f".tmp{os.getpid()}.npz")
-    np.savez(tmp, **{k: getattr(data, k).numpy() for k in _FIELDS})
-    digest = _sha256(tmp)
-    os.replace(tmp, npz)  # atomic: a concurrent reader sees the old or the new file, never half
-    tmp_meta = meta_path.with_name(meta_path.name + f".tmp{os.getpid()}")
-    tmp_meta.write_text(json.dumps({"metadata": metadata, "sha256": digest}, indent=2))
-    os.replace(tmp_meta, meta_path)
 
 
 def load_or_collect(cache_dir: str | Path, size: int, seed: int) -> Transitions:
     """The dataset for ``(size, seed)``: from the cache when it is valid, else collected anew."""
     npz, meta_path = cache_paths(cache_dir, size, seed)
     expected = cache_metadata(size, seed)
-    problem = _cache_problem(npz, meta_path, expected)
+    problem = cache.problem(npz, meta_path, expected)
     if problem is None:
         try:
             data = _read(npz)
@@ -152,10 +114,11 @@ def load_or_collect(cache_dir: str | Path, size: int, seed: int) -> Transitions:
             problem = f"cache holds {len(data)} transitions, not {size}"
         except (OSError, ValueError, KeyError) as err:
             problem = f"cache {npz} is unreadable ({err})"
-    if problem != "no cache yet":
+    if problem != cache.NO_CACHE:
         log.warning("dataset: rebuilding %s because %s", npz, problem)
     else:
         log.info("dataset: collecting %d random-policy transitions (seed %d)", size, seed)
     data = collect(size, seed)
-    _write(data, npz, meta_path, expected)
+    arrays = {k: getattr(data, k).numpy() for k in _FIELDS}
+    cache.write(npz, meta_path, expected, lambda tmp: np.savez(tmp, **arrays))
     return data

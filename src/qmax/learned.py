@@ -38,7 +38,6 @@ import hashlib
 import json
 import logging
 import math
-import os
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
@@ -46,7 +45,7 @@ from pathlib import Path
 
 import torch
 
-from qmax import cartpole, targets
+from qmax import cache, cartpole, targets
 from qmax.cartpole import Transition
 from qmax.data import Transitions
 from qmax.experiment import NetworkSettings
@@ -337,36 +336,6 @@ def cache_paths(cache_dir: str | Path, metadata: dict) -> tuple[Path, Path]:
     return stem.with_suffix(".pt"), stem.with_suffix(".json")
 
 
-def _sha256(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
-
-
-def _cache_problem(pt: Path, meta_path: Path, expected: dict) -> str | None:
-    """Why the cache cannot be used, or None when it can."""
-    if not pt.exists() or not meta_path.exists():
-        return "no cache yet"
-    try:
-        meta = json.loads(meta_path.read_text())
-    except (OSError, ValueError) as err:
-        return f"metadata {meta_path} is unreadable ({err})"
-    if meta.get("metadata") != expected:
-        return f"metadata in {meta_path} differs from the request"
-    if _sha256(pt) != meta.get("sha256"):
-        return f"checksum of {pt} does not match its metadata (corrupt or edited file)"
-    return None
-
-
-def _write(obj: dict, pt: Path, meta_path: Path, metadata: dict) -> None:
-    pt.parent.mkdir(parents=True, exist_ok=True)
-    tmp = pt.with_name(pt.name + f".tmp{os.getpid()}")
-    torch.save(obj, tmp)
-    digest = _sha256(tmp)
-    os.replace(tmp, pt)  # atomic: a concurrent reader sees the old or the new file, never half
-    tmp_meta = meta_path.with_name(meta_path.name + f".tmp{os.getpid()}")
-    tmp_meta.write_text(json.dumps({"metadata": metadata, "sha256": digest}, indent=2))
-    os.replace(tmp_meta, meta_path)
-
-
 def load_or_fit(
     data: Transitions, fit: EnsembleSettings, cache_dir: str | Path
 ) -> tuple[Ensemble, FitReport, torch.Tensor, bool]:
@@ -376,7 +345,7 @@ def load_or_fit(
     """
     expected = cache_metadata(data, fit)
     pt, meta_path = cache_paths(cache_dir, expected)
-    problem = _cache_problem(pt, meta_path, expected)
+    problem = cache.problem(pt, meta_path, expected)
     if problem is None:
         try:
             saved = torch.load(pt, weights_only=True)
@@ -387,11 +356,11 @@ def load_or_fit(
             problem = f"cache holds {ens.members} members, not {fit.members}"
         except Exception as err:  # any unreadable content means: rebuild
             problem = f"cache {pt} is unreadable ({type(err).__name__}: {err})"
-    if problem != "no cache yet":
+    if problem != cache.NO_CACHE:
         log.warning("learned model: rebuilding %s because %s", pt, problem)
     ens, report, val_idx = fit_ensemble(data, fit)
     obj = {"ensemble": ens.state(), "report": asdict(report), "val_idx": val_idx}
-    _write(obj, pt, meta_path, expected)
+    cache.write(pt, meta_path, expected, lambda tmp: torch.save(obj, tmp))
     return ens, report, val_idx, False
 
 

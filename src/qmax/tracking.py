@@ -76,7 +76,7 @@ def _store_lock(uri: str) -> Iterator[None]:
 
 
 @contextlib.contextmanager
-def _fail_fast_http() -> Iterator[None]:
+def fail_fast_http() -> Iterator[None]:
     """While checking a server, fail in seconds instead of MLflow's minutes of retries."""
     saved = {
         k: os.environ.get(k)
@@ -117,7 +117,7 @@ def connect(uri: str, experiment: str) -> tuple[MlflowClient, str]:
     """
     check_scheme(uri)
     try:
-        with _store_lock(uri), _fail_fast_http():
+        with _store_lock(uri), fail_fast_http():
             client = MlflowClient(tracking_uri=uri)
             exp = _retry(client.get_experiment_by_name, experiment)
             if exp is None:
