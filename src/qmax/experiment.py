@@ -278,9 +278,7 @@ def run_loop(
             ev.mean_episode_length, metrics["fit_val_mse"], int(metrics["fit_epochs"]),
             metrics["time_iteration_s"],
         )  # fmt: skip
-        state = (
-            None  # after the last iteration there is nothing to continue (Q_{i+1} is not fitted)
-        )
+        state = None  # after the last iteration: nothing to continue (Q_{i+1} is not fitted)
         if i + 1 < iterations:
             state = LoopState(
                 next_iteration=i + 1,
