@@ -138,7 +138,7 @@ def evaluate_greedy(
     return evaluate(net.greedy, model, start_states, steps)
 
 
-def _values(
+def next_state_values(
     model: Model, net: QNetwork, tr: Transitions, rollout: RolloutSettings, backend: str
 ) -> torch.Tensor:
     """``v_i = V_MB^{pi_i}(s_tp1)`` on the non-terminal rows, 0 on the terminal ones. (N,)."""
@@ -230,8 +230,10 @@ def run_loop(
     for i in range(first, iterations):
         t_start = time.perf_counter()
         t0 = time.perf_counter()
-        v = _values(model, net, data, rollout, backend)
-        v_probe = None if mode == "fqi" else _values(model, net, probe_tr, rollout, backend)
+        v = next_state_values(model, net, data, rollout, backend)
+        v_probe = (
+            None if mode == "fqi" else next_state_values(model, net, probe_tr, rollout, backend)
+        )
         t_rollout = time.perf_counter() - t0
 
         policy_value = float(targets.bootstrap(data.r_t, v, data.terminal_t, gamma).mean())

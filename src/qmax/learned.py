@@ -48,7 +48,7 @@ import torch
 from qmax import cache, cartpole, targets
 from qmax.cartpole import Transition
 from qmax.data import Transitions
-from qmax.experiment import NetworkSettings
+from qmax.experiment import NetworkSettings, RolloutSettings, next_state_values
 from qmax.fit import split_indices
 from qmax.networks import QNetwork
 from qmax.rollout import Policy, rollout_values
@@ -588,12 +588,13 @@ def quality_metrics(model: LearnedModel, data: Transitions, seed: int) -> dict[s
     return out
 
 
-def true_policy_value(policy: Policy, data: Transitions, horizon: int, gamma: float) -> float:
-    """``mean(r_t + gamma V_MB^pi(s_tp1))`` with the rollouts on the true equations."""
-    v = torch.zeros(len(data), dtype=torch.float64)
-    live = ~data.terminal_t
-    v[live] = rollout_values(cartpole.TrueModel(), policy, data.s_tp1[live], horizon, gamma)
-    return float(targets.bootstrap(data.r_t, v, data.terminal_t, gamma).mean())
+def true_policy_value(
+    net: QNetwork, data: Transitions, rollout: RolloutSettings, backend: str
+) -> float:
+    """``mean(r_t + gamma V_MB^pi(s_tp1))`` of ``pi = greedy(net)``, rolled out on the true
+    equations (the same computation as the loop's ``policy_value``, on the other model)."""
+    v = next_state_values(cartpole.TrueModel(), net, data, rollout, backend)
+    return float(targets.bootstrap(data.r_t, v, data.terminal_t, rollout.gamma).mean())
 
 
 def iteration_metrics(
@@ -602,8 +603,8 @@ def iteration_metrics(
     network: NetworkSettings,
     data: Transitions,
     policy_value: float,
-    horizon: int,
-    gamma: float,
+    rollout: RolloutSettings,
+    backend: str,
 ) -> dict[str, float]:
     """Per-iteration metrics of a learned-model run about ``pi_i = greedy(Q_i)``, Q_i's state dict.
 
@@ -614,10 +615,9 @@ def iteration_metrics(
     t0 = time.perf_counter()
     net = QNetwork(network.hidden, network.activation, torch.Generator())
     net.load_state_dict(q_state)
-    policy = net.greedy
-    true_value = true_policy_value(policy, data, horizon, gamma)
+    true_value = true_policy_value(net, data, rollout, backend)
     held_out = data.subset(model.val_idx)
-    rmse, counted = open_loop_errors(model.mean, held_out.s_t, model.use.error_horizon, policy)
+    rmse, counted = open_loop_errors(model.mean, held_out.s_t, model.use.error_horizon, net.greedy)
     out = {
         "policy_value_true": true_value,
         "policy_value_gap": policy_value - true_value,

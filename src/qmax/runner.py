@@ -230,7 +230,7 @@ def run(cfg: DictConfig, job: JobInfo = JobInfo()) -> str | None:
         if is_learned:  # model quality: once (at step 0), and the policy-value gap per iteration
             extra = learned.iteration_metrics(
                 model, result.q_state, kwargs["network"], data, metrics["policy_value"],
-                kwargs["rollout"].horizon, kwargs["rollout"].gamma,
+                kwargs["rollout"], kwargs["backend"],
             )  # fmt: skip
             metrics = {**metrics, **extra, **(model_metrics if i == 0 else {})}
         run_log.log_iteration(i, metrics)
