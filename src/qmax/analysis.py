@@ -22,7 +22,6 @@ was searched, what was found and what to change.
 from __future__ import annotations
 
 import json
-import os
 import re
 import tempfile
 from collections.abc import Iterable, Mapping, Sequence
@@ -112,8 +111,11 @@ class MixedSettingsError(AnalysisError):
 
 # -- reading the store ----------------------------------------------------------------------------
 def default_uri(project_root: Path = PROJECT_ROOT) -> str:
-    """``$MLFLOW_TRACKING_URI`` if set, else the project's embedded SQLite store."""
-    return os.environ.get("MLFLOW_TRACKING_URI") or f"sqlite:///{(project_root / 'mlflow.db')}"
+    """``$MLFLOW_TRACKING_URI`` if set, else the project's embedded SQLite store (the same
+    resolution as the training runs')."""
+    from qmax.tracking import resolve_uri
+
+    return resolve_uri(None, project_root)
 
 
 def open_store(uri: str):
