@@ -22,11 +22,28 @@ from qmax import analysis  # noqa: E402
 PROJECT_ROOT = Path(__file__).resolve().parents[1]
 
 
-def _default_experiment() -> str:
-    """The experiment name of conf/tracking/local.yaml (the value lives once, in conf/)."""
-    from omegaconf import OmegaConf
+TRACKING_YAML = PROJECT_ROOT / "conf" / "tracking" / "local.yaml"
 
-    return str(OmegaConf.load(PROJECT_ROOT / "conf" / "tracking" / "local.yaml").experiment)
+
+def _default_experiment(env: str = "cartpole", path: Path = TRACKING_YAML) -> str:
+    """The experiment name of conf/tracking/local.yaml (the value lives once, in conf/).
+
+    The value may be a plain name (``qmax-cartpole``) or interpolate the env group's name
+    (``qmax-${env.name}``): it is resolved as ``tracking.experiment`` of a config whose
+    ``env.name`` is ``env``.
+    """
+    from omegaconf import OmegaConf
+    from omegaconf.errors import OmegaConfBaseException
+
+    cfg = OmegaConf.create({"env": {"name": env}, "tracking": OmegaConf.load(path)})
+    try:
+        return str(cfg.tracking.experiment)
+    except OmegaConfBaseException as err:
+        raise analysis.AnalysisError(
+            f"cannot resolve tracking.experiment of {path} with env.name={env!r}: "
+            f"{str(err).splitlines()[0]} "
+            "(pass --experiment)"
+        ) from err
 
 
 def parser() -> argparse.ArgumentParser:
@@ -51,7 +68,13 @@ def parser() -> argparse.ArgumentParser:
     )
     sel.add_argument(
         "--experiment", default=None, help="MLflow experiment (default: tracking.experiment of "
-        "conf/tracking/local.yaml, i.e. qmax-cartpole)"
+        "conf/tracking/local.yaml resolved with --env, e.g. qmax-cartpole)"
+    )  # fmt: skip
+    sel.add_argument(
+        "--env", default="cartpole", metavar="NAME",
+        help="env group name that the default experiment name is resolved with (a "
+        "tracking.experiment of qmax-${env.name} gives qmax-NAME); selects no runs by itself. "
+        "Default: cartpole",
     )  # fmt: skip
     sel.add_argument(
         "--sweep",
@@ -122,7 +145,7 @@ def main(argv: list[str] | None = None) -> int:
         selection = analysis.select_runs(
             client,
             uri,
-            args.experiment or _default_experiment(),
+            args.experiment or _default_experiment(args.env),
             args.sweep,
             filters=filters,
             group_by=args.group_by,

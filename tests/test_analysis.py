@@ -16,6 +16,7 @@ import pytest
 from mlflow.tracking import MlflowClient
 
 from qmax import analysis
+from qmax.analysis.figures import _action_style
 
 ROOT = Path(__file__).resolve().parents[1]
 EXPERIMENT = "qmax-cartpole"
@@ -283,3 +284,121 @@ def test_settle_iteration():
     assert analysis.settle_iteration([5.0]) is None
     assert analysis.probe_iterations(range(100)) == [0, 33, 66, 99]
     assert analysis.probe_iterations(range(3)) == [0, 1, 2]
+
+
+# -- Figure 1 with any number of actions and any probed variable ---------------------------------
+def _grid_npz(path: Path, **arrays) -> Path:
+    np.savez(path, **arrays)
+    return path
+
+
+def test_figure_probe_three_actions(tmp_path):
+    values = np.linspace(-2.0, 2.0, 9)
+    grid = analysis.ProbeGrid(values, "x", "cart position x (m)", (0, 1, 2),
+                              ("push left", "no push", "push right"))  # fmt: skip
+    rng = np.random.default_rng(0)
+    rows = [
+        analysis.ProbeRow(label, f"run-{label}", grid, {i: rng.normal(size=(3, 9)) for i in its})
+        for label, its in (("baseline", (0, 2, 4)), ("max", (0, 4)))
+    ]
+    fig = analysis.figure_probe(rows, seed=7)
+    axes = fig.axes
+    assert len(axes) == 6 and [ax.get_visible() for ax in axes] == [True] * 5 + [False]
+    panels = [(rows[0], i) for i in (0, 2, 4)] + [(rows[1], 0), (rows[1], 4)]
+    for ax, (row, it) in zip(axes[:5], panels, strict=True):
+        lines = ax.get_lines()
+        assert [ln.get_label() for ln in lines] == [
+            "action 0 (push left)", "action 1 (no push)", "action 2 (push right)",
+        ]  # fmt: skip
+        styles = {(ln.get_color(), str(ln.get_linestyle())) for ln in lines}
+        assert len({c for c, _ in styles}) == 3 and len({s for _, s in styles}) == 3
+        for j, ln in enumerate(lines):  # row j of the targets is action grid.actions[j]
+            np.testing.assert_array_equal(ln.get_xdata(), values)
+            np.testing.assert_array_equal(ln.get_ydata(), row.targets[it][j])
+    assert axes[3].get_xlabel() == "cart position x (m)"
+    assert [t.get_text() for t in fig.legends[0].get_texts()] == [
+        "action 0 (push left)", "action 1 (no push)", "action 2 (push right)",
+    ]  # fmt: skip
+    assert "x swept" in fig.get_suptitle() and "seed 7" in fig.get_suptitle()
+    png, pdf = analysis.save_figure(fig, tmp_path, "fig1")
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and pdf.read_bytes()[:4] == b"%PDF"
+    # Many actions: the first 49 get 49 different (colour, line style) pairs.
+    styles = [_action_style(j) for j in range(49)]
+    assert len({(st["color"], str(st["linestyle"])) for st in styles}) == 49
+    assert styles[:2] == [{"color": "#000000", "linestyle": "-"},
+                          {"color": "#E69F00", "linestyle": "--"}]  # fmt: skip
+    many = analysis.ProbeGrid(values, actions=tuple(range(20)), action_names=("",) * 20)
+    fig = analysis.figure_probe([analysis.ProbeRow("max", "r", many, {0: np.zeros((20, 9))})], 0)
+    assert fig.axes[0].get_lines()[19].get_label() == "action 19"
+
+
+def test_probe_grid_old_format_falls_back_to_cartpole():
+    old = analysis.ProbeGrid.from_arrays({"theta": np.linspace(-0.2, 0.2, 5),
+                                          "actions": np.array([0, 1])})  # fmt: skip
+    assert (old.variable, old.label) == ("theta", "pole angle theta (rad)")
+    assert old.actions == (0, 1) and old.action_names == ("push left", "push right")
+    np.testing.assert_array_equal(old.values, np.linspace(-0.2, 0.2, 5))
+    with pytest.raises(analysis.MissingArtifactError, match="neither 'values' nor 'theta'"):
+        analysis.ProbeGrid.from_arrays({"actions": np.array([0, 1])})
+
+
+def test_load_probe_reads_new_grid_format(store, tmp_path):
+    shutil.copy(store["tmp"] / "mlflow.db", tmp_path / "mlflow.db")  # no schema migrations
+    client = MlflowClient(tracking_uri=f"sqlite:///{tmp_path}/mlflow.db")
+    # A real run of the sweep logged the old format (theta, actions):
+    exp = client.get_experiment_by_name(EXPERIMENT)
+    runs = client.search_runs([exp.experiment_id], f"tags.sweep = '{store['sweep']}'")
+    real = next(r for r in runs if not analysis.is_analysis(r))
+    grid, targets = analysis.load_probe(client, real.info.run_id, [0, 2])
+    assert grid.variable == "theta" and grid.action_names == ("push left", "push right")
+    assert sorted(targets) == [0, 2] and targets[0].shape == (2, len(grid.values))
+    # A hand-made run with the new format: 3 actions, another variable.
+    exp_id = client.create_experiment("probe-format", artifact_location=str(tmp_path / "art"))
+    run_id = client.create_run(exp_id).info.run_id
+    values = np.linspace(-1.0, 1.0, 7)
+    arrays = {"values": values, "variable": np.array("x"), "label": np.array("cart x (m)"),
+              "actions": np.array([0, 1, 2], dtype=np.int64),
+              "action_names": np.array(["left", "none", "right"])}  # fmt: skip
+    client.log_artifact(run_id, str(_grid_npz(tmp_path / "grid.npz", **arrays)), "probe")
+    want = {i: np.arange(21.0).reshape(3, 7) + i for i in (0, 5)}
+    for i, y in want.items():
+        client.log_artifact(
+            run_id, str(_grid_npz(tmp_path / f"probe_iter_{i:03d}.npz", targets=y)), "probe"
+        )
+    grid, targets = analysis.load_probe(client, run_id, [0, 5])
+    assert (grid.variable, grid.label) == ("x", "cart x (m)")
+    assert grid.actions == (0, 1, 2) and grid.action_names == ("left", "none", "right")
+    assert isinstance(grid.variable, str) and isinstance(grid.action_names[0], str)
+    np.testing.assert_array_equal(grid.values, values)
+    for i in want:
+        np.testing.assert_array_equal(targets[i], want[i])
+    with pytest.raises(analysis.MissingArtifactError, match="probe_iter_001"):
+        analysis.load_probe(client, run_id, [1])
+    client.log_artifact(  # targets whose shape does not match the grid
+        run_id, str(_grid_npz(tmp_path / "probe_iter_002.npz", targets=np.zeros((2, 7)))), "probe"
+    )
+    with pytest.raises(analysis.AnalysisError, match=r"shape \(2, 7\).*3 actions"):
+        analysis.load_probe(client, run_id, [2])
+
+
+# -- the CLI's default experiment ----------------------------------------------------------------
+def test_default_experiment_plain_and_interpolated(tmp_path):
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("analyze_cli", ROOT / "src" / "analyze.py")
+    cli = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(cli)
+    assert cli._default_experiment() == "qmax-cartpole"  # the project's conf/tracking/local.yaml
+    plain = tmp_path / "plain.yaml"
+    plain.write_text("uri: null\nexperiment: my-experiment  # a plain name\n")
+    assert cli._default_experiment("acrobot", plain) == "my-experiment"
+    interp = tmp_path / "interp.yaml"
+    interp.write_text("uri: null\nexperiment: qmax-${env.name}  # the env group's name\n")
+    assert cli._default_experiment(path=interp) == "qmax-cartpole"
+    assert cli._default_experiment("acrobot", interp) == "qmax-acrobot"
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("experiment: qmax-${dataset.name}\n")
+    with pytest.raises(analysis.AnalysisError, match="pass --experiment"):
+        cli._default_experiment("acrobot", bad)
+    assert cli.parser().parse_args([]).env == "cartpole"
+    assert cli.parser().parse_args(["--env", "acrobot"]).env == "acrobot"

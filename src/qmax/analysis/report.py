@@ -1,0 +1,262 @@
+"""The report folder: :func:`write_report` builds every table and figure of a selection and
+writes them (figures as PNG and PDF, CSV tables, ``selection.json``, ``summary.md``);
+:func:`summary_markdown` puts the numbers in sentences."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from qmax.analysis.figures import figure_probe, figure_targets_success, save_figure
+from qmax.analysis.stats import (
+    SELECTED_WITHIN,
+    SETTLE_RTOL,
+    _iter_series,
+    _seed_list,
+    convergence,
+    correlations,
+    select_policies,
+    selection_summary,
+)
+from qmax.analysis.store import ProbeRow, Selection, iteration_table, probe_rows
+
+# Settings quoted in the summary (if present).
+QUOTED_PARAMS = (
+    "iterations",
+    "dynamics.name",
+    "rollout.horizon",
+    "rollout.gamma",
+    "dataset.size",
+    "eval.episodes",
+    "eval.steps",
+    "fit.warm_start",
+    "fit.max_epochs",
+    "fit.patience",
+)
+
+
+@dataclass(frozen=True)
+class Report:
+    """What :func:`write_report` produced."""
+
+    out_dir: Path
+    files: list[Path]
+    table: pd.DataFrame
+    correlations: pd.DataFrame
+    selection: pd.DataFrame
+    summary: pd.DataFrame
+    convergence: pd.DataFrame
+    probe_seed: int | str
+    probe_rows: list[ProbeRow]
+
+
+def _pm(mean: float, std: float, digits: int = 3) -> str:
+    if np.isnan(mean):
+        return "n/a"
+    return f"{mean:.{digits}f}" if np.isnan(std) else f"{mean:.{digits}f} ± {std:.{digits}f}"
+
+
+def _plural(n: int, word: str) -> str:
+    return f"{n} {word}{'' if n == 1 else 's'}"
+
+
+def _mean_std(values: pd.Series, digits: int = 3) -> str:
+    """``mean ± sample std`` (just the mean for one value)."""
+    std = values.std(ddof=1) if len(values) > 1 else float("nan")
+    return _pm(float(values.mean()), float(std), digits)
+
+
+def _md_table(df: pd.DataFrame, floatfmt: str = ".3f") -> str:
+    def cell(v: Any) -> str:
+        if isinstance(v, float):
+            return "n/a" if np.isnan(v) else format(v, floatfmt)
+        return str(v).replace("|", "\\|")
+
+    head = "| " + " | ".join(df.columns) + " |"
+    sep = "|" + "|".join("---" for _ in df.columns) + "|"
+    body = ["| " + " | ".join(cell(v) for v in row) + " |" for row in df.itertuples(index=False)]
+    return "\n".join([head, sep, *body])
+
+
+def summary_markdown(report_data: dict, selection: Selection) -> str:
+    """summary.md: the numbers of the report in sentences a reader of the paper would check."""
+    table: pd.DataFrame = report_data["table"]
+    corr: pd.DataFrame = report_data["correlations"]
+    sel: pd.DataFrame = report_data["selection"]
+    summ: pd.DataFrame = report_data["summary"]
+    conv: pd.DataFrame = report_data["convergence"]
+    gb = list(selection.group_by)
+    lines = [f"# Analysis of sweep `{selection.sweep}`", ""]
+    per_series = [
+        f"{label}: seeds {_seed_list(sub['seed'])}, iterations "
+        f"{int(sub['iteration'].min())}..{int(sub['iteration'].max())}"
+        for label, _, sub in _iter_series(table, gb)
+    ]
+    status = "all statuses" if selection.include_unfinished else "FINISHED"
+    lines += [
+        f"- Store: `{selection.uri}`, experiment `{selection.experiment}`.",
+        f"- Runs: {table['run_id'].nunique()} ({status}); " + "; ".join(per_series) + ".",
+    ]
+    if selection.filters:
+        lines.append(f"- Filters: {selection.filters}.")
+    if gb:
+        lines.append(f"- Grouped by (allowed to differ): {', '.join(gb)}.")
+    quoted = {k: selection.shared_params[k] for k in QUOTED_PARAMS if k in selection.shared_params}
+    if quoted:
+        lines.append("- Settings: " + ", ".join(f"{k}={v}" for k, v in quoted.items()) + ".")
+    versions = sorted({r.data.tags.get("code_version", "?") for r in selection.runs})
+    if len(versions) > 1:
+        lines.append(
+            f"- **Warning**: the runs come from {len(versions)} code versions: {versions}."
+        )
+    dup = table.drop_duplicates("run_id").groupby([*gb, "mode", "seed"]).size()
+    if (dup > 1).any():
+        lines.append(
+            "- **Warning**: some (mode, seed) pairs have several runs (e.g. resume=never reruns); "
+            "they count separately in the means: "
+            + ", ".join(str(k) for k in dup[dup > 1].index)
+            + "."
+        )
+
+    lines += ["", "## Policy selection", ""]
+    lines.append(
+        "For each run the selected policy is the iteration with the highest `policy_value` (the "
+        "model-based value of π_i on the dataset's states; ties go to the earliest iteration). "
+        f"'Within' counts runs whose selected policy's success rate is within {SELECTED_WITHIN} "
+        "of the run's best iteration. Mean ± sample standard deviation (ddof=1) over runs."
+    )
+    lines.append("")
+    for label, _, sub in _iter_series(summ, gb):
+        row = sub.iloc[0]
+
+        def pm(col: str, row=row) -> str:
+            return _pm(row[f"{col}_mean"], row[f"{col}_std"])
+
+        lines.append(
+            f"- **{label}** ({_plural(row['runs'], 'run')}, seeds {row['seeds']}): the selected "
+            f"policy succeeds in {pm('selected_success')} of the episodes; the final "
+            f"iteration's policy in {pm('final_success')}; the best iteration's in "
+            f"{pm('best_success')}. "
+            f"{row['selected_within']} of {_plural(row['runs'], 'run')} select a policy within "
+            f"{SELECTED_WITHIN} of their best."
+        )
+    lines += ["", "Per run:", ""]
+    cols = [*gb, "mode", "seed", "selected_iteration", "selected_policy_value", "selected_success",
+            "best_iteration", "best_success", "final_success", "selected_within"]  # fmt: skip
+    lines.append(_md_table(sel[cols]))
+
+    lines += ["", "## Target mean (Figure 2a)", ""]
+    lines.append(
+        "A decrease is an iteration whose target mean is lower than the previous one's. The gap "
+        "is target mean - policy value at the last iteration: 0 in baseline mode, the running "
+        "max's excess over the current policy's own value in max mode, bootstrapping's "
+        "over-estimation (negative: under-estimation) in fqi mode."
+    )
+    lines.append("")
+    for label, combo, sub in _iter_series(conv, gb):
+        n_dec, n_steps = int(sub["decreases"].sum()), int(sub["steps"].sum())
+        s = (
+            f"- **{label}**: the target mean decreased at {n_dec} of {n_steps} iteration steps "
+            f"over {_plural(len(sub), 'run')}"
+        )
+        if combo["mode"] == "max":
+            s += " (the running max allows none)"
+        if n_dec:
+            s += f"; largest decrease {sub['largest_decrease'].max():.3g}"
+        s += f"; final target mean {_mean_std(sub['target_mean_final'], 2)}"
+        s += f", final gap {_mean_std(sub['gap_final'], 2)}"
+        if combo["mode"] == "max":
+            per_seed = ", ".join(
+                f"seed {r['seed']}: "
+                + (
+                    f"after iteration {int(r['settled_after'])}"
+                    if not np.isnan(r["settled_after"])
+                    else "not within the run"
+                )
+                for r in sub.to_dict("records")
+            )
+            s += (
+                f"; it levels off (relative change below {SETTLE_RTOL:.1%} from then on) in "
+                f"{sub['settled_after'].notna().sum()} of {_plural(len(sub), 'run')} ({per_seed})"
+            )
+        lines.append(s + ".")
+
+    lines += ["", "## Correlations (Figure 2b, 2c)", ""]
+    lines.append(
+        "Success rate against each quantity, one point per iteration and run; Pearson r on the "
+        "raw values, Spearman ρ = Pearson r of the average ranks. `n/a`: undefined (see note)."
+    )
+    lines.append("")
+    names = {"fit_val_mse": "validation fit error", "target_mean": "target mean",
+             "policy_value": "policy value"}  # fmt: skip
+    for label, _combo, sub in _iter_series(corr, gb):
+        parts = []
+        for r in sub.itertuples(index=False):
+            val = r.note or f"r = {r.pearson:+.3f}, ρ = {r.spearman:+.3f}"
+            parts.append(f"{names.get(r.x, r.x)}: {val} (n = {r.n})")
+        lines.append(f"- **{label}**: " + "; ".join(parts) + ".")
+    lines += ["", "## Files", ""]
+    lines += [f"- `{p}`" for p in report_data["files"]]
+    lines.append("")
+    return "\n".join(lines)
+
+
+def write_report(
+    client,
+    selection: Selection,
+    out_dir: Path,
+    *,
+    seed: int | str | None = None,
+    iterations: Sequence[int] | None = None,
+    table: pd.DataFrame | None = None,
+) -> Report:
+    """Build every table and figure of ``selection`` and write them to ``out_dir``."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    gb = list(selection.group_by)
+    if table is None:
+        table = iteration_table(client, selection)
+    corr = correlations(table, group_by=gb)
+    sel = select_policies(table, group_by=gb)
+    summ = selection_summary(sel, group_by=gb)
+    conv = convergence(table, group_by=gb)
+    probe_seed, rows = probe_rows(client, selection, table, seed, iterations)
+
+    files: list[Path] = []
+    fig1 = figure_probe(rows, probe_seed)
+    files += save_figure(fig1, out_dir, "figure1_probe_targets")
+    fig2 = figure_targets_success(table, corr, gb)
+    files += save_figure(fig2, out_dir, "figure2_targets_success")
+    for name, df in (
+        ("iterations.csv", table),
+        ("selection.csv", sel),
+        ("selection_summary.csv", summ),
+        ("correlations.csv", corr),
+        ("convergence.csv", conv),
+    ):
+        df.to_csv(out_dir / name, index=False)
+        files.append(out_dir / name)
+    meta = {
+        "tracking_uri": selection.uri,
+        "experiment": selection.experiment,
+        "sweep": selection.sweep,
+        "filters": selection.filters,
+        "group_by": gb,
+        "include_unfinished": selection.include_unfinished,
+        "runs": [r.info.run_id for r in selection.runs],
+        "figure1": {"seed": str(probe_seed), "rows": {r.label: sorted(r.targets) for r in rows}},
+        "shared_params": selection.shared_params,
+    }
+    (out_dir / "selection.json").write_text(json.dumps(meta, indent=2, default=str) + "\n")
+    files.append(out_dir / "selection.json")
+    files.append(out_dir / "summary.md")
+    data = {"table": table, "correlations": corr, "selection": sel, "summary": summ,
+            "convergence": conv, "files": [p.name for p in files]}  # fmt: skip
+    (out_dir / "summary.md").write_text(summary_markdown(data, selection))
+    return Report(out_dir, files, table, corr, sel, summ, conv, probe_seed, rows)

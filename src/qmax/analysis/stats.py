@@ -1,0 +1,242 @@
+"""Pure statistics on the per-iteration table (one row per run and iteration, see
+:func:`qmax.analysis.store.iteration_table`): correlations, policy selection, convergence, and the
+series (group and mode) helpers the figures and the report share. No MLflow here."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+MODE_ORDER = ("baseline", "max", "fqi")  # rows / series order of the figures
+SELECTED_WITHIN = 0.01  # a selected policy "is as good as the best" within this success rate
+SETTLE_RTOL = 1e-3  # "the target mean has levelled off": relative change below 0.1 % from then on
+
+
+def _mode_rank(mode: str) -> int:
+    return MODE_ORDER.index(mode) if mode in MODE_ORDER else len(MODE_ORDER)
+
+
+def _sort_key_value(value: str) -> tuple:
+    try:
+        return (0, float(value), value)
+    except (TypeError, ValueError):
+        return (1, 0.0, str(value))
+
+
+def _seed_list(seeds: pd.Series) -> str:
+    return ", ".join(str(s) for s in sorted(seeds.unique(), key=lambda s: _sort_key_value(str(s))))
+
+
+def _series_keys(table: pd.DataFrame, group_by: Sequence[str]) -> list[str]:
+    return [*group_by, "mode"]
+
+
+def series_label(mode: str, group_values: Mapping[str, Any] | None = None) -> str:
+    """``max`` or ``max, rollout.horizon=30``: the legend and row name of one series."""
+    extra = ", ".join(f"{k}={v}" for k, v in (group_values or {}).items())
+    return f"{mode}, {extra}" if extra else mode
+
+
+def _iter_series(table: pd.DataFrame, group_by: Sequence[str]):
+    """``(label, sub-table)`` per group and mode, in figure order."""
+    keys = _series_keys(table, group_by)
+    combos = table[keys].drop_duplicates().to_dict("records")
+    combos.sort(
+        key=lambda c: (
+            tuple(_sort_key_value(c[k]) for k in group_by),
+            _mode_rank(c["mode"]),
+            c["mode"],
+        )
+    )
+    for combo in combos:
+        mask = np.logical_and.reduce([table[k] == v for k, v in combo.items()])
+        yield series_label(combo["mode"], {k: combo[k] for k in group_by}), combo, table[mask]
+
+
+def pearson(x: Sequence[float], y: Sequence[float]) -> float:
+    """Pearson's r, NaN when undefined (fewer than 2 points or a constant input)."""
+    x, y = np.asarray(x, dtype=float), np.asarray(y, dtype=float)
+    if len(x) < 2:
+        return float("nan")
+    dx, dy = x - x.mean(), y - y.mean()
+    denom = np.sqrt((dx * dx).sum() * (dy * dy).sum())
+    if denom == 0 or not np.isfinite(denom):
+        return float("nan")
+    return float(np.clip((dx * dy).sum() / denom, -1.0, 1.0))
+
+
+def spearman(x: Sequence[float], y: Sequence[float]) -> float:
+    """Spearman's rho: Pearson's r of the average ranks (ties share their mean rank)."""
+    rx = pd.Series(np.asarray(x, dtype=float)).rank(method="average")
+    ry = pd.Series(np.asarray(y, dtype=float)).rank(method="average")
+    return pearson(rx.to_numpy(), ry.to_numpy())
+
+
+def _undefined_note(x: np.ndarray, y: np.ndarray, x_name: str, y_name: str) -> str:
+    if len(x) < 2:
+        return f"undefined: {len(x)} point(s)"
+    notes = [
+        f"{name} is constant ({v[0]:g})"
+        for name, v in ((x_name, x), (y_name, y))
+        if np.all(v == v[0])
+    ]
+    return "undefined: " + " and ".join(notes) if notes else ""
+
+
+def correlations(
+    table: pd.DataFrame,
+    x_metrics: Sequence[str] = ("fit_val_mse", "target_mean", "policy_value"),
+    y_metric: str = "success_rate",
+    group_by: Sequence[str] = (),
+    pooled: bool = True,
+) -> pd.DataFrame:
+    """Pearson and Spearman coefficients of ``y_metric`` against each of ``x_metrics``.
+
+    One point per run and iteration (rows where either value is missing are dropped); one row
+    per group, mode and x metric, plus ``mode="all"`` pooling the modes if ``pooled``.
+    Columns: ``<group-by>, mode, x, y, n, pearson, spearman, note`` (``note`` says why a
+    coefficient is NaN).
+    """
+    parts = [(combo, sub) for _, combo, sub in _iter_series(table, group_by)]
+    if pooled and table["mode"].nunique() > 1:
+        for gvals in (
+            table[list(group_by)].drop_duplicates().to_dict("records") if group_by else [{}]
+        ):
+            mask = np.logical_and.reduce(
+                [table[k] == v for k, v in gvals.items()] or [np.ones(len(table), bool)]
+            )
+            parts.append(({**gvals, "mode": "all"}, table[mask]))
+    rows = []
+    for combo, sub in parts:
+        for x_name in x_metrics:
+            pts = sub[[x_name, y_metric]].dropna()
+            x, y = pts[x_name].to_numpy(float), pts[y_metric].to_numpy(float)
+            rows.append(
+                {
+                    **combo,
+                    "x": x_name,
+                    "y": y_metric,
+                    "n": len(pts),
+                    "pearson": pearson(x, y),
+                    "spearman": spearman(x, y),
+                    "note": _undefined_note(x, y, x_name, y_metric),
+                }
+            )
+    return pd.DataFrame(
+        rows, columns=[*group_by, "mode", "x", "y", "n", "pearson", "spearman", "note"]
+    )
+
+
+def select_policies(
+    table: pd.DataFrame, group_by: Sequence[str] = (), within: float = SELECTED_WITHIN
+) -> pd.DataFrame:
+    """Policy selection per run: the iteration with the highest ``policy_value`` (ties -> the
+    earliest), its success rate, and the run's best and final success rates.
+
+    ``selected_within`` is True when ``best_success - selected_success <= within``.
+    """
+    rows = []
+    for run_id, run in table.groupby("run_id", sort=False):
+        run = run.sort_values("iteration")
+        pv = run.dropna(subset=["policy_value"])
+        sel = pv.loc[pv["policy_value"].idxmax()] if len(pv) else None  # first max: earliest
+        succ = run.dropna(subset=["success_rate"])
+        best = succ.loc[succ["success_rate"].idxmax()] if len(succ) else None
+        final = run.iloc[-1]
+        first = run.iloc[0]
+        selected_success = float(sel["success_rate"]) if sel is not None else float("nan")
+        best_success = float(best["success_rate"]) if best is not None else float("nan")
+        rows.append(
+            {
+                "run_id": run_id,
+                "run_name": first["run_name"],
+                "mode": first["mode"],
+                "seed": first["seed"],
+                "dynamics": first["dynamics"],
+                **{k: first[k] for k in group_by},
+                "iterations": len(run),
+                "selected_iteration": int(sel["iteration"]) if sel is not None else -1,
+                "selected_policy_value": float(sel["policy_value"]) if sel is not None else np.nan,
+                "selected_success": selected_success,
+                "best_iteration": int(best["iteration"]) if best is not None else -1,
+                "best_success": best_success,
+                "final_iteration": int(final["iteration"]),
+                "final_success": float(final["success_rate"]),
+                "regret": best_success - selected_success,
+                "selected_within": bool(best_success - selected_success <= within + 1e-12),
+            }
+        )
+    return pd.DataFrame(rows)
+
+
+def selection_summary(selection: pd.DataFrame, group_by: Sequence[str] = ()) -> pd.DataFrame:
+    """Per group and mode: runs, mean and sample std (ddof=1) over runs of the selected, final and
+    best success rates, and how many runs select a policy within the tolerance of their best."""
+    rows = []
+    for _, combo, sub in _iter_series(selection, group_by):
+        row = {**combo, "runs": len(sub), "seeds": " ".join(str(s) for s in sub["seed"])}
+        for col in ("selected_success", "final_success", "best_success"):
+            row[f"{col}_mean"] = float(sub[col].mean())
+            row[f"{col}_std"] = float(sub[col].std(ddof=1)) if len(sub) > 1 else float("nan")
+        row["selected_within"] = int(sub["selected_within"].sum())
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def settle_iteration(values: Sequence[float], rtol: float = SETTLE_RTOL) -> int | None:
+    """The first iteration ``i`` after which every step changes by under ``rtol`` relative:
+    ``|v_j - v_{j-1}| < rtol |v_{j-1}|`` for all ``j > i``. None when even the last step changes
+    more (not levelled off within the run) or there is only one value."""
+    v = np.asarray(values, dtype=float)
+    if len(v) < 2:
+        return None
+    big = np.abs(np.diff(v)) >= rtol * np.abs(v[:-1])  # big[j-1]: step j-1 -> j
+    if big[-1]:
+        return None
+    last_big = np.flatnonzero(big)
+    return int(last_big[-1] + 1) if len(last_big) else 0
+
+
+def convergence(
+    table: pd.DataFrame, group_by: Sequence[str] = (), rtol: float = SETTLE_RTOL
+) -> pd.DataFrame:
+    """Per run: how many iterations have a lower ``target_mean`` than the previous one, and the
+    iteration after which it changes by under ``rtol`` relative (see :func:`settle_iteration`)."""
+    rows = []
+    for run_id, run in table.groupby("run_id", sort=False):
+        run = run.sort_values("iteration").dropna(subset=["target_mean"])
+        tm = run["target_mean"].to_numpy(float)
+        pv = run["policy_value"].to_numpy(float)
+        it = run["iteration"].to_numpy()
+        settle = settle_iteration(tm, rtol)
+        first = run.iloc[0]
+        rows.append(
+            {
+                "run_id": run_id,
+                "run_name": first["run_name"],
+                "mode": first["mode"],
+                "seed": first["seed"],
+                **{k: first[k] for k in group_by},
+                "steps": max(len(tm) - 1, 0),
+                "decreases": int((np.diff(tm) < 0).sum()),
+                "largest_decrease": float(max(0.0, -np.diff(tm).min())) if len(tm) > 1 else 0.0,
+                "settled_after": int(it[settle]) if settle is not None else np.nan,
+                "target_mean_first": float(tm[0]),
+                "target_mean_final": float(tm[-1]),
+                "policy_value_final": float(pv[-1]),
+                "gap_final": float(tm[-1] - pv[-1]),
+            }
+        )
+    return pd.DataFrame(rows)
+
+
+def probe_iterations(available: Sequence[int], count: int = 4) -> list[int]:
+    """``count`` iterations evenly spread over ``available`` (first and last included)."""
+    avail = sorted(set(int(i) for i in available))
+    if len(avail) <= count:
+        return avail
+    picks = np.round(np.linspace(0, len(avail) - 1, count)).astype(int)
+    return [avail[j] for j in sorted(set(picks))]
