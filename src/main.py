@@ -18,7 +18,7 @@ from omegaconf import DictConfig, OmegaConf
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # run from a checkout without installing
 
-from qmax.config import QmaxConfig  # noqa: E402
+from qmax.config import QmaxConfig, run_name  # noqa: E402
 from qmax.runner import PROJECT_ROOT, JobInfo, run  # noqa: E402
 
 ConfigStore.instance().store(name="qmax_schema", node=QmaxConfig)
@@ -32,7 +32,7 @@ def job_info() -> JobInfo:
     hc = HydraConfig.get()
     multirun = str(hc.mode) == "RunMode.MULTIRUN"
     return JobInfo(
-        name=hc.job.override_dirname or "defaults",
+        name=run_name(list(hc.overrides.task)),
         sweep_dir=str(Path(hc.sweep.dir if multirun else hc.run.dir).resolve()),
         job_num=int(hc.job.num) if multirun else 0,
         hydra_dir=Path(hc.runtime.output_dir) / hc.output_subdir if hc.output_subdir else None,

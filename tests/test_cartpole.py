@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import torch
 
-from qmax import cartpole
+from qmax.envs import EquationsModel, cartpole
 
 # Ranges that cover and exceed the termination bounds (|x| > 2.4, |theta| > 0.2094).
 LOW = np.array([-3.0, -3.0, -0.3, -3.0])
@@ -51,7 +51,7 @@ def test_batched_model_replays_gymnasium_episodes(seed):
     s = torch.from_numpy(np.stack([env.unwrapped.state for env in envs]))
     alive = np.ones(n_envs, dtype=bool)
     rng = np.random.default_rng(seed)
-    model = cartpole.TrueModel()
+    model = EquationsModel(cartpole.ENV)
     steps = 0
     while alive.any():
         actions = rng.integers(0, 2, size=n_envs)

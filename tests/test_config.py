@@ -93,7 +93,8 @@ def test_defaults_are_the_papers_experiment_in_max_mode(hydra_conf):
     }
     assert c["rollout"] == {"horizon": 500, "gamma": 0.99}
     assert c["eval"]["episodes"] == 1000 and c["eval"]["steps"] == 5000
-    assert c["eval"]["probe_points"] == 10000 and c["eval"]["probe_theta_max"] == 0.2095
+    assert c["eval"]["probe_points"] == 10000
+    assert c["env"] == {"name": "cartpole"} and c["tracking"]["experiment"] == "qmax-cartpole"
     assert c["dataset"]["size"] == 20000 and c["dataset"]["seed"] == 0
     assert c["dataset"]["cache_dir"] == str(ROOT / "data" / "cache")
     assert c["tracking"]["uri"] is None and c["tracking"]["experiment"] == "qmax-cartpole"
@@ -137,7 +138,6 @@ BAD_RANGES = [
     ("eval.episodes=0", "eval.episodes", "integer >= 1"),
     ("eval.steps=0", "eval.steps", "integer >= 1"),
     ("eval.probe_points=1", "eval.probe_points", "integer >= 2"),
-    ("eval.probe_theta_max=0", "eval.probe_theta_max", "> 0"),
     ("iterations=0", "iterations", "integer >= 1"),
     ("threads=0", "threads", "integer >= 1"),
     ("seed=-1", "seed", "integer >= 0"),
@@ -236,3 +236,36 @@ def test_bad_values_stop_the_process_before_any_tracking(tmp_path):
     assert "eval.episodes=0 is invalid: must be an integer >= 1" in out
     assert not db.exists()  # no store, so no MLflow run
     assert not cache.exists()  # and no dataset collected
+
+
+def test_env_group_sets_the_environment_and_its_protocol(hydra_conf):
+    acro = compose(config_name="config", overrides=["env=acrobot"])
+    validate(acro)
+    assert acro.env.name == "acrobot" and acro.tracking.experiment == "qmax-acrobot"
+    assert acro.rollout.horizon == 500 and acro.eval.steps == 500
+    car = compose(config_name="config", overrides=["env=mountaincar"])
+    assert car.rollout.horizon == 200 and car.eval.steps == 200
+    assert car.tracking.experiment == "qmax-mountaincar"
+    # experiment=smoke comes after env: its tiny values win; a command-line value wins over both.
+    smoke = compose(config_name="config", overrides=["env=mountaincar", "experiment=smoke"])
+    assert smoke.rollout.horizon == 30 and smoke.eval.steps == 200
+    mine = compose(config_name="config", overrides=["env=acrobot", "rollout.horizon=77"])
+    assert mine.rollout.horizon == 77
+    with pytest.raises(Exception, match="pendulum"):  # not an option of the group: Hydra says so
+        compose(config_name="config", overrides=["env=pendulum"])
+    with pytest.raises(Exception, match="env.name=pendulum") as err:  # nor a value of the enum
+        compose(config_name="config", overrides=["env.name=pendulum"])
+    assert "expected one of [cartpole, acrobot, mountaincar]" in error_text(err.value)
+
+
+def test_run_names_leave_out_where_results_go():
+    from qmax.config import run_name
+
+    assert run_name([]) == "defaults"
+    assert run_name(["seed=3", "mode=baseline", "tracking.uri=sqlite:///x.db"]) == (
+        "mode=baseline,seed=3"
+    )
+    assert run_name(["resume=never", "dataset.cache_dir=/tmp/c", "+tracking.experiment=e"]) == (
+        "defaults"
+    )
+    assert run_name(["dataset.size=100"]) == "dataset.size=100"  # the dataset's size is identity

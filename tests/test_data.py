@@ -6,14 +6,15 @@ import logging
 import pytest
 import torch
 
-from qmax import cartpole, data
+from qmax import data
+from qmax.envs import cartpole
 
 SIZE = 500
 
 
 @pytest.fixture(scope="module")
 def collected() -> data.Transitions:
-    return data.collect(SIZE, 0)
+    return data.collect(cartpole.ENV, SIZE, 0)
 
 
 def assert_same(a: data.Transitions, b: data.Transitions) -> None:
@@ -59,21 +60,21 @@ def test_collect_flags_rewards_and_states_agree_with_the_model(collected):
 
 
 def test_collect_actions_roughly_balanced():
-    a = data.collect(2000, 1).a_t.double()
+    a = data.collect(cartpole.ENV, 2000, 1).a_t.double()
     assert 0.45 < float(a.mean()) < 0.55
 
 
 def test_collect_is_seeded(collected):
-    assert_same(collected, data.collect(SIZE, 0))
-    other = data.collect(SIZE, 1)
+    assert_same(collected, data.collect(cartpole.ENV, SIZE, 0))
+    other = data.collect(cartpole.ENV, SIZE, 1)
     assert not torch.equal(other.s_t, collected.s_t)
     assert not torch.equal(other.a_t, collected.a_t)
 
 
 def test_cache_is_written_then_used(tmp_path, caplog, collected):
     caplog.set_level(logging.INFO, logger="qmax.data")
-    first = data.load_or_collect(tmp_path, SIZE, 0)
-    npz, meta = data.cache_paths(tmp_path, SIZE, 0)
+    first = data.load_or_collect(cartpole.ENV, tmp_path, SIZE, 0)
+    npz, meta = data.cache_paths(tmp_path, cartpole.ENV, SIZE, 0)
     assert npz.exists() and meta.exists()
     assert "collecting" in caplog.text and "using cache" not in caplog.text
     assert data_warnings(caplog) == []
@@ -81,36 +82,39 @@ def test_cache_is_written_then_used(tmp_path, caplog, collected):
 
     caplog.clear()
     mtime = npz.stat().st_mtime_ns
-    second = data.load_or_collect(tmp_path, SIZE, 0)
+    second = data.load_or_collect(cartpole.ENV, tmp_path, SIZE, 0)
     assert "using cache" in caplog.text and "collecting" not in caplog.text
     assert npz.stat().st_mtime_ns == mtime
     assert_same(second, collected)
 
 
 def test_cache_for_another_request_is_a_different_file(tmp_path):
-    data.load_or_collect(tmp_path, SIZE, 0)
-    assert data.cache_paths(tmp_path, SIZE, 1)[0] != data.cache_paths(tmp_path, SIZE, 0)[0]
-    assert not data.load_or_collect(tmp_path, SIZE, 1).s_t.equal(
-        data.load_or_collect(tmp_path, SIZE, 0).s_t
+    data.load_or_collect(cartpole.ENV, tmp_path, SIZE, 0)
+    assert (
+        data.cache_paths(tmp_path, cartpole.ENV, SIZE, 1)[0]
+        != data.cache_paths(tmp_path, cartpole.ENV, SIZE, 0)[0]
+    )
+    assert not data.load_or_collect(cartpole.ENV, tmp_path, SIZE, 1).s_t.equal(
+        data.load_or_collect(cartpole.ENV, tmp_path, SIZE, 0).s_t
     )
 
 
 def test_corrupt_npz_is_rebuilt_with_checksum_reason(tmp_path, caplog, collected):
-    data.load_or_collect(tmp_path, SIZE, 0)
-    npz, _ = data.cache_paths(tmp_path, SIZE, 0)
+    data.load_or_collect(cartpole.ENV, tmp_path, SIZE, 0)
+    npz, _ = data.cache_paths(tmp_path, cartpole.ENV, SIZE, 0)
     raw = bytearray(npz.read_bytes())
     mid = len(raw) // 2
     raw[mid : mid + 16] = bytes(b ^ 0xFF for b in raw[mid : mid + 16])
     npz.write_bytes(bytes(raw))
 
     caplog.set_level(logging.INFO, logger="qmax.data")
-    rebuilt = data.load_or_collect(tmp_path, SIZE, 0)
+    rebuilt = data.load_or_collect(cartpole.ENV, tmp_path, SIZE, 0)
     warnings = data_warnings(caplog)
     assert len(warnings) == 1 and "checksum" in warnings[0], warnings
     assert_same(rebuilt, collected)
 
     caplog.clear()
-    assert_same(data.load_or_collect(tmp_path, SIZE, 0), collected)
+    assert_same(data.load_or_collect(cartpole.ENV, tmp_path, SIZE, 0), collected)
     assert "using cache" in caplog.text and data_warnings(caplog) == []
 
 
@@ -118,29 +122,31 @@ def test_corrupt_npz_is_rebuilt_with_checksum_reason(tmp_path, caplog, collected
     ("key", "value"), [("size", 499), ("seed", 7), ("gymnasium_version", "0.0.1")]
 )
 def test_metadata_mismatch_is_rebuilt_naming_the_key(tmp_path, caplog, collected, key, value):
-    data.load_or_collect(tmp_path, SIZE, 0)
-    _, meta_path = data.cache_paths(tmp_path, SIZE, 0)
+    data.load_or_collect(cartpole.ENV, tmp_path, SIZE, 0)
+    _, meta_path = data.cache_paths(tmp_path, cartpole.ENV, SIZE, 0)
     meta = json.loads(meta_path.read_text())
     meta["metadata"][key] = value
     meta_path.write_text(json.dumps(meta))
 
     caplog.set_level(logging.INFO, logger="qmax.data")
-    rebuilt = data.load_or_collect(tmp_path, SIZE, 0)
+    rebuilt = data.load_or_collect(cartpole.ENV, tmp_path, SIZE, 0)
     warnings = data_warnings(caplog)
     assert len(warnings) == 1 and f"'{key}'" in warnings[0], warnings
     others = {"size", "seed", "gymnasium_version"} - {key}
     assert not any(f"'{k}'" in warnings[0] for k in others)
     assert_same(rebuilt, collected)
-    assert json.loads(meta_path.read_text())["metadata"] == data.cache_metadata(SIZE, 0)
+    assert json.loads(meta_path.read_text())["metadata"] == data.cache_metadata(
+        cartpole.ENV, SIZE, 0
+    )
 
 
 def test_unreadable_metadata_is_rebuilt(tmp_path, caplog, collected):
-    data.load_or_collect(tmp_path, SIZE, 0)
-    _, meta_path = data.cache_paths(tmp_path, SIZE, 0)
+    data.load_or_collect(cartpole.ENV, tmp_path, SIZE, 0)
+    _, meta_path = data.cache_paths(tmp_path, cartpole.ENV, SIZE, 0)
     meta_path.write_text('{"metadata": {"size": 5')
 
     caplog.set_level(logging.INFO, logger="qmax.data")
-    rebuilt = data.load_or_collect(tmp_path, SIZE, 0)
+    rebuilt = data.load_or_collect(cartpole.ENV, tmp_path, SIZE, 0)
     warnings = data_warnings(caplog)
     assert len(warnings) == 1 and "unreadable" in warnings[0], warnings
     assert_same(rebuilt, collected)
@@ -148,8 +154,8 @@ def test_unreadable_metadata_is_rebuilt(tmp_path, caplog, collected):
 
 
 def test_missing_metadata_means_collect_again(tmp_path, caplog, collected):
-    data.load_or_collect(tmp_path, SIZE, 0)
-    data.cache_paths(tmp_path, SIZE, 0)[1].unlink()
+    data.load_or_collect(cartpole.ENV, tmp_path, SIZE, 0)
+    data.cache_paths(tmp_path, cartpole.ENV, SIZE, 0)[1].unlink()
     caplog.set_level(logging.INFO, logger="qmax.data")
-    assert_same(data.load_or_collect(tmp_path, SIZE, 0), collected)
+    assert_same(data.load_or_collect(cartpole.ENV, tmp_path, SIZE, 0), collected)
     assert "collecting" in caplog.text and "using cache" not in caplog.text

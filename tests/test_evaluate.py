@@ -5,10 +5,10 @@ import numpy as np
 import pytest
 import torch
 
-from qmax import cartpole
+from qmax.envs import EquationsModel, cartpole
 from qmax.evaluate import evaluate
 
-MODEL = cartpole.TrueModel()
+MODEL = EquationsModel(cartpole.ENV)
 
 
 def linear_controller(s: torch.Tensor) -> torch.Tensor:
@@ -62,7 +62,7 @@ def gymnasium_length(start: np.ndarray, policy, max_steps: int) -> tuple[int, bo
 
 def test_random_policy_never_succeeds():
     policy = Counted(random_policy(0))
-    res = evaluate(policy, MODEL, starts(200), 5000)
+    res = evaluate(policy, MODEL, starts(200), 5000, success="survive")
     print(f"random policy: mean episode length {res.mean_episode_length:.1f}")
     assert res.success_rate == 0.0
     assert 8 < res.mean_episode_length < 60
@@ -73,7 +73,7 @@ def test_random_policy_never_succeeds():
 
 
 def test_linear_controller_succeeds():
-    res = evaluate(linear_controller, MODEL, starts(100), 5000)
+    res = evaluate(linear_controller, MODEL, starts(100), 5000, success="survive")
     print(f"linear controller: success {res.success_rate}, mean length {res.mean_episode_length}")
     assert res.success_rate >= 0.9
     assert res.mean_episode_length >= 0.9 * 5000
@@ -83,7 +83,7 @@ def test_linear_controller_succeeds():
 def test_episode_lengths_match_gymnasium(policy):
     steps = 1000
     s0 = starts(6, seed=5)
-    res = evaluate(policy, MODEL, s0, steps)
+    res = evaluate(policy, MODEL, s0, steps, success="survive")
     expected = [gymnasium_length(s.numpy(), policy, steps) for s in s0]
     assert res.lengths.tolist() == [length for length, _ in expected]
     assert res.success_rate == pytest.approx(np.mean([not term for _, term in expected]))
@@ -91,29 +91,29 @@ def test_episode_lengths_match_gymnasium(policy):
 
 def test_pole_only_controller_gives_mixed_outcomes():
     # Guards the Gymnasium comparison above: it covers failures at many different steps.
-    res = evaluate(pole_only_controller, MODEL, starts(6, seed=5), 1000)
+    res = evaluate(pole_only_controller, MODEL, starts(6, seed=5), 1000, success="survive")
     assert 0.0 < res.success_rate < 1.0
     assert len(set(res.lengths.tolist())) >= 3
 
 
 def test_success_means_full_length_without_termination():
     s0 = starts(1, seed=2)
-    length = int(evaluate(always_left, MODEL, s0, 5000).lengths[0])
+    length = int(evaluate(always_left, MODEL, s0, 5000, success="survive").lengths[0])
     assert 5 < length < 20
-    ends_on_last_step = evaluate(always_left, MODEL, s0, length)
+    ends_on_last_step = evaluate(always_left, MODEL, s0, length, success="survive")
     assert ends_on_last_step.lengths.tolist() == [length]
     assert ends_on_last_step.success_rate == 0.0  # length == steps, but it terminated
-    survives = evaluate(always_left, MODEL, s0, length - 1)
+    survives = evaluate(always_left, MODEL, s0, length - 1, success="survive")
     assert survives.lengths.tolist() == [length - 1]
     assert survives.success_rate == 1.0
 
 
 def test_summary_numbers_follow_from_lengths():
     s0 = starts(20, seed=5)
-    res = evaluate(pole_only_controller, MODEL, s0, 600)
+    res = evaluate(pole_only_controller, MODEL, s0, 600, success="survive")
     assert res.mean_episode_length == pytest.approx(float(res.lengths.double().mean()))
     # An episode succeeds over 600 steps iff it is still running after step 600.
-    longer = evaluate(pole_only_controller, MODEL, s0, 601)
+    longer = evaluate(pole_only_controller, MODEL, s0, 601, success="survive")
     assert res.success_rate == pytest.approx(float((longer.lengths > 600).double().mean()))
     assert 0.0 < res.success_rate < 1.0
     assert torch.equal(torch.minimum(longer.lengths, torch.tensor(600)), res.lengths)

@@ -1,93 +1,152 @@
-"""The compiled kernels compute what the torch definitions compute (to float rounding)."""
+"""The compiled kernels compute what the torch definitions compute (to float rounding), on every
+environment: the cart-pole-shaped fast path of the greedy policy and the general one."""
 
 import numpy as np
 import pytest
 import torch
 
-from qmax import cartpole, kernels
+from qmax import envs, kernels
+from qmax.config import RolloutConfig
+from qmax.envs import EquationsModel, cartpole
 from qmax.evaluate import evaluate
-from qmax.experiment import RolloutSettings, evaluate_greedy, greedy_rollout_values
+from qmax.experiment import evaluate_greedy, greedy_rollout_values
 from qmax.fit import fit, split_indices
-from qmax.networks import QNetwork, inputs
+from qmax.networks import QNetwork, action_gap, inputs
 from qmax.rollout import rollout_values
 
+CARTPOLE_SHAPE = {
+    "state_dim": 4,
+    "n_actions": 2,
+}  # the paper's network: 4 state variables, 2 actions
+ENV_NAMES = sorted(envs.ENVS)
 
-def random_states(n, seed, scale=(1.0, 1.0, 0.15, 1.0)):
+
+def spread_states(env, n, seed, widen=1.0):
+    """``n`` states around the env's reset distribution, spread ``widen`` times wider."""
     g = torch.Generator().manual_seed(seed)
-    return (torch.rand(n, 4, generator=g, dtype=torch.float64) * 2 - 1) * torch.tensor(
-        scale, dtype=torch.float64
-    )
+    s = env.reset_states(n, g)
+    centre = s.mean(0)
+    noise = (torch.rand(s.shape, generator=g, dtype=torch.float64) * 2 - 1) * widen
+    return centre + (s - centre) * widen + noise * 0.1
 
 
-@pytest.fixture(params=["relu", "tanh"])
-def net(request):
-    return QNetwork((64,), request.param, torch.Generator().manual_seed(3))
+def net_for(env, activation="relu", seed=3, hidden=(64,)):
+    return QNetwork(
+        hidden, activation, torch.Generator().manual_seed(seed),
+        state_dim=env.state_dim, n_actions=env.n_actions,
+    )  # fmt: skip
 
 
-def test_kernels_apply_only_to_one_hidden_layer_on_the_true_model(net):
-    assert kernels.applies(net, cartpole.TrueModel())
-    assert not kernels.applies(
-        QNetwork((16, 16), "relu", torch.Generator().manual_seed(0)), cartpole.TrueModel()
-    )
+@pytest.fixture(params=[(e, a) for e in ENV_NAMES for a in ("relu", "tanh")], ids=str)
+def env_net(request):
+    name, activation = request.param
+    env = envs.get(name)
+    return env, net_for(env, activation)
+
+
+def test_kernels_apply_only_to_one_hidden_layer_on_the_equations(env_net):
+    env, net = env_net
+    assert kernels.applies(net, EquationsModel(env))
+    assert not kernels.applies(net_for(env, hidden=(16, 16)), EquationsModel(env))
     assert not kernels.applies(net, lambda s, a: None)
 
 
-def test_greedy_kernel_matches_torch_where_the_action_gap_is_not_a_rounding_tie(net):
-    s = random_states(20000, 0)
+def test_greedy_kernel_matches_torch_where_the_action_gap_is_not_a_rounding_tie(env_net):
+    env, net = env_net
+    # Unit-normal weights: Q then depends on the state as much as on the action input.
+    net.flat.copy_(torch.randn(net.flat.shape, generator=torch.Generator().manual_seed(5)))
+    s = torch.randn((20000, env.state_dim), generator=torch.Generator().manual_seed(0)).double()
     q = net.q_values(s)
-    clear = (q[:, 1] - q[:, 0]).abs() > 1e-5
+    clear = action_gap(q) > 1e-5
     assert clear.float().mean() > 0.95
-    flat, n_h, act = kernels._layout(net)
-    ours = torch.tensor([kernels._greedy(flat, n_h, act, *row) for row in s[clear][:2000].tolist()])
-    assert torch.equal(ours, net.greedy(s[clear][:2000]))
+    flat, n_h, act, n_a = kernels._layout(net)
+    scratch = np.empty(n_a, np.float32)
+    rows = s[clear][:2000]
+    ours = torch.tensor(
+        [kernels._greedy(flat, n_h, act, n_a, row, scratch) for row in rows.numpy()]
+    )
+    assert torch.equal(ours, net.greedy(rows))
+    assert len(set(ours.tolist())) >= 2  # an informative sample: the greedy action varies
 
 
-def test_one_step_rollout_kernel_is_the_reward_of_the_true_step(net):
-    s = random_states(5000, 1)
-    q = net.q_values(s)
-    clear = (q[:, 1] - q[:, 0]).abs() > 1e-5
-    v = kernels.rollout_values_true(net, s, horizon=1, gamma=0.99)
-    expected = cartpole.reward(cartpole.step(s, net.greedy(s)))
+def test_one_step_rollout_kernel_is_the_reward_of_the_true_step(env_net):
+    env, net = env_net
+    s = spread_states(env, 5000, 1, widen=5.0)
+    clear = action_gap(net.q_values(s)) > 1e-5
+    v = kernels.rollout_values(env, net, s, horizon=1, gamma=0.99)
+    a = net.greedy(s)
+    expected = env.reward(s, a, env.step(s, a))
     assert torch.allclose(v[clear], expected[clear], rtol=0, atol=1e-12)
 
 
-def test_rollout_kernel_matches_the_generic_rollout(net):
-    s = random_states(3000, 2, scale=(0.5, 0.5, 0.05, 0.5))
-    fast = greedy_rollout_values(cartpole.TrueModel(), net, s, RolloutSettings(200, 0.97), "numba")
-    plain = rollout_values(cartpole.TrueModel(), net.greedy, s, 200, 0.97)
+def test_rollout_kernel_matches_the_generic_rollout(env_net):
+    env, net = env_net
+    s = spread_states(env, 3000, 2)
+    model = EquationsModel(env)
+    fast = greedy_rollout_values(model, net, s, RolloutConfig(horizon=200, gamma=0.97), "numba")
+    plain = rollout_values(model, net.greedy, s, 200, 0.97)
     same = (fast - plain).abs() <= 1e-9
     # Rows whose trajectories pass a near-tie of Q may take another action: rare, not wrong.
     assert same.double().mean() > 0.97
     assert abs(float(fast.mean() - plain.mean())) < 1e-2 * float(plain.mean().abs())
 
 
-def test_evaluation_kernel_matches_the_generic_evaluator(net):
-    start = cartpole.reset_states(500, torch.Generator().manual_seed(0))
-    fast = evaluate_greedy(net, start, 1000, "numba")
-    plain = evaluate(net.greedy, cartpole.TrueModel(), start, 1000)
+def test_evaluation_kernel_matches_the_generic_evaluator(env_net):
+    env, net = env_net
+    start = env.reset_states(500, torch.Generator().manual_seed(0))
+    fast = evaluate_greedy(env, net, start, 1000, "numba")
+    plain = evaluate(net.greedy, EquationsModel(env), start, 1000, success=env.success)
     assert (fast.lengths == plain.lengths).double().mean() > 0.97
     assert fast.success_rate == pytest.approx(plain.success_rate, abs=0.03)
     assert fast.mean_episode_length == pytest.approx(plain.mean_episode_length, rel=0.03)
 
 
-def test_evaluation_kernel_counts_success_as_never_terminal():
-    # A network whose greedy action is always 1 pushes right until it fails: length < steps.
-    net = QNetwork((8,), "relu", torch.Generator().manual_seed(0))
+def constant_action_net(env, action: int) -> QNetwork:
+    """A network whose greedy action is ``action`` everywhere (Q grows with the action input for
+    the last action, shrinks for the first; hidden units see only the action input)."""
+    net = net_for(env, hidden=(8,), seed=0)
     net.flat.zero_()
-    w, b = net.weights, net.biases
-    w[0][4].fill_(1.0)  # hidden units see the action input only
-    w[1].fill_(1.0)  # Q(s, 1) = 8 > Q(s, 0) = 0
-    start = cartpole.reset_states(20, torch.Generator().manual_seed(0))
-    fast = evaluate_greedy(net, start, 5000, "numba")
-    plain = evaluate(net.greedy, cartpole.TrueModel(), start, 5000)
+    w = net.weights
+    sign = 1.0 if action == env.n_actions - 1 else -1.0
+    w[0][env.state_dim].fill_(sign)  # relu(sign * a)
+    w[1].fill_(1.0)
+    if action not in (0, env.n_actions - 1):
+        raise ValueError("only the first or last action")
+    return net
+
+
+def test_evaluation_kernel_counts_success_by_the_env_definition():
+    # Cart-pole, always pushing right, fails before 5000 steps: no success.
+    env = cartpole.ENV
+    net = constant_action_net(env, 1)
+    start = env.reset_states(20, torch.Generator().manual_seed(0))
+    fast = evaluate_greedy(env, net, start, 5000, "numba")
+    plain = evaluate(net.greedy, EquationsModel(env), start, 5000, success="survive")
     assert torch.equal(fast.lengths, plain.lengths)
     assert fast.success_rate == 0.0 and int(fast.lengths.max()) < 5000
-    del b
+    # Mountain car, always pushing right from the valley, never reaches the goal in 200 steps
+    # (it must swing): no success, every length is the cap.
+    env = envs.get("mountaincar")
+    start = env.reset_states(20, torch.Generator().manual_seed(0))
+    fast = evaluate_greedy(env, constant_action_net(env, 2), start, 200, "numba")
+    assert fast.success_rate == 0.0 and bool((fast.lengths == 200).all())
+    # ... and with enough steps a goal task counts the episodes that reached the goal.
+    policy = energy_pumping_mountaincar_policy
+    plain = evaluate(policy, EquationsModel(env), start, 200, success="goal")
+    assert plain.success_rate == 1.0 and int(plain.lengths.max()) < 200
+
+
+def energy_pumping_mountaincar_policy(s: torch.Tensor) -> torch.Tensor:
+    """Push in the direction of the velocity (the textbook swing-up): reaches the goal."""
+    return torch.where(s[:, 1] >= 0, 2, 0)
 
 
 @pytest.mark.parametrize("activation", ["relu", "tanh"])
 def test_fit_kernel_follows_the_torch_fit(activation):
-    s = random_states(3000, 4)
+    g = torch.Generator().manual_seed(4)
+    s = (torch.rand(3000, 4, generator=g, dtype=torch.float64) * 2 - 1) * torch.tensor(
+        (1.0, 1.0, 0.15, 1.0), dtype=torch.float64
+    )
     a = (s[:, 2] > 0).long()
     x = inputs(s, a)
     y = cartpole.reward(cartpole.step(s, a)).float() * 10 + s[:, 3].float()
@@ -95,7 +154,7 @@ def test_fit_kernel_follows_the_torch_fit(activation):
     tr, va = split_indices(len(x), 0.3, g)
     nets, results = [], []
     for backend in ("torch", "numba"):
-        net = QNetwork((64,), activation, torch.Generator().manual_seed(1))
+        net = QNetwork((64,), activation, torch.Generator().manual_seed(1), **CARTPOLE_SHAPE)
         r = fit(
             net, x[tr], y[tr], x[va], y[va], lr=0.01, betas=(0.9, 0.999), eps=1e-8,
             batch_size=100, patience=100, max_epochs=20, generator=torch.Generator().manual_seed(2),
@@ -111,7 +170,7 @@ def test_fit_kernel_follows_the_torch_fit(activation):
 
 
 def test_unknown_backend_is_refused():
-    net = QNetwork((4,), "relu", torch.Generator().manual_seed(0))
+    net = QNetwork((4,), "relu", torch.Generator().manual_seed(0), **CARTPOLE_SHAPE)
     x = torch.zeros(10, 5)
     y = torch.zeros(10)
     with pytest.raises(ValueError, match="backend must be one of"):

@@ -16,11 +16,17 @@ from hydra.core.global_hydra import GlobalHydra
 from mlflow.tracking import MlflowClient
 from omegaconf import OmegaConf
 
-from qmax import cartpole, data, learned
-from qmax.config import ConfigError, QmaxConfig, validate
+from qmax import data, learned
+from qmax.config import ConfigError, QmaxConfig, typed, validate
+from qmax.envs import EquationsModel, cartpole
 from qmax.evaluate import evaluate
 from qmax.networks import QNetwork
 from qmax.rollout import rollout_values
+
+CARTPOLE_SHAPE = {
+    "state_dim": 4,
+    "n_actions": 2,
+}  # the paper's network: 4 state variables, 2 actions
 
 ROOT = Path(__file__).resolve().parents[1]
 SIZE = 3000
@@ -47,7 +53,7 @@ MAX_VAL_NMSE = 1e-3
 
 @pytest.fixture(scope="module")
 def small_data(tmp_path_factory) -> data.Transitions:
-    return data.load_or_collect(tmp_path_factory.mktemp("data"), SIZE, 0)
+    return data.load_or_collect(cartpole.ENV, tmp_path_factory.mktemp("data"), SIZE, 0)
 
 
 @pytest.fixture(scope="module")
@@ -60,6 +66,7 @@ def model_of(fitted, use=MEAN, seed=0, reward="known") -> learned.LearnedModel:
     return learned.LearnedModel(
         ens,
         use,
+        cartpole.ENV,
         reward=reward,
         generator=torch.Generator().manual_seed(seed),
         report=report,
@@ -82,11 +89,11 @@ def test_ensemble_fits_held_out_transitions(small_data, fitted):
     assert ens.members == FIT.members and ens.outputs == 4
     assert len(val_idx) == round(SIZE * FIT.val_fraction)
     errors = learned.one_step_errors(model_of(fitted), small_data.subset(val_idx))
-    for name in learned.STATE_NAMES:
+    for name in cartpole.ENV.state_names:
         assert errors[f"model_val_nmse_{name}"] < MAX_VAL_NMSE, (name, errors)
         # rmse in state units agrees with nmse * variance of the held-out state change
         var = float(
-            (small_data.s_tp1 - small_data.s_t)[val_idx, learned.STATE_NAMES.index(name)].var()
+            (small_data.s_tp1 - small_data.s_t)[val_idx, cartpole.ENV.state_names.index(name)].var()
         )
         assert errors[f"model_val_rmse_{name}"] == pytest.approx(
             math.sqrt(errors[f"model_val_nmse_{name}"] * var), rel=1e-9
@@ -112,7 +119,13 @@ def test_learned_reward_output(small_data):
     ens, report, val_idx = learned.fit_ensemble(small_data, fit)
     assert ens.outputs == 5
     model = learned.LearnedModel(
-        ens, MEAN, reward="learned", generator=torch.Generator(), report=report, val_idx=val_idx
+        ens,
+        MEAN,
+        cartpole.ENV,
+        reward="learned",
+        generator=torch.Generator(),
+        report=report,
+        val_idx=val_idx,
     )
     errors = learned.one_step_errors(model, small_data.subset(val_idx))
     assert errors["model_val_nmse_r"] < 0.01  # the reward varies little over one step: 99%
@@ -132,7 +145,7 @@ def test_known_reward_and_termination_on_the_predicted_state(small_data, fitted)
 # -- rollouts on the ensemble -------------------------------------------------------------------
 def test_mean_rollouts_track_the_true_equations(small_data, fitted):
     s_0 = start_states(small_data)
-    v_true = rollout_values(cartpole.TrueModel(), balancing_policy, s_0, 100, 0.99)
+    v_true = rollout_values(EquationsModel(cartpole.ENV), balancing_policy, s_0, 100, 0.99)
     v_model = model_of(fitted).rollout_values(balancing_policy, s_0, 100, 0.99)
     assert float((v_model - v_true).abs().mean()) < 0.05 * float(v_true.mean())
 
@@ -156,7 +169,7 @@ def test_pessimistic_rollouts_are_never_above_the_plain_ones(small_data, fitted)
     v_min = mins.rollout_values(balancing_policy, s_0, horizon, gamma)
     ens = fitted[0]
     for e in range(ens.members):
-        member = learned.StepModel(ens, select=e, reward="known")
+        member = learned.StepModel(ens, cartpole.ENV, select=e, reward="known")
         assert bool((v_min <= rollout_values(member, balancing_policy, s_0, horizon, gamma)).all())
     per_row = model_of(fitted, learned.UseSettings("random_rollout", "none", 0.0, 10))
     assert bool((v_min <= per_row.rollout_values(balancing_policy, s_0, horizon, gamma)).all())
@@ -176,11 +189,13 @@ def test_random_member_use_is_seeded(small_data, fitted, members_use):
 
 def test_open_loop_error_is_zero_for_the_true_model_and_grows_with_k(small_data, fitted):
     s_0 = small_data.s_t[:200]
-    rmse, counted = learned.open_loop_errors(cartpole.TrueModel(), s_0, 10, balancing_policy)
+    rmse, counted = learned.open_loop_errors(
+        EquationsModel(cartpole.ENV), cartpole.ENV, s_0, 10, balancing_policy
+    )
     assert float(rmse.abs().max()) == 0.0 and 0 < counted <= 1
     model = model_of(fitted).mean
-    short, _ = learned.open_loop_errors(model, s_0, 2, balancing_policy)
-    long, _ = learned.open_loop_errors(model, s_0, 20, balancing_policy)
+    short, _ = learned.open_loop_errors(model, cartpole.ENV, s_0, 2, balancing_policy)
+    long, _ = learned.open_loop_errors(model, cartpole.ENV, s_0, 20, balancing_policy)
     assert bool((long > short).all())
 
 
@@ -234,7 +249,7 @@ def test_config_composes_and_validates(compose_cfg):
     validate(cfg)
     assert cfg.dynamics.name == "learned" and cfg.dynamics.members == 5
     assert list(cfg.dynamics.hidden) == [64, 64]
-    fit, use = learned.settings(OmegaConf.to_container(cfg.dynamics, enum_to_str=True))
+    fit, use = learned.settings(typed(cfg).dynamics)
     assert fit.reward == "known" and use.members_use == "mean" and use.pessimism == "none"
 
     equations = compose_cfg(["dynamics=equations"])
@@ -273,11 +288,13 @@ def test_learned_run_end_to_end(tmp_path):
     def history(name):
         return {m.step: m.value for m in client.get_metric_history(run.info.run_id, name)}
 
-    once = [f"model_val_rmse_{v}" for v in learned.STATE_NAMES]
-    once += [f"model_kstep_random_rmse_{v}" for v in learned.STATE_NAMES] + ["model_fit_epochs"]
+    once = [f"model_val_rmse_{v}" for v in cartpole.ENV.state_names]
+    once += [f"model_kstep_random_rmse_{v}" for v in cartpole.ENV.state_names] + [
+        "model_fit_epochs"
+    ]
     for name in once:
         assert list(history(name)) == [0], name
-    for v in learned.STATE_NAMES:
+    for v in cartpole.ENV.state_names:
         assert 0 < history(f"model_val_nmse_{v}")[0] < 1
     steps = [0, 1, 2]  # experiment=smoke: 3 iterations
     value, true, gap = (
@@ -303,8 +320,10 @@ def test_learned_run_end_to_end(tmp_path):
             run.info.run_id, f"checkpoints/q_iter_{i:03d}.pt", str(tmp_path)
         )
         state = torch.load(local, weights_only=True)
-        net = QNetwork((64,), "relu", torch.Generator())
+        net = QNetwork((64,), "relu", torch.Generator(), **CARTPOLE_SHAPE)
         net.load_state_dict(state)
-        ev = evaluate(net.greedy, cartpole.TrueModel(), starts, 200)  # smoke: 200 steps
+        ev = evaluate(
+            net.greedy, EquationsModel(cartpole.ENV), starts, 200, success="survive"
+        )  # smoke: 200 steps
         assert ev.success_rate == success[i]
         assert ev.mean_episode_length == pytest.approx(length[i], abs=1e-9)

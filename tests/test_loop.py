@@ -7,37 +7,29 @@ import math
 import pytest
 import torch
 
-from qmax import cartpole, data
+from conftest import typed_config
+from qmax import data, envs
 from qmax import experiment as ex
+from qmax.envs import EquationsModel, cartpole
 from qmax.evaluate import evaluate
 
-SMALL = {
-    "model": cartpole.TrueModel(),
-    "network": ex.NetworkSettings(hidden=(64,), activation="relu"),
-    "fit_settings": ex.FitSettings(
-        lr=0.01,
-        betas=(0.9, 0.999),
-        eps=1e-8,
-        batch_size=100,
-        patience=5,
-        max_epochs=30,
-        val_fraction=0.3,
-        warm_start=True,
-    ),  # fmt: skip
-    "rollout": ex.RolloutSettings(horizon=50, gamma=0.99),
-    "evaluation": ex.EvalSettings(episodes=50, steps=500, seed=0),
-    "probe": ex.ProbeSettings(points=101, theta_max=0.2095),
-}
+# Small settings (the data is passed in, so dataset.size plays no part).
+SMALL = (
+    "fit.patience=5", "fit.max_epochs=30", "rollout.horizon=50", "eval.episodes=50",
+    "eval.steps=500", "eval.probe_points=101", "iterations=3",
+)  # fmt: skip
 
 
 @pytest.fixture(scope="module")
 def small_data(tmp_path_factory) -> data.Transitions:
-    return data.load_or_collect(tmp_path_factory.mktemp("data"), 2000, 0)
+    return data.load_or_collect(cartpole.ENV, tmp_path_factory.mktemp("data"), 2000, 0)
 
 
-def run(d, *, mode="max", seed=0, iterations=3, **overrides):
-    kwargs = {**SMALL, **overrides}
-    return ex.run_loop(d, mode=mode, seed=seed, iterations=iterations, **kwargs)
+def run(d, *overrides, env=cartpole.ENV, on_iteration=None, resume=None):
+    """The loop on ``d`` with the small settings plus ``overrides`` (Hydra syntax)."""
+    cfg = typed_config(*SMALL, *overrides)
+    model = EquationsModel(env)
+    return ex.run_loop(d, cfg, env=env, model=model, on_iteration=on_iteration, resume=resume)
 
 
 def untimed(metrics: dict[str, float]) -> dict[str, float]:
@@ -54,7 +46,7 @@ def assert_same_results(a: ex.IterationResult, b: ex.IterationResult) -> None:
 
 @pytest.fixture(scope="module")
 def max_run(small_data):
-    return run(small_data, mode="max", seed=0)
+    return run(small_data, "mode=max", "seed=0")
 
 
 def test_results_have_the_documented_shape(max_run):
@@ -70,13 +62,13 @@ def test_results_have_the_documented_shape(max_run):
 
 
 def test_same_seed_same_results(small_data, max_run):
-    again = run(small_data, mode="max", seed=0)
+    again = run(small_data, "mode=max", "seed=0")
     for a, b in zip(max_run, again, strict=True):
         assert_same_results(a, b)
 
 
 def test_different_seed_different_results(small_data, max_run):
-    other = run(small_data, mode="max", seed=1)
+    other = run(small_data, "mode=max", "seed=1")
     # Another seed: another split and another initialisation, hence another Q_0.
     assert max_run[0].metrics["fit_val_mse"] != other[0].metrics["fit_val_mse"]
     assert not torch.equal(max_run[0].q_state["0.weight"], other[0].q_state["0.weight"])
@@ -84,7 +76,7 @@ def test_different_seed_different_results(small_data, max_run):
 
 
 def test_baseline_policy_value_equals_target_mean(small_data):
-    results = run(small_data, mode="baseline")
+    results = run(small_data, "mode=baseline")
     for r in results:
         assert r.metrics["policy_value"] == r.metrics["target_mean"]
 
@@ -103,15 +95,18 @@ def test_max_mode_targets_never_decrease(max_run):
 
 
 def test_probe_end_points_are_terminal_and_get_their_reward(max_run):
-    probe = ex.probe_states(101, 0.2095)
-    tr = cartpole.TrueModel()(torch.cat((probe, probe)), torch.tensor([0] * 101 + [1] * 101))
+    probe = cartpole.ENV.probe.states(101)
+    assert torch.equal(probe[:, 2], torch.linspace(-0.2095, 0.2095, 101, dtype=torch.float64))
+    tr = EquationsModel(cartpole.ENV)(
+        torch.cat((probe, probe)), torch.tensor([0] * 101 + [1] * 101)
+    )
     y = max_run[-1].probe_targets.reshape(-1)
     assert bool(tr.terminal_t[[0, 100, 101, 201]].all())
     assert torch.equal(y[tr.terminal_t], tr.r_t[tr.terminal_t])
 
 
 def test_fqi_mode_runs(small_data):
-    results = run(small_data, mode="fqi")
+    results = run(small_data, "mode=fqi")
     assert len(results) == 3
     for r in results:
         assert all(math.isfinite(v) for v in r.metrics.values())
@@ -120,15 +115,14 @@ def test_fqi_mode_runs(small_data):
 
 
 def test_unknown_mode_is_rejected(small_data):
+    cfg = dataclasses.replace(typed_config(*SMALL), mode="maximum")
     with pytest.raises(ValueError, match="mode"):
-        run(small_data, mode="maximum")
+        ex.run_loop(small_data, cfg, env=cartpole.ENV, model=EquationsModel(cartpole.ENV))
 
 
 def test_on_iteration_gets_each_result_with_the_state_to_continue(small_data):
     calls = []
-    results = run(
-        small_data, mode="max", iterations=3, on_iteration=lambda r, s: calls.append((r, s))
-    )
+    results = run(small_data, "mode=max", on_iteration=lambda r, s: calls.append((r, s)))
     assert len(calls) == 3
     for i, (r, s) in enumerate(calls[:-1]):
         assert r is results[i] and r.iteration == i
@@ -138,20 +132,15 @@ def test_on_iteration_gets_each_result_with_the_state_to_continue(small_data):
 
 
 @pytest.mark.parametrize(
-    ("mode", "warm_start"), [("max", True), ("baseline", False), ("fqi", True)]
+    ("mode", "warm_start", "backend"),
+    [("max", True, "numba"), ("baseline", False, "torch"), ("fqi", True, "numba")],
 )
-def test_resume_from_a_checkpoint_of_an_interrupted_run(small_data, mode, warm_start):
-    fit_settings = dataclasses.replace(SMALL["fit_settings"], warm_start=warm_start)
-    full = run(small_data, mode=mode, iterations=4, fit_settings=fit_settings)
+def test_resume_from_a_checkpoint_of_an_interrupted_run(small_data, mode, warm_start, backend):
+    overrides = (f"mode={mode}", f"fit.warm_start={warm_start}", f"backend={backend}")
+    full = run(small_data, *overrides, "iterations=4")
     states = []
-    run(
-        small_data,
-        mode=mode,
-        iterations=4,
-        fit_settings=fit_settings,
-        on_iteration=lambda r, s: states.append(s),
-    )
-    resumed = run(small_data, mode=mode, iterations=4, fit_settings=fit_settings, resume=states[1])
+    run(small_data, *overrides, "iterations=4", on_iteration=lambda r, s: states.append(s))
+    resumed = run(small_data, *overrides, "iterations=4", resume=states[1])
     assert [r.iteration for r in resumed] == [2, 3]
     for a, b in zip(full[2:], resumed, strict=True):
         assert_same_results(a, b)
@@ -160,22 +149,21 @@ def test_resume_from_a_checkpoint_of_an_interrupted_run(small_data, mode, warm_s
 def test_last_iteration_hands_no_continuation_state(small_data):
     # Q_{i+1} is not fitted after the last iteration, so there is no state to continue from.
     states = []
-    run(small_data, mode="max", iterations=3, on_iteration=lambda r, s: states.append(s))
+    run(small_data, "mode=max", on_iteration=lambda r, s: states.append(s))
     assert states[-1] is None
     assert [s.next_iteration for s in states[:-1]] == [1, 2]
 
 
 def test_max_mode_learns_to_balance(tmp_path):
-    # Settings checked on seeds 0-5: every run's best iteration reaches the 1000-step cap and the
-    # policy-value selection balances >= 650 steps on average (a random policy: ~23).
-    d = data.load_or_collect(tmp_path, 4000, 0)
-    settings = {
-        **SMALL,
-        "fit_settings": dataclasses.replace(SMALL["fit_settings"], patience=10, max_epochs=100),
-        "rollout": ex.RolloutSettings(horizon=150, gamma=0.99),
-        "evaluation": ex.EvalSettings(episodes=100, steps=1000, seed=0),
-    }
-    results = ex.run_loop(d, mode="max", seed=0, iterations=8, **settings)
+    # Settings checked on seeds 0-5 with backend=torch (the backend it was calibrated on; the
+    # compiled fit rounds differently, so its trajectory differs): every run's best iteration
+    # reaches the 1000-step cap and the policy-value selection balances >= 650 steps on average
+    # (a random policy: ~23).
+    d = data.load_or_collect(cartpole.ENV, tmp_path, 4000, 0)
+    results = run(
+        d, "mode=max", "seed=0", "iterations=8", "fit.patience=10", "fit.max_epochs=100",
+        "rollout.horizon=150", "eval.episodes=100", "eval.steps=1000", "backend=torch",
+    )  # fmt: skip
     lengths = [r.metrics["mean_episode_length"] for r in results]
     success = [r.metrics["success_rate"] for r in results]
     values = [r.metrics["policy_value"] for r in results]
@@ -184,7 +172,11 @@ def test_max_mode_learns_to_balance(tmp_path):
     g = torch.Generator().manual_seed(0)
     starts = cartpole.reset_states(100, torch.Generator().manual_seed(0))
     random_len = evaluate(
-        lambda s: torch.randint(0, 2, (len(s),), generator=g), cartpole.TrueModel(), starts, 1000
+        lambda s: torch.randint(0, 2, (len(s),), generator=g),
+        EquationsModel(cartpole.ENV),
+        starts,
+        1000,
+        success="survive",
     ).mean_episode_length
     print(f"\nrandom policy mean length {random_len:.1f}")
     print("mean_episode_length per iteration:", [round(x, 1) for x in lengths])
@@ -195,3 +187,22 @@ def test_max_mode_learns_to_balance(tmp_path):
     assert max(lengths) >= 500  # best iteration balances for hundreds of steps
     assert lengths[selected] >= 300  # and so does the policy-value selection
     assert max(success) >= 0.5
+
+
+@pytest.mark.parametrize("name", ["acrobot", "mountaincar"])
+@pytest.mark.parametrize("mode", ["baseline", "max", "fqi"])
+def test_loop_runs_on_every_environment_with_all_its_actions(tmp_path_factory, name, mode):
+    env = envs.get(name)
+    d = data.load_or_collect(env, tmp_path_factory.mktemp(name), 600, 0)
+    results = run(d, f"mode={mode}", f"env={name}", "rollout.horizon=40", "eval.steps=60",
+                  env=env)  # fmt: skip
+    assert len(results) == 3
+    for r in results:
+        assert r.probe_targets.shape == (env.n_actions, 101)
+        assert all(math.isfinite(v) for v in r.metrics.values())
+        assert r.q_state["0.weight"].shape == (64, env.state_dim + 1)
+        # -1 per step: every value lies in [-(1 + gamma + ... ) , 0]
+        assert -50.0 <= r.metrics["policy_value"] <= 0.0
+    if mode == "max":
+        for a, b in zip(results, results[1:], strict=False):
+            assert bool((b.probe_targets >= a.probe_targets).all())

@@ -7,20 +7,26 @@ import pytest
 import torch
 
 from qmax import data
+from qmax.envs import cartpole
 from qmax.fit import fit, mse, split_indices
 from qmax.networks import QNetwork, inputs
+
+CARTPOLE_SHAPE = {
+    "state_dim": 4,
+    "n_actions": 2,
+}  # the paper's network: 4 state variables, 2 actions
 
 ARCHS = [((64,), "relu"), ((64,), "tanh"), ((32, 16), "relu"), ((32, 16), "tanh")]
 ADAM = {"lr": 0.01, "betas": (0.9, 0.999), "eps": 1e-8}
 
 
 def net_of(hidden=(64,), activation="relu", seed=0) -> QNetwork:
-    return QNetwork(hidden, activation, torch.Generator().manual_seed(seed))
+    return QNetwork(hidden, activation, torch.Generator().manual_seed(seed), **CARTPOLE_SHAPE)
 
 
 @pytest.fixture(scope="module")
 def transitions() -> data.Transitions:
-    return data.collect(400, 0)
+    return data.collect(cartpole.ENV, 400, 0)
 
 
 @pytest.fixture(scope="module")
@@ -151,6 +157,7 @@ def test_one_full_batch_epoch_is_one_adam_step(xy, hidden, activation):
         patience=10,
         max_epochs=1,
         generator=torch.Generator().manual_seed(0),
+        backend="torch",
     )
     reference_fit(
         module,
@@ -184,6 +191,7 @@ def test_mini_batch_adam_matches_torch_optim_adam(xy):
         patience=100,
         max_epochs=epochs,
         generator=torch.Generator().manual_seed(5),
+        backend="torch",
     )
     reference_fit(
         module,
@@ -218,6 +226,7 @@ def run_fit(net, parts, *, patience, max_epochs, lr=0.05, seed=1):
         patience=patience,
         max_epochs=max_epochs,
         generator=torch.Generator().manual_seed(seed),
+        backend="torch",
     )
 
 

@@ -6,11 +6,17 @@ import numpy as np
 import pytest
 import torch
 
-from qmax import cartpole, data, targets
+from qmax import data, targets
+from qmax.envs import EquationsModel, cartpole
 from qmax.networks import QNetwork
 from qmax.rollout import rollout_values
 
-MODEL = cartpole.TrueModel()
+CARTPOLE_SHAPE = {
+    "state_dim": 4,
+    "n_actions": 2,
+}  # the paper's network: 4 state variables, 2 actions
+
+MODEL = EquationsModel(cartpole.ENV)
 
 # Start states: near the origin, and one that is one step from falling over.
 STARTS = torch.tensor(
@@ -107,12 +113,12 @@ def test_gamma_weights_the_kth_reward_by_gamma_to_the_k():
 # -- targets -----------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def dataset() -> data.Transitions:
-    return data.collect(300, 0)
+    return data.collect(cartpole.ENV, 300, 0)
 
 
 def greedy_values(dataset: data.Transitions, seed: int) -> torch.Tensor:
     """``v = V_MB^pi(s_tp1)`` of a random network's greedy policy (0 on terminal rows)."""
-    net = QNetwork((16,), "relu", torch.Generator().manual_seed(seed))
+    net = QNetwork((16,), "relu", torch.Generator().manual_seed(seed), **CARTPOLE_SHAPE)
     v = torch.zeros(len(dataset), dtype=torch.float64)
     live = ~dataset.terminal_t
     v[live] = rollout_values(MODEL, net.greedy, dataset.s_tp1[live], 30, 0.99)
@@ -162,7 +168,7 @@ def test_terminal_transitions_get_exactly_the_reward_in_every_mode(dataset):
 
 def test_fqi_target_is_reward_plus_discounted_max_q(dataset):
     d, gamma = dataset, 0.9
-    net = QNetwork((16,), "tanh", torch.Generator().manual_seed(0))
+    net = QNetwork((16,), "tanh", torch.Generator().manual_seed(0), **CARTPOLE_SHAPE)
     max_q = net.max_q(d.s_tp1)
     y = targets.fqi_target(d.r_t, max_q, d.terminal_t, gamma)
     assert y.dtype == torch.float64

@@ -27,11 +27,17 @@ from mlflow.entities import ViewType
 from mlflow.tracking import MlflowClient
 from omegaconf import OmegaConf
 
-from qmax import cartpole, runner, tracking
+from qmax import runner, tracking
 from qmax.config import QmaxConfig, as_plain
+from qmax.envs import EquationsModel, cartpole
 from qmax.evaluate import evaluate
 from qmax.experiment import evaluate_greedy
 from qmax.networks import QNetwork
+
+CARTPOLE_SHAPE = {
+    "state_dim": 4,
+    "n_actions": 2,
+}  # the paper's network: 4 state variables, 2 actions
 
 pytestmark = pytest.mark.slow
 
@@ -284,7 +290,7 @@ def test_checkpoints_load_into_plain_torch_and_reproduce_the_logged_policy(sweep
             torch.nn.Linear(5, 64), torch.nn.ReLU(), torch.nn.Linear(64, 1)
         )
         module.load_state_dict(sd)  # strict: exactly these keys and shapes
-        net = QNetwork((64,), "relu", torch.Generator().manual_seed(0))
+        net = QNetwork((64,), "relu", torch.Generator().manual_seed(0), **CARTPOLE_SHAPE)
         net.load_state_dict(sd)
         with torch.no_grad():
             q = torch.cat(
@@ -298,10 +304,12 @@ def test_checkpoints_load_into_plain_torch_and_reproduce_the_logged_policy(sweep
         assert clear.float().mean() > 0.9
         assert torch.equal((q[:, 1] > q[:, 0]).long()[clear], net.greedy(states)[clear])
         # the greedy policy of Q_i, evaluated again, gives iteration i's logged numbers
-        ev = evaluate_greedy(net, start_states, SMOKE_STEPS, backend)
+        ev = evaluate_greedy(cartpole.ENV, net, start_states, SMOKE_STEPS, backend)
         assert ev.success_rate == hist["success_rate"][i][1]
         assert ev.mean_episode_length == hist["mean_episode_length"][i][1]
-        ev_torch = evaluate(net.greedy, cartpole.TrueModel(), start_states, SMOKE_STEPS)
+        ev_torch = evaluate(
+            net.greedy, EquationsModel(cartpole.ENV), start_states, SMOKE_STEPS, success="survive"
+        )
         assert ev_torch.success_rate == hist["success_rate"][i][1]
         assert ev_torch.mean_episode_length == hist["mean_episode_length"][i][1]
 
@@ -311,9 +319,11 @@ def test_probe_hydra_and_resume_artifacts(sweeps, tmp_path):
     for name, run in store.by_name().items():
         rid = run.info.run_id
         grid = store.load(rid, "probe/grid.npz", tmp_path / rid)
-        assert grid["theta"].shape == (SMOKE_PROBE,)
-        assert grid["theta"][[0, -1]].tolist() == pytest.approx([-0.2095, 0.2095])
+        assert grid["values"].shape == (SMOKE_PROBE,)
+        assert grid["values"][[0, -1]].tolist() == pytest.approx([-0.2095, 0.2095])
+        assert str(grid["variable"]) == "theta" and "pole angle" in str(grid["label"])
         assert grid["actions"].tolist() == [0, 1]
+        assert grid["action_names"].tolist() == ["push left", "push right"]
         probes = [
             store.load(rid, f"probe/probe_iter_{i:03d}.npz", tmp_path / rid)["targets"]
             for i in range(SMOKE_ITERATIONS)

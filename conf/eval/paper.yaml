@@ -1,6 +1,5 @@
-# Success rate of every greedy policy on the true cart-pole, and the Figure 1 probe.
-episodes: 1000  # episodes from CartPole-v1's reset distribution (the same start states every iteration)
-steps: 5000  # an episode succeeds when it stays non-terminal for this many steps
+# Success rate of every greedy policy on the environment's equations, and the Figure 1 probe.
+episodes: 1000  # episodes from the environment's reset distribution (the same start states every iteration)
+steps: 5000  # cart-pole: an episode succeeds when it stays non-terminal for this many steps (goal tasks: reaches the goal within them)
 seed: 0  # seed of the start states
-probe_points: 10000  # Figure 1: pole angles evenly spaced in [-probe_theta_max, probe_theta_max]
-probe_theta_max: 0.2095  # rad; the end points lie beyond 12 deg, so their target is r
+probe_points: 10000  # Figure 1: states along the env's probe variable (cart-pole: pole angles in [-0.2095, 0.2095], rest 0; the end points are terminal, so their target is r)

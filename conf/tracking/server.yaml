@@ -1,3 +1,3 @@
 # A shared MLflow server (start one with `mlflow server`); use for many parallel or cluster jobs.
 uri: http://127.0.0.1:5000  # tracking server address
-experiment: qmax-cartpole  # MLflow experiment name
+experiment: qmax-${env.name}  # MLflow experiment name (one per environment)

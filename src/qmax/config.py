@@ -1,4 +1,4 @@
-"""The configuration schema, its range checks, and its translation into the loop's settings.
+"""The configuration schema, its range checks, and the typed config object passed down.
 
 The dataclasses are the structured schema that ``src/main.py`` registers in Hydra's ConfigStore:
 Hydra rejects a wrong type, an unknown key or an unknown enum value while composing. Ranges
@@ -10,54 +10,40 @@ before any MLflow run exists. The values themselves live in ``conf/``; ``MISSING
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from enum import Enum
+from enum import StrEnum
 from typing import Any
 
 from omegaconf import MISSING, DictConfig, OmegaConf
 
-
-class Mode(Enum):
-    baseline = "baseline"
-    max = "max"
-    fqi = "fqi"
+from qmax import envs, learned, networks, targets
+from qmax.fit import BACKENDS
 
 
-class Activation(Enum):
-    relu = "relu"
-    tanh = "tanh"
+def _choices(name: str, values) -> type[StrEnum]:
+    """A string enum of ``values``, made from the code's own registry (defined once there)."""
+    return StrEnum(name, {v: v for v in values})
 
 
-class Backend(Enum):
-    torch = "torch"
-    numba = "numba"
+# Enumerations: each made from the registry of the module that implements it.
+Mode = _choices("Mode", targets.MODES)
+EnvName = _choices("EnvName", envs.ENVS)
+Activation = _choices("Activation", networks.ACTIVATIONS)
+Backend = _choices("Backend", BACKENDS)
+Resume = _choices("Resume", ("auto", "never"))
+ModelActivation = _choices("ModelActivation", learned.ACTIVATIONS)
+ModelReward = _choices("ModelReward", learned.REWARDS)
+MembersUse = _choices("MembersUse", learned.MEMBERS_USE)
+Pessimism = _choices("Pessimism", learned.PESSIMISM)
+DYNAMICS = ("equations", "learned")  # the rollout models this version knows
+
+# Keys that say where results go, not what is computed: left out of a run's identity (its run
+# key) and of its name. Defined here once; the runner and the entry point both use it.
+NON_IDENTITY_KEYS = ("tracking", "resume", "dataset.cache_dir")
 
 
-class Resume(Enum):
-    auto = "auto"
-    never = "never"
-
-
-class ModelActivation(Enum):
-    relu = "relu"
-    tanh = "tanh"
-    silu = "silu"
-
-
-class ModelReward(Enum):
-    known = "known"
-    learned = "learned"
-
-
-class MembersUse(Enum):
-    mean = "mean"
-    random_step = "random_step"
-    random_rollout = "random_rollout"
-
-
-class Pessimism(Enum):
-    none = "none"
-    min_members = "min_members"
-    penalty = "penalty"
+@dataclass
+class EnvConfig:
+    name: EnvName = MISSING  # type: ignore[valid-type]
 
 
 @dataclass
@@ -114,7 +100,6 @@ class EvalConfig:
     steps: int = MISSING
     seed: int = MISSING
     probe_points: int = MISSING
-    probe_theta_max: float = MISSING
 
 
 @dataclass
@@ -132,7 +117,8 @@ class TrackingConfig:
 
 @dataclass
 class QmaxConfig:
-    mode: Mode = MISSING
+    mode: Mode = MISSING  # type: ignore[valid-type]
+    env: EnvConfig = field(default_factory=EnvConfig)
     dynamics: DynamicsConfig = field(default_factory=DynamicsConfig)
     network: NetworkConfig = field(default_factory=NetworkConfig)
     optimizer: OptimizerConfig = field(default_factory=OptimizerConfig)
@@ -148,7 +134,6 @@ class QmaxConfig:
     threads: int = MISSING
 
 
-DYNAMICS = ("equations", "learned")  # the rollout models this version knows
 # dynamics=learned: keys that must be set, with their ranges (under equations they stay None)
 _LEARNED_RULES: list[tuple[str, Any, str]] = [
     ("dynamics.seed", lambda v: v is not None, "an integer"),
@@ -204,7 +189,6 @@ _RULES: list[tuple[str, Any, str]] = [
     ("eval.steps", lambda v: v >= 1, "an integer >= 1"),
     ("eval.seed", lambda v: v >= 0, "an integer >= 0"),
     ("eval.probe_points", lambda v: v >= 2, "an integer >= 2"),
-    ("eval.probe_theta_max", lambda v: v > 0, "a number > 0"),
     ("dataset.size", lambda v: v >= 10, "an integer >= 10"),
     ("dataset.seed", lambda v: v >= 0, "an integer >= 0"),
     ("tracking.experiment", lambda v: bool(v), "a non-empty name"),
@@ -243,6 +227,25 @@ def validate(cfg: DictConfig) -> None:
                 problems.append(f"{key}={value!r} is invalid: dynamics=learned needs {allowed}")
     if problems:
         raise ConfigError("invalid configuration:\n  " + "\n  ".join(problems))
+
+
+def is_identity_key(key: str) -> bool:
+    """Whether ``key`` (dotted) is part of what a run computes (see ``NON_IDENTITY_KEYS``)."""
+    return not any(key == p or key.startswith(p + ".") for p in NON_IDENTITY_KEYS)
+
+
+def run_name(overrides: list[str]) -> str:
+    """A run's name from its command-line overrides: ``key=value`` items of the identity keys,
+    sorted and joined by commas (Hydra's ``override_dirname`` format); ``defaults`` if none."""
+    items = sorted(o for o in overrides if is_identity_key(o.split("=", 1)[0].lstrip("+~")))
+    return ",".join(items) or "defaults"
+
+
+def typed(cfg: DictConfig) -> QmaxConfig:
+    """The validated config as one typed object (the schema's dataclasses, enums as StrEnum):
+    what the runner passes down."""
+    validate(cfg)
+    return OmegaConf.to_object(cfg)
 
 
 def as_plain(cfg: DictConfig) -> dict:

@@ -1,4 +1,4 @@
-"""The offline dataset: random-policy transitions of Gymnasium ``CartPole-v1``, cached on disk.
+"""The offline dataset: random-policy transitions of an environment's Gymnasium twin, cached.
 
 The cache is one ``.npz`` (the arrays) and one ``.json`` beside it (metadata and the SHA-256 of
 the ``.npz``). A cache whose metadata does not match the request, that cannot be read, or whose
@@ -15,7 +15,8 @@ import gymnasium
 import numpy as np
 import torch
 
-from qmax import cache, cartpole
+from qmax import cache
+from qmax.envs import Env
 
 log = logging.getLogger(__name__)
 
@@ -26,10 +27,10 @@ CACHE_FORMAT = 1
 class Transitions:
     """A batch of transitions ``(s_t, a_t, r_t, s_tp1, terminal_t)``."""
 
-    s_t: torch.Tensor  # (N, 4) float64
-    a_t: torch.Tensor  # (N,) int64 in {0, 1}
-    r_t: torch.Tensor  # (N,) float64, the paper's reward on s_tp1
-    s_tp1: torch.Tensor  # (N, 4) float64
+    s_t: torch.Tensor  # (N, d) float64
+    a_t: torch.Tensor  # (N,) int64 in [0, A)
+    r_t: torch.Tensor  # (N,) float64, the environment's reward R(s_t, a_t, s_tp1)
+    s_tp1: torch.Tensor  # (N, d) float64
     terminal_t: torch.Tensor  # (N,) bool: s_tp1 is terminal (not set on time-limit truncation)
 
     def __len__(self) -> int:
@@ -42,56 +43,59 @@ class Transitions:
 _FIELDS = ("s_t", "a_t", "r_t", "s_tp1", "terminal_t")
 
 
-def collect(size: int, seed: int) -> Transitions:
-    """``size`` transitions of a uniformly random policy on ``gymnasium.make("CartPole-v1")``.
+def collect(env: Env, size: int, seed: int) -> Transitions:
+    """``size`` transitions of a uniformly random policy on ``gymnasium.make(env.gym_id)``.
 
-    The environment is reset (seeded once with ``seed``) on termination or truncation; actions
-    come from the action space seeded with ``seed``. States are the environment's float64 internal
-    state (its observations are a float32 copy), so the dataset agrees with :mod:`qmax.cartpole`
-    exactly; the reward is the paper's, computed on ``s_tp1``.
+    The environment is reset (seeded once with ``seed``) on termination or truncation (its time
+    limit); actions come from the action space seeded with ``seed``. States are the environment's
+    float64 internal state (``env.get_state``; observations may be a float32 copy or another
+    representation), so the dataset agrees with :mod:`qmax.envs` exactly; the reward is ours
+    (``env.reward``: the paper's shaped reward for cart-pole), and ``terminal_t`` is Gymnasium's
+    ``terminated`` (never set by truncation).
     """
-    env = gymnasium.make("CartPole-v1")
-    env.action_space.seed(seed)
-    env.reset(seed=seed)
-    s_t = np.empty((size, 4), dtype=np.float64)
-    s_tp1 = np.empty((size, 4), dtype=np.float64)
+    gym_env = gymnasium.make(env.gym_id)
+    gym_env.action_space.seed(seed)
+    gym_env.reset(seed=seed)
+    d = env.state_dim
+    s_t = np.empty((size, d), dtype=np.float64)
+    s_tp1 = np.empty((size, d), dtype=np.float64)
     a_t = np.empty(size, dtype=np.int64)
     terminal_t = np.empty(size, dtype=bool)
     for t in range(size):
-        s_t[t] = env.unwrapped.state
-        a = int(env.action_space.sample())
-        _, _, terminated, truncated, _ = env.step(a)
+        s_t[t] = env.get_state(gym_env.unwrapped)
+        a = int(gym_env.action_space.sample())
+        _, _, terminated, truncated, _ = gym_env.step(a)
         a_t[t] = a
-        s_tp1[t] = env.unwrapped.state
+        s_tp1[t] = env.get_state(gym_env.unwrapped)
         terminal_t[t] = terminated
         if terminated or truncated:
-            env.reset()
-    env.close()
-    s_tp1_t = torch.from_numpy(s_tp1)
+            gym_env.reset()
+    gym_env.close()
+    s_t_t, a_t_t, s_tp1_t = torch.from_numpy(s_t), torch.from_numpy(a_t), torch.from_numpy(s_tp1)
     return Transitions(
-        s_t=torch.from_numpy(s_t),
-        a_t=torch.from_numpy(a_t),
-        r_t=cartpole.reward(s_tp1_t),
+        s_t=s_t_t,
+        a_t=a_t_t,
+        r_t=env.reward(s_t_t, a_t_t, s_tp1_t),
         s_tp1=s_tp1_t,
         terminal_t=torch.from_numpy(terminal_t),
     )
 
 
-def cache_metadata(size: int, seed: int) -> dict:
+def cache_metadata(env: Env, size: int, seed: int) -> dict:
     """What a cache must have been built with to be used for this request."""
     return {
         "format": CACHE_FORMAT,
-        "env": "CartPole-v1",
+        "env": env.gym_id,
         "policy": "uniform random",
         "size": size,
         "seed": seed,
         "gymnasium_version": gymnasium.__version__,
-        "reward": cartpole.REWARD_DEFINITION,
+        "reward": env.reward_definition,
     }
 
 
-def cache_paths(cache_dir: str | Path, size: int, seed: int) -> tuple[Path, Path]:
-    stem = Path(cache_dir) / f"cartpole_random_n{size}_seed{seed}"
+def cache_paths(cache_dir: str | Path, env: Env, size: int, seed: int) -> tuple[Path, Path]:
+    stem = Path(cache_dir) / f"{env.name}_random_n{size}_seed{seed}"
     return stem.with_suffix(".npz"), stem.with_suffix(".json")
 
 
@@ -100,10 +104,10 @@ def _read(npz: Path) -> Transitions:
         return Transitions(*(torch.from_numpy(np.array(f[k])) for k in _FIELDS))
 
 
-def load_or_collect(cache_dir: str | Path, size: int, seed: int) -> Transitions:
-    """The dataset for ``(size, seed)``: from the cache when it is valid, else collected anew."""
-    npz, meta_path = cache_paths(cache_dir, size, seed)
-    expected = cache_metadata(size, seed)
+def load_or_collect(env: Env, cache_dir: str | Path, size: int, seed: int) -> Transitions:
+    """``env``'s dataset for ``(size, seed)``: from the cache when valid, else collected anew."""
+    npz, meta_path = cache_paths(cache_dir, env, size, seed)
+    expected = cache_metadata(env, size, seed)
     problem = cache.problem(npz, meta_path, expected)
     if problem is None:
         try:
@@ -117,8 +121,11 @@ def load_or_collect(cache_dir: str | Path, size: int, seed: int) -> Transitions:
     if problem != cache.NO_CACHE:
         log.warning("dataset: rebuilding %s because %s", npz, problem)
     else:
-        log.info("dataset: collecting %d random-policy transitions (seed %d)", size, seed)
-    data = collect(size, seed)
+        log.info(
+            "dataset: collecting %d random-policy transitions of %s (seed %d)",
+            size, env.gym_id, seed,
+        )  # fmt: skip
+    data = collect(env, size, seed)
     arrays = {k: getattr(data, k).numpy() for k in _FIELDS}
     cache.write(npz, meta_path, expected, lambda tmp: np.savez(tmp, **arrays))
     return data

@@ -5,12 +5,13 @@
 1. ``pi_i = greedy(Q_i)``;
 2. ``v_i = V_MB^{pi_i}(s_tp1)`` for every non-terminal next state (Eq. 4);
 3. the mode's target ``y_i`` (Eq. 2, 5 or 6) and ``policy_value = mean(r_t + gamma v_i)``;
-4. the success rate of ``pi_i`` on the true cart-pole, and the Figure 1 probe targets;
+4. the success rate of ``pi_i`` on the environment's equations, and the Figure 1 probe targets;
 5. ``Q_{i+1}`` fitted to ``y_i`` (skipped after the last iteration: it would not be evaluated).
 
 Every iteration's numbers (all about ``Q_i`` / ``pi_i``) go to ``on_iteration`` together with the
 state needed to continue from iteration ``i + 1`` (None after the last iteration), so a caller
-can log and checkpoint without this module knowing about MLflow.
+can log and checkpoint without this module knowing about MLflow. The loop gets the typed config
+(:class:`qmax.config.QmaxConfig`) and the environment; it never names a particular one.
 """
 
 from __future__ import annotations
@@ -19,55 +20,22 @@ import logging
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import torch
 
-from qmax import cartpole, kernels, targets
+from qmax import kernels, targets
 from qmax.data import Transitions
-from qmax.evaluate import EvalResult, evaluate
+from qmax.envs import Env, EquationsModel
+from qmax.evaluate import EvalResult, evaluate, summarise
 from qmax.fit import FitResult, fit, split_indices
-from qmax.networks import QNetwork, inputs
+from qmax.networks import QNetwork, action_gap, greedy_actions, inputs
 from qmax.rollout import Model, rollout_values
 
+if TYPE_CHECKING:
+    from qmax.config import QmaxConfig, RolloutConfig
+
 log = logging.getLogger(__name__)
-
-
-# -- settings bundles (filled once from the config at the entry point) ---------------------------
-@dataclass(frozen=True)
-class NetworkSettings:
-    hidden: tuple[int, ...]
-    activation: str
-
-
-@dataclass(frozen=True)
-class FitSettings:
-    lr: float
-    betas: tuple[float, float]
-    eps: float
-    batch_size: int
-    patience: int
-    max_epochs: int
-    val_fraction: float
-    warm_start: bool
-
-
-@dataclass(frozen=True)
-class RolloutSettings:
-    horizon: int
-    gamma: float
-
-
-@dataclass(frozen=True)
-class EvalSettings:
-    episodes: int
-    steps: int
-    seed: int
-
-
-@dataclass(frozen=True)
-class ProbeSettings:
-    points: int
-    theta_max: float
 
 
 # -- what each iteration reports ----------------------------------------------------------------
@@ -78,7 +46,7 @@ class IterationResult:
     iteration: int
     metrics: dict[str, float]  # the per-iteration metrics (names as logged)
     q_state: dict[str, torch.Tensor]  # state_dict of Q_i
-    probe_targets: torch.Tensor  # (2, P) float64: y_i of (probe state, action a) for a = 0, 1
+    probe_targets: torch.Tensor  # (A, P) float64: y_i of (probe state, action a), a = 0 .. A-1
 
 
 @dataclass
@@ -95,51 +63,39 @@ class LoopState:
     generator_state: torch.Tensor = field(repr=False)
 
 
-def probe_states(points: int, theta_max: float) -> torch.Tensor:
-    """Figure 1's probe: ``points`` pole angles evenly in [-theta_max, theta_max], rest 0. (P, 4)."""
-    s = torch.zeros(points, 4, dtype=torch.float64)
-    s[:, 2] = torch.linspace(-theta_max, theta_max, points, dtype=torch.float64)
-    return s
-
-
-def _probe_transitions(model: Model, probe: torch.Tensor) -> Transitions:
-    """Both actions from every probe state, as transitions (2P rows, action 0 first)."""
-    s_t = torch.cat((probe, probe))
-    a_t = torch.cat(
-        (torch.zeros(len(probe), dtype=torch.int64), torch.ones(len(probe), dtype=torch.int64))
-    )
+def probe_transitions(model: Model, probe: torch.Tensor, n_actions: int) -> Transitions:
+    """Every action from every probe state (P, d), as transitions (A P rows, action 0 first)."""
+    p = len(probe)
+    s_t = probe.repeat(n_actions, 1)
+    a_t = torch.arange(n_actions, dtype=torch.int64).repeat_interleave(p)
     tr = model(s_t, a_t)
     return Transitions(s_t=s_t, a_t=a_t, r_t=tr.r_t, s_tp1=tr.s_tp1, terminal_t=tr.terminal_t)
 
 
 def greedy_rollout_values(
-    model: Model, net: QNetwork, s_0: torch.Tensor, rollout: RolloutSettings, backend: str
+    model: Model, net: QNetwork, s_0: torch.Tensor, rollout: RolloutConfig, backend: str
 ) -> torch.Tensor:
     """``V_MB^{greedy(net)}(s_0)`` (Eq. 4), through the compiled kernel where it applies."""
     if backend == "numba" and kernels.applies(net, model):
-        return kernels.rollout_values_true(net, s_0, rollout.horizon, rollout.gamma)
+        return kernels.rollout_values(model.env, net, s_0, rollout.horizon, rollout.gamma)
     if hasattr(model, "rollout_values"):  # a model with its own rollouts (qmax.learned ensembles)
         return model.rollout_values(net.greedy, s_0, rollout.horizon, rollout.gamma)
     return rollout_values(model, net.greedy, s_0, rollout.horizon, rollout.gamma)
 
 
 def evaluate_greedy(
-    net: QNetwork, start_states: torch.Tensor, steps: int, backend: str
+    env: Env, net: QNetwork, start_states: torch.Tensor, steps: int, backend: str
 ) -> EvalResult:
-    """Success rate and mean episode length of ``greedy(net)`` on the true cart-pole."""
-    model = cartpole.TrueModel()
+    """Success rate and mean episode length of ``greedy(net)`` on ``env``'s equations."""
+    model = EquationsModel(env)
     if backend == "numba" and kernels.applies(net, model):
-        lengths, success = kernels.episode_lengths_true(net, start_states, steps)
-        return EvalResult(
-            success_rate=float(success.double().mean()),
-            mean_episode_length=float(lengths.double().mean()),
-            lengths=lengths,
-        )
-    return evaluate(net.greedy, model, start_states, steps)
+        lengths, terminated = kernels.episode_lengths(env, net, start_states, steps)
+        return summarise(lengths, terminated, env.success)
+    return evaluate(net.greedy, model, start_states, steps, success=env.success)
 
 
 def next_state_values(
-    model: Model, net: QNetwork, tr: Transitions, rollout: RolloutSettings, backend: str
+    model: Model, net: QNetwork, tr: Transitions, rollout: RolloutConfig, backend: str
 ) -> torch.Tensor:
     """``v_i = V_MB^{pi_i}(s_tp1)`` on the non-terminal rows, 0 on the terminal ones. (N,)."""
     v = torch.zeros(len(tr), dtype=torch.float64)
@@ -169,49 +125,48 @@ def _target(
 
 def run_loop(
     data: Transitions,
+    cfg: QmaxConfig,
     *,
-    mode: str,
+    env: Env,
     model: Model,
-    network: NetworkSettings,
-    fit_settings: FitSettings,
-    rollout: RolloutSettings,
-    evaluation: EvalSettings,
-    probe: ProbeSettings,
-    iterations: int,
-    seed: int,
     on_iteration: Callable[[IterationResult, LoopState | None], None] | None = None,
     resume: LoopState | None = None,
-    backend: str = "torch",
 ) -> list[IterationResult]:
-    """Run (or continue, from ``resume``) the iterations; returns their results in order.
+    """Run (or continue, from ``resume``) ``cfg.iterations`` iterations on ``data``, with rollouts
+    on ``model`` and evaluation on ``env``'s equations; returns their results in order.
 
-    ``backend``: ``"torch"`` (plain tensor ops) or ``"numba"`` (compiled kernels for the fit,
+    ``cfg.backend``: ``"torch"`` (plain tensor ops) or ``"numba"`` (compiled kernels for the fit,
     rollouts and evaluation where they apply; see :mod:`qmax.kernels`).
     """
+    mode, backend, rollout, opt, fs = cfg.mode, cfg.backend, cfg.rollout, cfg.optimizer, cfg.fit
     if mode not in targets.MODES:
         raise ValueError(f"mode must be one of {targets.MODES}, got {mode!r}")
-    generator = torch.Generator().manual_seed(seed)
-    train_idx, val_idx = split_indices(len(data), fit_settings.val_fraction, generator)
-    x = inputs(data.s_t, data.a_t)  # (N, 5) float32
+    iterations = cfg.iterations
+    generator = torch.Generator().manual_seed(cfg.seed)
+    train_idx, val_idx = split_indices(len(data), fs.val_fraction, generator)
+    x = inputs(data.s_t, data.a_t)  # (N, d + 1) float32
     x_train, x_val = x[train_idx], x[val_idx]
-    net = QNetwork(network.hidden, network.activation, generator)
-    start_states = cartpole.reset_states(
-        evaluation.episodes, torch.Generator().manual_seed(evaluation.seed)
-    )
-    probe_tr = _probe_transitions(model, probe_states(probe.points, probe.theta_max))
+    shape = {"state_dim": env.state_dim, "n_actions": env.n_actions}
+
+    def new_network() -> QNetwork:
+        return QNetwork(cfg.network.hidden, cfg.network.activation, generator, **shape)
+
+    net = new_network()
+    start_states = env.reset_states(cfg.eval.episodes, torch.Generator().manual_seed(cfg.eval.seed))
+    probe_tr = probe_transitions(model, env.probe.states(cfg.eval.probe_points), env.n_actions)
     gamma = rollout.gamma
 
     def fit_to(y: torch.Tensor) -> tuple[FitResult, float]:
         nonlocal net
-        if not fit_settings.warm_start:
-            net = QNetwork(network.hidden, network.activation, generator)
+        if not fs.warm_start:
+            net = new_network()
         t0 = time.perf_counter()
         y32 = y.to(x.dtype)
         result = fit(
             net, x_train, y32[train_idx], x_val, y32[val_idx],
-            lr=fit_settings.lr, betas=fit_settings.betas, eps=fit_settings.eps,
-            batch_size=fit_settings.batch_size, patience=fit_settings.patience,
-            max_epochs=fit_settings.max_epochs, generator=generator, backend=backend,
+            lr=opt.lr, betas=tuple(opt.betas), eps=opt.eps,
+            batch_size=fs.batch_size, patience=fs.patience,
+            max_epochs=fs.max_epochs, generator=generator, backend=backend,
         )  # fmt: skip
         return result, time.perf_counter() - t0
 
@@ -241,11 +196,11 @@ def run_loop(
         y_probe, m_probe = _target(mode, probe_tr, v_probe, m_probe, net, gamma)
 
         t0 = time.perf_counter()
-        ev = evaluate_greedy(net, start_states, evaluation.steps, backend)
+        ev = evaluate_greedy(env, net, start_states, cfg.eval.steps, backend)
         t_eval = time.perf_counter() - t0
 
-        q = net.q_values(data.s_t)
-        greedy = (q[:, 1] > q[:, 0]).long()
+        q = net.q_values(data.s_t)  # (N, A)
+        greedy = greedy_actions(q)
         metrics = {
             "target_mean": float(y.mean()),
             "policy_value": policy_value,
@@ -255,7 +210,7 @@ def run_loop(
             "fit_best_epoch": float(fit_result.best_epoch),
             "success_rate": ev.success_rate,
             "mean_episode_length": ev.mean_episode_length,
-            "action_gap_median": float((q[:, 1] - q[:, 0]).abs().median()),
+            "action_gap_median": float(action_gap(q).median()),
             "time_fit_s": fit_seconds,
             "time_rollout_s": t_rollout,
             "time_eval_s": t_eval,
@@ -267,7 +222,7 @@ def run_loop(
             iteration=i,
             metrics=metrics,
             q_state=net.state_dict(),
-            probe_targets=y_probe.view(2, -1).clone(),
+            probe_targets=y_probe.view(env.n_actions, -1).clone(),
         )
 
         if i + 1 < iterations:

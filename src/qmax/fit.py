@@ -57,7 +57,7 @@ def fit(
     patience: int,
     max_epochs: int,
     generator: torch.Generator,
-    backend: str = "torch",
+    backend: str,
 ) -> FitResult:
     """Fit ``net`` in place to ``y`` by Adam on the MSE with early stopping.
 

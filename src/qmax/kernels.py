@@ -1,52 +1,55 @@
-"""Compiled (numba) hot loops for the paper's network: one hidden layer, true cart-pole dynamics.
+"""Compiled (numba) hot loops for a one-hidden-layer Q-network, on any environment's equations.
 
 The torch code in :mod:`qmax.fit`, :mod:`qmax.rollout` and :mod:`qmax.evaluate` is the
 definition; these kernels compute the same things without per-op overhead:
 
-* :func:`fit_epoch`: one epoch of mini-batch Adam on the MSE (the inner loop of ``fit.fit``);
-* :func:`rollout_values_true`: Eq. 4 with the greedy policy of Q on the true equations, row by
-  row, each row stopping at its own termination;
-* :func:`episode_lengths_true`: the evaluator's episode lengths, the same way.
+* :func:`fit_epoch` (through :class:`EpochRunner`): one epoch of mini-batch Adam on the MSE (the
+  inner loop of ``fit.fit``); it does not depend on the environment;
+* :func:`for_env` builds, once per environment and process, the kernels that step an
+  environment's compiled equations (:attr:`qmax.envs.Env.jit_step`, ``jit_reward``,
+  ``jit_terminal``) under the greedy policy of ``Q``, row by row, each row stopping at its own
+  termination:
+
+  - ``rollout(flat, n_h, act, n_a, s_0, horizon, gamma)``: Eq. 4,
+    ``V_MB^pi(s) = sum_{k=0}^{K-1} gamma^k R(s_k, pi(s_k), s_{k+1})``, termination absorbing
+    (the reward into a terminal state counts, nothing after it);
+  - ``episodes(flat, n_h, act, n_a, s_0, steps)``: the evaluator's episode lengths (steps until
+    termination, capped at ``steps``) and whether each episode terminated.
 
 They apply to a :class:`~qmax.networks.QNetwork` with exactly one hidden layer (the paper's
-5-64-1) and to :class:`~qmax.cartpole.TrueModel`; :func:`applies` says when. Arithmetic is float32
-for the network (as in torch) and float64 for the dynamics; sums run in another order than
-torch's BLAS, so results agree to rounding, not bit for bit.
+5-64-1) and to an :class:`~qmax.envs.EquationsModel`; :func:`applies` says when. Arithmetic is
+float32 for the network (as in torch) and float64 for the dynamics; sums run in another order
+than torch's BLAS, so results agree to rounding, not bit for bit.
+
+The environment kernels are closures over the env's jitted functions, so they are compiled in
+each process on first use (numba's on-disk cache keys a closure by its code, not by the
+functions it closes over, and would hand one environment's kernel to another).
 """
 
 from __future__ import annotations
 
+import functools
 import math
+from dataclasses import dataclass
 
 import numpy as np
 import torch
 from numba import njit
 
-from qmax import cartpole
-from qmax.networks import STATE_DIM, QNetwork
+from qmax.envs import Env, EquationsModel
+from qmax.networks import QNetwork
 
 RELU, TANH = 0, 1
 _ACT = {"relu": RELU, "tanh": TANH}
 
-GRAVITY = cartpole.GRAVITY
-TOTAL_MASS = cartpole.TOTAL_MASS
-MASS_POLE = cartpole.MASS_POLE
-HALF_LENGTH = cartpole.HALF_LENGTH
-POLEMASS_LENGTH = cartpole.POLEMASS_LENGTH
-FORCE_MAG = cartpole.FORCE_MAG
-TAU = cartpole.TAU
-X_THRESHOLD = cartpole.X_THRESHOLD
-THETA_THRESHOLD = cartpole.THETA_THRESHOLD
-REWARD_THETA_SCALE = cartpole.REWARD_THETA_SCALE
-
 
 def applies(net: QNetwork, model: object) -> bool:
     """Whether the kernels compute this network's rollouts / evaluation on this model."""
-    return len(net.hidden) == 1 and isinstance(model, cartpole.TrueModel)
+    return len(net.hidden) == 1 and isinstance(model, EquationsModel)
 
 
-def _layout(net: QNetwork) -> tuple[np.ndarray, int, int]:
-    return net.flat.numpy(), net.hidden[0], _ACT[net.activation]
+def _layout(net: QNetwork) -> tuple[np.ndarray, int, int, int]:
+    return net.flat.numpy(), net.hidden[0], _ACT[net.activation], net.n_actions
 
 
 # -- fitting ------------------------------------------------------------------------------------
@@ -140,7 +143,7 @@ class EpochRunner:
         eps,
         batch_size,
     ):
-        self.flat, self.n_h, self.act = _layout(net)
+        self.flat, self.n_h, self.act, _ = _layout(net)
         self.grad = np.zeros_like(self.flat)
         self.m = np.zeros_like(self.flat)
         self.v = np.zeros_like(self.flat)
@@ -156,106 +159,142 @@ class EpochRunner:
         )  # fmt: skip
 
 
-# -- greedy policy and dynamics, per state ------------------------------------------------------
+# -- greedy policy, per state ------------------------------------------------------------------
 @njit(cache=True, nogil=True, fastmath=True)
-def _greedy(flat, n_h, act, x, x_dot, theta, theta_dot):
-    """argmax_a Q([s, a]) for one state; ties to 0. Float32 network arithmetic."""
-    n_in = STATE_DIM + 1
-    o_b1 = n_in * n_h
+def _greedy(flat, n_h, act, n_a, s, q):
+    """``argmax_a Q([s, a])`` for one state ``s`` (d,); ties to the lowest action. ``q`` (A,) is
+    scratch. Float32 network arithmetic; the output bias is left out (it does not move the max).
+    Two actions keep their sums in scalars (the compiler vectorises that loop over units).
+    """
+    d = s.shape[0]
+    o_b1 = (d + 1) * n_h
     o_w2 = o_b1 + n_h
-    s0 = np.float32(x)
-    s1 = np.float32(x_dot)
-    s2 = np.float32(theta)
-    s3 = np.float32(theta_dot)
-    q0 = np.float32(0.0)
-    q1 = np.float32(0.0)
+    if n_a == 2 and d == 4:
+        # The paper's network, written out as before the environment seam: with fastmath the
+        # compiler's summation order depends on the expression's form, and this form keeps the
+        # cart-pole numbers of earlier versions bit for bit.
+        s0 = np.float32(s[0])
+        s1 = np.float32(s[1])
+        s2 = np.float32(s[2])
+        s3 = np.float32(s[3])
+        q0 = np.float32(0.0)
+        q1 = np.float32(0.0)
+        for j in range(n_h):
+            base = (
+                flat[o_b1 + j]
+                + s0 * flat[j]
+                + s1 * flat[n_h + j]
+                + s2 * flat[2 * n_h + j]
+                + s3 * flat[3 * n_h + j]
+            )
+            h1 = base + flat[4 * n_h + j]
+            if act == 0:
+                h0 = base if base > 0 else np.float32(0.0)
+                h1 = h1 if h1 > 0 else np.float32(0.0)
+            else:
+                h0 = np.float32(math.tanh(base))
+                h1 = np.float32(math.tanh(h1))
+            w = flat[o_w2 + j]
+            q0 += h0 * w
+            q1 += h1 * w
+        return 1 if q1 > q0 else 0
+    for a in range(n_a):
+        q[a] = np.float32(0.0)
     for j in range(n_h):
-        base = (
-            flat[o_b1 + j]
-            + s0 * flat[j]
-            + s1 * flat[n_h + j]
-            + s2 * flat[2 * n_h + j]
-            + s3 * flat[3 * n_h + j]
-        )
-        h1 = base + flat[4 * n_h + j]
-        if act == 0:
-            h0 = base if base > 0 else np.float32(0.0)
-            h1 = h1 if h1 > 0 else np.float32(0.0)
-        else:
-            h0 = np.float32(math.tanh(base))
-            h1 = np.float32(math.tanh(h1))
+        base = flat[o_b1 + j]
+        for k in range(d):
+            base += np.float32(s[k]) * flat[k * n_h + j]
+        w_a = flat[d * n_h + j]
         w = flat[o_w2 + j]
-        q0 += h0 * w
-        q1 += h1 * w
-    return 1 if q1 > q0 else 0
+        for a in range(n_a):
+            h = base + np.float32(a) * w_a if a > 0 else base
+            if act == 0:
+                h = h if h > 0 else np.float32(0.0)
+            else:
+                h = np.float32(math.tanh(h))
+            q[a] += h * w
+    best = 0
+    for a in range(1, n_a):
+        if q[a] > q[best]:
+            best = a
+    return best
 
 
-@njit(cache=True, nogil=True)
-def _step(x, x_dot, theta, theta_dot, a):
-    """cartpole.step for one state (the same expressions, float64)."""
-    force = FORCE_MAG if a == 1 else -FORCE_MAG
-    costheta = math.cos(theta)
-    sintheta = math.sin(theta)
-    temp = (force + POLEMASS_LENGTH * (theta_dot * theta_dot) * sintheta) / TOTAL_MASS
-    thetaacc = (GRAVITY * sintheta - costheta * temp) / (
-        HALF_LENGTH * (4.0 / 3.0 - MASS_POLE * (costheta * costheta) / TOTAL_MASS)
-    )
-    xacc = temp - POLEMASS_LENGTH * thetaacc * costheta / TOTAL_MASS
-    return x + TAU * x_dot, x_dot + TAU * xacc, theta + TAU * theta_dot, theta_dot + TAU * thetaacc
+@dataclass(frozen=True)
+class EnvKernels:
+    """The compiled rollout and episode kernels of one environment (see the module docstring)."""
+
+    rollout: object
+    episodes: object
 
 
-@njit(cache=True, nogil=True)
-def _rollout_true(flat, n_h, act, s, horizon, gamma):
-    n = s.shape[0]
-    out = np.zeros(n, np.float64)
-    for r in range(n):
-        x, x_dot, theta, theta_dot = s[r, 0], s[r, 1], s[r, 2], s[r, 3]
-        value = 0.0
-        discount = 1.0
-        for _ in range(horizon):
-            a = _greedy(flat, n_h, act, x, x_dot, theta, theta_dot)
-            x, x_dot, theta, theta_dot = _step(x, x_dot, theta, theta_dot, a)
-            xs = x / X_THRESHOLD
-            ts = theta / REWARD_THETA_SCALE
-            value += discount * ((2.0 - xs * xs - ts * ts) / 2.0)
-            discount *= gamma
-            if abs(x) > X_THRESHOLD or abs(theta) > THETA_THRESHOLD:
-                break
-        out[r] = value
-    return out
+@functools.cache
+def for_env(env: Env) -> EnvKernels:
+    """Build (once per process) the kernels that run ``env``'s compiled equations."""
+    step, reward, terminal = env.jit_step, env.jit_reward, env.jit_terminal
+
+    @njit(nogil=True)
+    def rollout(flat, n_h, act, n_a, s_0, horizon, gamma):
+        n, d = s_0.shape
+        out = np.zeros(n, np.float64)
+        s = np.empty(d, np.float64)
+        s_next = np.empty(d, np.float64)
+        q = np.empty(n_a, np.float32)
+        for r in range(n):
+            for k in range(d):
+                s[k] = s_0[r, k]
+            value = 0.0
+            discount = 1.0
+            for _ in range(horizon):
+                a = _greedy(flat, n_h, act, n_a, s, q)
+                step(s, a, s_next)
+                value += discount * reward(s, a, s_next)
+                discount *= gamma
+                if terminal(s_next):
+                    break
+                s, s_next = s_next, s
+            out[r] = value
+        return out
+
+    @njit(nogil=True)
+    def episodes(flat, n_h, act, n_a, s_0, steps):
+        n, d = s_0.shape
+        lengths = np.full(n, steps, np.int64)
+        terminated = np.zeros(n, np.bool_)
+        s = np.empty(d, np.float64)
+        s_next = np.empty(d, np.float64)
+        q = np.empty(n_a, np.float32)
+        for r in range(n):
+            for k in range(d):
+                s[k] = s_0[r, k]
+            for t in range(1, steps + 1):
+                a = _greedy(flat, n_h, act, n_a, s, q)
+                step(s, a, s_next)
+                if terminal(s_next):
+                    lengths[r] = t
+                    terminated[r] = True
+                    break
+                s, s_next = s_next, s
+        return lengths, terminated
+
+    return EnvKernels(rollout=rollout, episodes=episodes)
 
 
-@njit(cache=True, nogil=True)
-def _episode_lengths_true(flat, n_h, act, s, steps):
-    n = s.shape[0]
-    lengths = np.full(n, steps, np.int64)
-    success = np.ones(n, np.bool_)
-    for r in range(n):
-        x, x_dot, theta, theta_dot = s[r, 0], s[r, 1], s[r, 2], s[r, 3]
-        for t in range(1, steps + 1):
-            a = _greedy(flat, n_h, act, x, x_dot, theta, theta_dot)
-            x, x_dot, theta, theta_dot = _step(x, x_dot, theta, theta_dot, a)
-            if abs(x) > X_THRESHOLD or abs(theta) > THETA_THRESHOLD:
-                lengths[r] = t
-                success[r] = False
-                break
-    return lengths, success
-
-
-def rollout_values_true(
-    net: QNetwork, s_0: torch.Tensor, horizon: int, gamma: float
+def rollout_values(
+    env: Env, net: QNetwork, s_0: torch.Tensor, horizon: int, gamma: float
 ) -> torch.Tensor:
-    """``V_MB^pi(s_0)`` of ``pi = greedy(net)`` on the true equations: (N, 4) -> (N,) float64."""
-    flat, n_h, act = _layout(net)
+    """``V_MB^pi(s_0)`` of ``pi = greedy(net)`` on ``env``'s equations: (N, d) -> (N,) float64."""
+    flat, n_h, act, n_a = _layout(net)
     s = np.ascontiguousarray(s_0.numpy())
-    return torch.from_numpy(_rollout_true(flat, n_h, act, s, horizon, gamma))
+    return torch.from_numpy(for_env(env).rollout(flat, n_h, act, n_a, s, horizon, gamma))
 
 
-def episode_lengths_true(
-    net: QNetwork, start_states: torch.Tensor, steps: int
+def episode_lengths(
+    env: Env, net: QNetwork, start_states: torch.Tensor, steps: int
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Episode lengths (capped at ``steps``) and success flags of ``greedy(net)``: (E,), (E,)."""
-    flat, n_h, act = _layout(net)
+    """Episode lengths (capped at ``steps``) and termination flags of ``greedy(net)`` on
+    ``env``'s equations: (E,) int64, (E,) bool."""
+    flat, n_h, act, n_a = _layout(net)
     s = np.ascontiguousarray(start_states.numpy())
-    lengths, success = _episode_lengths_true(flat, n_h, act, s, steps)
-    return torch.from_numpy(lengths), torch.from_numpy(success)
+    lengths, terminated = for_env(env).episodes(flat, n_h, act, n_a, s, steps)
+    return torch.from_numpy(lengths), torch.from_numpy(terminated)

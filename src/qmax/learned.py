@@ -17,12 +17,12 @@ As a rollout model (``model(s_t, a_t) -> Transition``, the interface of :mod:`qm
   ``mean`` (the ensemble mean), ``random_step`` (a random member per row and step),
   ``random_rollout`` (a random member per rollout row, fixed for its whole rollout);
 * reward and termination: ``reward=known`` applies the known formula
-  (:func:`qmax.cartpole.reward`) to the predicted ``s_tp1``; ``reward=learned`` uses the
+  (the environment's ``reward``) to the predicted ``s_tp1``; ``reward=learned`` uses the
   ensemble's reward output (mean, or the chosen member's). Termination is always the known bounds
-  (:func:`qmax.cartpole.terminal`) on the predicted ``s_tp1``;
+  (the environment's ``terminal``) on the predicted ``s_tp1``;
 * pessimism: ``penalty`` subtracts ``c * u`` from every reward, with the disagreement
   ``u = mean_j std_e(z_e,j)``: the members' standard deviation of the standardised predicted
-  state change, averaged over the 4 state variables; ``min_members`` makes the value of a rollout
+  state change, averaged over the d state variables; ``min_members`` makes the value of a rollout
   ``min_e V_MB^{pi}(s; M_e)``, the minimum over the ``E`` rollouts of the members (``members_use``
   is then not used in rollouts; one-step calls use the mean). ``none``: neither.
 
@@ -45,10 +45,10 @@ from pathlib import Path
 
 import torch
 
-from qmax import cache, cartpole, targets
-from qmax.cartpole import Transition
+from qmax import cache, targets
 from qmax.data import Transitions
-from qmax.experiment import NetworkSettings, RolloutSettings, next_state_values
+from qmax.envs import Env, EquationsModel, Transition
+from qmax.experiment import next_state_values
 from qmax.fit import split_indices
 from qmax.networks import QNetwork
 from qmax.rollout import Policy, rollout_values
@@ -56,8 +56,6 @@ from qmax.rollout import Policy, rollout_values
 log = logging.getLogger(__name__)
 
 CACHE_FORMAT = 1
-STATE_NAMES = ("x", "x_dot", "theta", "theta_dot")
-STATE_DIM = 4
 DTYPE = torch.float32  # network arithmetic; states and rewards stay float64
 ACTIVATIONS = {"relu": torch.relu, "tanh": torch.tanh, "silu": torch.nn.functional.silu}
 REWARDS = ("known", "learned")
@@ -92,26 +90,26 @@ class UseSettings:
     error_horizon: int  # K of the open-loop K-step error metrics
 
 
-def settings(dynamics: dict) -> tuple[EnsembleSettings, UseSettings]:
-    """The learned model's settings from the plain ``dynamics`` config dict."""
-    d = dynamics
+def settings(d) -> tuple[EnsembleSettings, UseSettings]:
+    """The learned model's settings from the typed ``dynamics`` config
+    (:class:`qmax.config.DynamicsConfig`): what the cache key covers, and how it is used."""
     fit = EnsembleSettings(
-        members=d["members"],
-        hidden=tuple(d["hidden"]),
-        activation=d["activation"],
-        lr=d["lr"],
-        batch_size=d["batch_size"],
-        max_epochs=d["max_epochs"],
-        patience=d["patience"],
-        val_fraction=d["val_fraction"],
-        reward=d["reward"],
-        seed=d["seed"],
+        members=d.members,
+        hidden=tuple(d.hidden),
+        activation=str(d.activation),
+        lr=d.lr,
+        batch_size=d.batch_size,
+        max_epochs=d.max_epochs,
+        patience=d.patience,
+        val_fraction=d.val_fraction,
+        reward=str(d.reward),
+        seed=d.seed,
     )
     use = UseSettings(
-        members_use=d["members_use"],
-        pessimism=d["pessimism"],
-        penalty=d["penalty"],
-        error_horizon=d["error_horizon"],
+        members_use=str(d.members_use),
+        pessimism=str(d.pessimism),
+        penalty=d.penalty,
+        error_horizon=d.error_horizon,
     )
     return fit, use
 
@@ -121,8 +119,8 @@ def settings(dynamics: dict) -> tuple[EnsembleSettings, UseSettings]:
 class Normaliser:
     """Standardisation of inputs ``[s, a]`` and outputs ``[delta (, r)]``, from the training part."""
 
-    x_mean: torch.Tensor  # (5,) float64
-    x_std: torch.Tensor  # (5,)
+    x_mean: torch.Tensor  # (d + 1,) float64
+    x_std: torch.Tensor  # (d + 1,)
     y_mean: torch.Tensor  # (out,) float64
     y_std: torch.Tensor  # (out,)
 
@@ -227,7 +225,7 @@ class FitReport:
 
 
 def _targets(data: Transitions, reward: str) -> torch.Tensor:
-    """What the ensemble predicts: ``delta = s_tp1 - s_t`` (N, 4), with ``r_t`` appended if learned."""
+    """What the ensemble predicts: ``delta = s_tp1 - s_t`` (N, d), with ``r_t`` appended if learned."""
     delta = data.s_tp1 - data.s_t
     return torch.cat((delta, data.r_t.unsqueeze(-1)), dim=-1) if reward == "learned" else delta
 
@@ -244,7 +242,7 @@ def fit_ensemble(
     t0 = time.perf_counter()
     generator = torch.Generator().manual_seed(fit.seed)
     train_idx, val_idx = split_indices(len(data), fit.val_fraction, generator)
-    x = torch.cat((data.s_t, data.a_t.double().unsqueeze(-1)), dim=-1)  # (N, 5) float64
+    x = torch.cat((data.s_t, data.a_t.double().unsqueeze(-1)), dim=-1)  # (N, d + 1) float64
     y = _targets(data, fit.reward)  # (N, out) float64
     x_tr, y_tr = x[train_idx], y[train_idx]
     norm = Normaliser(
@@ -258,7 +256,7 @@ def fit_ensemble(
     zx_tr, zy_tr, zx_val, zy_val = z_x[train_idx], z_y[train_idx], z_x[val_idx], z_y[val_idx]
 
     e = fit.members
-    sizes = (STATE_DIM + 1, *fit.hidden, y.shape[1])
+    sizes = (x.shape[1], *fit.hidden, y.shape[1])
     weights, biases = Ensemble.init(e, sizes, generator)
     params = [*weights, *biases]
     for p in params:
@@ -279,7 +277,7 @@ def fit_ensemble(
     while epoch < fit.max_epochs and not bool(stopped.all()):
         epoch += 1
         perm = torch.rand((e, n), generator=generator).argsort(dim=1)  # (E, n): own order each
-        xs, ys = zx_tr[perm], zy_tr[perm]  # (E, n, 5), (E, n, out)
+        xs, ys = zx_tr[perm], zy_tr[perm]  # (E, n, d + 1), (E, n, out)
         for j in range(0, n, fit.batch_size):
             pred = ens.forward(xs[:, j : j + fit.batch_size])
             # Sum over members of each member's mean loss: the members' gradients are independent.
@@ -376,6 +374,7 @@ class StepModel:
     def __init__(
         self,
         ens: Ensemble,
+        env: Env,
         *,
         select: str | int,
         reward: str,
@@ -384,11 +383,11 @@ class StepModel:
     ):
         if select == "random_step" and generator is None:
             raise ValueError("select='random_step' needs a generator")
-        self.ens, self.select, self.reward = ens, select, reward
+        self.ens, self.env, self.select, self.reward = ens, env, select, reward
         self.penalty, self.generator = penalty, generator
 
     def __call__(self, s_t: torch.Tensor, a_t: torch.Tensor) -> Transition:
-        n = s_t.shape[0]
+        n, d = s_t.shape
         if isinstance(self.select, int) and self.penalty == 0:
             z = self.ens.predict_z(s_t, a_t, self.select)[0]  # (N, out): this member only
             u = None
@@ -401,13 +400,13 @@ class StepModel:
                 z = z_all[e, torch.arange(n)]
             else:
                 z = z_all[self.select]
-            u = z_all[..., :STATE_DIM].std(0, correction=0).mean(-1).double()  # (N,)
+            u = z_all[..., :d].std(0, correction=0).mean(-1).double()  # (N,)
         y = self.ens.unstandardise(z)  # (N, out) float64
-        s_tp1 = s_t + y[:, :STATE_DIM]
-        r_t = cartpole.reward(s_tp1) if self.reward == "known" else y[:, STATE_DIM]
+        s_tp1 = s_t + y[:, :d]
+        r_t = self.env.reward(s_t, a_t, s_tp1) if self.reward == "known" else y[:, d]
         if self.penalty > 0:
             r_t = r_t - self.penalty * u
-        return Transition(s_tp1=s_tp1, r_t=r_t, terminal_t=cartpole.terminal(s_tp1))
+        return Transition(s_tp1=s_tp1, r_t=r_t, terminal_t=self.env.terminal(s_tp1))
 
 
 class LearnedModel:
@@ -423,6 +422,7 @@ class LearnedModel:
         self,
         ens: Ensemble,
         use: UseSettings,
+        env: Env,
         *,
         reward: str,
         generator: torch.Generator,
@@ -435,7 +435,8 @@ class LearnedModel:
             raise ValueError(f"members_use must be one of {MEMBERS_USE}, got {use.members_use!r}")
         if use.pessimism not in PESSIMISM:
             raise ValueError(f"pessimism must be one of {PESSIMISM}, got {use.pessimism!r}")
-        self.ens, self.use, self.reward, self.generator = ens, use, reward, generator
+        self.ens, self.use, self.env = ens, use, env
+        self.reward, self.generator = reward, generator
         self.report, self.val_idx, self.from_cache = report, val_idx, from_cache
         self.seed = seed  # the model seed (the random actions of the K-step error metrics)
         self.penalty = use.penalty if use.pessimism == "penalty" else 0.0
@@ -446,7 +447,12 @@ class LearnedModel:
 
     def _step(self, select: str | int, penalty: float) -> StepModel:
         return StepModel(
-            self.ens, select=select, reward=self.reward, penalty=penalty, generator=self.generator
+            self.ens,
+            self.env,
+            select=select,
+            reward=self.reward,
+            penalty=penalty,
+            generator=self.generator,
         )
 
     def __call__(self, s_t: torch.Tensor, a_t: torch.Tensor) -> Transition:
@@ -455,7 +461,7 @@ class LearnedModel:
     def rollout_values(
         self, policy: Policy, s_0: torch.Tensor, horizon: int, gamma: float
     ) -> torch.Tensor:
-        """``V_MB^pi(s_0)`` (N, 4) -> (N,) on the learned model (Eq. 4 with ``M``, ``R`` learned).
+        """``V_MB^pi(s_0)`` (N, d) -> (N,) on the learned model (Eq. 4 with ``M``, ``R`` learned).
 
         ``min_members``: ``min_e V_MB^pi(s_0; M_e)``; ``random_rollout``: row ``n`` rolls out on
         member ``e_n`` drawn once; else one rollout on :attr:`step`.
@@ -482,16 +488,19 @@ class LearnedModel:
 
 def build(
     data: Transitions,
-    dynamics: dict,
+    dynamics,
     cache_dir: str | Path,
     generator: torch.Generator,
+    env: Env,
 ) -> LearnedModel:
-    """The learned model of the ``dynamics`` config, fitted on ``data`` (or from the cache)."""
+    """The learned model of the typed ``dynamics`` config, fitted on ``data`` (or from the cache);
+    ``env`` supplies the known reward and termination applied to its predicted states."""
     fit, use = settings(dynamics)
     ens, report, val_idx, cached = load_or_fit(data, fit, cache_dir)
     return LearnedModel(
         ens,
         use,
+        env,
         reward=fit.reward,
         generator=generator,
         seed=fit.seed,
@@ -510,10 +519,10 @@ def one_step_errors(model: LearnedModel, data: Transitions) -> dict[str, float]:
     state change that the model does not explain; with a learned reward also ``_r``.
     """
     tr = model.mean(data.s_t, data.a_t)
-    err = tr.s_tp1 - data.s_tp1  # (N, 4)
+    err = tr.s_tp1 - data.s_tp1  # (N, d)
     var = (data.s_tp1 - data.s_t).var(0)
     out = {}
-    for j, name in enumerate(STATE_NAMES):
+    for j, name in enumerate(model.env.state_names):
         mse = float(err[:, j].square().mean())
         out[f"model_val_rmse_{name}"] = math.sqrt(mse)
         out[f"model_val_nmse_{name}"] = mse / float(var[j])
@@ -526,16 +535,17 @@ def one_step_errors(model: LearnedModel, data: Transitions) -> dict[str, float]:
 
 def open_loop_errors(
     model: Callable[[torch.Tensor, torch.Tensor], Transition],
+    env: Env,
     s_0: torch.Tensor,
     horizon: int,
     actions: Callable[[torch.Tensor], torch.Tensor],
 ) -> tuple[torch.Tensor, float]:
-    """Open-loop ``K``-step error of ``model`` against the true equations.
+    """Open-loop ``K``-step error of ``model`` against ``env``'s true equations.
 
-    From ``s_0`` (N, 4), the true trajectory runs ``s_{k+1} = step(s_k, a_k)`` with
+    From ``s_0`` (N, d), the true trajectory runs ``s_{k+1} = step(s_k, a_k)`` with
     ``a_k = actions(s_k)`` chosen on the *true* states, and the model runs
     ``s_hat_{k+1} = M(s_hat_k, a_k)`` on the same actions, never corrected. Returns the RMSE per
-    state variable of ``s_hat_K - s_K`` (4,) over the rows whose true trajectory stayed
+    state variable of ``s_hat_K - s_K`` (d,) over the rows whose true trajectory stayed
     non-terminal through step ``K - 1`` (a rollout would have stopped the others), and the
     fraction of rows counted.
     """
@@ -543,17 +553,19 @@ def open_loop_errors(
     counted = torch.ones(s_0.shape[0], dtype=torch.bool)
     for k in range(horizon):
         a = actions(s_true)
-        s_true = cartpole.step(s_true, a)
+        s_true = env.step(s_true, a)
         s_hat = model(s_hat, a).s_tp1
         if k < horizon - 1:
-            counted &= ~cartpole.terminal(s_true)
+            counted &= ~env.terminal(s_true)
     err = (s_hat - s_true)[counted]
-    rmse = err.square().mean(0).sqrt() if len(err) else torch.full((STATE_DIM,), math.nan)
+    rmse = err.square().mean(0).sqrt() if len(err) else torch.full((env.state_dim,), math.nan)
     return rmse, float(counted.double().mean())
 
 
-def _kstep_metrics(prefix: str, rmse: torch.Tensor, counted: float) -> dict[str, float]:
-    out = {f"{prefix}_rmse_{name}": float(rmse[j]) for j, name in enumerate(STATE_NAMES)}
+def _kstep_metrics(
+    prefix: str, rmse: torch.Tensor, counted: float, names: tuple[str, ...]
+) -> dict[str, float]:
+    out = {f"{prefix}_rmse_{name}": float(rmse[j]) for j, name in enumerate(names)}
     out[f"{prefix}_counted"] = counted
     return out
 
@@ -569,12 +581,12 @@ def quality_metrics(model: LearnedModel, data: Transitions, seed: int) -> dict[s
     generator = torch.Generator().manual_seed(seed)
 
     def random_actions(s: torch.Tensor) -> torch.Tensor:
-        return torch.randint(2, (s.shape[0],), generator=generator)
+        return torch.randint(model.env.n_actions, (s.shape[0],), generator=generator)
 
     rmse, counted = open_loop_errors(
-        model.mean, held_out.s_t, model.use.error_horizon, random_actions
+        model.mean, model.env, held_out.s_t, model.use.error_horizon, random_actions
     )
-    out.update(_kstep_metrics("model_kstep_random", rmse, counted))
+    out.update(_kstep_metrics("model_kstep_random", rmse, counted, model.env.state_names))
     report = model.report
     out.update(
         {
@@ -588,22 +600,20 @@ def quality_metrics(model: LearnedModel, data: Transitions, seed: int) -> dict[s
     return out
 
 
-def true_policy_value(
-    net: QNetwork, data: Transitions, rollout: RolloutSettings, backend: str
-) -> float:
-    """``mean(r_t + gamma V_MB^pi(s_tp1))`` of ``pi = greedy(net)``, rolled out on the true
+def true_policy_value(env: Env, net: QNetwork, data: Transitions, rollout, backend: str) -> float:
+    """``mean(r_t + gamma V_MB^pi(s_tp1))`` of ``pi = greedy(net)``, rolled out on ``env``'s true
     equations (the same computation as the loop's ``policy_value``, on the other model)."""
-    v = next_state_values(cartpole.TrueModel(), net, data, rollout, backend)
+    v = next_state_values(EquationsModel(env), net, data, rollout, backend)
     return float(targets.bootstrap(data.r_t, v, data.terminal_t, rollout.gamma).mean())
 
 
 def iteration_metrics(
     model: LearnedModel,
     q_state: dict[str, torch.Tensor],
-    network: NetworkSettings,
+    network,
     data: Transitions,
     policy_value: float,
-    rollout: RolloutSettings,
+    rollout,
     backend: str,
 ) -> dict[str, float]:
     """Per-iteration metrics of a learned-model run about ``pi_i = greedy(Q_i)``, Q_i's state dict.
@@ -613,15 +623,19 @@ def iteration_metrics(
     open-loop K-step error of the ensemble mean under the greedy actions of ``pi_i``.
     """
     t0 = time.perf_counter()
-    net = QNetwork(network.hidden, network.activation, torch.Generator())
+    env = model.env
+    shape = {"state_dim": env.state_dim, "n_actions": env.n_actions}
+    net = QNetwork(network.hidden, network.activation, torch.Generator(), **shape)
     net.load_state_dict(q_state)
-    true_value = true_policy_value(net, data, rollout, backend)
+    true_value = true_policy_value(env, net, data, rollout, backend)
     held_out = data.subset(model.val_idx)
-    rmse, counted = open_loop_errors(model.mean, held_out.s_t, model.use.error_horizon, net.greedy)
+    rmse, counted = open_loop_errors(
+        model.mean, env, held_out.s_t, model.use.error_horizon, net.greedy
+    )
     out = {
         "policy_value_true": true_value,
         "policy_value_gap": policy_value - true_value,
-        **_kstep_metrics("model_kstep_greedy", rmse, counted),
+        **_kstep_metrics("model_kstep_greedy", rmse, counted, env.state_names),
     }
     out["time_model_check_s"] = time.perf_counter() - t0
     return out

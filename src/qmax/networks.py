@@ -15,8 +15,6 @@ from collections.abc import Sequence
 import torch
 
 DTYPE = torch.float32  # network arithmetic; dynamics and rollout sums stay float64
-STATE_DIM = 4
-N_ACTIONS = 2
 
 ACTIVATIONS = {"relu": torch.nn.ReLU, "tanh": torch.nn.Tanh}
 
@@ -33,20 +31,33 @@ def _act_backward_(d: torch.Tensor, h: torch.Tensor, activation: str) -> torch.T
 
 
 class QNetwork:
-    """``Q(s, a)`` as an MLP with input ``[s, a]`` (4 + 1 inputs) and one output.
+    """``Q(s, a)`` as an MLP with input ``[s, a]`` (d + 1 inputs, the action index as a number)
+    and one output, for ``n_actions`` actions ``a = 0 .. A-1``.
 
     Layer ``l`` computes ``h_{l+1} = act(h_l W_l + b_l)`` (no activation on the last layer),
     with ``W_l`` stored as ``(in, out)``.
     """
 
-    def __init__(self, hidden: Sequence[int], activation: str, generator: torch.Generator):
+    def __init__(
+        self,
+        hidden: Sequence[int],
+        activation: str,
+        generator: torch.Generator,
+        *,
+        state_dim: int,
+        n_actions: int,
+    ):
         if activation not in ACTIVATIONS:
             raise ValueError(
                 f"network.activation must be one of {sorted(ACTIVATIONS)}, got {activation!r}"
             )
+        if n_actions < 2:
+            raise ValueError(f"a Q-network needs at least 2 actions, got {n_actions}")
         self.hidden = tuple(int(h) for h in hidden)
-        self.activation = activation
-        self.sizes = (STATE_DIM + 1, *self.hidden, 1)
+        self.activation = str(activation)
+        self.state_dim = int(state_dim)
+        self.n_actions = int(n_actions)
+        self.sizes = (self.state_dim + 1, *self.hidden, 1)
         n = sum(i * o + o for i, o in zip(self.sizes[:-1], self.sizes[1:], strict=True))
         self.flat = torch.empty(n, dtype=DTYPE)
         self.weights, self.biases = self.views(self.flat)
@@ -68,7 +79,7 @@ class QNetwork:
 
     # -- evaluation -------------------------------------------------------------------------
     def __call__(self, x: torch.Tensor) -> torch.Tensor:
-        """``Q`` on inputs ``x = [s, a]``: (N, 5) float32 -> (N,)."""
+        """``Q`` on inputs ``x = [s, a]``: (N, d + 1) float32 -> (N,)."""
         h = x
         last = len(self.weights) - 1
         for layer, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
@@ -78,31 +89,31 @@ class QNetwork:
         return h.squeeze(-1)
 
     def q_values(self, s: torch.Tensor) -> torch.Tensor:
-        """``Q(s, a)`` for both actions: (N, 4) -> (N, 2) float32.
+        """``Q(s, a)`` for every action: (N, d) -> (N, A) float32.
 
-        The first layer is shared: ``s W_s + b`` once, plus ``a * w_a`` for a in {0, 1}.
+        The first layer is shared: ``s W_s + b`` once, plus ``a * w_a`` for a = 0 .. A-1.
         """
+        d, n_a = self.state_dim, self.n_actions
         w0, b0 = self.weights[0], self.biases[0]
-        base = torch.addmm(b0, s.to(DTYPE), w0[:STATE_DIM])  # (N, H)
-        h = torch.stack((base, base + w0[STATE_DIM]))  # (2, N, H)
+        base = torch.addmm(b0, s.to(DTYPE), w0[:d])  # (N, H)
+        h = torch.stack([base] + [base + a * w0[d] for a in range(1, n_a)])  # (A, N, H)
         for w, b in zip(self.weights[1:], self.biases[1:], strict=True):
-            h = torch.baddbmm(b, _act_forward_(h, self.activation), w.expand(2, *w.shape))
-        return h.squeeze(-1).T  # (N, 2)
+            h = torch.baddbmm(b, _act_forward_(h, self.activation), w.expand(n_a, *w.shape))
+        return h.squeeze(-1).T  # (N, A)
 
     def greedy(self, s: torch.Tensor) -> torch.Tensor:
-        """``pi(s) = argmax_a Q(s, a)``, ties to action 0: (N, 4) -> (N,) int64."""
-        q = self.q_values(s)
-        return (q[:, 1] > q[:, 0]).long()
+        """``pi(s) = argmax_a Q(s, a)``, ties to the lowest action: (N, d) -> (N,) int64."""
+        return greedy_actions(self.q_values(s))
 
     def max_q(self, s: torch.Tensor) -> torch.Tensor:
-        """``max_a Q(s, a)``: (N, 4) -> (N,) float32."""
+        """``max_a Q(s, a)``: (N, d) -> (N,) float32."""
         return self.q_values(s).amax(dim=1)
 
     # -- training ---------------------------------------------------------------------------
     def forward_train(
         self, x: torch.Tensor, flat: torch.Tensor | None = None
     ) -> list[torch.Tensor]:
-        """All layer outputs for ``x`` (B, 5), the last one (B, 1) being Q."""
+        """All layer outputs for ``x`` (B, d + 1), the last one (B, 1) being Q."""
         weights, biases = (self.weights, self.biases) if flat is None else self.views(flat)
         acts = [x]
         last = len(weights) - 1
@@ -143,7 +154,7 @@ class QNetwork:
             b.copy_(state[f"{2 * layer}.bias"])
 
     def to_module(self) -> torch.nn.Sequential:
-        """The same function as a plain ``nn.Module`` (input (N, 5), output (N, 1))."""
+        """The same function as a plain ``nn.Module`` (input (N, d + 1), output (N, 1))."""
         layers: list[torch.nn.Module] = []
         for i, o in zip(self.sizes[:-1], self.sizes[1:], strict=True):
             layers += [torch.nn.Linear(i, o), ACTIVATIONS[self.activation]()]
@@ -153,5 +164,16 @@ class QNetwork:
 
 
 def inputs(s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
-    """Network inputs ``[s, a]``: (N, 4), (N,) -> (N, 5) float32."""
+    """Network inputs ``[s, a]``: (N, d), (N,) -> (N, d + 1) float32."""
     return torch.cat((s.to(DTYPE), a.to(DTYPE).unsqueeze(-1)), dim=-1)
+
+
+def greedy_actions(q: torch.Tensor) -> torch.Tensor:
+    """``argmax_a q[:, a]`` with ties to the lowest index: (N, A) -> (N,) int64."""
+    return q.argmax(dim=1)  # torch returns the first maximal index
+
+
+def action_gap(q: torch.Tensor) -> torch.Tensor:
+    """Gap between the two largest Q-values of each row: (N, A) -> (N,) (``|Q1 - Q0|`` for A = 2)."""
+    top = q.topk(2, dim=1).values
+    return top[:, 0] - top[:, 1]

@@ -13,16 +13,16 @@ from collections.abc import Callable
 
 import torch
 
-from qmax.cartpole import Transition
+from qmax.envs.base import Transition
 
-Policy = Callable[[torch.Tensor], torch.Tensor]  # (N, 4) float64 -> (N,) int64
+Policy = Callable[[torch.Tensor], torch.Tensor]  # (N, d) float64 -> (N,) int64
 Model = Callable[[torch.Tensor, torch.Tensor], Transition]
 
 
 def rollout_values(
     model: Model, policy: Policy, s_0: torch.Tensor, horizon: int, gamma: float
 ) -> torch.Tensor:
-    """``V_MB^pi(s_0)`` for every row of ``s_0`` (N, 4) float64 -> (N,) float64.
+    """``V_MB^pi(s_0)`` for every row of ``s_0`` (N, d) float64 -> (N,) float64.
 
     Rows that reached a terminal state are dropped from the batch, so they cost no more work.
     """

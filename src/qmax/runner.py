@@ -22,27 +22,15 @@ import torch
 from omegaconf import DictConfig
 
 import qmax
-from qmax import cartpole, learned, tracking
-from qmax.config import as_plain, flatten, validate
+from qmax import envs, learned, tracking
+from qmax.config import QmaxConfig, as_plain, flatten, is_identity_key, typed
 from qmax.data import load_or_collect
-from qmax.experiment import (
-    EvalSettings,
-    FitSettings,
-    IterationResult,
-    LoopState,
-    NetworkSettings,
-    ProbeSettings,
-    RolloutSettings,
-    probe_states,
-    run_loop,
-)
+from qmax.experiment import IterationResult, LoopState, run_loop
 from qmax.fit import FitResult
 
 log = logging.getLogger(__name__)
 
 PROJECT_ROOT = Path(__file__).resolve().parents[2]
-# Keys that say where results go, not what is computed: not part of the run key.
-NON_IDENTITY_KEYS = ("tracking", "resume", "dataset.cache_dir")
 
 
 @dataclass(frozen=True)
@@ -55,34 +43,31 @@ class JobInfo:
     hydra_dir: Path | None = None  # the job's .hydra folder, logged as an artifact
 
 
-# The modules whose code determines a run's numbers; editing one of them gives a new code
-# version, so old runs are neither skipped nor resumed. (Tracking, config and analysis code
-# can change without invalidating finished runs.)
+# The modules (and packages) whose code determines a run's numbers; editing one of them gives a
+# new code version, so old runs are neither skipped nor resumed. (Tracking, config and analysis
+# code can change without invalidating finished runs.)
 NUMERICS_MODULES = (
-    "cartpole", "data", "networks", "fit", "kernels", "rollout", "targets", "evaluate",
+    "envs", "data", "networks", "fit", "kernels", "rollout", "targets", "evaluate",
     "experiment", "learned",
 )  # fmt: skip
 
 
 def code_version() -> str:
-    """SHA-256 (12 hex) of the numerics modules' source."""
+    """SHA-256 (12 hex) of the numerics modules' source (every ``.py`` of a package)."""
     h = hashlib.sha256()
     pkg = Path(qmax.__file__).parent
     for name in NUMERICS_MODULES:
-        path = pkg / f"{name}.py"
-        if path.exists():
-            h.update(name.encode() + path.read_bytes())
+        paths = sorted((pkg / name).glob("*.py")) if (pkg / name).is_dir() else [pkg / f"{name}.py"]
+        for path in paths:
+            if path.exists():
+                h.update(str(path.relative_to(pkg)).encode() + path.read_bytes())
     return h.hexdigest()[:12]
 
 
 def run_key(plain_cfg: dict) -> str:
     """Identity of a run: the resolved config minus where-it-goes keys, plus the code version."""
     flat = flatten(plain_cfg)
-    ident = {
-        k: v
-        for k, v in flat.items()
-        if not any(k == p or k.startswith(p + ".") for p in NON_IDENTITY_KEYS)
-    }
+    ident = {k: v for k, v in flat.items() if is_identity_key(k)}
     blob = json.dumps(ident, sort_keys=True, default=str) + code_version()
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
@@ -98,46 +83,27 @@ def git_commit() -> str:
         return "unknown"
 
 
-def settings(c: dict) -> dict:
-    """The loop's keyword arguments, from the plain resolved config (read here, and only here)."""
-    return {
-        "mode": c["mode"],
-        "network": NetworkSettings(
-            hidden=tuple(c["network"]["hidden"]), activation=c["network"]["activation"]
-        ),
-        "fit_settings": FitSettings(
-            lr=c["optimizer"]["lr"],
-            betas=tuple(c["optimizer"]["betas"]),
-            eps=c["optimizer"]["eps"],
-            batch_size=c["fit"]["batch_size"],
-            patience=c["fit"]["patience"],
-            max_epochs=c["fit"]["max_epochs"],
-            val_fraction=c["fit"]["val_fraction"],
-            warm_start=c["fit"]["warm_start"],
-        ),
-        "rollout": RolloutSettings(horizon=c["rollout"]["horizon"], gamma=c["rollout"]["gamma"]),
-        "evaluation": EvalSettings(
-            episodes=c["eval"]["episodes"], steps=c["eval"]["steps"], seed=c["eval"]["seed"]
-        ),
-        "probe": ProbeSettings(
-            points=c["eval"]["probe_points"], theta_max=c["eval"]["probe_theta_max"]
-        ),
-        "iterations": c["iterations"],
-        "seed": c["seed"],
-        "backend": c["backend"],
-    }
-
-
-def make_model(dynamics: dict, data, cache_dir: str, seed: int):
-    """The rollout model ``M``/``R`` of ``dynamics.name``; a learned one is fitted on ``data``
-    (or read from its cache in ``cache_dir``), its rollouts drawing members with ``seed``."""
+def make_model(cfg: QmaxConfig, env: envs.Env, data, cache_dir: str):
+    """The rollout model ``M``/``R`` of ``cfg.dynamics.name``: ``env``'s equations, or a learned
+    model fitted on ``data`` (or read from its cache in ``cache_dir``), whose rollouts draw
+    members with the run seed."""
     models = {
-        "equations": cartpole.TrueModel,
+        "equations": lambda: envs.EquationsModel(env),
         "learned": lambda: learned.build(
-            data, dynamics, cache_dir, torch.Generator().manual_seed(seed)
+            data, cfg.dynamics, cache_dir, torch.Generator().manual_seed(cfg.seed), env
         ),
     }
-    return models[dynamics["name"]]()
+    return models[cfg.dynamics.name]()
+
+
+def probe_grid(env: envs.Env) -> dict[str, np.ndarray]:
+    """What ``probe/grid.npz`` holds besides the swept values: the variable and the actions."""
+    return {
+        "variable": np.array(env.state_names[env.probe.variable]),
+        "label": np.array(env.probe.label),
+        "actions": np.arange(env.n_actions),
+        "action_names": np.array(env.action_names),
+    }
 
 
 def _state_to_dict(state: LoopState) -> dict:
@@ -176,25 +142,26 @@ def _raise_terminated(signum, frame):
 
 def run(cfg: DictConfig, job: JobInfo = JobInfo()) -> str | None:
     """Run (or skip, or continue) the experiment of ``cfg``; returns the MLflow run id."""
-    validate(cfg)
+    c = typed(cfg)  # validated: every range checked before any work
     plain = as_plain(cfg)
-    kwargs = settings(plain)
-    torch.set_num_threads(plain["threads"])
+    env = envs.get(c.env.name)
+    torch.set_num_threads(c.threads)
 
-    uri = tracking.resolve_uri(plain["tracking"]["uri"], PROJECT_ROOT)
-    client, experiment_id = tracking.connect(uri, plain["tracking"]["experiment"])
+    uri = tracking.resolve_uri(c.tracking.uri, PROJECT_ROOT)
+    client, experiment_id = tracking.connect(uri, c.tracking.experiment)
     key = run_key(plain)
     tags = {
-        "mode": kwargs["mode"],
-        "seed": str(plain["seed"]),
-        "dynamics": plain["dynamics"]["name"],
+        "mode": str(c.mode),
+        "seed": str(c.seed),
+        "env": env.name,
+        "dynamics": c.dynamics.name,
         "sweep": job.sweep_dir,
         "job": str(job.job_num),
         "run_key": key,
         "code_version": code_version(),
         "git_commit": git_commit(),
     }
-    found = tracking.find_run(client, experiment_id, key) if plain["resume"] == "auto" else None
+    found = tracking.find_run(client, experiment_id, key) if c.resume == "auto" else None
     if found is not None and found[1] == tracking.FINISHED:
         log.info(
             "skip %s: run %s with the same config and code already FINISHED (resume=never reruns)",
@@ -203,9 +170,9 @@ def run(cfg: DictConfig, job: JobInfo = JobInfo()) -> str | None:
         )
         return found[0]
 
-    ds = plain["dataset"]
-    data = load_or_collect(ds["cache_dir"], ds["size"], ds["seed"])
-    model = make_model(plain["dynamics"], data, ds["cache_dir"], plain["seed"])
+    ds = c.dataset
+    data = load_or_collect(env, ds.cache_dir, ds.size, ds.seed)
+    model = make_model(c, env, data, ds.cache_dir)
     is_learned = isinstance(model, learned.LearnedModel)
     model_metrics = learned.quality_metrics(model, data, model.seed) if is_learned else {}
 
@@ -229,8 +196,8 @@ def run(cfg: DictConfig, job: JobInfo = JobInfo()) -> str | None:
         metrics = result.metrics
         if is_learned:  # model quality: once (at step 0), and the policy-value gap per iteration
             extra = learned.iteration_metrics(
-                model, result.q_state, kwargs["network"], data, metrics["policy_value"],
-                kwargs["rollout"], kwargs["backend"],
+                model, result.q_state, c.network, data, metrics["policy_value"], c.rollout,
+                c.backend,
             )  # fmt: skip
             metrics = {**metrics, **extra, **(model_metrics if i == 0 else {})}
         run_log.log_iteration(i, metrics)
@@ -247,11 +214,9 @@ def run(cfg: DictConfig, job: JobInfo = JobInfo()) -> str | None:
         if job.hydra_dir is not None and job.hydra_dir.is_dir():
             run_log.log_dir(job.hydra_dir, "hydra")
         if resume_state is None:
-            probe = probe_states(kwargs["probe"].points, kwargs["probe"].theta_max)
-            run_log.log_arrays(
-                {"theta": probe[:, 2].numpy(), "actions": np.array([0, 1])}, "probe/grid.npz"
-            )
-        run_loop(data, model=model, on_iteration=on_iteration, resume=resume_state, **kwargs)
+            values = env.probe.states(c.eval.probe_points)[:, env.probe.variable]
+            run_log.log_arrays({"values": values.numpy(), **probe_grid(env)}, "probe/grid.npz")
+        run_loop(data, c, env=env, model=model, on_iteration=on_iteration, resume=resume_state)
     except BaseException as err:
         # Ctrl-C, SIGTERM, or submitit's exit after requeueing a preempted job: KILLED; an
         # error: FAILED. Either way the next launch continues the run from its last iteration.

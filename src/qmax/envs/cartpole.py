@@ -1,17 +1,21 @@
-"""Batched cart-pole dynamics, the paper's reward and termination (Gymnasium ``CartPole-v1``).
+"""Cart-pole (Gymnasium ``CartPole-v1``): batched dynamics, the paper's reward, termination.
 
-All functions are pure and batched over leading dimensions; states are float64 tensors
+All torch functions are pure and batched over leading dimensions; states are float64 tensors
 ``(..., 4)`` ordered ``(x, x_dot, theta, theta_dot)``; actions are integer tensors ``(...)`` with
 0 = push left, 1 = push right. The physical constants live here once (they are the environment's
-definition, not experiment settings).
+definition, not experiment settings). The ``*_nb`` functions are the compiled twins used by
+:mod:`qmax.kernels` (the same expressions, one state at a time).
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
+import numpy as np
 import torch
+from numba import njit
+
+from qmax.envs.base import Env, Probe
 
 GRAVITY = 9.8
 MASS_CART = 1.0
@@ -70,30 +74,71 @@ def terminal(s: torch.Tensor) -> torch.Tensor:
     return (s[..., 0].abs() > X_THRESHOLD) | (s[..., 2].abs() > THETA_THRESHOLD)
 
 
-@dataclass(frozen=True)
-class Transition:
-    """What a transition model returns for a batch of ``(s_t, a_t)``."""
-
-    s_tp1: torch.Tensor  # (N, 4) float64
-    r_t: torch.Tensor  # (N,) float64, reward of the transition, computed on s_tp1
-    terminal_t: torch.Tensor  # (N,) bool, s_tp1 is terminal
-
-
-class TrueModel:
-    """The true cart-pole equations as a transition model ``M`` with reward ``R``.
-
-    A transition model is any callable ``model(s_t, a_t) -> Transition``; rollouts and the
-    evaluator only see that interface, so a learned model can stand in for this one.
-    """
-
-    name = "true"
-
-    def __call__(self, s_t: torch.Tensor, a_t: torch.Tensor) -> Transition:
-        s_tp1 = step(s_t, a_t)
-        return Transition(s_tp1=s_tp1, r_t=reward(s_tp1), terminal_t=terminal(s_tp1))
-
-
 def reset_states(n: int, generator: torch.Generator) -> torch.Tensor:
     """``n`` start states from CartPole-v1's reset distribution, uniform(-0.05, 0.05)^4. (n, 4)."""
     u = torch.rand((n, 4), generator=generator, dtype=torch.float64)
     return (2.0 * u - 1.0) * RESET_BOUND
+
+
+# -- compiled twins (numba): one state (4,) float64 at a time ------------------------------------
+@njit(cache=True, nogil=True)
+def step_nb(s, a, out):
+    """:func:`step` for one state ``s`` (4,), written into ``out`` (4,)."""
+    x, x_dot, theta, theta_dot = s[0], s[1], s[2], s[3]
+    force = FORCE_MAG if a == 1 else -FORCE_MAG
+    costheta = math.cos(theta)
+    sintheta = math.sin(theta)
+    temp = (force + POLEMASS_LENGTH * (theta_dot * theta_dot) * sintheta) / TOTAL_MASS
+    thetaacc = (GRAVITY * sintheta - costheta * temp) / (
+        HALF_LENGTH * (4.0 / 3.0 - MASS_POLE * (costheta * costheta) / TOTAL_MASS)
+    )
+    xacc = temp - POLEMASS_LENGTH * thetaacc * costheta / TOTAL_MASS
+    out[0] = x + TAU * x_dot
+    out[1] = x_dot + TAU * xacc
+    out[2] = theta + TAU * theta_dot
+    out[3] = theta_dot + TAU * thetaacc
+
+
+@njit(cache=True, nogil=True)
+def reward_nb(s, a, s_next):
+    """:func:`reward` of one transition (it depends on ``s_next`` only)."""
+    xs = s_next[0] / X_THRESHOLD
+    ts = s_next[2] / REWARD_THETA_SCALE
+    return (2.0 - xs * xs - ts * ts) / 2.0
+
+
+@njit(cache=True, nogil=True)
+def terminal_nb(s):
+    """:func:`terminal` of one state."""
+    return abs(s[0]) > X_THRESHOLD or abs(s[2]) > THETA_THRESHOLD
+
+
+def _set_state(env, s: np.ndarray) -> None:
+    env.state = np.array(s, dtype=np.float64)
+    env.steps_beyond_terminated = None  # a fresh step, whatever came before
+
+
+ENV = Env(
+    name="cartpole",
+    gym_id="CartPole-v1",
+    state_names=("x", "x_dot", "theta", "theta_dot"),
+    action_names=("push left", "push right"),
+    success="survive",
+    reward_definition=REWARD_DEFINITION,
+    step=step,
+    reward=lambda s_t, a_t, s_tp1: reward(s_tp1),
+    terminal=terminal,
+    reset_states=reset_states,
+    probe=Probe(
+        variable=2,
+        low=-REWARD_THETA_SCALE,
+        high=REWARD_THETA_SCALE,
+        fixed=(0.0, 0.0, 0.0, 0.0),
+        label="pole angle theta (rad)",
+    ),
+    get_state=lambda env: np.array(env.state, dtype=np.float64),
+    set_state=_set_state,
+    jit_step=step_nb,
+    jit_reward=reward_nb,
+    jit_terminal=terminal_nb,
+)

@@ -1,0 +1,107 @@
+"""What an environment supplies to the learner, as data plus pure functions (gymnax-style).
+
+An :class:`Env` bundles one environment's definition: its dimensions and names, the batched
+float64 torch functions ``step``, ``reward`` and ``terminal`` (the rollout model ``M``/``R`` of
+``dynamics=equations``), their compiled (numba) twins for the kernels, the reset distribution,
+what success means, the Figure-1 probe, and how to read and write the state of the matching
+Gymnasium environment (data collection and verification). The learner asks an ``Env`` for these
+and never names a particular environment.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+
+SUCCESS = (
+    "survive",
+    "goal",
+)  # survive: non-terminal for eval.steps steps; goal: terminal within them
+
+
+@dataclass(frozen=True)
+class Transition:
+    """What a transition model returns for a batch of ``(s_t, a_t)``."""
+
+    s_tp1: torch.Tensor  # (N, d) float64
+    r_t: torch.Tensor  # (N,) float64, reward of the transition
+    terminal_t: torch.Tensor  # (N,) bool, s_tp1 is terminal
+
+
+@dataclass(frozen=True)
+class Probe:
+    """Figure 1's probe: state variable ``variable`` swept over ``[low, high]``, the others at
+    ``fixed`` (a full state vector whose entry ``variable`` is ignored)."""
+
+    variable: int
+    low: float
+    high: float
+    fixed: tuple[float, ...]
+    label: str  # axis label of the swept variable
+
+    def states(self, points: int) -> torch.Tensor:
+        """``points`` states evenly spaced along the swept variable: (P, d) float64."""
+        s = torch.tensor(self.fixed, dtype=torch.float64).repeat(points, 1)
+        s[:, self.variable] = torch.linspace(self.low, self.high, points, dtype=torch.float64)
+        return s
+
+
+@dataclass(frozen=True)
+class Env:
+    """One environment's definition (see the module docstring). Instances live in the env modules."""
+
+    name: str  # the `env` config group's option
+    gym_id: str  # gymnasium.make id: data collection and verification
+    state_names: tuple[str, ...]  # internal state variables, in order
+    action_names: tuple[str, ...]  # action a is action_names[a]
+    success: str  # one of SUCCESS
+    reward_definition: str  # the reward in words (dataset cache metadata, docs)
+    step: Callable[[torch.Tensor, torch.Tensor], torch.Tensor]  # (N, d), (N,) -> (N, d)
+    reward: Callable[
+        [torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor
+    ]  # s_t, a_t, s_tp1 -> (N,)
+    terminal: Callable[[torch.Tensor], torch.Tensor]  # (N, d) -> (N,) bool
+    reset_states: Callable[[int, torch.Generator], torch.Tensor]  # n, generator -> (n, d)
+    probe: Probe
+    get_state: Callable[[Any], np.ndarray]  # gymnasium env.unwrapped -> (d,) float64
+    set_state: Callable[[Any, np.ndarray], None]  # write (d,) float64 into env.unwrapped
+    # compiled twins (numba, one state at a time): step(s, a, out) -> None,
+    # reward(s, a, s_next) -> float, terminal(s) -> bool
+    jit_step: Any
+    jit_reward: Any
+    jit_terminal: Any
+
+    @property
+    def state_dim(self) -> int:
+        return len(self.state_names)
+
+    @property
+    def n_actions(self) -> int:
+        return len(self.action_names)
+
+    def __post_init__(self):
+        if self.success not in SUCCESS:
+            raise ValueError(f"{self.name}: success must be one of {SUCCESS}, got {self.success!r}")
+
+
+class EquationsModel:
+    """An environment's true equations as the transition model ``M`` with reward ``R``.
+
+    A transition model is any callable ``model(s_t, a_t) -> Transition``; rollouts and the
+    evaluator only see that interface, so a learned model can stand in for this one.
+    """
+
+    name = "equations"
+
+    def __init__(self, env: Env):
+        self.env = env
+
+    def __call__(self, s_t: torch.Tensor, a_t: torch.Tensor) -> Transition:
+        s_tp1 = self.env.step(s_t, a_t)
+        return Transition(
+            s_tp1=s_tp1, r_t=self.env.reward(s_t, a_t, s_tp1), terminal_t=self.env.terminal(s_tp1)
+        )
