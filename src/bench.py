@@ -1,7 +1,13 @@
 """Benchmark: qmax's hot paths against a straightforward PyTorch implementation, in one process.
 
-    python src/bench.py            # the paper's settings (about 3-5 minutes on 2 cores)
+    python src/bench.py            # cart-pole, the paper's settings (about 3-5 minutes on 2 cores)
     python src/bench.py --quick    # smaller workloads, for a first look (about 1 minute)
+    python src/bench.py --env cartpole --env acrobot --env mountaincar   # every environment
+
+Each environment runs with its own protocol (``conf/env/<name>.yaml``: horizon, evaluation
+length, probe size) on 20,000 random-policy transitions (``--quick``: smaller), and gets its own
+table: compiled (numba) against our torch path and against the reference, all measured in this
+run.
 
 The reference is written the way a user would first write it: an ``nn.Module``, a shuffled
 ``DataLoader`` over a ``TensorDataset``, ``torch.optim.Adam`` stepped per mini-batch, early
@@ -24,48 +30,63 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from qmax import cartpole, targets  # noqa: E402
+from hydra import compose, initialize_config_dir  # noqa: E402
+from hydra.core.config_store import ConfigStore  # noqa: E402
+from omegaconf import OmegaConf  # noqa: E402
+
+from qmax import envs, targets  # noqa: E402
+from qmax.config import QmaxConfig, typed  # noqa: E402
 from qmax.data import collect  # noqa: E402
-from qmax.experiment import (  # noqa: E402
-    EvalSettings,
-    FitSettings,
-    NetworkSettings,
-    ProbeSettings,
-    RolloutSettings,
-    evaluate_greedy,
-    greedy_rollout_values,
-    probe_states,
-    run_loop,
-)
+from qmax.envs import EquationsModel  # noqa: E402
+from qmax.experiment import evaluate_greedy, greedy_rollout_values, run_loop  # noqa: E402
 from qmax.fit import fit, split_indices  # noqa: E402
 from qmax.networks import QNetwork, inputs  # noqa: E402
 
-PAPER = {
-    "size": 20000,
-    "horizon": 500,
-    "gamma": 0.99,
-    "episodes": 1000,
-    "steps": 5000,
-    "probe": 10000,
-    "patience": 50,
-    "max_epochs": 1000,
-}
-QUICK = {**PAPER, "size": 5000, "horizon": 200, "episodes": 200, "steps": 2000, "probe": 2000}
+ROOT = Path(__file__).resolve().parents[1]
+# --quick: smaller workloads (otherwise each env's own protocol from conf/, 20,000 transitions)
+QUICK = ("dataset.size=5000", "rollout.horizon=200", "eval.episodes=200", "eval.steps=2000",
+         "eval.probe_points=2000")  # fmt: skip
+
+
+def workload(env_name: str, quick: bool) -> dict:
+    """The numbers of one env's protocol, from conf/ (composed as src/main.py does)."""
+    ConfigStore.instance().store(name="qmax_schema", node=QmaxConfig)
+    if not OmegaConf.has_resolver("project_root"):
+        OmegaConf.register_new_resolver("project_root", lambda: str(ROOT))
+    overrides = [f"env={env_name}", *(QUICK if quick else ())]
+    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+        c = typed(compose(config_name="config", overrides=overrides))
+    return {
+        "env": env_name,
+        "size": c.dataset.size,
+        "horizon": c.rollout.horizon,
+        "gamma": c.rollout.gamma,
+        "episodes": c.eval.episodes,
+        "steps": c.eval.steps,
+        "probe": c.eval.probe_points,
+        "patience": c.fit.patience,
+        "max_epochs": c.fit.max_epochs,
+        "overrides": overrides,
+    }
+
+
 ADAM = {"lr": 0.01, "betas": (0.9, 0.999), "eps": 1e-8}
 BATCH = 100
 
 
 # -- the reference: plain PyTorch, as a user would first write it -------------------------------
 class RefQ(torch.nn.Module):
-    def __init__(self):
+    def __init__(self, state_dim: int, n_actions: int):
         super().__init__()
+        self.n_actions = n_actions
         self.net = torch.nn.Sequential(
-            torch.nn.Linear(5, 64), torch.nn.ReLU(), torch.nn.Linear(64, 1)
+            torch.nn.Linear(state_dim + 1, 64), torch.nn.ReLU(), torch.nn.Linear(64, 1)
         )
 
     def forward(self, x):
@@ -74,13 +95,15 @@ class RefQ(torch.nn.Module):
     def greedy(self, s):
         with torch.no_grad():
             s32 = s.float()
-            q0 = self(torch.cat([s32, torch.zeros(len(s), 1)], 1))
-            q1 = self(torch.cat([s32, torch.ones(len(s), 1)], 1))
-            return (q1 > q0).long()
+            q = [
+                self(torch.cat([s32, torch.full((len(s), 1), float(a))], 1))
+                for a in range(self.n_actions)
+            ]
+            return torch.stack(q, 1).argmax(1)
 
 
 def ref_from(ours: QNetwork) -> RefQ:
-    ref = RefQ()
+    ref = RefQ(ours.state_dim, ours.n_actions)
     ref.net.load_state_dict(ours.state_dict())
     return ref
 
@@ -122,35 +145,37 @@ def ref_fit(model, x_tr, y_tr, x_va, y_va, patience, max_epochs, seed):
     return {"val_mse": best, "epochs": epoch, "steps": steps}
 
 
-def ref_rollout(policy, s, horizon, gamma, counter=None):
+def ref_rollout(env, policy, s, horizon, gamma, counter=None):
     value = torch.zeros(len(s), dtype=torch.float64)
     alive = torch.ones(len(s), dtype=torch.bool)
     for k in range(horizon):
         if counter is not None:
             counter[0] += int(alive.sum())
-        s_next = cartpole.step(s, policy(s))
-        value += torch.where(alive, gamma**k * cartpole.reward(s_next), 0.0)
-        alive &= ~cartpole.terminal(s_next)
+        a = policy(s)
+        s_next = env.step(s, a)
+        value += torch.where(alive, gamma**k * env.reward(s, a, s_next), 0.0)
+        alive &= ~env.terminal(s_next)
         s = s_next
         if not alive.any():
             break
     return value
 
 
-def ref_evaluate(policy, start, steps, counter=None):
+def ref_evaluate(env, policy, start, steps, counter=None):
     s = start
     alive = torch.ones(len(s), dtype=torch.bool)
     lengths = torch.full((len(s),), steps)
     for t in range(1, steps + 1):
         if counter is not None:
             counter[0] += int(alive.sum())
-        s = cartpole.step(s, policy(s))
-        ended = alive & cartpole.terminal(s)
+        s = env.step(s, policy(s))
+        ended = alive & env.terminal(s)
         lengths[ended] = t
         alive &= ~ended
         if not alive.any():
             break
-    return float(alive.double().mean()), float(lengths.double().mean())
+    success = ~alive if env.success == "goal" else alive
+    return float(success.double().mean()), float(lengths.double().mean())
 
 
 # -- timing -------------------------------------------------------------------------------------
@@ -162,62 +187,50 @@ def timed(fn):
 
 
 def setup(w):
-    """The dataset and a policy that balances: the most successful of our first 6 iterations.
+    """The env, its dataset and our best policy: the most successful of our first 6 iterations.
 
-    A policy that balances is the expensive case: its rollouts and episodes run to the end.
+    A policy that succeeds is the expensive case for cart-pole (its rollouts and episodes run to
+    the end); for the goal tasks a failing one is (it never stops early).
     """
-    data = collect(w["size"], 0)
-    results = run_loop(
-        data,
-        mode="max",
-        model=cartpole.TrueModel(),
-        network=NetworkSettings((64,), "relu"),
-        fit_settings=FitSettings(
-            **ADAM,
-            batch_size=BATCH,
-            patience=w["patience"],
-            max_epochs=w["max_epochs"],
-            val_fraction=0.3,
-            warm_start=True,
-        ),
-        rollout=RolloutSettings(w["horizon"], w["gamma"]),
-        evaluation=EvalSettings(w["episodes"], w["steps"], 0),
-        probe=ProbeSettings(w["probe"], 0.2095),
-        iterations=6,
-        seed=0,
-        backend="numba",
-    )
-    net = QNetwork((64,), "relu", torch.Generator().manual_seed(0))
+    env = envs.get(w["env"])
+    data = collect(env, w["size"], 0)
+    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+        cfg = typed(compose(config_name="config", overrides=[*w["overrides"], "iterations=6"]))
+    results = run_loop(data, cfg, env=env, model=EquationsModel(env))
+    shape = {"state_dim": env.state_dim, "n_actions": env.n_actions}
+    net = QNetwork((64,), "relu", torch.Generator().manual_seed(0), **shape)
     net.load_state_dict(max(results, key=lambda r: r.metrics["success_rate"]).q_state)
-    return data, net
+    return env, data, net
 
 
-def one_iteration_ours(data, net, w, backend, start, probe_s):
+def probe_next(env, probe_s):
+    """Every action from the probe states: the next states (A P, d) and their terminal flags."""
+    s = probe_s.repeat(env.n_actions, 1)
+    a = torch.arange(env.n_actions).repeat_interleave(len(probe_s))
+    s_next = env.step(s, a)
+    return s_next, env.terminal(s_next)
+
+
+def one_iteration_ours(env, data, net, w, backend, start, probe_s):
     """Rollouts (data + probe), max targets, evaluation and the next fit: one iteration."""
     t = {}
     live = ~data.terminal_t
-    settings = RolloutSettings(w["horizon"], w["gamma"])
+    rollout = SimpleNamespace(horizon=w["horizon"], gamma=w["gamma"])
+    model = EquationsModel(env)
     v = torch.zeros(len(data), dtype=torch.float64)
     (v_live, t["rollout"]) = timed(
-        lambda: greedy_rollout_values(
-            cartpole.TrueModel(), net, data.s_tp1[live], settings, backend
-        )
+        lambda: greedy_rollout_values(model, net, data.s_tp1[live], rollout, backend)
     )
     v[live] = v_live
-    probe_tr = [cartpole.step(probe_s, torch.full((len(probe_s),), a)) for a in (0, 1)]
-    probe_next = torch.cat(probe_tr)
-    _, t["probe"] = timed(
-        lambda: greedy_rollout_values(
-            cartpole.TrueModel(), net, probe_next[~cartpole.terminal(probe_next)], settings, backend
-        )
-    )
+    nxt, term = probe_next(env, probe_s)
+    _, t["probe"] = timed(lambda: greedy_rollout_values(model, net, nxt[~term], rollout, backend))
     y, _ = targets.max_target(data.r_t, v, None, data.terminal_t, w["gamma"])
-    ev, t["eval"] = timed(lambda: evaluate_greedy(net, start, w["steps"], backend))
+    ev, t["eval"] = timed(lambda: evaluate_greedy(env, net, start, w["steps"], backend))
     g = torch.Generator().manual_seed(0)
     tr, va = split_indices(len(data), 0.3, g)
     x = inputs(data.s_t, data.a_t)
     y32 = y.float()
-    net2 = QNetwork((64,), "relu", g)
+    net2 = QNetwork((64,), "relu", g, state_dim=env.state_dim, n_actions=env.n_actions)
     net2.flat.copy_(net.flat)
     res, t["fit"] = timed(
         lambda: fit(
@@ -244,24 +257,24 @@ def one_iteration_ours(data, net, w, backend, start, probe_s):
     return out, t
 
 
-def one_iteration_ref(data, net, w, start, probe_s):
+def one_iteration_ref(env, data, net, w, start, probe_s):
     t = {}
     counts = ([0], [0])  # state-steps simulated by the data rollouts and by the evaluation
     ref = ref_from(net)
     live = ~data.terminal_t
     v = torch.zeros(len(data), dtype=torch.float64)
     v_live, t["rollout"] = timed(
-        lambda: ref_rollout(ref.greedy, data.s_tp1[live], w["horizon"], w["gamma"], counts[0])
+        lambda: ref_rollout(env, ref.greedy, data.s_tp1[live], w["horizon"], w["gamma"], counts[0])
     )
     v[live] = v_live
-    probe_next = torch.cat([cartpole.step(probe_s, torch.full((len(probe_s),), a)) for a in (0, 1)])
+    nxt, term = probe_next(env, probe_s)
     _, t["probe"] = timed(
-        lambda: ref_rollout(
-            ref.greedy, probe_next[~cartpole.terminal(probe_next)], w["horizon"], w["gamma"]
-        )
+        lambda: ref_rollout(env, ref.greedy, nxt[~term], w["horizon"], w["gamma"])
     )
     y = torch.where(data.terminal_t, data.r_t, data.r_t + w["gamma"] * v)
-    (success, _), t["eval"] = timed(lambda: ref_evaluate(ref.greedy, start, w["steps"], counts[1]))
+    (success, _), t["eval"] = timed(
+        lambda: ref_evaluate(env, ref.greedy, start, w["steps"], counts[1])
+    )
     g = torch.Generator().manual_seed(0)
     tr, va = split_indices(len(data), 0.3, g)
     x = inputs(data.s_t, data.a_t)
@@ -279,47 +292,40 @@ def one_iteration_ref(data, net, w, start, probe_s):
     return out, t
 
 
-def peak_memory_mib(quick: bool) -> float:
-    """Peak RSS of a fresh process running one smoke-free iteration of ours (a job's footprint)."""
+def peak_memory_mib(env_name: str, quick: bool) -> float:
+    """Peak RSS of a fresh process running one iteration of ours (a job's footprint)."""
     code = (
         "import sys, resource; sys.argv=['bench']; sys.path.insert(0, 'src');"
         "import bench, torch; torch.set_num_threads(1);"
-        f"w = bench.QUICK if {quick} else bench.PAPER;"
-        "data, net = bench.setup(w);"
-        "start = bench.cartpole.reset_states(w['episodes'], torch.Generator().manual_seed(0));"
-        "bench.one_iteration_ours(data, net, w, 'numba', start, bench.probe_states(w['probe'], 0.2095));"
+        f"w = bench.workload({env_name!r}, {quick});"
+        "env, data, net = bench.setup(w);"
+        "start = env.reset_states(w['episodes'], torch.Generator().manual_seed(0));"
+        "bench.one_iteration_ours(env, data, net, w, 'numba', start, env.probe.states(w['probe']));"
         "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)"
     )
     out = subprocess.run(
-        [sys.executable, "-c", code],
-        capture_output=True,
-        text=True,
-        check=True,
-        cwd=Path(__file__).parent.parent,
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=ROOT
     )
     return int(out.stdout.strip().splitlines()[-1]) / 1024
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+def bench_env(env_name: str, quick: bool) -> dict:
+    """One environment's table: the reference, our torch path and our compiled path."""
+    w = workload(env_name, quick)
+    print(
+        f"\n===== {env_name} =====\nworkload: {json.dumps({k: v for k, v in w.items() if k != 'overrides'})}"
     )
-    parser.add_argument("--quick", action="store_true", help="smaller workloads")
-    parser.add_argument("--json", type=Path, help="also write the figures to this JSON file")
-    args = parser.parse_args()
-    torch.set_num_threads(1)
-    w = QUICK if args.quick else PAPER
-    print(f"workload: {json.dumps(w)}")
-    data, net = setup(w)
-    start = cartpole.reset_states(w["episodes"], torch.Generator().manual_seed(0))
-    probe_s = probe_states(w["probe"], 0.2095)
+    env, data, net = setup(w)
+    start = env.reset_states(w["episodes"], torch.Generator().manual_seed(0))
+    probe_s = env.probe.states(w["probe"])
 
     one_iteration_ours(
-        data, net, {**w, "horizon": 2, "steps": 2, "max_epochs": 1}, "numba", start[:2], probe_s[:2]
-    )  # compile
-    ours, t_ours = one_iteration_ours(data, net, w, "numba", start, probe_s)
-    ours_t, t_ours_t = one_iteration_ours(data, net, w, "torch", start, probe_s)
-    ref, t_ref = one_iteration_ref(data, net, w, start, probe_s)
+        env, data, net, {**w, "horizon": 2, "steps": 2, "max_epochs": 1}, "numba", start[:2],
+        probe_s[:2],
+    )  # compile  # fmt: skip
+    ours, t_ours = one_iteration_ours(env, data, net, w, "numba", start, probe_s)
+    ours_t, t_ours_t = one_iteration_ours(env, data, net, w, "torch", start, probe_s)
+    ref, t_ref = one_iteration_ref(env, data, net, w, start, probe_s)
 
     # State-steps actually simulated, counted by the reference (the same policy from the same
     # states takes the same steps, up to rare near-tie decisions).
@@ -331,11 +337,13 @@ def main() -> None:
         ("one iteration: seconds", sum(t_ref.values()), sum(t_ours_t.values()), sum(t_ours.values())),
     ]  # fmt: skip
     print(
-        f"\n{'figure':44s} {'reference':>12s} {'ours(torch)':>12s} {'ours(numba)':>12s} {'ratio numba/ref':>16s}"
+        f"\n{'figure':40s} {'reference':>11s} {'ours(torch)':>11s} {'ours(numba)':>11s}"
+        f" {'numba/ref':>10s} {'numba/torch':>11s}"
     )
     for name, r, ot, on in rows:
-        ratio = r / on if "seconds" in name else on / r
-        print(f"{name:44s} {r:12.4g} {ot:12.4g} {on:12.4g} {ratio:15.1f}x")
+        inverse = "seconds" in name
+        ratio_ref, ratio_torch = (r / on, ot / on) if inverse else (on / r, on / ot)
+        print(f"{name:40s} {r:11.4g} {ot:11.4g} {on:11.4g} {ratio_ref:9.1f}x {ratio_torch:10.1f}x")
     print("\nphase seconds (reference | ours torch | ours numba):")
     for k in t_ref:
         print(f"  {k:8s} {t_ref[k]:8.2f} | {t_ours_t[k]:8.2f} | {t_ours[k]:8.2f}")
@@ -343,27 +351,33 @@ def main() -> None:
     print(f"  simulated: {n_roll} data-rollout state-steps, {n_eval} evaluation episode-steps")
     for k in ("target_mean", "success_rate", "val_mse", "epochs", "steps"):
         print(f"  {k:12s} {ref[k]:12.5g} | {ours_t[k]:12.5g} | {ours[k]:12.5g}")
-    mem = peak_memory_mib(args.quick)
+    mem = peak_memory_mib(env_name, quick)
     print(f"\npeak memory of one job (RSS, one iteration, numba backend): {mem:.0f} MiB")
+    return {
+        "workload": w, "rows": rows, "t_ref": t_ref, "t_ours_torch": t_ours_t,
+        "t_ours_numba": t_ours, "ref": ref, "ours_torch": ours_t, "ours_numba": ours,
+        "peak_mib": mem,
+    }  # fmt: skip
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--quick", action="store_true", help="smaller workloads")
+    parser.add_argument(
+        "--env", action="append", choices=sorted(envs.ENVS), default=None,
+        help="environment to benchmark (repeat for several, one table each; default: cartpole)",
+    )  # fmt: skip
+    parser.add_argument("--json", type=Path, help="also write the figures to this JSON file")
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    results = {name: bench_env(name, args.quick) for name in args.env or ["cartpole"]}
     print(
-        f"this process's peak RSS: {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MiB"
+        f"\nthis process's peak RSS: {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MiB"
     )
     if args.json:
-        args.json.write_text(
-            json.dumps(
-                {
-                    "rows": rows,
-                    "t_ref": t_ref,
-                    "t_ours_torch": t_ours_t,
-                    "t_ours_numba": t_ours,
-                    "ref": ref,
-                    "ours_torch": ours_t,
-                    "ours_numba": ours,
-                    "peak_mib": mem,
-                },
-                indent=2,
-            )
-        )
+        args.json.write_text(json.dumps(results, indent=2))
 
 
 if __name__ == "__main__":

@@ -60,7 +60,7 @@ def test_greedy_kernel_matches_torch_where_the_action_gap_is_not_a_rounding_tie(
     clear = action_gap(q) > 1e-5
     assert clear.float().mean() > 0.95
     flat, n_h, act, n_a = kernels._layout(net)
-    scratch = np.empty(n_a, np.float32)
+    scratch = np.empty(n_h, np.float32)
     rows = s[clear][:2000]
     ours = torch.tensor(
         [kernels._greedy(flat, n_h, act, n_a, row, scratch) for row in rows.numpy()]

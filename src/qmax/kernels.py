@@ -161,62 +161,40 @@ class EpochRunner:
 
 # -- greedy policy, per state ------------------------------------------------------------------
 @njit(cache=True, nogil=True, fastmath=True)
-def _greedy(flat, n_h, act, n_a, s, q):
-    """``argmax_a Q([s, a])`` for one state ``s`` (d,); ties to the lowest action. ``q`` (A,) is
-    scratch. Float32 network arithmetic; the output bias is left out (it does not move the max).
-    Two actions keep their sums in scalars (the compiler vectorises that loop over units).
+def _greedy(flat, n_h, act, n_a, s, h):
+    """``argmax_a Q([s, a])`` for one state ``s`` (d,); ties to the lowest action.
+
+    ``h`` (n_h,) float32 is scratch for the shared part of the hidden layer,
+    ``h_j = b1_j + sum_k s_k W1_kj``; action ``a`` adds ``a W1_dj`` before the activation, and
+    ``Q(s, a) = sum_j act(h_j + a W1_dj) w2_j`` (the output bias is left out: it does not move
+    the max). Float32 arithmetic, as the torch network; every loop runs over contiguous slices
+    of ``flat`` (one per weight row), so it vectorises.
     """
     d = s.shape[0]
     o_b1 = (d + 1) * n_h
     o_w2 = o_b1 + n_h
-    if n_a == 2 and d == 4:
-        # The paper's network, written out as before the environment seam: with fastmath the
-        # compiler's summation order depends on the expression's form, and this form keeps the
-        # cart-pole numbers of earlier versions bit for bit.
-        s0 = np.float32(s[0])
-        s1 = np.float32(s[1])
-        s2 = np.float32(s[2])
-        s3 = np.float32(s[3])
-        q0 = np.float32(0.0)
-        q1 = np.float32(0.0)
-        for j in range(n_h):
-            base = (
-                flat[o_b1 + j]
-                + s0 * flat[j]
-                + s1 * flat[n_h + j]
-                + s2 * flat[2 * n_h + j]
-                + s3 * flat[3 * n_h + j]
-            )
-            h1 = base + flat[4 * n_h + j]
-            if act == 0:
-                h0 = base if base > 0 else np.float32(0.0)
-                h1 = h1 if h1 > 0 else np.float32(0.0)
-            else:
-                h0 = np.float32(math.tanh(base))
-                h1 = np.float32(math.tanh(h1))
-            w = flat[o_w2 + j]
-            q0 += h0 * w
-            q1 += h1 * w
-        return 1 if q1 > q0 else 0
-    for a in range(n_a):
-        q[a] = np.float32(0.0)
+    b1 = flat[o_b1:o_w2]
     for j in range(n_h):
-        base = flat[o_b1 + j]
-        for k in range(d):
-            base += np.float32(s[k]) * flat[k * n_h + j]
-        w_a = flat[d * n_h + j]
-        w = flat[o_w2 + j]
-        for a in range(n_a):
-            h = base + np.float32(a) * w_a if a > 0 else base
-            if act == 0:
-                h = h if h > 0 else np.float32(0.0)
-            else:
-                h = np.float32(math.tanh(h))
-            q[a] += h * w
-    best = 0
-    for a in range(1, n_a):
-        if q[a] > q[best]:
-            best = a
+        h[j] = b1[j]
+    for k in range(d):
+        s_k = np.float32(s[k])
+        w_k = flat[k * n_h : (k + 1) * n_h]
+        for j in range(n_h):
+            h[j] += s_k * w_k[j]
+    w_a = flat[d * n_h : (d + 1) * n_h]
+    w2 = flat[o_w2 : o_w2 + n_h]
+    best, best_q = 0, np.float32(0.0)
+    for a in range(n_a):
+        f_a = np.float32(a)
+        q = np.float32(0.0)
+        if act == RELU:
+            for j in range(n_h):
+                q += max(h[j] + f_a * w_a[j], np.float32(0.0)) * w2[j]
+        else:
+            for j in range(n_h):
+                q += np.float32(math.tanh(h[j] + f_a * w_a[j])) * w2[j]
+        if a == 0 or q > best_q:
+            best, best_q = a, q
     return best
 
 
@@ -239,14 +217,14 @@ def for_env(env: Env) -> EnvKernels:
         out = np.zeros(n, np.float64)
         s = np.empty(d, np.float64)
         s_next = np.empty(d, np.float64)
-        q = np.empty(n_a, np.float32)
+        h = np.empty(n_h, np.float32)
         for r in range(n):
             for k in range(d):
                 s[k] = s_0[r, k]
             value = 0.0
             discount = 1.0
             for _ in range(horizon):
-                a = _greedy(flat, n_h, act, n_a, s, q)
+                a = _greedy(flat, n_h, act, n_a, s, h)
                 step(s, a, s_next)
                 value += discount * reward(s, a, s_next)
                 discount *= gamma
@@ -263,12 +241,12 @@ def for_env(env: Env) -> EnvKernels:
         terminated = np.zeros(n, np.bool_)
         s = np.empty(d, np.float64)
         s_next = np.empty(d, np.float64)
-        q = np.empty(n_a, np.float32)
+        h = np.empty(n_h, np.float32)
         for r in range(n):
             for k in range(d):
                 s[k] = s_0[r, k]
             for t in range(1, steps + 1):
-                a = _greedy(flat, n_h, act, n_a, s, q)
+                a = _greedy(flat, n_h, act, n_a, s, h)
                 step(s, a, s_next)
                 if terminal(s_next):
                     lengths[r] = t
