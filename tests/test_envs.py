@@ -13,6 +13,8 @@ import pytest
 import torch
 
 from qmax.envs import ENVS, EquationsModel, acrobot, mountaincar
+from qmax.experiment import evaluate_greedy
+from qmax.networks import QNetwork
 
 NAMES = sorted(ENVS)
 SUCCESS_OF = {"cartpole": "survive", "acrobot": "goal", "mountaincar": "goal"}
@@ -383,3 +385,50 @@ def test_mountaincar_hand_values():
     s_next = mountaincar.step(s, torch.tensor([0, 2]))
     assert s_next[0].tolist() == [-1.2, 0.0]
     assert s_next[1].tolist() == [x + 0.07, 0.07]
+
+
+def energy_pumping_net(env, variable: int, gain: float = 100.0) -> QNetwork:
+    """A one-hidden-layer Q-network whose greedy policy pushes with the velocity ``s[variable]``
+    (acrobot: the torque follows dtheta2):
+    ``Q(s, a) = |x + a - 1|``, ``x = gain s[variable]`` (two ReLU units), so the last action wins
+    for ``x > 0`` and the first for ``x < 0``. It reaches the goal of both goal tasks."""
+    net = QNetwork(
+        (2,), "relu", torch.Generator().manual_seed(0), state_dim=env.state_dim, n_actions=3
+    )
+    net.flat.zero_()
+    w1, w2 = net.weights
+    b1, _ = net.biases
+    w1[variable] = torch.tensor([gain, -gain])
+    w1[env.state_dim] = torch.tensor([1.0, -1.0])  # the action input
+    b1.copy_(torch.tensor([-1.0, 1.0]))
+    w2.fill_(1.0)
+    return net
+
+
+def gymnasium_episode_length(env, start: np.ndarray, policy, max_steps: int) -> tuple[int, bool]:
+    """Episode length and whether it terminated, stepping ``gymnasium.make`` with ``policy``."""
+    gym_env = gymnasium.make(env.gym_id, max_episode_steps=max_steps)
+    gym_env.reset(seed=0)
+    env.set_state(gym_env.unwrapped, start)
+    for t in range(1, max_steps + 1):
+        state = torch.from_numpy(env.get_state(gym_env.unwrapped))
+        _, _, terminated, truncated, _ = gym_env.step(int(policy(state[None])[0]))
+        if terminated or truncated:
+            gym_env.close()
+            return t, terminated
+    raise AssertionError("Gymnasium's time limit did not end the episode")
+
+
+@pytest.mark.parametrize(("name", "variable"), [("acrobot", 3), ("mountaincar", 1)])
+def test_evaluator_episode_lengths_equal_gymnasium(name, variable):
+    env = ENVS[name]
+    net = energy_pumping_net(env, variable)
+    steps = 500 if name == "acrobot" else 200
+    start = env.reset_states(40, torch.Generator().manual_seed(7))
+    fast = evaluate_greedy(env, net, start, steps, "numba")
+    plain = evaluate_greedy(env, net, start, steps, "torch")
+    gym = [gymnasium_episode_length(env, s.numpy(), net.greedy, steps) for s in start]
+    assert fast.lengths.tolist() == [t for t, _ in gym] == plain.lengths.tolist()
+    assert fast.success_rate == plain.success_rate == np.mean([done for _, done in gym])
+    assert fast.success_rate > 0.5  # informative: most episodes reach the goal, at varied steps
+    assert len(set(fast.lengths.tolist())) > 5

@@ -29,6 +29,7 @@ from qmax.analysis.stats import (
     _sort_key_value,
     probe_iterations,
 )
+from qmax.config import NON_IDENTITY_KEYS
 
 PROJECT_ROOT = Path(__file__).resolve().parents[3]
 ANALYSIS_TAG = "qmax.analysis"  # tag of the analysis runs: never part of a sweep's data
@@ -52,7 +53,7 @@ METRIC_ORDER = (
     "time_iteration_s",
 )
 # Params allowed to differ between the runs of one analysis (what a sweep varies, where results go).
-IGNORED_PARAMS = ("seed", "mode", "tracking", "dataset.cache_dir", "resume", "threads")
+IGNORED_PARAMS = ("seed", "mode", "threads", *NON_IDENTITY_KEYS)
 RUN_COLUMNS = ("run_id", "run_name", "mode", "seed", "dynamics")
 # Figure 1's probe of the runs whose probe/grid.npz predates the probed variable's name and the
 # action names (cart-pole: the pole angle, two actions).
