@@ -20,4 +20,10 @@ seed: 0  # run seed: train/validation split, network initialisation, mini-batch 
 iterations: 100  # Q-iterations; policies pi_0 .. pi_{iterations-1} are evaluated
 resume: auto  # auto: skip a FINISHED run of the same config, continue an interrupted one; never: always a new run
 backend: numba  # numba: compiled kernels for the fit, rollouts and evaluation of a 1-hidden-layer network on the environment's equations (torch elsewhere); torch: plain tensor ops throughout
+fqi:  # remedies of the bootstrapped targets (mode=fqi only; these values are plain fqi). Q^- bootstraps.
+  double: false  # clipped double Q: two networks Q^A, Q^B (own init, same split, both fitted to y); y = r + gamma min_k Q^-_k(s', argmax_a Q^-_A(s', a)); pi = greedy(Q^A)
+  clip: false  # clip non-terminal targets to [min(r_min, 0) / (1 - gamma), max(r_max, 0) / (1 - gamma)] from the dataset's rewards (0: termination is absorbing)
+  target_every: 1  # Q^- (a target network) is refreshed to Q_i every this many iterations (1: Q^- = Q_i, plain fqi)
+  cql_alpha: 0.0  # discrete CQL: the fit's loss adds alpha * mean_t (logsumexp_a Q(s_t, a) - Q(s_t, a_t)) (torch path)
+  running_max: false  # point-wise max of the bootstrapped targets over the iterations: y_i = max(y_{i-1}, y)
 threads: 1  # torch intra-op threads per job (1: the tiny network gains nothing from more; run jobs in parallel instead)

@@ -110,6 +110,15 @@ class DatasetConfig:
 
 
 @dataclass
+class FqiConfig:
+    double: bool = MISSING
+    clip: bool = MISSING
+    target_every: int = MISSING
+    cql_alpha: float = MISSING
+    running_max: bool = MISSING
+
+
+@dataclass
 class TrackingConfig:
     uri: str | None = None
     experiment: str = MISSING
@@ -127,6 +136,7 @@ class QmaxConfig:
     eval: EvalConfig = field(default_factory=EvalConfig)
     dataset: DatasetConfig = field(default_factory=DatasetConfig)
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
+    fqi: FqiConfig = field(default_factory=FqiConfig)
     seed: int = MISSING
     iterations: int = MISSING
     resume: Resume = MISSING
@@ -192,7 +202,17 @@ _RULES: list[tuple[str, Any, str]] = [
     ("dataset.size", lambda v: v >= 10, "an integer >= 10"),
     ("dataset.seed", lambda v: v >= 0, "an integer >= 0"),
     ("tracking.experiment", lambda v: bool(v), "a non-empty name"),
+    ("fqi.target_every", lambda v: v >= 1, "an integer >= 1"),
+    ("fqi.cql_alpha", lambda v: v >= 0, "a number >= 0"),
 ]
+# The fqi remedies with the values that make them plain fqi: any other value needs mode=fqi.
+FQI_PLAIN = {
+    "double": False,
+    "clip": False,
+    "target_every": 1,
+    "cql_alpha": 0.0,
+    "running_max": False,
+}
 
 
 def _unknown_keys(node: dict, schema: dict, prefix: str = "") -> list[str]:
@@ -220,6 +240,14 @@ def validate(cfg: DictConfig) -> None:
         value = OmegaConf.select(cfg, key)
         if not ok(value):
             problems.append(f"{key}={value!r} is invalid: must be {allowed}")
+    if OmegaConf.select(cfg, "mode") != "fqi":
+        for key, plain in FQI_PLAIN.items():
+            value = OmegaConf.select(cfg, f"fqi.{key}")
+            if value != plain:
+                problems.append(
+                    f"fqi.{key}={value!r} is invalid with mode={OmegaConf.select(cfg, 'mode')}: "
+                    f"the fqi remedies apply to mode=fqi only (plain: {plain!r})"
+                )
     if OmegaConf.select(cfg, "dynamics.name") == "learned":
         for key, ok, allowed in _LEARNED_RULES:
             value = OmegaConf.select(cfg, key)

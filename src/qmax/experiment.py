@@ -57,10 +57,13 @@ class LoopState:
     q_flat: torch.Tensor  # parameters of Q_{next_iteration}
     fit: FitResult  # the fit that produced them
     fit_seconds: float
-    m_data: torch.Tensor | None  # running max m_{i} on the dataset's next states (max mode)
-    m_probe: torch.Tensor | None  # running max on the probe's next states (max mode)
+    m_data: torch.Tensor | None  # running max on the dataset: m_i (max mode), y_i (fqi.running_max)
+    m_probe: torch.Tensor | None  # the same on the probe's transitions
     greedy_prev: torch.Tensor | None  # pi_i(s_t) on the dataset, for `greedy_changed`
     generator_state: torch.Tensor = field(repr=False)
+    q_b_flat: torch.Tensor | None = None  # fqi.double: parameters of Q^B_{next_iteration}
+    boot_flat: torch.Tensor | None = None  # fqi.target_every > 1: the target network Q^-_A
+    boot_b_flat: torch.Tensor | None = None  # ... and Q^-_B with fqi.double
 
 
 def probe_transitions(model: Model, probe: torch.Tensor, n_actions: int) -> Transitions:
@@ -104,22 +107,43 @@ def next_state_values(
     return v
 
 
+@dataclass(frozen=True)
+class Bootstrap:
+    """What the bootstrapped targets of ``mode=fqi`` use at one iteration: the networks ``Q^-``
+    (``b`` only with ``fqi.double``) and the remedies of the ``fqi`` config node."""
+
+    a: QNetwork
+    b: QNetwork | None
+    clip: tuple[float, float] | None  # (low, high) with fqi.clip
+    running_max: bool
+
+
 def _target(
     mode: str,
     tr: Transitions,
     v: torch.Tensor | None,
     m_prev: torch.Tensor | None,
-    net: QNetwork,
+    boot: Bootstrap,
     gamma: float,
 ) -> tuple[torch.Tensor, torch.Tensor | None]:
-    """The mode's target ``y_i`` for ``tr`` and the new running max (max mode only)."""
+    """The mode's target ``y_i`` for ``tr`` and the new running max (max mode, fqi.running_max)."""
     if mode == "baseline":
         return targets.baseline_target(tr.r_t, v, tr.terminal_t, gamma), None
     if mode == "max":
         return targets.max_target(tr.r_t, v, m_prev, tr.terminal_t, gamma)
     if mode == "fqi":
-        max_q = net.max_q(tr.s_tp1).double()
-        return targets.fqi_target(tr.r_t, max_q, tr.terminal_t, gamma), None
+        q_a = boot.a.q_values(tr.s_tp1).double()  # (N, A)
+        if boot.b is None:
+            value = q_a.amax(dim=1)  # Eq. 2: max_a Q^-(s_tp1, a)
+        else:
+            value = targets.double_q_value(q_a, boot.b.q_values(tr.s_tp1).double())
+        y = targets.fqi_target(tr.r_t, value, tr.terminal_t, gamma)
+        if boot.clip is not None:
+            y = targets.clip_targets(y, tr.terminal_t, *boot.clip)
+        if boot.running_max:
+            y = targets.running_max(m_prev, y)
+            return y, y
+        return y, None
     raise ValueError(f"mode must be one of {targets.MODES}, got {mode!r}")
 
 
@@ -151,23 +175,41 @@ def run_loop(
     def new_network() -> QNetwork:
         return QNetwork(cfg.network.hidden, cfg.network.activation, generator, **shape)
 
+    fq = cfg.fqi
+    double = mode == "fqi" and fq.double
+    delayed = mode == "fqi" and fq.target_every > 1
+    cql_alpha = fq.cql_alpha if mode == "fqi" else 0.0
     net = new_network()
+    net_b = new_network() if double else None  # Q^B: its own initialisation
+    # Q^-: the networks the fqi targets bootstrap from (Q_i itself unless delayed; a delayed copy
+    # is overwritten at iteration 0, so its initialisation draws nothing from the run's generator)
+    spare = {"hidden": cfg.network.hidden, "activation": cfg.network.activation, **shape}
+    boot_a = QNetwork(generator=torch.Generator(), **spare) if delayed else net
+    boot_b = QNetwork(generator=torch.Generator(), **spare) if delayed and double else net_b
+    clip = targets.clip_bounds(data.r_t, rollout.gamma) if mode == "fqi" and fq.clip else None
     start_states = env.reset_states(cfg.eval.episodes, torch.Generator().manual_seed(cfg.eval.seed))
     probe_tr = probe_transitions(model, env.probe.states(cfg.eval.probe_points), env.n_actions)
     gamma = rollout.gamma
 
-    def fit_to(y: torch.Tensor) -> tuple[FitResult, float]:
-        nonlocal net
-        if not fs.warm_start:
-            net = new_network()
-        t0 = time.perf_counter()
-        y32 = y.to(x.dtype)
-        result = fit(
-            net, x_train, y32[train_idx], x_val, y32[val_idx],
+    def fit_one(q: QNetwork, y32: torch.Tensor) -> FitResult:
+        return fit(
+            q, x_train, y32[train_idx], x_val, y32[val_idx],
             lr=opt.lr, betas=tuple(opt.betas), eps=opt.eps,
             batch_size=fs.batch_size, patience=fs.patience,
-            max_epochs=fs.max_epochs, generator=generator, backend=backend,
+            max_epochs=fs.max_epochs, generator=generator, backend=backend, cql_alpha=cql_alpha,
         )  # fmt: skip
+
+    def fit_to(y: torch.Tensor) -> tuple[FitResult, float]:
+        """Fit Q (and Q^B with fqi.double) to ``y``; the result is Q's (Q^A's)."""
+        nonlocal net, net_b
+        if not fs.warm_start:
+            net = new_network()
+            net_b = new_network() if double else None
+        t0 = time.perf_counter()
+        y32 = y.to(x.dtype)
+        result = fit_one(net, y32)
+        if net_b is not None:
+            fit_one(net_b, y32)
         return result, time.perf_counter() - t0
 
     if resume is None:
@@ -176,6 +218,12 @@ def run_loop(
         first = 0
     else:
         net.flat.copy_(resume.q_flat)
+        if net_b is not None:
+            net_b.flat.copy_(resume.q_b_flat)
+        if delayed:
+            boot_a.flat.copy_(resume.boot_flat)
+            if double:
+                boot_b.flat.copy_(resume.boot_b_flat)
         generator.set_state(resume.generator_state)
         fit_result, fit_seconds = resume.fit, resume.fit_seconds
         m_data, m_probe, greedy_prev = resume.m_data, resume.m_probe, resume.greedy_prev
@@ -192,8 +240,18 @@ def run_loop(
         t_rollout = time.perf_counter() - t0
 
         policy_value = float(targets.bootstrap(data.r_t, v, data.terminal_t, gamma).mean())
-        y, m_data = _target(mode, data, v, m_data, net, gamma)
-        y_probe, m_probe = _target(mode, probe_tr, v_probe, m_probe, net, gamma)
+        if delayed and targets.target_network_due(i, fq.target_every):
+            boot_a.flat.copy_(net.flat)  # the target network Q^- <- Q_i
+            if double:
+                boot_b.flat.copy_(net_b.flat)
+        boot = Bootstrap(
+            a=boot_a if delayed else net,
+            b=(boot_b if delayed else net_b) if double else None,
+            clip=clip,
+            running_max=mode == "fqi" and fq.running_max,
+        )
+        y, m_data = _target(mode, data, v, m_data, boot, gamma)
+        y_probe, m_probe = _target(mode, probe_tr, v_probe, m_probe, boot, gamma)
 
         t0 = time.perf_counter()
         ev = evaluate_greedy(env, net, start_states, cfg.eval.steps, backend)
@@ -215,6 +273,8 @@ def run_loop(
             "time_rollout_s": t_rollout,
             "time_eval_s": t_eval,
         }
+        if fit_result.val_cql_gap is not None:
+            metrics["fit_val_cql_gap"] = fit_result.val_cql_gap
         if greedy_prev is not None:
             metrics["greedy_changed"] = float((greedy != greedy_prev).double().mean())
         greedy_prev = greedy
@@ -246,6 +306,9 @@ def run_loop(
                 m_probe=m_probe,
                 greedy_prev=greedy_prev,
                 generator_state=generator.get_state(),
+                q_b_flat=None if net_b is None else net_b.flat.clone(),
+                boot_flat=boot_a.flat.clone() if delayed else None,
+                boot_b_flat=boot_b.flat.clone() if delayed and double else None,
             )
         if on_iteration is not None:
             on_iteration(result, state)

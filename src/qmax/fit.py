@@ -23,10 +23,11 @@ BACKENDS = ("torch", "numba")
 @dataclass(frozen=True)
 class FitResult:
     train_mse: float  # MSE of the returned network on the training part
-    val_mse: float  # MSE of the returned network on the validation part (the best seen)
+    val_mse: float  # MSE of the returned network on the validation part
     best_epoch: int  # epoch whose parameters were returned (0: the starting parameters)
     epochs: int  # epochs run
     steps: int  # Adam steps taken
+    val_cql_gap: float | None = None  # with a CQL term: mean(logsumexp_a Q - Q(s, a_t)), validation
 
 
 def split_indices(
@@ -58,6 +59,7 @@ def fit(
     max_epochs: int,
     generator: torch.Generator,
     backend: str,
+    cql_alpha: float = 0.0,
 ) -> FitResult:
     """Fit ``net`` in place to ``y`` by Adam on the MSE with early stopping.
 
@@ -68,9 +70,22 @@ def fit(
     ``backend="numba"`` runs the epochs through :mod:`qmax.kernels` when the network has one
     hidden layer (the same algorithm, compiled); otherwise, and with ``"torch"``, the tensor ops
     below run them.
+
+    ``cql_alpha > 0`` adds the discrete CQL term (Kumar et al. 2020) to the loss,
+    ``L = mean_t (Q(s_t, a_t) - y_t)^2 + alpha mean_t (logsumexp_a Q(s_t, a) - Q(s_t, a_t))``,
+    which pushes down the Q-values of the actions the data does not show; the fit then runs on
+    the torch path with autograd (whatever the backend) and stops early on the validation ``L``.
     """
     if backend not in BACKENDS:
         raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+    if cql_alpha < 0:
+        raise ValueError(f"cql_alpha must be >= 0, got {cql_alpha}")
+    if cql_alpha > 0:
+        return _fit_cql(
+            net, x_train, y_train, x_val, y_val, lr=lr, betas=betas, eps=eps,
+            batch_size=batch_size, patience=patience, max_epochs=max_epochs,
+            generator=generator, alpha=cql_alpha,
+        )  # fmt: skip
     if backend == "numba" and len(net.hidden) == 1:
         from qmax import kernels
 
@@ -157,4 +172,82 @@ def _early_stopping(
         best_epoch=best_epoch,
         epochs=epoch,
         steps=steps_taken(),
+    )
+
+
+def cql_terms(
+    net: QNetwork, flat: torch.Tensor, x: torch.Tensor, y: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(mean (Q(s_t, a_t) - y_t)^2, mean (logsumexp_a Q(s_t, a) - Q(s_t, a_t)))`` for inputs
+    ``x = [s_t, a_t]`` (B, d + 1) and targets ``y`` (B,), with the parameters ``flat``
+    (differentiable). ``Q(s_t, a_t)`` is read from the same all-action forward pass."""
+    d, n_a = net.state_dim, net.n_actions
+    s = x[:, :d]
+    a_in = torch.arange(n_a, dtype=x.dtype).repeat(len(x)).unsqueeze(1)  # (B A, 1)
+    q_all = net.forward_train(torch.cat((s.repeat_interleave(n_a, 0), a_in), 1), flat)[-1]
+    q_all = q_all.view(len(x), n_a)  # (B, A)
+    q = q_all.gather(1, x[:, d:].long()).squeeze(1)  # (B,)
+    return (q - y).square().mean(), (torch.logsumexp(q_all, 1) - q).mean()
+
+
+def _fit_cql(
+    net: QNetwork,
+    x_train: torch.Tensor,
+    y_train: torch.Tensor,
+    x_val: torch.Tensor,
+    y_val: torch.Tensor,
+    *,
+    lr: float,
+    betas: tuple[float, float],
+    eps: float,
+    batch_size: int,
+    patience: int,
+    max_epochs: int,
+    generator: torch.Generator,
+    alpha: float,
+) -> FitResult:
+    """:func:`fit` with the CQL term: the same mini-batches, Adam and early stopping rule, the
+    gradient by autograd, the stopping criterion the validation value of the whole loss."""
+    flat = net.flat
+    beta1, beta2 = betas
+    m = torch.zeros_like(flat)
+    v = torch.zeros_like(flat)
+    n = x_train.shape[0]
+    t = 0
+
+    def objective(x: torch.Tensor, y: torch.Tensor) -> tuple[float, float]:
+        with torch.no_grad():
+            mse_, gap = cql_terms(net, flat, x, y)
+        return float(mse_ + alpha * gap), float(gap)
+
+    best_flat = flat.clone()
+    best_val, _ = objective(x_val, y_val)
+    best_epoch = epoch = 0
+    while epoch < max_epochs:
+        epoch += 1
+        perm = torch.randperm(n, generator=generator)
+        xs, ys = x_train[perm], y_train[perm]
+        for j in range(0, n, batch_size):
+            p = flat.detach().requires_grad_(True)
+            mse_, gap = cql_terms(net, p, xs[j : j + batch_size], ys[j : j + batch_size])
+            (grad,) = torch.autograd.grad(mse_ + alpha * gap, p)
+            t += 1
+            m.lerp_(grad, 1.0 - beta1)
+            v.mul_(beta2).addcmul_(grad, grad, value=1.0 - beta2)
+            denom = v.sqrt().div_((1.0 - beta2**t) ** 0.5).add_(eps)
+            flat.addcdiv_(m, denom, value=-lr / (1.0 - beta1**t))
+        val, _ = objective(x_val, y_val)
+        if val < best_val:
+            best_val, best_epoch = val, epoch
+            best_flat.copy_(flat)
+        elif epoch - best_epoch >= patience:
+            break
+    flat.copy_(best_flat)
+    return FitResult(
+        train_mse=mse(net, x_train, y_train),
+        val_mse=mse(net, x_val, y_val),
+        best_epoch=best_epoch,
+        epochs=epoch,
+        steps=t,
+        val_cql_gap=objective(x_val, y_val)[1],
     )

@@ -116,6 +116,9 @@ def _state_to_dict(state: LoopState) -> dict:
         "m_probe": state.m_probe,
         "greedy_prev": state.greedy_prev,
         "generator_state": state.generator_state,
+        "q_b_flat": state.q_b_flat,
+        "boot_flat": state.boot_flat,
+        "boot_b_flat": state.boot_b_flat,
     }
 
 
@@ -129,6 +132,9 @@ def _state_from_dict(d: dict) -> LoopState:
         m_probe=d["m_probe"],
         greedy_prev=d["greedy_prev"],
         generator_state=d["generator_state"],
+        q_b_flat=d.get("q_b_flat"),
+        boot_flat=d.get("boot_flat"),
+        boot_b_flat=d.get("boot_b_flat"),
     )
 
 

@@ -7,6 +7,16 @@ For every transition ``(s_t, a_t, r_t, s_tp1, terminal_t)``, with ``v_i = V_MB^{
 * ``fqi`` (Eq. 2): ``y_i = r_t + gamma max_a Q_i(s_tp1, a)``
 
 and ``y_i = r_t`` for terminal transitions in every mode.
+
+The remedies of bootstrapped targets (``mode=fqi``, the ``fqi`` config node), with ``Q^-`` the
+network that bootstraps (``Q_i``, or a delayed copy: :func:`target_network_due`):
+
+* clipped double Q: ``y = r_t + gamma min_k Q^-_k(s_tp1, argmax_a Q^-_A(s_tp1, a))`` over the two
+  networks ``k in {A, B}`` (:func:`double_q_value`);
+* clip: ``y`` in ``[min(r_min, 0) / (1 - gamma), max(r_max, 0) / (1 - gamma)]`` from the
+  dataset's rewards (:func:`clip_bounds`, :func:`clip_targets`; terminal targets stay ``r_t``);
+* running max: ``y_i = max(y_{i-1}, y)`` point-wise (:func:`running_max`);
+* CQL is a term of the fit's loss (:mod:`qmax.fit`), not of the targets.
 """
 
 from __future__ import annotations
@@ -55,3 +65,39 @@ def fqi_target(
 ) -> torch.Tensor:
     """Eq. 2: ``y_i = r_t + gamma max_a Q_i(s_tp1, a)`` (``r_t`` if terminal)."""
     return bootstrap(r_t, max_q_tp1, terminal_t, gamma)
+
+
+def double_q_value(q_a: torch.Tensor, q_b: torch.Tensor) -> torch.Tensor:
+    """Clipped double Q: ``min(Q_A(s, a*), Q_B(s, a*))`` with ``a* = argmax_a Q_A(s, a)`` (ties to
+    the lowest action). q_a, q_b: (N, A) Q-values of the next states. Returns (N,)."""
+    a_star = q_a.argmax(dim=1, keepdim=True)  # (N, 1)
+    return torch.minimum(q_a.gather(1, a_star), q_b.gather(1, a_star)).squeeze(1)
+
+
+def clip_bounds(r_t: torch.Tensor, gamma: float) -> tuple[float, float]:
+    """``[min(r_min, 0) / (1 - gamma), max(r_max, 0) / (1 - gamma)]`` from the rewards ``r_t``.
+
+    ``r_min / (1 - gamma)`` is the return of an endless run of the smallest reward; termination is
+    absorbing (every reward after it is 0), so a return is a discounted sum of rewards and then
+    zeros, and 0 belongs to the range: with only positive rewards (cart-pole) the lower bound is
+    0, not ``r_min / (1 - gamma)`` (which would lift the targets of states about to fail).
+    ``gamma = 1``: unbounded.
+    """
+    if gamma >= 1.0:
+        return -float("inf"), float("inf")
+    low, high = min(float(r_t.min()), 0.0), max(float(r_t.max()), 0.0)
+    return low / (1.0 - gamma), high / (1.0 - gamma)
+
+
+def clip_targets(
+    y: torch.Tensor, terminal_t: torch.Tensor, low: float, high: float
+) -> torch.Tensor:
+    """``y`` clipped to ``[low, high]`` on the non-terminal rows (a terminal target is ``r_t``,
+    which the bounds need not contain when all rewards share a sign). All (N,)."""
+    return torch.where(terminal_t, y, y.clamp(low, high))
+
+
+def target_network_due(iteration: int, every: int) -> bool:
+    """Whether ``Q^-`` is refreshed to ``Q_i`` at iteration ``i``: ``i % every == 0`` (every = 1:
+    every iteration, i.e. plain fqi; every = n: a target network held for n iterations)."""
+    return iteration % every == 0
