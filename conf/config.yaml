@@ -26,4 +26,5 @@ fqi:  # remedies of the bootstrapped targets (mode=fqi only; these values are pl
   target_every: 1  # Q^- (a target network) is refreshed to Q_i every this many iterations (1: Q^- = Q_i, plain fqi)
   cql_alpha: 0.0  # discrete CQL: the fit's loss adds alpha * mean_t (logsumexp_a Q(s_t, a) - Q(s_t, a_t)) (torch path)
   running_max: false  # point-wise max of the bootstrapped targets over the iterations: y_i = max(y_{i-1}, y)
+variant: null  # a study's name for this run's settings (param and tag `variant`; analyse with --group-by variant)
 threads: 1  # torch intra-op threads per job (1: the tiny network gains nothing from more; run jobs in parallel instead)

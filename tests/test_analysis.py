@@ -402,3 +402,21 @@ def test_default_experiment_plain_and_interpolated(tmp_path):
         cli._default_experiment("acrobot", bad)
     assert cli.parser().parse_args([]).env == "cartpole"
     assert cli.parser().parse_args(["--env", "acrobot"]).env == "acrobot"
+
+
+def test_group_by_variant_allows_the_settings_each_variant_fixes(tmp_path):
+    uri, sweep = _sweep(tmp_path, "mode=max", "seed=0", "variant=short", "rollout.horizon=10",
+                        "iterations=2")  # fmt: skip
+    _sweep(tmp_path, "mode=max", "seed=0", "variant=long", "rollout.horizon=30", "iterations=2")
+    client = analysis.open_store(uri)
+    runs = client.search_runs([client.get_experiment_by_name(EXPERIMENT).experiment_id])
+    assert sorted(r.data.tags["variant"] for r in runs) == ["long", "short"]
+    with pytest.raises(analysis.MixedSettingsError, match="variant"):
+        analysis.select_runs(client, uri, EXPERIMENT, sweep)
+    sel = analysis.select_runs(client, uri, EXPERIMENT, sweep, group_by=["variant"])
+    report = analysis.write_report(client, sel, tmp_path / "report")
+    assert sorted(report.selection["variant"]) == ["long", "short"]
+    # A setting that varies within a variant is still refused, named.
+    _sweep(tmp_path, "mode=max", "seed=0", "variant=short", "rollout.horizon=20", "iterations=2")
+    with pytest.raises(analysis.MixedSettingsError, match="rollout.horizon"):
+        analysis.select_runs(client, uri, EXPERIMENT, sweep, group_by=["variant"])

@@ -137,6 +137,7 @@ class QmaxConfig:
     dataset: DatasetConfig = field(default_factory=DatasetConfig)
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
     fqi: FqiConfig = field(default_factory=FqiConfig)
+    variant: str | None = None
     seed: int = MISSING
     iterations: int = MISSING
     resume: Resume = MISSING

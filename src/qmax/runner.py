@@ -166,6 +166,7 @@ def run(cfg: DictConfig, job: JobInfo = JobInfo()) -> str | None:
         "run_key": key,
         "code_version": code_version(),
         "git_commit": git_commit(),
+        **({"variant": c.variant} if c.variant else {}),
     }
     found = tracking.find_run(client, experiment_id, key) if c.resume == "auto" else None
     if found is not None and found[1] == tracking.FINISHED:

@@ -231,8 +231,10 @@ def check_settings(runs: Sequence, group_by: Sequence[str] = ()) -> dict[str, st
     """Refuse runs that differ in a setting other than seed, mode and where-results-go keys.
 
     Returns the settings shared by all runs (param -> value). Keys in ``group_by`` may differ
-    (they become extra columns); any other differing key raises :class:`MixedSettingsError`
-    naming the key, its values and which runs have them.
+    (they become extra columns), and so may keys that the groups determine: a key with one value
+    within every group of the ``group_by`` keys (``--group-by variant``: the settings that make
+    each variant what it is). Any other differing key raises :class:`MixedSettingsError` naming
+    the key, its values and which runs have them.
     """
     keys = sorted({k for r in runs for k in r.data.params})
     unknown = [k for k in group_by if k not in keys]
@@ -252,6 +254,8 @@ def check_settings(runs: Sequence, group_by: Sequence[str] = ()) -> dict[str, st
         if len(by_value) == 1:
             shared[key] = next(iter(by_value))
             continue
+        if group_by and _determined_by_groups(runs, key, group_by):
+            continue
         described = "".join(
             f"\n    {value!r}: {len(names)} run(s): {', '.join(names[:3])}"
             + (", ..." if len(names) > 3 else "")
@@ -268,6 +272,17 @@ def check_settings(runs: Sequence, group_by: Sequence[str] = ()) -> dict[str, st
             "--filter params.KEY=VALUE)."
         )
     return shared
+
+
+def _determined_by_groups(runs: Sequence, key: str, group_by: Sequence[str]) -> bool:
+    """Whether ``key`` has one value within each group of runs with equal ``group_by`` params."""
+    seen: dict[tuple, str] = {}
+    for r in runs:
+        group = tuple(r.data.params.get(k, "<missing>") for k in group_by)
+        value = r.data.params.get(key, "<missing>")
+        if seen.setdefault(group, value) != value:
+            return False
+    return True
 
 
 @dataclass(frozen=True)
