@@ -176,3 +176,30 @@ def test_unknown_backend_is_refused():
     with pytest.raises(ValueError, match="backend must be one of"):
         fit(net, x, y, x, y, lr=0.01, betas=(0.9, 0.999), eps=1e-8, batch_size=5, patience=1,
             max_epochs=1, generator=torch.Generator(), backend="cuda")  # fmt: skip
+
+
+@pytest.mark.parametrize(("n_actions", "activation"), [(2, "relu"), (3, "tanh")])
+def test_cql_fit_kernel_follows_the_autograd_fit(n_actions, activation):
+    g = torch.Generator().manual_seed(4)
+    s = torch.rand(1500, 4, generator=g, dtype=torch.float64) * 2 - 1
+    a = torch.randint(0, n_actions, (1500,), generator=g)
+    x = inputs(s, a)
+    y = (s[:, 0] * 3 + a.double()).float()
+    tr, va = split_indices(len(x), 0.3, torch.Generator().manual_seed(0))
+    nets, results = [], []
+    for backend in ("torch", "numba"):
+        net = QNetwork(
+            (32,), activation, torch.Generator().manual_seed(1), state_dim=4, n_actions=n_actions
+        )
+        r = fit(
+            net, x[tr], y[tr], x[va], y[va], lr=0.01, betas=(0.9, 0.999), eps=1e-8,
+            batch_size=100, patience=100, max_epochs=15, generator=torch.Generator().manual_seed(2),
+            backend=backend, cql_alpha=2.0,
+        )  # fmt: skip
+        nets.append(net)
+        results.append(r)
+    torch_r, numba_r = results
+    assert torch_r.steps == numba_r.steps
+    assert numba_r.val_mse == pytest.approx(torch_r.val_mse, rel=1e-3)
+    assert numba_r.val_cql_gap == pytest.approx(torch_r.val_cql_gap, rel=1e-3)
+    assert np.allclose(nets[0].flat.numpy(), nets[1].flat.numpy(), atol=1e-3)

@@ -10,6 +10,7 @@ ones, "epoch 0") are restored.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -73,26 +74,37 @@ def fit(
 
     ``cql_alpha > 0`` adds the discrete CQL term (Kumar et al. 2020) to the loss,
     ``L = mean_t (Q(s_t, a_t) - y_t)^2 + alpha mean_t (logsumexp_a Q(s_t, a) - Q(s_t, a_t))``,
-    which pushes down the Q-values of the actions the data does not show; the fit then runs on
-    the torch path with autograd (whatever the backend) and stops early on the validation ``L``.
+    which pushes down the Q-values of the actions the data does not show, and the fit stops
+    early on the validation ``L``; the compiled kernel computes its gradient in the same epoch,
+    the torch path uses autograd (slower: see ``src/bench.py``).
     """
     if backend not in BACKENDS:
         raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
     if cql_alpha < 0:
         raise ValueError(f"cql_alpha must be >= 0, got {cql_alpha}")
-    if cql_alpha > 0:
+    compiled = backend == "numba" and len(net.hidden) == 1
+    if cql_alpha > 0 and not compiled:
         return _fit_cql(
             net, x_train, y_train, x_val, y_val, lr=lr, betas=betas, eps=eps,
             batch_size=batch_size, patience=patience, max_epochs=max_epochs,
             generator=generator, alpha=cql_alpha,
         )  # fmt: skip
-    if backend == "numba" and len(net.hidden) == 1:
+    if compiled:
         from qmax import kernels
 
         runner = kernels.EpochRunner(
-            net, x_train, y_train, lr=lr, betas=betas, eps=eps, batch_size=batch_size
-        )
-        return _early_stopping(
+            net, x_train, y_train, lr=lr, betas=betas, eps=eps, batch_size=batch_size,
+            cql_alpha=cql_alpha,
+        )  # fmt: skip
+        objective = None
+        if cql_alpha > 0:
+
+            def objective() -> float:
+                with torch.no_grad():
+                    mse_, gap = cql_terms(net, net.flat, x_val, y_val)
+                return float(mse_ + cql_alpha * gap)
+
+        result = _early_stopping(
             net,
             x_train,
             y_train,
@@ -103,7 +115,13 @@ def fit(
             patience,
             max_epochs,
             generator,
+            objective,
         )
+        if cql_alpha > 0:
+            with torch.no_grad():
+                gap = float(cql_terms(net, net.flat, x_val, y_val)[1])
+            result = dataclasses.replace(result, val_cql_gap=gap)
+        return result
 
     flat = net.flat
     grad = torch.zeros_like(flat)
@@ -148,18 +166,25 @@ def _early_stopping(
     patience: int,
     max_epochs: int,
     generator: torch.Generator,
+    objective: Callable[[], float] | None = None,
 ) -> FitResult:
-    """Epochs (a fresh permutation each) until the validation MSE has not improved for
-    ``patience`` epochs or ``max_epochs`` ran; then the best parameters are restored."""
+    """Epochs (a fresh permutation each) until the validation MSE (or ``objective()``, the
+    validation value of another loss) has not improved for ``patience`` epochs or
+    ``max_epochs`` ran; then the best parameters are restored."""
     flat = net.flat
+    if objective is None:
+
+        def objective() -> float:
+            return mse(net, x_val, y_val)
+
     best_flat = flat.clone()
-    best_val = mse(net, x_val, y_val)
+    best_val = objective()
     best_epoch = 0
     epoch = 0
     while epoch < max_epochs:
         epoch += 1
         run_epoch(torch.randperm(x_train.shape[0], generator=generator))
-        val = mse(net, x_val, y_val)
+        val = objective()
         if val < best_val:
             best_val, best_epoch = val, epoch
             best_flat.copy_(flat)
@@ -168,7 +193,7 @@ def _early_stopping(
     flat.copy_(best_flat)
     return FitResult(
         train_mse=mse(net, x_train, y_train),
-        val_mse=best_val,
+        val_mse=mse(net, x_val, y_val),
         best_epoch=best_epoch,
         epochs=epoch,
         steps=steps_taken(),
@@ -206,8 +231,8 @@ def _fit_cql(
     generator: torch.Generator,
     alpha: float,
 ) -> FitResult:
-    """:func:`fit` with the CQL term: the same mini-batches, Adam and early stopping rule, the
-    gradient by autograd, the stopping criterion the validation value of the whole loss."""
+    """:func:`fit` with the CQL term on the torch path: the same mini-batches, Adam and early
+    stopping rule (on the validation value of the whole loss), the gradient by autograd."""
     flat = net.flat
     beta1, beta2 = betas
     m = torch.zeros_like(flat)
@@ -215,17 +240,8 @@ def _fit_cql(
     n = x_train.shape[0]
     t = 0
 
-    def objective(x: torch.Tensor, y: torch.Tensor) -> tuple[float, float]:
-        with torch.no_grad():
-            mse_, gap = cql_terms(net, flat, x, y)
-        return float(mse_ + alpha * gap), float(gap)
-
-    best_flat = flat.clone()
-    best_val, _ = objective(x_val, y_val)
-    best_epoch = epoch = 0
-    while epoch < max_epochs:
-        epoch += 1
-        perm = torch.randperm(n, generator=generator)
+    def epoch(perm: torch.Tensor) -> None:
+        nonlocal t
         xs, ys = x_train[perm], y_train[perm]
         for j in range(0, n, batch_size):
             p = flat.detach().requires_grad_(True)
@@ -236,18 +252,16 @@ def _fit_cql(
             v.mul_(beta2).addcmul_(grad, grad, value=1.0 - beta2)
             denom = v.sqrt().div_((1.0 - beta2**t) ** 0.5).add_(eps)
             flat.addcdiv_(m, denom, value=-lr / (1.0 - beta1**t))
-        val, _ = objective(x_val, y_val)
-        if val < best_val:
-            best_val, best_epoch = val, epoch
-            best_flat.copy_(flat)
-        elif epoch - best_epoch >= patience:
-            break
-    flat.copy_(best_flat)
-    return FitResult(
-        train_mse=mse(net, x_train, y_train),
-        val_mse=mse(net, x_val, y_val),
-        best_epoch=best_epoch,
-        epochs=epoch,
-        steps=t,
-        val_cql_gap=objective(x_val, y_val)[1],
-    )
+
+    def objective() -> float:
+        with torch.no_grad():
+            mse_, gap = cql_terms(net, flat, x_val, y_val)
+        return float(mse_ + alpha * gap)
+
+    result = _early_stopping(
+        net, x_train, y_train, x_val, y_val, epoch, lambda: t, patience, max_epochs, generator,
+        objective,
+    )  # fmt: skip
+    with torch.no_grad():
+        gap = float(cql_terms(net, flat, x_val, y_val)[1])
+    return dataclasses.replace(result, val_cql_gap=gap)

@@ -54,8 +54,16 @@ def _layout(net: QNetwork) -> tuple[np.ndarray, int, int, int]:
 
 # -- fitting ------------------------------------------------------------------------------------
 @njit(cache=True, nogil=True, fastmath=True)
-def _fit_epoch(flat, grad, m, v, t, x, y, perm, batch_size, lr, beta1, beta2, eps, n_h, act):
-    """One epoch over ``perm`` in mini-batches; returns Adam's step count. In place on flat/m/v."""
+def _fit_epoch(
+    flat, grad, m, v, t, x, y, perm, batch_size, lr, beta1, beta2, eps, n_h, act, cql_alpha, n_a
+):
+    """One epoch over ``perm`` in mini-batches; returns Adam's step count. In place on flat/m/v.
+
+    The loss is the MSE, plus with ``cql_alpha > 0`` the discrete CQL term
+    ``alpha mean_t (logsumexp_a Q(s_t, a) - Q(s_t, a_t))`` over the ``n_a`` actions: its
+    gradient is ``alpha / B (softmax_a Q(s_t, .) - 1[a = a_t])`` on each action's Q-value, and an
+    action ``a`` shares the logged input's pre-activation up to ``(a - a_t) W1_action``.
+    """
     n_in = x.shape[1]
     o_b1 = n_in * n_h
     o_w2 = o_b1 + n_h
@@ -71,6 +79,12 @@ def _fit_epoch(flat, grad, m, v, t, x, y, perm, batch_size, lr, beta1, beta2, ep
     xbt_full = np.empty((n_in, batch_size), np.float32)
     h_full = np.empty((batch_size, n_h), np.float32)
     d_full = np.empty(batch_size, np.float32)
+    cql = cql_alpha > 0
+    z_full = np.empty((batch_size if cql else 0, n_h), np.float32)  # pre-activations (CQL)
+    extra = np.zeros(n_par if cql else 0, np.float32)  # CQL gradient of the other actions
+    q_a = np.empty(n_a, np.float32)
+    dz_buf = np.empty(n_h, np.float32)
+    a_row = n_in - 1  # the action input's row of W1
     for start in range(0, n, batch_size):
         nb = min(batch_size, n - start)
         if nb == batch_size:
@@ -92,6 +106,8 @@ def _fit_epoch(flat, grad, m, v, t, x, y, perm, batch_size, lr, beta1, beta2, ep
             q = flat[o_b2]
             for j in range(n_h):
                 hj = h[bi, j] + b1[j]
+                if cql:
+                    z_full[bi, j] = hj
                 if act == 0:
                     hj = hj if hj > 0 else np.float32(0.0)
                 else:
@@ -99,6 +115,53 @@ def _fit_epoch(flat, grad, m, v, t, x, y, perm, batch_size, lr, beta1, beta2, ep
                 h[bi, j] = hj
                 q += hj * w2[j]
             d[bi] = (q - y[perm[start + bi]]) * scale
+        if cql:
+            extra[:] = 0.0
+            c = np.float32(cql_alpha / nb)
+            w_act = w1[a_row]
+            for bi in range(nb):
+                a_t = int(xb[bi, a_row])
+                z_row = z_full[bi]
+                # every action's Q-value from the shared pre-activation, then softmax
+                for a in range(n_a):
+                    shift = np.float32(a - a_t)
+                    qa = flat[o_b2]
+                    if act == 0:
+                        for j in range(n_h):
+                            qa += max(z_row[j] + shift * w_act[j], np.float32(0.0)) * w2[j]
+                    else:
+                        for j in range(n_h):
+                            qa += np.float32(math.tanh(z_row[j] + shift * w_act[j])) * w2[j]
+                    q_a[a] = qa
+                top = q_a.max()
+                total = np.float32(0.0)
+                for a in range(n_a):
+                    q_a[a] = np.float32(math.exp(q_a[a] - top))
+                    total += q_a[a]
+                for a in range(n_a):
+                    dq = c * (q_a[a] / total)  # alpha / B * softmax
+                    if a == a_t:
+                        d[bi] += dq - c  # through the logged input's backward pass below
+                        continue
+                    shift = np.float32(a - a_t)
+                    extra[o_b2] += dq
+                    for j in range(n_h):
+                        z = z_row[j] + shift * w_act[j]
+                        if act == 0:
+                            hz = z if z > 0 else np.float32(0.0)
+                            dz_buf[j] = dq * w2[j] if z > 0 else np.float32(0.0)
+                        else:
+                            hz = np.float32(math.tanh(z))
+                            dz_buf[j] = dq * w2[j] * (np.float32(1.0) - hz * hz)
+                        extra[o_w2 + j] += dq * hz
+                    e_b1 = extra[o_b1:o_w2]
+                    for j in range(n_h):
+                        e_b1[j] += dz_buf[j]
+                    for k in range(n_in):
+                        x_k = xb[bi, k] if k < a_row else np.float32(a)
+                        e_k = extra[k * n_h : (k + 1) * n_h]
+                        for j in range(n_h):
+                            e_k[j] += x_k * dz_buf[j]
         # backward: dW2 = h^T d, db2 = sum d, dh = d W2^T act'(.), dW1 = x^T dh, db1 = sum dh
         np.dot(d, h, g_w2)
         grad[o_b2] = d.sum()
@@ -116,6 +179,9 @@ def _fit_epoch(flat, grad, m, v, t, x, y, perm, batch_size, lr, beta1, beta2, ep
             for bi in range(nb):
                 acc += h[bi, j]
             grad[o_b1 + j] = acc
+        if cql:
+            for p in range(n_par):
+                grad[p] += extra[p]
         # Adam, as torch.optim.Adam
         t += 1
         bc1 = 1.0 - beta1**t
@@ -142,8 +208,10 @@ class EpochRunner:
         betas,
         eps,
         batch_size,
+        cql_alpha: float = 0.0,
     ):
-        self.flat, self.n_h, self.act, _ = _layout(net)
+        self.flat, self.n_h, self.act, self.n_a = _layout(net)
+        self.cql_alpha = cql_alpha
         self.grad = np.zeros_like(self.flat)
         self.m = np.zeros_like(self.flat)
         self.v = np.zeros_like(self.flat)
@@ -156,6 +224,7 @@ class EpochRunner:
         self.t = _fit_epoch(
             self.flat, self.grad, self.m, self.v, self.t, self.x, self.y, perm.numpy(),
             self.batch_size, self.lr, self.betas[0], self.betas[1], self.eps, self.n_h, self.act,
+            self.cql_alpha, self.n_a,
         )  # fmt: skip
 
 
