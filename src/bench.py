@@ -257,6 +257,37 @@ def one_iteration_ours(env, data, net, w, backend, start, probe_s):
     return out, t
 
 
+def cql_epoch_seconds(env, data, net, backend: str, epochs: int = 5) -> float:
+    """CPU seconds per epoch of a fit with the CQL term (alpha = 1), ``epochs`` epochs."""
+    g = torch.Generator().manual_seed(0)
+    tr, va = split_indices(len(data), 0.3, g)
+    x = inputs(data.s_t, data.a_t)
+    y = data.r_t.float()
+    net2 = QNetwork((64,), "relu", g, state_dim=env.state_dim, n_actions=env.n_actions)
+    net2.flat.copy_(net.flat)
+    fit(
+        net2, x[tr[:200]], y[tr[:200]], x[va[:50]], y[va[:50]], **ADAM, batch_size=BATCH,
+        patience=10, max_epochs=1, generator=g, backend=backend, cql_alpha=1.0,
+    )  # compile  # fmt: skip
+    _, seconds = timed(
+        lambda: fit(
+            net2,
+            x[tr],
+            y[tr],
+            x[va],
+            y[va],
+            **ADAM,
+            batch_size=BATCH,
+            patience=10 * epochs,
+            max_epochs=epochs,
+            generator=g,
+            backend=backend,
+            cql_alpha=1.0,
+        )  # fmt: skip
+    )
+    return seconds / epochs
+
+
 def one_iteration_ref(env, data, net, w, start, probe_s):
     t = {}
     counts = ([0], [0])  # state-steps simulated by the data rollouts and by the evaluation
@@ -326,6 +357,7 @@ def bench_env(env_name: str, quick: bool) -> dict:
     ours, t_ours = one_iteration_ours(env, data, net, w, "numba", start, probe_s)
     ours_t, t_ours_t = one_iteration_ours(env, data, net, w, "torch", start, probe_s)
     ref, t_ref = one_iteration_ref(env, data, net, w, start, probe_s)
+    cql = {backend: cql_epoch_seconds(env, data, net, backend) for backend in ("torch", "numba")}
 
     # State-steps actually simulated, counted by the reference (the same policy from the same
     # states takes the same steps, up to rare near-tie decisions).
@@ -336,6 +368,12 @@ def bench_env(env_name: str, quick: bool) -> dict:
         ("evaluation: episode-steps/s", n_eval / t_ref["eval"], n_eval / t_ours_t["eval"], n_eval / t_ours["eval"]),
         ("one iteration: seconds", sum(t_ref.values()), sum(t_ours_t.values()), sum(t_ours.values())),
     ]  # fmt: skip
+    print(
+        f"\nfit epoch with the CQL term (fqi.cql_alpha=1, {len(data)} x 0.7 rows): torch (autograd)"
+        f" {cql['torch']:.4f} s, numba {cql['numba']:.4f} s ({cql['torch'] / cql['numba']:.1f}x);"
+        f" without it: torch {t_ours_t['fit'] / ours_t['epochs']:.4f} s,"
+        f" numba {t_ours['fit'] / ours['epochs']:.4f} s per epoch"
+    )
     print(
         f"\n{'figure':40s} {'reference':>11s} {'ours(torch)':>11s} {'ours(numba)':>11s}"
         f" {'numba/ref':>10s} {'numba/torch':>11s}"
@@ -356,7 +394,7 @@ def bench_env(env_name: str, quick: bool) -> dict:
     return {
         "workload": w, "rows": rows, "t_ref": t_ref, "t_ours_torch": t_ours_t,
         "t_ours_numba": t_ours, "ref": ref, "ours_torch": ours_t, "ours_numba": ours,
-        "peak_mib": mem,
+        "cql_epoch_s": cql, "peak_mib": mem,
     }  # fmt: skip
 
 

@@ -490,3 +490,30 @@ def test_run_key_is_the_computation_not_where_it_is_logged(compose_cfg):
     assert base == key("tracking.uri=sqlite:////elsewhere/mlflow.db", "tracking=server")
     assert base == key("resume=never", "dataset.cache_dir=/tmp/other", "tracking.experiment=x")
     assert len({base, key("seed=1"), key("mode=baseline"), key("rollout.horizon=31")}) == 4
+
+
+def test_joblib_sweep_over_environments_logs_every_metric(tmp_path):
+    # -m env=acrobot,mountaincar mode=baseline,max with joblib: one MLflow experiment per env
+    # (tracking.experiment defaults to qmax-${env.name}), 3-action probes, every core metric.
+    rc, out = main(
+        [
+            "-m", *SMOKE, "env=acrobot,mountaincar", "mode=baseline,max", "hydra/launcher=joblib",
+            "hydra.launcher.n_jobs=2", f"tracking.uri={uri_of(tmp_path)}",
+            f"hydra.sweep.dir={tmp_path / 'sweep'}", f"dataset.cache_dir={tmp_path / 'cache'}",
+        ]
+    )  # fmt: skip
+    assert rc == 0, out[-3000:]
+    client = MlflowClient(uri_of(tmp_path))
+    for name in ("acrobot", "mountaincar"):
+        exp = client.get_experiment_by_name(f"qmax-{name}")
+        runs = client.search_runs([exp.experiment_id])
+        assert sorted(r.data.tags["mode"] for r in runs) == ["baseline", "max"]
+        for r in runs:
+            assert r.info.status == "FINISHED" and r.data.tags["env"] == name
+            assert set(CORE) <= set(r.data.metrics)
+            hist = client.get_metric_history(r.info.run_id, "success_rate")
+            assert [m.step for m in hist] == list(range(SMOKE_ITERATIONS))
+            local = client.download_artifacts(
+                r.info.run_id, "probe/probe_iter_000.npz", str(tmp_path)
+            )
+            assert np.load(local)["targets"].shape == (3, SMOKE_PROBE)
