@@ -420,3 +420,25 @@ def test_group_by_variant_allows_the_settings_each_variant_fixes(tmp_path):
     _sweep(tmp_path, "mode=max", "seed=0", "variant=short", "rollout.horizon=20", "iterations=2")
     with pytest.raises(analysis.MixedSettingsError, match="rollout.horizon"):
         analysis.select_runs(client, uri, EXPERIMENT, sweep, group_by=["variant"])
+
+
+def test_reliability_counts_working_policies_by_hand():
+    # Two max runs, 4 iterations each; success >= 0.99 counts as a working policy.
+    rows = []
+    for run, succ, pv in (
+        ("a", [0.0, 1.0, 0.995, 0.5], [10.0, 30.0, 20.0, 25.0]),  # selects it. 1 (1.0)
+        ("b", [0.0, 0.2, 0.98, 0.0], [10.0, 12.0, 11.0, 13.0]),  # selects it. 3 (0.0)
+    ):
+        for i in range(4):
+            rows.append({"run_id": run, "run_name": run, "mode": "max", "seed": run,
+                         "dynamics": "equations", "iteration": i, "success_rate": succ[i],
+                         "policy_value": pv[i], "target_mean": pv[i] + 5.0 + i,
+                         "action_gap_median": 0.5, "time_iteration_s": 1.0})  # fmt: skip
+    table = pd.DataFrame(rows)
+    sel = analysis.select_policies(table)
+    rel = analysis.reliability(table, sel)
+    (row,) = rel.to_dict("records")
+    assert row["runs"] == 2 and row["selected_works"] == 1 and row["best_works"] == 1
+    assert row["iterations_working_mean"] == pytest.approx((2 / 4 + 0 / 4) / 2)
+    assert row["final_gap_mean"] == pytest.approx(8.0)  # target - value at iteration 3: 5 + 3
+    assert row["selected_success_mean"] == pytest.approx(0.5)

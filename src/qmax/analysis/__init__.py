@@ -42,12 +42,14 @@ from qmax.analysis.publish import log_report
 from qmax.analysis.report import QUOTED_PARAMS, Report, summary_markdown, write_report
 from qmax.analysis.stats import (
     MODE_ORDER,
+    RELIABLE,
     SELECTED_WITHIN,
     SETTLE_RTOL,
     convergence,
     correlations,
     pearson,
     probe_iterations,
+    reliability,
     select_policies,
     selection_summary,
     series_label,
@@ -126,6 +128,8 @@ __all__ = [
     "probe_iterations",
     "select_policies",
     "selection_summary",
+    "reliability",
+    "RELIABLE",
     "series_label",
     "settle_iteration",
     "spearman",

@@ -15,12 +15,14 @@ import pandas as pd
 
 from qmax.analysis.figures import figure_probe, figure_targets_success, save_figure
 from qmax.analysis.stats import (
+    RELIABLE,
     SELECTED_WITHIN,
     SETTLE_RTOL,
     _iter_series,
     _seed_list,
     convergence,
     correlations,
+    reliability,
     select_policies,
     selection_summary,
 )
@@ -151,6 +153,36 @@ def summary_markdown(report_data: dict, selection: Selection) -> str:
             "best_iteration", "best_success", "final_success", "selected_within"]  # fmt: skip
     lines.append(_md_table(sel[cols]))
 
+    rel = report_data["reliability"]
+    lines += ["", f"## Reliability (a policy that works: success >= {RELIABLE})", ""]
+    lines.append(
+        "Per series: runs whose selected policy works and runs that ever had one (of all runs), "
+        "the share of iterations whose policy works (mean ± std over runs), the final gap "
+        "target mean - policy value (mean ± std), the median action gap (the two largest "
+        "Q-values' difference on the dataset's states, over all iterations) and the mean "
+        "seconds per iteration."
+    )
+    lines.append("")
+    rel_rows = []
+    for label, _combo, sub in _iter_series(rel, gb):
+        r = sub.iloc[0]
+        rel_rows.append(
+            {
+                "series": label,
+                "selected success": _pm(r["selected_success_mean"], r["selected_success_std"]),
+                "selected works": f"{r['selected_works']} / {r['runs']}",
+                "ever works": f"{r['best_works']} / {r['runs']}",
+                "iterations working": _pm(
+                    100 * r["iterations_working_mean"], 100 * r["iterations_working_std"], 0
+                ).replace(" ±", " % ±")
+                + " %",
+                "final gap": _pm(r["final_gap_mean"], r["final_gap_std"], 2),
+                "action gap": f"{r.get('action_gap_median', float('nan')):.3g}",
+                "s / iteration": f"{r.get('seconds_per_iteration', float('nan')):.2f}",
+            }
+        )
+    lines.append(_md_table(pd.DataFrame(rel_rows)))
+
     lines += ["", "## Target mean (Figure 2a)", ""]
     lines.append(
         "A decrease is an iteration whose target mean is lower than the previous one's. The gap "
@@ -225,6 +257,7 @@ def write_report(
     corr = correlations(table, group_by=gb)
     sel = select_policies(table, group_by=gb)
     summ = selection_summary(sel, group_by=gb)
+    rel = reliability(table, sel, group_by=gb)
     conv = convergence(table, group_by=gb)
     probe_seed, rows = probe_rows(client, selection, table, seed, iterations)
 
@@ -237,6 +270,7 @@ def write_report(
         ("iterations.csv", table),
         ("selection.csv", sel),
         ("selection_summary.csv", summ),
+        ("reliability.csv", rel),
         ("correlations.csv", corr),
         ("convergence.csv", conv),
     ):
@@ -257,6 +291,6 @@ def write_report(
     files.append(out_dir / "selection.json")
     files.append(out_dir / "summary.md")
     data = {"table": table, "correlations": corr, "selection": sel, "summary": summ,
-            "convergence": conv, "files": [p.name for p in files]}  # fmt: skip
+            "reliability": rel, "convergence": conv, "files": [p.name for p in files]}  # fmt: skip
     (out_dir / "summary.md").write_text(summary_markdown(data, selection))
     return Report(out_dir, files, table, corr, sel, summ, conv, probe_seed, rows)

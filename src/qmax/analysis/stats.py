@@ -186,6 +186,47 @@ def selection_summary(selection: pd.DataFrame, group_by: Sequence[str] = ()) -> 
     return pd.DataFrame(rows)
 
 
+RELIABLE = 0.99  # "a policy that works": success rate at least this
+
+
+def reliability(
+    table: pd.DataFrame,
+    selection: pd.DataFrame,
+    group_by: Sequence[str] = (),
+    threshold: float = RELIABLE,
+) -> pd.DataFrame:
+    """Per group and mode, how reliably the method gives a working policy (success >= threshold):
+    runs whose selected policy works, runs that ever had one, the share of iterations whose
+    policy works (mean and std over runs), and at the last iteration the target mean, the
+    policy value and their gap (the overestimation of bootstrapped targets, the running max's
+    excess in max mode), the median action gap, and the mean seconds per iteration."""
+    rows = []
+    for _, combo, sub in _iter_series(selection, group_by):
+        runs = table[table["run_id"].isin(sub["run_id"])]
+        per_run = runs.groupby("run_id", sort=False)
+        works = per_run["success_rate"].apply(lambda v: float((v >= threshold).mean()))
+        last = runs.loc[per_run["iteration"].idxmax()]
+        gap = last["target_mean"] - last["policy_value"]
+
+        def ms(v: pd.Series) -> tuple[float, float]:
+            return float(v.mean()), float(v.std(ddof=1)) if len(v) > 1 else float("nan")
+
+        row = {**combo, "runs": len(sub)}
+        row["selected_success_mean"], row["selected_success_std"] = ms(sub["selected_success"])
+        row["selected_works"] = int((sub["selected_success"] >= threshold).sum())
+        row["best_works"] = int((sub["best_success"] >= threshold).sum())
+        row["iterations_working_mean"], row["iterations_working_std"] = ms(works)
+        row["final_target_mean"], _ = ms(last["target_mean"])
+        row["final_policy_value"], _ = ms(last["policy_value"])
+        row["final_gap_mean"], row["final_gap_std"] = ms(gap)
+        if "action_gap_median" in runs:
+            row["action_gap_median"] = float(runs["action_gap_median"].median())
+        if "time_iteration_s" in runs:
+            row["seconds_per_iteration"] = float(runs["time_iteration_s"].mean())
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
 def settle_iteration(values: Sequence[float], rtol: float = SETTLE_RTOL) -> int | None:
     """The first iteration ``i`` after which every step changes by under ``rtol`` relative:
     ``|v_j - v_{j-1}| < rtol |v_{j-1}|`` for all ``j > i``. None when even the last step changes
