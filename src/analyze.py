@@ -126,6 +126,12 @@ def parser() -> argparse.ArgumentParser:
         "last included)",
     )  # fmt: skip
     out.add_argument(
+        "--select-by", choices=analysis.SELECT_BY, default="policy_value",
+        help="the offline metric whose highest iteration is each run's selected policy: "
+        "policy_value (the paper's, default) or model_survival (success from the dataset's "
+        "episode starts on the rollout model)",
+    )  # fmt: skip
+    out.add_argument(
         "--no-log", action="store_true",
         help="do not log the report back to MLflow as an analysis run",
     )  # fmt: skip
@@ -153,8 +159,9 @@ def main(argv: list[str] | None = None) -> int:
         )
         out_dir = args.out or PROJECT_ROOT / "reports" / Path(selection.sweep.split(" + ")[0]).name
         report = analysis.write_report(
-            client, selection, out_dir, seed=args.seed, iterations=args.iterations
-        )
+            client, selection, out_dir, seed=args.seed, iterations=args.iterations,
+            select_by=args.select_by,
+        )  # fmt: skip
         print(f"report: {report.out_dir.resolve()} ({len(report.files)} files)")
         if not args.no_log:
             run_id = analysis.log_report(selection, report)

@@ -4,6 +4,7 @@ histories read straight from MLflow, and every error a person can run into."""
 
 from __future__ import annotations
 
+import json
 import shutil
 import subprocess
 import sys
@@ -442,3 +443,22 @@ def test_reliability_counts_working_policies_by_hand():
     assert row["iterations_working_mean"] == pytest.approx((2 / 4 + 0 / 4) / 2)
     assert row["final_gap_mean"] == pytest.approx(8.0)  # target - value at iteration 3: 5 + 3
     assert row["selected_success_mean"] == pytest.approx(0.5)
+
+
+def test_select_by_model_survival(store, tmp_path):
+    out = tmp_path / "by_survival"
+    proc = _analyze("--tracking-uri", store["uri"], "--out", str(out), "--no-log",
+                    "--select-by", "model_survival")  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    sel = pd.read_csv(out / "selection.csv")
+    table = pd.read_csv(out / "iterations.csv")
+    assert set(sel["selected_by"]) == {"model_survival"}
+    for row in sel.itertuples():
+        run = table[table["run_id"] == row.run_id].sort_values("iteration")
+        first_best = run.loc[run["model_survival"].idxmax(), "iteration"]
+        assert row.selected_iteration == first_best
+    assert "## Policy selection (by `model_survival`)" in (out / "summary.md").read_text()
+    assert json.loads((out / "selection.json").read_text())["select_by"] == "model_survival"
+    # the default stays the paper's
+    default = pd.read_csv(store["out"] / "selection.csv")
+    assert set(default["selected_by"]) == {"policy_value"}

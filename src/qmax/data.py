@@ -43,6 +43,20 @@ class Transitions:
 _FIELDS = ("s_t", "a_t", "r_t", "s_tp1", "terminal_t")
 
 
+def episode_starts(tr: Transitions) -> torch.Tensor:
+    """Which transitions start a logged episode: the first one, and every one whose ``s_t`` is not
+    the previous transition's ``s_tp1`` or that follows a terminal transition (a reset). (N,) bool.
+
+    In data collected by :func:`collect` (episodes back to back) these are exactly the resets,
+    so their states are draws from the environment's reset distribution.
+    """
+    start = torch.ones(len(tr), dtype=torch.bool)
+    if len(tr) > 1:
+        continued = (tr.s_t[1:] == tr.s_tp1[:-1]).all(dim=1) & ~tr.terminal_t[:-1]
+        start[1:] = ~continued
+    return start
+
+
 def collect(env: Env, size: int, seed: int) -> Transitions:
     """``size`` transitions of a uniformly random policy on ``gymnasium.make(env.gym_id)``.
 

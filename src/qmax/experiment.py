@@ -5,7 +5,10 @@
 1. ``pi_i = greedy(Q_i)``;
 2. ``v_i = V_MB^{pi_i}(s_tp1)`` for every non-terminal next state (Eq. 4);
 3. the mode's target ``y_i`` (Eq. 2, 5 or 6) and ``policy_value = mean(r_t + gamma v_i)``;
-4. the success rate of ``pi_i`` on the environment's equations, and the Figure 1 probe targets;
+4. the success rate of ``pi_i`` on the environment's equations, the Figure 1 probe targets, and
+   the diagnostics: ``model_survival`` (success from the dataset's episode starts on the rollout
+   model, an offline metric) and ``action_gap_over_rmse`` (the median action gap over the fit's
+   validation RMSE);
 5. ``Q_{i+1}`` fitted to ``y_i`` (skipped after the last iteration: it would not be evaluated).
 
 Every iteration's numbers (all about ``Q_i`` / ``pi_i``) go to ``on_iteration`` together with the
@@ -17,6 +20,7 @@ can log and checkpoint without this module knowing about MLflow. The loop gets t
 from __future__ import annotations
 
 import logging
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -25,9 +29,9 @@ from typing import TYPE_CHECKING
 import torch
 
 from qmax import kernels, targets
-from qmax.data import Transitions
+from qmax.data import Transitions, episode_starts
 from qmax.envs import Env, EquationsModel
-from qmax.evaluate import EvalResult, evaluate, summarise
+from qmax.evaluate import EvalResult, episode_lengths, evaluate, summarise
 from qmax.fit import FitResult, fit, split_indices
 from qmax.networks import QNetwork, action_gap, greedy_actions, inputs
 from qmax.rollout import Model, rollout_values
@@ -95,6 +99,19 @@ def evaluate_greedy(
         lengths, terminated = kernels.episode_lengths(env, net, start_states, steps)
         return summarise(lengths, terminated, env.success)
     return evaluate(net.greedy, model, start_states, steps, success=env.success)
+
+
+def model_survival(
+    env: Env, model: Model, net: QNetwork, starts: torch.Tensor, steps: int, backend: str
+) -> float:
+    """The fraction of ``starts`` (the dataset's episode-start states) from which ``greedy(net)``
+    succeeds on the rollout model ``model`` by ``env``'s criterion within ``steps`` steps: an
+    offline stand-in for the success rate, needing only the data and ``M``."""
+    if backend == "numba" and kernels.applies(net, model):
+        lengths, terminated = kernels.episode_lengths(model.env, net, starts, steps)
+    else:
+        lengths, terminated = episode_lengths(net.greedy, model, starts, steps)
+    return summarise(lengths, terminated, env.success).success_rate
 
 
 def next_state_values(
@@ -189,6 +206,7 @@ def run_loop(
     clip = targets.clip_bounds(data.r_t, rollout.gamma) if mode == "fqi" and fq.clip else None
     start_states = env.reset_states(cfg.eval.episodes, torch.Generator().manual_seed(cfg.eval.seed))
     probe_tr = probe_transitions(model, env.probe.states(cfg.eval.probe_points), env.n_actions)
+    survival_starts = data.s_t[episode_starts(data)]  # (E_data, d): the logged resets
     gamma = rollout.gamma
 
     def fit_one(q: QNetwork, y32: torch.Tensor) -> FitResult:
@@ -256,6 +274,9 @@ def run_loop(
         t0 = time.perf_counter()
         ev = evaluate_greedy(env, net, start_states, cfg.eval.steps, backend)
         t_eval = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        survival = model_survival(env, model, net, survival_starts, cfg.eval.steps, backend)
+        t_survival = time.perf_counter() - t0
 
         q = net.q_values(data.s_t)  # (N, A)
         greedy = greedy_actions(q)
@@ -269,10 +290,16 @@ def run_loop(
             "success_rate": ev.success_rate,
             "mean_episode_length": ev.mean_episode_length,
             "action_gap_median": float(action_gap(q).median()),
+            "model_survival": survival,
             "time_fit_s": fit_seconds,
             "time_rollout_s": t_rollout,
             "time_eval_s": t_eval,
+            "time_survival_s": t_survival,
         }
+        if fit_result.val_mse > 0:
+            metrics["action_gap_over_rmse"] = metrics["action_gap_median"] / math.sqrt(
+                fit_result.val_mse
+            )
         if fit_result.val_cql_gap is not None:
             metrics["fit_val_cql_gap"] = fit_result.val_cql_gap
         if greedy_prev is not None:

@@ -43,6 +43,7 @@ from qmax.analysis.report import QUOTED_PARAMS, Report, summary_markdown, write_
 from qmax.analysis.stats import (
     MODE_ORDER,
     RELIABLE,
+    SELECT_BY,
     SELECTED_WITHIN,
     SETTLE_RTOL,
     convergence,
@@ -130,6 +131,7 @@ __all__ = [
     "selection_summary",
     "reliability",
     "RELIABLE",
+    "SELECT_BY",
     "series_label",
     "settle_iteration",
     "spearman",

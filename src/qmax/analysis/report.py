@@ -126,10 +126,16 @@ def summary_markdown(report_data: dict, selection: Selection) -> str:
             + "."
         )
 
-    lines += ["", "## Policy selection", ""]
+    by = sel["selected_by"].iloc[0] if len(sel) else "policy_value"
+    meaning = {
+        "policy_value": "the model-based value of π_i on the dataset's states",
+        "model_survival": "the share of the dataset's episode starts from which π_i succeeds on "
+        "the rollout model",
+    }[by]
+    lines += ["", f"## Policy selection (by `{by}`)", ""]
     lines.append(
-        "For each run the selected policy is the iteration with the highest `policy_value` (the "
-        "model-based value of π_i on the dataset's states; ties go to the earliest iteration). "
+        f"For each run the selected policy is the iteration with the highest `{by}` ({meaning}; "
+        "ties go to the earliest iteration). "
         f"'Within' counts runs whose selected policy's success rate is within {SELECTED_WITHIN} "
         "of the run's best iteration. Mean ± sample standard deviation (ddof=1) over runs."
     )
@@ -247,15 +253,17 @@ def write_report(
     seed: int | str | None = None,
     iterations: Sequence[int] | None = None,
     table: pd.DataFrame | None = None,
+    select_by: str = "policy_value",
 ) -> Report:
-    """Build every table and figure of ``selection`` and write them to ``out_dir``."""
+    """Build every table and figure of ``selection`` and write them to ``out_dir``; the policy of
+    each run is selected by the highest ``select_by`` (``policy_value``: the paper's)."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     gb = list(selection.group_by)
     if table is None:
         table = iteration_table(client, selection)
     corr = correlations(table, group_by=gb)
-    sel = select_policies(table, group_by=gb)
+    sel = select_policies(table, group_by=gb, by=select_by)
     summ = selection_summary(sel, group_by=gb)
     rel = reliability(table, sel, group_by=gb)
     conv = convergence(table, group_by=gb)
@@ -282,6 +290,7 @@ def write_report(
         "sweep": selection.sweep,
         "filters": selection.filters,
         "group_by": gb,
+        "select_by": select_by,
         "include_unfinished": selection.include_unfinished,
         "runs": [r.info.run_id for r in selection.runs],
         "figure1": {"seed": str(probe_seed), "rows": {r.label: sorted(r.targets) for r in rows}},

@@ -10,6 +10,8 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from qmax.analysis.errors import MissingMetricError
+
 MODE_ORDER = ("baseline", "max", "fqi")  # rows / series order of the figures
 SELECTED_WITHIN = 0.01  # a selected policy "is as good as the best" within this success rate
 SETTLE_RTOL = 1e-3  # "the target mean has levelled off": relative change below 0.1 % from then on
@@ -130,19 +132,32 @@ def correlations(
     )
 
 
+SELECT_BY = ("policy_value", "model_survival")  # the offline metrics a policy can be selected by
+
+
 def select_policies(
-    table: pd.DataFrame, group_by: Sequence[str] = (), within: float = SELECTED_WITHIN
+    table: pd.DataFrame,
+    group_by: Sequence[str] = (),
+    within: float = SELECTED_WITHIN,
+    by: str = "policy_value",
 ) -> pd.DataFrame:
-    """Policy selection per run: the iteration with the highest ``policy_value`` (ties -> the
-    earliest), its success rate, and the run's best and final success rates.
+    """Policy selection per run: the iteration with the highest ``by`` (``policy_value``, the
+    paper's, or ``model_survival``; ties -> the earliest), its success rate, and the run's best
+    and final success rates.
 
     ``selected_within`` is True when ``best_success - selected_success <= within``.
     """
+    if by not in SELECT_BY:
+        raise ValueError(f"select by one of {SELECT_BY}, got {by!r}")
+    if by not in table:
+        raise MissingMetricError(
+            f"--select-by {by}: the runs have no `{by}` metric (runs of an older version?)"
+        )
     rows = []
     for run_id, run in table.groupby("run_id", sort=False):
         run = run.sort_values("iteration")
-        pv = run.dropna(subset=["policy_value"])
-        sel = pv.loc[pv["policy_value"].idxmax()] if len(pv) else None  # first max: earliest
+        pv = run.dropna(subset=[by])
+        sel = pv.loc[pv[by].idxmax()] if len(pv) else None  # first max: earliest
         succ = run.dropna(subset=["success_rate"])
         best = succ.loc[succ["success_rate"].idxmax()] if len(succ) else None
         final = run.iloc[-1]
@@ -158,6 +173,7 @@ def select_policies(
                 "dynamics": first["dynamics"],
                 **{k: first[k] for k in group_by},
                 "iterations": len(run),
+                "selected_by": by,
                 "selected_iteration": int(sel["iteration"]) if sel is not None else -1,
                 "selected_policy_value": float(sel["policy_value"]) if sel is not None else np.nan,
                 "selected_success": selected_success,
