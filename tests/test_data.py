@@ -159,3 +159,19 @@ def test_missing_metadata_means_collect_again(tmp_path, caplog, collected):
     caplog.set_level(logging.INFO, logger="qmax.data")
     assert_same(data.load_or_collect(cartpole.ENV, tmp_path, SIZE, 0), collected)
     assert "collecting" in caplog.text and "using cache" not in caplog.text
+
+
+def test_episode_starts_are_the_resets(collected):
+    starts = data.episode_starts(collected)
+    assert bool(starts[0])
+    # a start follows a terminal transition or a time-limit reset; all are reset-distribution draws
+    after_terminal = torch.zeros_like(starts)
+    after_terminal[1:] = collected.terminal_t[:-1]
+    assert bool(starts[after_terminal].all())
+    assert bool((collected.s_t[starts].abs() <= 0.05).all())
+    # every other row continues the previous one
+    inner = ~starts
+    inner[0] = False
+    idx = inner.nonzero().squeeze(1)
+    assert torch.equal(collected.s_t[idx], collected.s_tp1[idx - 1])
+    assert int(starts.sum()) == int(collected.terminal_t[:-1].sum()) + 1  # no truncation here
