@@ -307,8 +307,10 @@ def test_learned_run_end_to_end(tmp_path):
         == sorted(true)
         == sorted(gap)
         == sorted(history("model_kstep_greedy_rmse_x"))
+        == sorted(history("model_survival"))
         == steps
     )
+    assert all(0.0 <= v <= 1.0 for v in history("model_survival").values())
     for i in steps:
         assert gap[i] == pytest.approx(value[i] - true[i], abs=1e-9)
 

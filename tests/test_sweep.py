@@ -51,7 +51,8 @@ LONG_ITERATIONS = 8
 CORE = [
     "target_mean", "policy_value", "fit_train_mse", "fit_val_mse", "fit_epochs",
     "fit_best_epoch", "success_rate", "mean_episode_length", "action_gap_median",
-    "time_fit_s", "time_rollout_s", "time_eval_s", "time_iteration_s",
+    "model_survival", "action_gap_over_rmse",
+    "time_fit_s", "time_rollout_s", "time_eval_s", "time_survival_s", "time_iteration_s",
 ]  # fmt: skip
 NAMES = [f"experiment=smoke,mode={m},seed={s}" for m in ("baseline", "max") for s in (0, 1)]
 

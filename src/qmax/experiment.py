@@ -106,11 +106,14 @@ def model_survival(
 ) -> float:
     """The fraction of ``starts`` (the dataset's episode-start states) from which ``greedy(net)``
     succeeds on the rollout model ``model`` by ``env``'s criterion within ``steps`` steps: an
-    offline stand-in for the success rate, needing only the data and ``M``."""
+    offline stand-in for the success rate, needing only the data and ``M``. A learned ensemble
+    is stepped by its mean prediction (``model.mean``), so the metric draws nothing from the
+    random stream its rollouts use."""
     if backend == "numba" and kernels.applies(net, model):
         lengths, terminated = kernels.episode_lengths(model.env, net, starts, steps)
     else:
-        lengths, terminated = episode_lengths(net.greedy, model, starts, steps)
+        step = getattr(model, "mean", model)
+        lengths, terminated = episode_lengths(net.greedy, step, starts, steps)
     return summarise(lengths, terminated, env.success).success_rate
 
 
