@@ -20,6 +20,8 @@ seed: 0  # run seed: train/validation split, network initialisation, mini-batch 
 iterations: 100  # Q-iterations; policies pi_0 .. pi_{iterations-1} are evaluated
 resume: auto  # auto: skip a FINISHED run of the same config, continue an interrupted one; never: always a new run
 backend: numba  # numba: compiled kernels for the fit, rollouts and evaluation of a 1-hidden-layer network on the environment's equations (torch elsewhere); torch: plain tensor ops throughout
+targets:
+  actions: data  # data: one target per logged transition (the paper); all: a target for every action of every dataset state, the other actions' next states from the model (DESIGN 6.1; A x the rollouts)
 fqi:  # remedies of the bootstrapped targets (mode=fqi only; these values are plain fqi). Q^- bootstraps.
   double: false  # clipped double Q: two networks Q^A, Q^B (own init, same split, both fitted to y); y = r + gamma min_k Q^-_k(s', argmax_a Q^-_A(s', a)); pi = greedy(Q^A)
   clip: false  # clip non-terminal targets to [min(r_min, 0) / (1 - gamma), max(r_max, 0) / (1 - gamma)] from the dataset's rewards (0: termination is absorbing)

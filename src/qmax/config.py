@@ -34,6 +34,7 @@ ModelActivation = _choices("ModelActivation", learned.ACTIVATIONS)
 ModelReward = _choices("ModelReward", learned.REWARDS)
 MembersUse = _choices("MembersUse", learned.MEMBERS_USE)
 Pessimism = _choices("Pessimism", learned.PESSIMISM)
+TargetActions = _choices("TargetActions", ("data", "all"))
 DYNAMICS = ("equations", "learned")  # the rollout models this version knows
 
 # Keys that say where results go, not what is computed: left out of a run's identity (its run
@@ -110,6 +111,11 @@ class DatasetConfig:
 
 
 @dataclass
+class TargetsConfig:
+    actions: TargetActions = MISSING  # type: ignore[valid-type]
+
+
+@dataclass
 class FqiConfig:
     double: bool = MISSING
     clip: bool = MISSING
@@ -137,6 +143,7 @@ class QmaxConfig:
     dataset: DatasetConfig = field(default_factory=DatasetConfig)
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
     fqi: FqiConfig = field(default_factory=FqiConfig)
+    targets: TargetsConfig = field(default_factory=TargetsConfig)
     variant: str | None = None
     seed: int = MISSING
     iterations: int = MISSING

@@ -68,6 +68,7 @@ class LoopState:
     q_b_flat: torch.Tensor | None = None  # fqi.double: parameters of Q^B_{next_iteration}
     boot_flat: torch.Tensor | None = None  # fqi.target_every > 1: the target network Q^-_A
     boot_b_flat: torch.Tensor | None = None  # ... and Q^-_B with fqi.double
+    y_prev: torch.Tensor | None = None  # targets.actions=all: the targets Q_{next_iteration} fits
 
 
 def probe_transitions(model: Model, probe: torch.Tensor, n_actions: int) -> Transitions:
@@ -77,6 +78,32 @@ def probe_transitions(model: Model, probe: torch.Tensor, n_actions: int) -> Tran
     a_t = torch.arange(n_actions, dtype=torch.int64).repeat_interleave(p)
     tr = model(s_t, a_t)
     return Transitions(s_t=s_t, a_t=a_t, r_t=tr.r_t, s_tp1=tr.s_tp1, terminal_t=tr.terminal_t)
+
+
+def all_action_transitions(model: Model, data: Transitions, n_actions: int) -> Transitions:
+    """Every action from every dataset state (``targets.actions=all``): A N rows, action-major
+    (row ``a N + n`` is action ``a`` from ``s_t[n]``). The logged action's row is the logged
+    transition itself; the others' ``s_tp1``, ``r_t`` and ``terminal_t`` come from ``model``
+    (a learned ensemble: its mean prediction)."""
+    n = len(data)
+    step = getattr(model, "mean", model)
+    s_t = data.s_t.repeat(n_actions, 1)  # (A N, d)
+    a_t = torch.arange(n_actions, dtype=torch.int64).repeat_interleave(n)  # (A N,)
+    tr = step(s_t, a_t)
+    logged = logged_rows(data, n_actions)
+    s_tp1, r_t, terminal_t = tr.s_tp1.clone(), tr.r_t.clone(), tr.terminal_t.clone()
+    s_tp1[logged], r_t[logged], terminal_t[logged] = data.s_tp1, data.r_t, data.terminal_t
+    return Transitions(s_t=s_t, a_t=a_t, r_t=r_t, s_tp1=s_tp1, terminal_t=terminal_t)
+
+
+def logged_rows(data: Transitions, n_actions: int) -> torch.Tensor:
+    """The row of each logged transition among :func:`all_action_transitions`' rows. (N,)."""
+    return data.a_t * len(data) + torch.arange(len(data))
+
+
+def state_rows(idx: torch.Tensor, n: int, n_actions: int) -> torch.Tensor:
+    """All A rows of the dataset states ``idx`` (a state's actions stay in one part of a split)."""
+    return (torch.arange(n_actions).unsqueeze(1) * n + idx.unsqueeze(0)).reshape(-1)
 
 
 def greedy_rollout_values(
@@ -188,9 +215,18 @@ def run_loop(
     iterations = cfg.iterations
     generator = torch.Generator().manual_seed(cfg.seed)
     train_idx, val_idx = split_indices(len(data), fs.val_fraction, generator)
-    x = inputs(data.s_t, data.a_t)  # (N, d + 1) float32
-    x_train, x_val = x[train_idx], x[val_idx]
-    shape = {"state_dim": env.state_dim, "n_actions": env.n_actions}
+    n_a = env.n_actions
+    all_actions = cfg.targets.actions == "all"
+    if all_actions:  # the fitted rows: every action of every state (action-major)
+        rows = all_action_transitions(model, data, n_actions=n_a)
+        logged = logged_rows(data, n_a)
+        train_rows = state_rows(train_idx, len(data), n_a)
+        val_rows = state_rows(val_idx, len(data), n_a)
+    else:
+        rows, logged, train_rows, val_rows = data, None, train_idx, val_idx
+    x = inputs(rows.s_t, rows.a_t)  # (rows, d + 1) float32
+    x_train, x_val = x[train_rows], x[val_rows]
+    shape = {"state_dim": env.state_dim, "n_actions": n_a}
 
     def new_network() -> QNetwork:
         return QNetwork(cfg.network.hidden, cfg.network.activation, generator, **shape)
@@ -206,7 +242,7 @@ def run_loop(
     spare = {"hidden": cfg.network.hidden, "activation": cfg.network.activation, **shape}
     boot_a = QNetwork(generator=torch.Generator(), **spare) if delayed else net
     boot_b = QNetwork(generator=torch.Generator(), **spare) if delayed and double else net_b
-    clip = targets.clip_bounds(data.r_t, rollout.gamma) if mode == "fqi" and fq.clip else None
+    clip = targets.clip_bounds(rows.r_t, rollout.gamma) if mode == "fqi" and fq.clip else None
     start_states = env.reset_states(cfg.eval.episodes, torch.Generator().manual_seed(cfg.eval.seed))
     probe_tr = probe_transitions(model, env.probe.states(cfg.eval.probe_points), env.n_actions)
     survival_starts = data.s_t[episode_starts(data)]  # (E_data, d): the logged resets
@@ -214,7 +250,7 @@ def run_loop(
 
     def fit_one(q: QNetwork, y32: torch.Tensor) -> FitResult:
         return fit(
-            q, x_train, y32[train_idx], x_val, y32[val_idx],
+            q, x_train, y32[train_rows], x_val, y32[val_rows],
             lr=opt.lr, betas=tuple(opt.betas), eps=opt.eps,
             batch_size=fs.batch_size, patience=fs.patience,
             max_epochs=fs.max_epochs, generator=generator, backend=backend, cql_alpha=cql_alpha,
@@ -234,8 +270,9 @@ def run_loop(
         return result, time.perf_counter() - t0
 
     if resume is None:
-        fit_result, fit_seconds = fit_to(data.r_t)  # Q_0: the immediate rewards
+        fit_result, fit_seconds = fit_to(rows.r_t)  # Q_0: the immediate rewards
         m_data = m_probe = greedy_prev = None
+        y_prev = rows.r_t if all_actions else None  # what Q_i was fitted to (agreement)
         first = 0
     else:
         net.flat.copy_(resume.q_flat)
@@ -248,13 +285,15 @@ def run_loop(
         generator.set_state(resume.generator_state)
         fit_result, fit_seconds = resume.fit, resume.fit_seconds
         m_data, m_probe, greedy_prev = resume.m_data, resume.m_probe, resume.greedy_prev
+        y_prev = resume.y_prev
         first = resume.next_iteration
 
     results = []
     for i in range(first, iterations):
         t_start = time.perf_counter()
         t0 = time.perf_counter()
-        v = next_state_values(model, net, data, rollout, backend)
+        v_rows = next_state_values(model, net, rows, rollout, backend)
+        v = v_rows if logged is None else v_rows[logged]  # the logged transitions' v_i
         v_probe = (
             None if mode == "fqi" else next_state_values(model, net, probe_tr, rollout, backend)
         )
@@ -271,7 +310,7 @@ def run_loop(
             clip=clip,
             running_max=mode == "fqi" and fq.running_max,
         )
-        y, m_data = _target(mode, data, v, m_data, boot, gamma)
+        y, m_data = _target(mode, rows, v_rows, m_data, boot, gamma)
         y_probe, m_probe = _target(mode, probe_tr, v_probe, m_probe, boot, gamma)
 
         t0 = time.perf_counter()
@@ -299,6 +338,11 @@ def run_loop(
             "time_eval_s": t_eval,
             "time_survival_s": t_survival,
         }
+        if all_actions:
+            metrics["target_mean_logged"] = float(y[logged].mean())
+            # does pi_i = greedy(Q_i) pick the action its own targets y_{i-1} rank first?
+            y_best = greedy_actions(y_prev.view(n_a, -1).T)  # (N,)
+            metrics["target_greedy_agreement"] = float((greedy == y_best).double().mean())
         if fit_result.val_mse > 0:
             metrics["action_gap_over_rmse"] = metrics["action_gap_median"] / math.sqrt(
                 fit_result.val_mse
@@ -317,6 +361,7 @@ def run_loop(
 
         if i + 1 < iterations:
             fit_result, fit_seconds = fit_to(y)  # Q_{i+1}
+            y_prev = y if all_actions else None
         metrics["time_iteration_s"] = time.perf_counter() - t_start
         log.info(
             "iter %3d/%d  target_mean %8.3f  policy_value %8.3f  success %.3f  len %7.1f  "
@@ -339,6 +384,7 @@ def run_loop(
                 q_b_flat=None if net_b is None else net_b.flat.clone(),
                 boot_flat=boot_a.flat.clone() if delayed else None,
                 boot_b_flat=boot_b.flat.clone() if delayed and double else None,
+                y_prev=y_prev,
             )
         if on_iteration is not None:
             on_iteration(result, state)

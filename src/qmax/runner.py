@@ -119,6 +119,7 @@ def _state_to_dict(state: LoopState) -> dict:
         "q_b_flat": state.q_b_flat,
         "boot_flat": state.boot_flat,
         "boot_b_flat": state.boot_b_flat,
+        "y_prev": state.y_prev,
     }
 
 
@@ -135,6 +136,7 @@ def _state_from_dict(d: dict) -> LoopState:
         q_b_flat=d.get("q_b_flat"),
         boot_flat=d.get("boot_flat"),
         boot_b_flat=d.get("boot_b_flat"),
+        y_prev=d.get("y_prev"),
     )
 
 
