@@ -63,7 +63,10 @@ def test_greedy_kernel_matches_torch_where_the_action_gap_is_not_a_rounding_tie(
     scratch = np.empty(n_h, np.float32)
     rows = s[clear][:2000]
     ours = torch.tensor(
-        [kernels._greedy(flat, n_h, act, n_a, row, scratch) for row in rows.numpy()]
+        [
+            kernels._greedy(flat, n_h, act, n_a, *kernels._input_map(net), row, scratch)
+            for row in rows.numpy()
+        ]
     )
     assert torch.equal(ours, net.greedy(rows))
     assert len(set(ours.tolist())) >= 2  # an informative sample: the greedy action varies

@@ -1,3 +1,4 @@
 # Q(s, a): an MLP on the state with the action appended (4 + 1 inputs), one output.
 hidden: [64]  # hidden layer sizes (the paper: one layer of 64)
 activation: relu  # relu | tanh
+normalize: false  # true: inputs standardised by the dataset's mean/std (action mapped to [-1, 1]), targets divided by max|r|/(1-gamma); the statistics are saved in every checkpoint

@@ -70,7 +70,8 @@ class DynamicsConfig:
 @dataclass
 class NetworkConfig:
     hidden: list[int] = MISSING
-    activation: Activation = MISSING
+    activation: Activation = MISSING  # type: ignore[valid-type]
+    normalize: bool = MISSING
 
 
 @dataclass
@@ -256,6 +257,14 @@ def validate(cfg: DictConfig) -> None:
                     f"fqi.{key}={value!r} is invalid with mode={OmegaConf.select(cfg, 'mode')}: "
                     f"the fqi remedies apply to mode=fqi only (plain: {plain!r})"
                 )
+    if (
+        OmegaConf.select(cfg, "network.normalize")
+        and (OmegaConf.select(cfg, "fqi.cql_alpha") or 0) > 0
+    ):
+        problems.append(
+            "network.normalize=true is invalid with fqi.cql_alpha > 0: the CQL term is computed "
+            "on raw action inputs (not supported yet)"
+        )
     if OmegaConf.select(cfg, "dynamics.name") == "learned":
         for key, ok, allowed in _LEARNED_RULES:
             value = OmegaConf.select(cfg, key)

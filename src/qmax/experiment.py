@@ -19,6 +19,7 @@ can log and checkpoint without this module knowing about MLflow. The loop gets t
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import time
@@ -33,7 +34,7 @@ from qmax.data import Transitions, episode_starts
 from qmax.envs import Env, EquationsModel
 from qmax.evaluate import EvalResult, episode_lengths, evaluate, summarise
 from qmax.fit import FitResult, fit, split_indices
-from qmax.networks import QNetwork, action_gap, greedy_actions, inputs
+from qmax.networks import Normalizer, QNetwork, action_gap, greedy_actions, inputs
 from qmax.rollout import Model, rollout_values
 
 if TYPE_CHECKING:
@@ -224,12 +225,21 @@ def run_loop(
         val_rows = state_rows(val_idx, len(data), n_a)
     else:
         rows, logged, train_rows, val_rows = data, None, train_idx, val_idx
+    norm = Normalizer.of(data.s_t, rows.r_t, n_a, rollout.gamma) if cfg.network.normalize else None
     x = inputs(rows.s_t, rows.a_t)  # (rows, d + 1) float32
+    if norm is not None:  # the MLP regresses normalised targets on normalised inputs
+        x = norm.inputs(x)
     x_train, x_val = x[train_rows], x[val_rows]
     shape = {"state_dim": env.state_dim, "n_actions": n_a}
 
+    def with_normalizer(q: QNetwork) -> QNetwork:
+        q.normalizer = norm
+        return q
+
     def new_network() -> QNetwork:
-        return QNetwork(cfg.network.hidden, cfg.network.activation, generator, **shape)
+        return with_normalizer(
+            QNetwork(cfg.network.hidden, cfg.network.activation, generator, **shape)
+        )
 
     fq = cfg.fqi
     double = mode == "fqi" and fq.double
@@ -240,8 +250,12 @@ def run_loop(
     # Q^-: the networks the fqi targets bootstrap from (Q_i itself unless delayed; a delayed copy
     # is overwritten at iteration 0, so its initialisation draws nothing from the run's generator)
     spare = {"hidden": cfg.network.hidden, "activation": cfg.network.activation, **shape}
-    boot_a = QNetwork(generator=torch.Generator(), **spare) if delayed else net
-    boot_b = QNetwork(generator=torch.Generator(), **spare) if delayed and double else net_b
+    boot_a = with_normalizer(QNetwork(generator=torch.Generator(), **spare)) if delayed else net
+    boot_b = (
+        with_normalizer(QNetwork(generator=torch.Generator(), **spare))
+        if delayed and double
+        else net_b
+    )
     clip = targets.clip_bounds(rows.r_t, rollout.gamma) if mode == "fqi" and fq.clip else None
     start_states = env.reset_states(cfg.eval.episodes, torch.Generator().manual_seed(cfg.eval.seed))
     probe_tr = probe_transitions(model, env.probe.states(cfg.eval.probe_points), env.n_actions)
@@ -263,10 +277,15 @@ def run_loop(
             net = new_network()
             net_b = new_network() if double else None
         t0 = time.perf_counter()
-        y32 = y.to(x.dtype)
+        y32 = (y if norm is None else y / norm.out_scale).to(x.dtype)
         result = fit_one(net, y32)
         if net_b is not None:
             fit_one(net_b, y32)
+        if norm is not None:  # the fit's errors in the targets' own units
+            s2 = norm.out_scale**2
+            result = dataclasses.replace(
+                result, train_mse=result.train_mse * s2, val_mse=result.val_mse * s2
+            )
         return result, time.perf_counter() - t0
 
     if resume is None:

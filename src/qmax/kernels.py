@@ -10,10 +10,10 @@ definition; these kernels compute the same things without per-op overhead:
   ``jit_terminal``) under the greedy policy of ``Q``, row by row, each row stopping at its own
   termination:
 
-  - ``rollout(flat, n_h, act, n_a, s_0, horizon, gamma)``: Eq. 4,
+  - ``rollout(flat, n_h, act, n_a, shift, scale, s_0, horizon, gamma)``: Eq. 4,
     ``V_MB^pi(s) = sum_{k=0}^{K-1} gamma^k R(s_k, pi(s_k), s_{k+1})``, termination absorbing
     (the reward into a terminal state counts, nothing after it);
-  - ``episodes(flat, n_h, act, n_a, s_0, steps)``: the evaluator's episode lengths (steps until
+  - ``episodes(flat, n_h, act, n_a, shift, scale, s_0, steps)``: the evaluator's episode lengths (steps until
     termination, capped at ``steps``) and whether each episode terminated.
 
 They apply to a :class:`~qmax.networks.QNetwork` with exactly one hidden layer (the paper's
@@ -50,6 +50,15 @@ def applies(net: QNetwork, model: object) -> bool:
 
 def _layout(net: QNetwork) -> tuple[np.ndarray, int, int, int]:
     return net.flat.numpy(), net.hidden[0], _ACT[net.activation], net.n_actions
+
+
+def _input_map(net: QNetwork) -> tuple[np.ndarray, np.ndarray]:
+    """The network's input normalisation ``x' = (x - shift) * scale`` (identity without one)."""
+    norm = net.normalizer
+    if norm is None:
+        n_in = net.state_dim + 1
+        return np.zeros(n_in, np.float32), np.ones(n_in, np.float32)
+    return norm.shift.numpy(), norm.scale.numpy()
 
 
 # -- fitting ------------------------------------------------------------------------------------
@@ -230,8 +239,11 @@ class EpochRunner:
 
 # -- greedy policy, per state ------------------------------------------------------------------
 @njit(cache=True, nogil=True, fastmath=True)
-def _greedy(flat, n_h, act, n_a, s, h):
+def _greedy(flat, n_h, act, n_a, shift, scale, s, h):
     """``argmax_a Q([s, a])`` for one state ``s`` (d,); ties to the lowest action.
+
+    The inputs are normalised as ``(x - shift) * scale`` (shift 0, scale 1: exactly the raw
+    inputs); a positive output scale does not move the argmax, so it is left out.
 
     ``h`` (n_h,) float32 is scratch for the shared part of the hidden layer,
     ``h_j = b1_j + sum_k s_k W1_kj``; action ``a`` adds ``a W1_dj`` before the activation, and
@@ -246,7 +258,7 @@ def _greedy(flat, n_h, act, n_a, s, h):
     for j in range(n_h):
         h[j] = b1[j]
     for k in range(d):
-        s_k = np.float32(s[k])
+        s_k = (np.float32(s[k]) - shift[k]) * scale[k]
         w_k = flat[k * n_h : (k + 1) * n_h]
         for j in range(n_h):
             h[j] += s_k * w_k[j]
@@ -254,7 +266,7 @@ def _greedy(flat, n_h, act, n_a, s, h):
     w2 = flat[o_w2 : o_w2 + n_h]
     best, best_q = 0, np.float32(0.0)
     for a in range(n_a):
-        f_a = np.float32(a)
+        f_a = (np.float32(a) - shift[d]) * scale[d]
         q = np.float32(0.0)
         if act == RELU:
             for j in range(n_h):
@@ -281,7 +293,7 @@ def for_env(env: Env) -> EnvKernels:
     step, reward, terminal = env.jit_step, env.jit_reward, env.jit_terminal
 
     @njit(nogil=True)
-    def rollout(flat, n_h, act, n_a, s_0, horizon, gamma):
+    def rollout(flat, n_h, act, n_a, shift, scale, s_0, horizon, gamma):
         n, d = s_0.shape
         out = np.zeros(n, np.float64)
         s = np.empty(d, np.float64)
@@ -293,7 +305,7 @@ def for_env(env: Env) -> EnvKernels:
             value = 0.0
             discount = 1.0
             for _ in range(horizon):
-                a = _greedy(flat, n_h, act, n_a, s, h)
+                a = _greedy(flat, n_h, act, n_a, shift, scale, s, h)
                 step(s, a, s_next)
                 value += discount * reward(s, a, s_next)
                 discount *= gamma
@@ -304,7 +316,7 @@ def for_env(env: Env) -> EnvKernels:
         return out
 
     @njit(nogil=True)
-    def episodes(flat, n_h, act, n_a, s_0, steps):
+    def episodes(flat, n_h, act, n_a, shift, scale, s_0, steps):
         n, d = s_0.shape
         lengths = np.full(n, steps, np.int64)
         terminated = np.zeros(n, np.bool_)
@@ -315,7 +327,7 @@ def for_env(env: Env) -> EnvKernels:
             for k in range(d):
                 s[k] = s_0[r, k]
             for t in range(1, steps + 1):
-                a = _greedy(flat, n_h, act, n_a, s, h)
+                a = _greedy(flat, n_h, act, n_a, shift, scale, s, h)
                 step(s, a, s_next)
                 if terminal(s_next):
                     lengths[r] = t
@@ -332,8 +344,11 @@ def rollout_values(
 ) -> torch.Tensor:
     """``V_MB^pi(s_0)`` of ``pi = greedy(net)`` on ``env``'s equations: (N, d) -> (N,) float64."""
     flat, n_h, act, n_a = _layout(net)
+    shift, scale = _input_map(net)
     s = np.ascontiguousarray(s_0.numpy())
-    return torch.from_numpy(for_env(env).rollout(flat, n_h, act, n_a, s, horizon, gamma))
+    return torch.from_numpy(
+        for_env(env).rollout(flat, n_h, act, n_a, shift, scale, s, horizon, gamma)
+    )
 
 
 def episode_lengths(
@@ -342,6 +357,7 @@ def episode_lengths(
     """Episode lengths (capped at ``steps``) and termination flags of ``greedy(net)`` on
     ``env``'s equations: (E,) int64, (E,) bool."""
     flat, n_h, act, n_a = _layout(net)
+    shift, scale = _input_map(net)
     s = np.ascontiguousarray(start_states.numpy())
-    lengths, terminated = for_env(env).episodes(flat, n_h, act, n_a, s, steps)
+    lengths, terminated = for_env(env).episodes(flat, n_h, act, n_a, shift, scale, s, steps)
     return torch.from_numpy(lengths), torch.from_numpy(terminated)

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import torch
 
@@ -30,13 +31,44 @@ def _act_backward_(d: torch.Tensor, h: torch.Tensor, activation: str) -> torch.T
     return d.mul_(1.0 - h.square())
 
 
+@dataclass(frozen=True)
+class Normalizer:
+    """``network.normalize``: the MLP sees ``x' = (x - shift) * scale`` for ``x = [s, a]``
+    and outputs ``Q / out_scale``. From the dataset: ``shift``, ``1 / scale`` are the state
+    variables' mean and standard deviation, and ``(A - 1) / 2`` for the action input (which
+    ``scale = 2 / (A - 1)`` maps to [-1, 1]); ``out_scale = max_t |r_t| / (1 - gamma)``, the
+    largest return the rewards allow, fixed for the run (so warm starts see one scale)."""
+
+    shift: torch.Tensor  # (d + 1,) float32
+    scale: torch.Tensor  # (d + 1,) float32
+    out_scale: float
+
+    @classmethod
+    def of(cls, s_t: torch.Tensor, r_t: torch.Tensor, n_actions: int, gamma: float) -> Normalizer:
+        half = (n_actions - 1) / 2.0
+        std = s_t.std(0).clamp_min(1e-12)
+        shift = torch.cat((s_t.mean(0), torch.tensor([half], dtype=s_t.dtype))).to(DTYPE)
+        scale = torch.cat((1.0 / std, torch.tensor([1.0 / half], dtype=s_t.dtype))).to(DTYPE)
+        horizon = 1.0 / (1.0 - gamma) if gamma < 1 else float(len(r_t))
+        return cls(shift, scale, max(float(r_t.abs().max()), 1e-12) * horizon)
+
+    def inputs(self, x: torch.Tensor) -> torch.Tensor:
+        """``(x - shift) * scale``: (N, d + 1) float32."""
+        return (x - self.shift) * self.scale
+
+
 class QNetwork:
     """``Q(s, a)`` as an MLP with input ``[s, a]`` (d + 1 inputs, the action index as a number)
     and one output, for ``n_actions`` actions ``a = 0 .. A-1``.
 
     Layer ``l`` computes ``h_{l+1} = act(h_l W_l + b_l)`` (no activation on the last layer),
-    with ``W_l`` stored as ``(in, out)``.
+    with ``W_l`` stored as ``(in, out)``. With a :class:`Normalizer` (``network.normalize``),
+    the state-level methods (:meth:`q_values`, :meth:`greedy`, :meth:`max_q`) standardise the
+    inputs and rescale the output; ``__call__`` and the training methods see the MLP's own
+    (already normalised) inputs and outputs, which is what the fit regresses.
     """
+
+    normalizer: Normalizer | None = None
 
     def __init__(
         self,
@@ -93,13 +125,20 @@ class QNetwork:
 
         The first layer is shared: ``s W_s + b`` once, plus ``a * w_a`` for a = 0 .. A-1.
         """
-        d, n_a = self.state_dim, self.n_actions
+        d, n_a, norm = self.state_dim, self.n_actions, self.normalizer
         w0, b0 = self.weights[0], self.biases[0]
-        base = torch.addmm(b0, s.to(DTYPE), w0[:d])  # (N, H)
-        h = torch.stack([base] + [base + a * w0[d] for a in range(1, n_a)])  # (A, N, H)
+        s32 = s.to(DTYPE)
+        if norm is None:
+            base = torch.addmm(b0, s32, w0[:d])  # (N, H)
+            h = torch.stack([base] + [base + a * w0[d] for a in range(1, n_a)])  # (A, N, H)
+        else:
+            base = torch.addmm(b0, (s32 - norm.shift[:d]) * norm.scale[:d], w0[:d])
+            a_in = (torch.arange(n_a, dtype=DTYPE) - norm.shift[d]) * norm.scale[d]  # (A,)
+            h = torch.stack([base + a_in[a] * w0[d] for a in range(n_a)])
         for w, b in zip(self.weights[1:], self.biases[1:], strict=True):
             h = torch.baddbmm(b, _act_forward_(h, self.activation), w.expand(n_a, *w.shape))
-        return h.squeeze(-1).T  # (N, A)
+        q = h.squeeze(-1).T  # (N, A)
+        return q if norm is None else q * norm.out_scale
 
     def greedy(self, s: torch.Tensor) -> torch.Tensor:
         """``pi(s) = argmax_a Q(s, a)``, ties to the lowest action: (N, d) -> (N,) int64."""
@@ -141,25 +180,41 @@ class QNetwork:
 
     # -- persistence ------------------------------------------------------------------------
     def state_dict(self) -> dict[str, torch.Tensor]:
-        """Keys and shapes of ``to_module().state_dict()`` (``"{2l}.weight"`` is (out, in))."""
+        """Keys and shapes of ``to_module().state_dict()`` (``"{2l}.weight"`` is (out, in)); with
+        a normalizer also ``normalizer.shift``, ``normalizer.scale`` (d + 1,) and
+        ``normalizer.out_scale`` (), so that a checkpoint is the whole function."""
         out = {}
         for layer, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
             out[f"{2 * layer}.weight"] = w.T.clone()
             out[f"{2 * layer}.bias"] = b.clone()
+        if self.normalizer is not None:
+            out["normalizer.shift"] = self.normalizer.shift.clone()
+            out["normalizer.scale"] = self.normalizer.scale.clone()
+            out["normalizer.out_scale"] = torch.tensor(self.normalizer.out_scale)
         return out
 
     def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
         for layer, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
             w.copy_(state[f"{2 * layer}.weight"].T)
             b.copy_(state[f"{2 * layer}.bias"])
+        self.normalizer = None
+        if "normalizer.shift" in state:
+            self.normalizer = Normalizer(
+                state["normalizer.shift"].to(DTYPE).clone(),
+                state["normalizer.scale"].to(DTYPE).clone(),
+                float(state["normalizer.out_scale"]),
+            )
 
     def to_module(self) -> torch.nn.Sequential:
-        """The same function as a plain ``nn.Module`` (input (N, d + 1), output (N, 1))."""
+        """The MLP as a plain ``nn.Module`` (input (N, d + 1), output (N, 1); with a normalizer,
+        its normalised input and output)."""
         layers: list[torch.nn.Module] = []
         for i, o in zip(self.sizes[:-1], self.sizes[1:], strict=True):
             layers += [torch.nn.Linear(i, o), ACTIVATIONS[self.activation]()]
         module = torch.nn.Sequential(*layers[:-1])
-        module.load_state_dict(self.state_dict())
+        module.load_state_dict(
+            {k: v for k, v in self.state_dict().items() if not k.startswith("normalizer.")}
+        )
         return module
 
 
