@@ -2,3 +2,4 @@
 hidden: [64]  # hidden layer sizes (the paper: one layer of 64)
 activation: relu  # relu | tanh
 normalize: false  # true: inputs standardised by the dataset's mean/std (action mapped to [-1, 1]), targets divided by max|r|/(1-gamma); the statistics are saved in every checkpoint
+average: 1  # the greedy policy (rollouts, evaluation, bootstrapping) uses the mean of the last n fitted Q-networks (Averaged-DQN); 1: the latest only

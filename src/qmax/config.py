@@ -72,6 +72,7 @@ class NetworkConfig:
     hidden: list[int] = MISSING
     activation: Activation = MISSING  # type: ignore[valid-type]
     normalize: bool = MISSING
+    average: int = MISSING
 
 
 @dataclass
@@ -191,6 +192,7 @@ _RULES: list[tuple[str, Any, str]] = [
         lambda v: len(v) >= 1 and all(h >= 1 for h in v),
         "a non-empty list of sizes >= 1",
     ),
+    ("network.average", lambda v: v >= 1, "an integer >= 1"),
     ("optimizer.lr", lambda v: v > 0, "a number > 0"),
     (
         "optimizer.betas",
@@ -264,6 +266,17 @@ def validate(cfg: DictConfig) -> None:
         problems.append(
             "network.normalize=true is invalid with fqi.cql_alpha > 0: the CQL term is computed "
             "on raw action inputs (not supported yet)"
+        )
+    if (OmegaConf.select(cfg, "network.average") or 1) > 1 and len(
+        OmegaConf.select(cfg, "network.hidden") or []
+    ) != 1:
+        problems.append("network.average > 1 is invalid with more than one hidden layer")
+    if (OmegaConf.select(cfg, "network.average") or 1) > 1 and OmegaConf.select(
+        cfg, "mode"
+    ) == "fqi":
+        problems.append(
+            "network.average > 1 is invalid with mode=fqi: it averages the policy of the rollout "
+            "modes (baseline, max); the fqi remedies are the fqi node's"
         )
     if OmegaConf.select(cfg, "dynamics.name") == "learned":
         for key, ok, allowed in _LEARNED_RULES:

@@ -34,7 +34,7 @@ from qmax.data import Transitions, episode_starts
 from qmax.envs import Env, EquationsModel
 from qmax.evaluate import EvalResult, episode_lengths, evaluate, summarise
 from qmax.fit import FitResult, fit, split_indices
-from qmax.networks import Normalizer, QNetwork, action_gap, greedy_actions, inputs
+from qmax.networks import Normalizer, QNetwork, action_gap, average, greedy_actions, inputs
 from qmax.rollout import Model, rollout_values
 
 if TYPE_CHECKING:
@@ -70,6 +70,7 @@ class LoopState:
     boot_flat: torch.Tensor | None = None  # fqi.target_every > 1: the target network Q^-_A
     boot_b_flat: torch.Tensor | None = None  # ... and Q^-_B with fqi.double
     y_prev: torch.Tensor | None = None  # targets.actions=all: the targets Q_{next_iteration} fits
+    history: list[torch.Tensor] | None = None  # network.average > 1: the last fitted networks
 
 
 def probe_transitions(model: Model, probe: torch.Tensor, n_actions: int) -> Transitions:
@@ -288,8 +289,31 @@ def run_loop(
             )
         return result, time.perf_counter() - t0
 
+    n_avg = cfg.network.average
+    history: list[torch.Tensor] = []  # parameters of the last n_avg fitted networks, oldest first
+
+    def remember() -> None:
+        if n_avg > 1:
+            history.append(net.flat.clone())
+            del history[:-n_avg]
+
+    def policy_network() -> QNetwork:
+        """pi_i's network: Q_i, or the mean of Q_i .. Q_{i-n+1} (network.average = n)."""
+        if n_avg == 1:
+            return net
+        members = []
+        for flat in history:
+            q = new_spare()
+            q.flat.copy_(flat)
+            members.append(q)
+        return average(members)
+
+    def new_spare() -> QNetwork:
+        return with_normalizer(QNetwork(generator=torch.Generator(), **spare))
+
     if resume is None:
         fit_result, fit_seconds = fit_to(rows.r_t)  # Q_0: the immediate rewards
+        remember()
         m_data = m_probe = greedy_prev = None
         y_prev = rows.r_t if all_actions else None  # what Q_i was fitted to (agreement)
         first = 0
@@ -305,16 +329,18 @@ def run_loop(
         fit_result, fit_seconds = resume.fit, resume.fit_seconds
         m_data, m_probe, greedy_prev = resume.m_data, resume.m_probe, resume.greedy_prev
         y_prev = resume.y_prev
+        history = list(resume.history or [])
         first = resume.next_iteration
 
     results = []
     for i in range(first, iterations):
         t_start = time.perf_counter()
         t0 = time.perf_counter()
-        v_rows = next_state_values(model, net, rows, rollout, backend)
+        pnet = policy_network()  # pi_i = greedy(pnet)
+        v_rows = next_state_values(model, pnet, rows, rollout, backend)
         v = v_rows if logged is None else v_rows[logged]  # the logged transitions' v_i
         v_probe = (
-            None if mode == "fqi" else next_state_values(model, net, probe_tr, rollout, backend)
+            None if mode == "fqi" else next_state_values(model, pnet, probe_tr, rollout, backend)
         )
         t_rollout = time.perf_counter() - t0
 
@@ -333,13 +359,13 @@ def run_loop(
         y_probe, m_probe = _target(mode, probe_tr, v_probe, m_probe, boot, gamma)
 
         t0 = time.perf_counter()
-        ev = evaluate_greedy(env, net, start_states, cfg.eval.steps, backend)
+        ev = evaluate_greedy(env, pnet, start_states, cfg.eval.steps, backend)
         t_eval = time.perf_counter() - t0
         t0 = time.perf_counter()
-        survival = model_survival(env, model, net, survival_starts, cfg.eval.steps, backend)
+        survival = model_survival(env, model, pnet, survival_starts, cfg.eval.steps, backend)
         t_survival = time.perf_counter() - t0
 
-        q = net.q_values(data.s_t)  # (N, A)
+        q = pnet.q_values(data.s_t)  # (N, A)
         greedy = greedy_actions(q)
         metrics = {
             "target_mean": float(y.mean()),
@@ -374,12 +400,13 @@ def run_loop(
         result = IterationResult(
             iteration=i,
             metrics=metrics,
-            q_state=net.state_dict(),
+            q_state=pnet.state_dict(),
             probe_targets=y_probe.view(env.n_actions, -1).clone(),
         )
 
         if i + 1 < iterations:
             fit_result, fit_seconds = fit_to(y)  # Q_{i+1}
+            remember()
             y_prev = y if all_actions else None
         metrics["time_iteration_s"] = time.perf_counter() - t_start
         log.info(
@@ -404,6 +431,7 @@ def run_loop(
                 boot_flat=boot_a.flat.clone() if delayed else None,
                 boot_b_flat=boot_b.flat.clone() if delayed and double else None,
                 y_prev=y_prev,
+                history=list(history) if n_avg > 1 else None,
             )
         if on_iteration is not None:
             on_iteration(result, state)

@@ -232,3 +232,25 @@ def action_gap(q: torch.Tensor) -> torch.Tensor:
     """Gap between the two largest Q-values of each row: (N, A) -> (N,) (``|Q1 - Q0|`` for A = 2)."""
     top = q.topk(2, dim=1).values
     return top[:, 0] - top[:, 1]
+
+
+def average(nets: Sequence[QNetwork]) -> QNetwork:
+    """The mean of one-hidden-layer Q-networks as one network (``network.average``):
+    ``(1/k) sum_j Q_j = sum_j act(x W1_j + b1_j) (w2_j / k) + mean_j b2_j``, i.e. their hidden
+    units side by side (k H of them) with output weights divided by k. One network: itself."""
+    if len(nets) == 1:
+        return nets[0]
+    first, k = nets[0], len(nets)
+    if any(len(n.hidden) != 1 for n in nets):
+        raise ValueError("network.average needs networks with one hidden layer")
+    out = QNetwork(
+        (sum(n.hidden[0] for n in nets),), first.activation, torch.Generator(),
+        state_dim=first.state_dim, n_actions=first.n_actions,
+    )  # fmt: skip
+    (w1, w2), (b1, b2) = out.weights, out.biases
+    w1.copy_(torch.cat([n.weights[0] for n in nets], dim=1))
+    b1.copy_(torch.cat([n.biases[0] for n in nets]))
+    w2.copy_(torch.cat([n.weights[1] for n in nets], dim=0) / k)
+    b2.copy_(torch.stack([n.biases[1] for n in nets]).mean(0))
+    out.normalizer = first.normalizer
+    return out

@@ -120,6 +120,7 @@ def _state_to_dict(state: LoopState) -> dict:
         "boot_flat": state.boot_flat,
         "boot_b_flat": state.boot_b_flat,
         "y_prev": state.y_prev,
+        "history": state.history,
     }
 
 
@@ -137,6 +138,7 @@ def _state_from_dict(d: dict) -> LoopState:
         boot_flat=d.get("boot_flat"),
         boot_b_flat=d.get("boot_b_flat"),
         y_prev=d.get("y_prev"),
+        history=d.get("history"),
     )
 
 
