@@ -251,12 +251,13 @@ def run_loop(
     # Q^-: the networks the fqi targets bootstrap from (Q_i itself unless delayed; a delayed copy
     # is overwritten at iteration 0, so its initialisation draws nothing from the run's generator)
     spare = {"hidden": cfg.network.hidden, "activation": cfg.network.activation, **shape}
-    boot_a = with_normalizer(QNetwork(generator=torch.Generator(), **spare)) if delayed else net
-    boot_b = (
-        with_normalizer(QNetwork(generator=torch.Generator(), **spare))
-        if delayed and double
-        else net_b
-    )
+
+    def new_spare() -> QNetwork:
+        """A network whose parameters are copied in (its initialisation draws nothing)."""
+        return with_normalizer(QNetwork(generator=torch.Generator(), **spare))
+
+    boot_a = new_spare() if delayed else net
+    boot_b = new_spare() if delayed and double else net_b
     clip = targets.clip_bounds(rows.r_t, rollout.gamma) if mode == "fqi" and fq.clip else None
     start_states = env.reset_states(cfg.eval.episodes, torch.Generator().manual_seed(cfg.eval.seed))
     probe_tr = probe_transitions(model, env.probe.states(cfg.eval.probe_points), env.n_actions)
@@ -307,9 +308,6 @@ def run_loop(
             q.flat.copy_(flat)
             members.append(q)
         return average(members)
-
-    def new_spare() -> QNetwork:
-        return with_normalizer(QNetwork(generator=torch.Generator(), **spare))
 
     if resume is None:
         fit_result, fit_seconds = fit_to(rows.r_t)  # Q_0: the immediate rewards
