@@ -82,7 +82,7 @@ def test_defaults_are_the_papers_experiment_in_max_mode(hydra_conf):
     c = OmegaConf.to_container(cfg, resolve=True, enum_to_str=True)
     assert c["mode"] == "max" and c["dynamics"]["name"] == "equations"
     assert c["seed"] == 0 and c["iterations"] == 100 and c["resume"] == "auto"
-    assert c["network"] == {"hidden": [64], "activation": "relu", "normalize": False}
+    assert c["network"] == {"hidden": [64], "activation": "relu", "normalize": False, "average": 1}
     assert c["targets"] == {"actions": "data"} and c["variant"] is None
     assert c["optimizer"]["lr"] == 0.01
     assert c["fit"] == {
