@@ -107,39 +107,20 @@ def probe_grid(env: envs.Env) -> dict[str, np.ndarray]:
 
 
 def _state_to_dict(state: LoopState) -> dict:
-    return {
-        "next_iteration": state.next_iteration,
-        "q_flat": state.q_flat,
-        "fit": dataclasses.asdict(state.fit),
-        "fit_seconds": state.fit_seconds,
-        "m_data": state.m_data,
-        "m_probe": state.m_probe,
-        "greedy_prev": state.greedy_prev,
-        "generator_state": state.generator_state,
-        "q_b_flat": state.q_b_flat,
-        "boot_flat": state.boot_flat,
-        "boot_b_flat": state.boot_b_flat,
-        "y_prev": state.y_prev,
-        "history": state.history,
-    }
+    """The resume state as plain tensors and numbers (``torch.load(weights_only=True)`` reads it)."""
+    d = {f.name: getattr(state, f.name) for f in dataclasses.fields(LoopState)}
+    d["fit"] = dataclasses.asdict(state.fit)
+    return d
 
 
 def _state_from_dict(d: dict) -> LoopState:
-    return LoopState(
-        next_iteration=int(d["next_iteration"]),
-        q_flat=d["q_flat"],
-        fit=FitResult(**d["fit"]),
-        fit_seconds=float(d["fit_seconds"]),
-        m_data=d["m_data"],
-        m_probe=d["m_probe"],
-        greedy_prev=d["greedy_prev"],
-        generator_state=d["generator_state"],
-        q_b_flat=d.get("q_b_flat"),
-        boot_flat=d.get("boot_flat"),
-        boot_b_flat=d.get("boot_b_flat"),
-        y_prev=d.get("y_prev"),
-        history=d.get("history"),
-    )
+    """The inverse of :func:`_state_to_dict`; fields an older state lacks take their defaults."""
+    known = {f.name for f in dataclasses.fields(LoopState)}
+    kwargs = {k: v for k, v in d.items() if k in known}
+    kwargs["fit"] = FitResult(**kwargs["fit"])
+    kwargs["next_iteration"] = int(kwargs["next_iteration"])
+    kwargs["fit_seconds"] = float(kwargs["fit_seconds"])
+    return LoopState(**kwargs)
 
 
 class _Terminated(KeyboardInterrupt):

@@ -31,14 +31,13 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
 import torch
 from llvmlite import ir
 from numba import njit, types
 from numba.core import cgutils
 from numba.extending import intrinsic
 
-from qmax.envs.base import Env, Probe
+from qmax.envs.base import Env, Probe, set_state_of, state_of
 
 PI = math.pi  # numpy.pi, which Gymnasium uses, is the same double
 DT = 0.2  # integration time step [s]
@@ -253,10 +252,6 @@ def reward_nb(s, a, s_next):
     return 0.0 if terminal_nb(s_next) else -1.0
 
 
-def _set_state(env, s: np.ndarray) -> None:
-    env.state = np.array(s, dtype=np.float64)
-
-
 ENV = Env(
     name="acrobot",
     gym_id="Acrobot-v1",
@@ -271,8 +266,8 @@ ENV = Env(
     probe=Probe(
         variable=0, low=-PI, high=PI, fixed=(0.0, 0.0, 0.0, 0.0), label="link-1 angle theta1 (rad)"
     ),
-    get_state=lambda env: np.array(env.state, dtype=np.float64),
-    set_state=_set_state,
+    get_state=state_of,
+    set_state=set_state_of,
     jit_step=step_nb,
     jit_reward=reward_nb,
     jit_terminal=terminal_nb,

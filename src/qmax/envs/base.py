@@ -88,6 +88,16 @@ class Env:
             raise ValueError(f"{self.name}: success must be one of {SUCCESS}, got {self.success!r}")
 
 
+def state_of(env) -> np.ndarray:
+    """The internal state of a classic-control Gymnasium env (``env.unwrapped``): (d,) float64."""
+    return np.array(env.state, dtype=np.float64)
+
+
+def set_state_of(env, s: np.ndarray) -> None:
+    """Write ``s`` (d,) into a classic-control Gymnasium env's ``state``, as float64."""
+    env.state = np.array(s, dtype=np.float64)
+
+
 class EquationsModel:
     """An environment's true equations as the transition model ``M`` with reward ``R``.
 

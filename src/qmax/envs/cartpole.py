@@ -15,7 +15,7 @@ import numpy as np
 import torch
 from numba import njit
 
-from qmax.envs.base import Env, Probe
+from qmax.envs.base import Env, Probe, set_state_of, state_of
 
 GRAVITY = 9.8
 MASS_CART = 1.0
@@ -114,7 +114,7 @@ def terminal_nb(s):
 
 
 def _set_state(env, s: np.ndarray) -> None:
-    env.state = np.array(s, dtype=np.float64)
+    set_state_of(env, s)
     env.steps_beyond_terminated = None  # a fresh step, whatever came before
 
 
@@ -136,7 +136,7 @@ ENV = Env(
         fixed=(0.0, 0.0, 0.0, 0.0),
         label="pole angle theta (rad)",
     ),
-    get_state=lambda env: np.array(env.state, dtype=np.float64),
+    get_state=state_of,
     set_state=_set_state,
     jit_step=step_nb,
     jit_reward=reward_nb,

@@ -20,11 +20,10 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
 import torch
 from numba import njit
 
-from qmax.envs.base import Env, Probe
+from qmax.envs.base import Env, Probe, set_state_of, state_of
 
 MIN_POSITION = -1.2
 MAX_POSITION = 0.6
@@ -102,10 +101,6 @@ def reward_nb(s, a, s_next):
     return -1.0
 
 
-def _set_state(env, s: np.ndarray) -> None:
-    env.state = np.array(s, dtype=np.float64)  # the type of Gymnasium's own reset state
-
-
 ENV = Env(
     name="mountaincar",
     gym_id="MountainCar-v0",
@@ -120,8 +115,8 @@ ENV = Env(
     probe=Probe(
         variable=0, low=MIN_POSITION, high=MAX_POSITION, fixed=(0.0, 0.0), label="position (m)"
     ),
-    get_state=lambda env: np.array(env.state, dtype=np.float64),
-    set_state=_set_state,
+    get_state=state_of,
+    set_state=set_state_of,
     jit_step=step_nb,
     jit_reward=reward_nb,
     jit_terminal=terminal_nb,
