@@ -32,7 +32,7 @@ import torch
 from qmax import kernels, targets
 from qmax.data import Transitions, episode_starts
 from qmax.envs import Env, EquationsModel
-from qmax.evaluate import EvalResult, episode_lengths, evaluate, summarise
+from qmax.evaluate import EvalResult, episode_lengths, summarise
 from qmax.fit import FitResult, fit, split_indices
 from qmax.networks import Normalizer, QNetwork, action_gap, average, greedy_actions, inputs
 from qmax.rollout import Model, rollout_values
@@ -119,15 +119,22 @@ def greedy_rollout_values(
     return rollout_values(model, net.greedy, s_0, rollout.horizon, rollout.gamma)
 
 
+def greedy_episodes(
+    model: Model, net: QNetwork, starts: torch.Tensor, steps: int, backend: str
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Episode lengths and termination flags of ``greedy(net)`` on ``model`` from ``starts``,
+    up to ``steps`` steps, through the compiled kernel where it applies. (E,), (E,)."""
+    if backend == "numba" and kernels.applies(net, model):
+        return kernels.episode_lengths(model.env, net, starts, steps)
+    return episode_lengths(net.greedy, model, starts, steps)
+
+
 def evaluate_greedy(
     env: Env, net: QNetwork, start_states: torch.Tensor, steps: int, backend: str
 ) -> EvalResult:
     """Success rate and mean episode length of ``greedy(net)`` on ``env``'s equations."""
-    model = EquationsModel(env)
-    if backend == "numba" and kernels.applies(net, model):
-        lengths, terminated = kernels.episode_lengths(env, net, start_states, steps)
-        return summarise(lengths, terminated, env.success)
-    return evaluate(net.greedy, model, start_states, steps, success=env.success)
+    episodes = greedy_episodes(EquationsModel(env), net, start_states, steps, backend)
+    return summarise(*episodes, env.success)
 
 
 def model_survival(
@@ -138,12 +145,8 @@ def model_survival(
     offline stand-in for the success rate, needing only the data and ``M``. A learned ensemble
     is stepped by its mean prediction (``model.mean``), so the metric draws nothing from the
     random stream its rollouts use."""
-    if backend == "numba" and kernels.applies(net, model):
-        lengths, terminated = kernels.episode_lengths(model.env, net, starts, steps)
-    else:
-        step = getattr(model, "mean", model)
-        lengths, terminated = episode_lengths(net.greedy, step, starts, steps)
-    return summarise(lengths, terminated, env.success).success_rate
+    step = getattr(model, "mean", model)
+    return summarise(*greedy_episodes(step, net, starts, steps, backend), env.success).success_rate
 
 
 def next_state_values(
