@@ -22,6 +22,12 @@ CONF = ROOT / "conf"
 GROUPS = sorted(p.name for p in CONF.iterdir() if p.is_dir())
 OPTIONS = [(g, p.stem) for g in GROUPS for p in sorted((CONF / g).glob("*.yaml"))]
 LAUNCHERS = ["basic", "joblib", "submitit_local", "submitit_slurm"]
+# Options that are only valid beside others (validated before any file is read)
+COMPANIONS = {
+    ("dataset", "file"): ["dataset.path=data.npz"],
+    ("dataset", "minari"): ["dataset.id=cartpole/random-v0"],
+    ("env", "none"): ["dataset=file", "dataset.path=data.npz", "dynamics=learned"],
+}
 
 
 @pytest.fixture(scope="module")
@@ -52,7 +58,8 @@ def test_groups_are_the_documented_ones():
 
 @pytest.mark.parametrize(("group", "option"), OPTIONS, ids=[f"{g}={o}" for g, o in OPTIONS])
 def test_every_option_composes_and_validates(hydra_conf, group, option):
-    cfg = compose(config_name="config", overrides=[f"{group}={option}"])
+    overrides = [f"{group}={option}", *COMPANIONS.get((group, option), [])]
+    cfg = compose(config_name="config", overrides=overrides)
     validate(cfg)
     assert as_plain(cfg)["dataset"]["cache_dir"]  # every interpolation resolves
     if group == "mode":
@@ -256,7 +263,7 @@ def test_env_group_sets_the_environment_and_its_protocol(hydra_conf):
         compose(config_name="config", overrides=["env=pendulum"])
     with pytest.raises(Exception, match="env.name=pendulum") as err:  # nor a value of the enum
         compose(config_name="config", overrides=["env.name=pendulum"])
-    assert "expected one of [cartpole, acrobot, mountaincar]" in error_text(err.value)
+    assert "expected one of [cartpole, acrobot, mountaincar, none]" in error_text(err.value)
 
 
 def test_run_names_leave_out_where_results_go():

@@ -41,6 +41,7 @@ FIT = learned.EnsembleSettings(
     patience=10,
     val_fraction=0.2,
     reward="known",
+    termination="known",
     seed=0,
 )
 MEAN = learned.UseSettings(members_use="mean", pessimism="none", penalty=0.0, error_horizon=10)
@@ -58,7 +59,7 @@ def small_data(tmp_path_factory) -> data.Transitions:
 
 @pytest.fixture(scope="module")
 def fitted(small_data):
-    return learned.fit_ensemble(small_data, FIT)
+    return learned.fit_ensemble(small_data, FIT)[:3]
 
 
 def model_of(fitted, use=MEAN, seed=0, reward="known") -> learned.LearnedModel:
@@ -105,8 +106,8 @@ def test_ensemble_fits_held_out_transitions(small_data, fitted):
 def test_fit_is_seeded_and_members_differ(small_data, fitted):
     ens, _, val_idx = fitted
     quick = {**FIT.__dict__, "max_epochs": 2}
-    a, _, idx_a = learned.fit_ensemble(small_data, learned.EnsembleSettings(**quick))
-    b, _, idx_b = learned.fit_ensemble(small_data, learned.EnsembleSettings(**quick))
+    a, _, idx_a, _ = learned.fit_ensemble(small_data, learned.EnsembleSettings(**quick))
+    b, _, idx_b, _ = learned.fit_ensemble(small_data, learned.EnsembleSettings(**quick))
     assert torch.equal(idx_a, idx_b)
     assert all(torch.equal(x, y) for x, y in zip(a.weights, b.weights, strict=True))
     # Members start and shuffle differently: their predictions disagree a little.
@@ -116,7 +117,7 @@ def test_fit_is_seeded_and_members_differ(small_data, fitted):
 
 def test_learned_reward_output(small_data):
     fit = learned.EnsembleSettings(**{**FIT.__dict__, "reward": "learned", "members": 2})
-    ens, report, val_idx = learned.fit_ensemble(small_data, fit)
+    ens, report, val_idx, _ = learned.fit_ensemble(small_data, fit)
     assert ens.outputs == 5
     model = learned.LearnedModel(
         ens,
@@ -203,13 +204,13 @@ def test_open_loop_error_is_zero_for_the_true_model_and_grows_with_k(small_data,
 def test_cache_is_reused_and_a_corrupt_cache_is_rebuilt(tmp_path, small_data, caplog):
     caplog.set_level(logging.INFO, logger="qmax.learned")
     fit = learned.EnsembleSettings(**{**FIT.__dict__, "max_epochs": 3, "members": 2})
-    ens, report, val_idx, cached = learned.load_or_fit(small_data, fit, tmp_path)
+    ens, report, val_idx, _, cached = learned.load_or_fit(small_data, fit, tmp_path)
     assert not cached
     pt, meta = learned.cache_paths(tmp_path, learned.cache_metadata(small_data, fit))
     assert pt.exists() and meta.exists()
     assert json.loads(meta.read_text())["metadata"]["settings"]["members"] == 2
 
-    ens2, report2, val_idx2, cached2 = learned.load_or_fit(small_data, fit, tmp_path)
+    ens2, report2, val_idx2, _, cached2 = learned.load_or_fit(small_data, fit, tmp_path)
     assert cached2 and report2 == report and torch.equal(val_idx2, val_idx)
     assert all(torch.equal(a, b) for a, b in zip(ens.weights, ens2.weights, strict=True))
     assert "using cache" in caplog.text
@@ -220,15 +221,15 @@ def test_cache_is_reused_and_a_corrupt_cache_is_rebuilt(tmp_path, small_data, ca
 
     caplog.clear()
     pt.write_bytes(pt.read_bytes()[:-50] + b"x" * 50)  # corrupt the weights file
-    ens3, _, _, cached3 = learned.load_or_fit(small_data, fit, tmp_path)
+    ens3, _, _, _, cached3 = learned.load_or_fit(small_data, fit, tmp_path)
     assert not cached3
     assert "rebuilding" in caplog.text and "checksum" in caplog.text
     assert all(torch.equal(a, b) for a, b in zip(ens.weights, ens3.weights, strict=True))
-    assert learned.load_or_fit(small_data, fit, tmp_path)[3]  # the rebuilt cache is valid
+    assert learned.load_or_fit(small_data, fit, tmp_path)[4]  # the rebuilt cache is valid
 
     caplog.clear()
     meta.write_text("{not json")
-    assert not learned.load_or_fit(small_data, fit, tmp_path)[3]
+    assert not learned.load_or_fit(small_data, fit, tmp_path)[4]
     assert "unreadable" in caplog.text
 
 

@@ -12,10 +12,13 @@ batch_size: 256  # mini-batch size
 max_epochs: 500  # epoch cap of the fit
 patience: 20  # a member stops when its validation MSE has not improved for this many epochs
 val_fraction: 0.2  # the model's own validation share (held-out states of the error metrics too)
-# known: the known reward formula and termination bounds on the predicted s_tp1 (the reward is a
+# known: the named env's reward formula on the predicted s_tp1 (the reward is a
 # stated function of the state, so only M is learned); learned: the ensemble also predicts r_t
-# (a fifth output), termination stays the known bounds on the predicted s_tp1.
+# (a fifth output).
 reward: known
+# known: the named env's termination bounds on the predicted s_tp1; learned: a classifier
+# p(terminal | s_tp1) (an MLP of the members' hidden sizes, fitted on the logged terminal_t).
+termination: known
 members_use: mean  # next state in rollouts: mean (ensemble mean) | random_step (random member per step) | random_rollout (one random member per rollout row); draws use the run seed
 # none: plain rollouts; penalty: every reward is r - penalty * u, u = mean over the 4 state
 # variables of the members' std of the standardised predicted state change; min_members: the

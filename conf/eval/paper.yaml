@@ -1,4 +1,5 @@
 # Success rate of every greedy policy on the environment's equations, and the Figure 1 probe.
+simulator: true  # evaluate every greedy policy on the environment's equations (eval=none: no)
 episodes: 1000  # episodes from the environment's reset distribution (the same start states every iteration)
 steps: 5000  # cart-pole: an episode succeeds when it stays non-terminal for this many steps (goal tasks: reaches the goal within them)
 seed: 0  # seed of the start states

@@ -26,7 +26,7 @@ def _choices(name: str, values) -> type[StrEnum]:
 
 # Enumerations: each made from the registry of the module that implements it.
 Mode = _choices("Mode", targets.MODES)
-EnvName = _choices("EnvName", envs.ENVS)
+EnvName = _choices("EnvName", envs.NAMES)
 Activation = _choices("Activation", networks.ACTIVATIONS)
 Backend = _choices("Backend", BACKENDS)
 Resume = _choices("Resume", ("auto", "never"))
@@ -35,6 +35,8 @@ ModelReward = _choices("ModelReward", learned.REWARDS)
 MembersUse = _choices("MembersUse", learned.MEMBERS_USE)
 Pessimism = _choices("Pessimism", learned.PESSIMISM)
 TargetActions = _choices("TargetActions", ("data", "all"))
+ModelTermination = _choices("ModelTermination", learned.TERMINATIONS)
+DatasetName = _choices("DatasetName", ("random_policy", "file", "minari"))
 DYNAMICS = ("equations", "learned")  # the rollout models this version knows
 
 # Keys that say where results go, not what is computed: left out of a run's identity (its run
@@ -61,6 +63,7 @@ class DynamicsConfig:
     patience: int | None = None
     val_fraction: float | None = None
     reward: ModelReward | None = None
+    termination: ModelTermination | None = None
     members_use: MembersUse | None = None
     pessimism: Pessimism | None = None
     penalty: float | None = None
@@ -99,16 +102,21 @@ class RolloutConfig:
 
 @dataclass
 class EvalConfig:
-    episodes: int = MISSING
+    simulator: bool = MISSING  # false (eval=none): no success rate, only the offline metrics
+    episodes: int | None = None  # None only without a simulator
     steps: int = MISSING
-    seed: int = MISSING
+    seed: int | None = None  # None only without a simulator
     probe_points: int = MISSING
 
 
 @dataclass
 class DatasetConfig:
-    size: int = MISSING
-    seed: int = MISSING
+    name: DatasetName = MISSING  # type: ignore[valid-type]
+    size: int | None = None  # random_policy: transitions to collect; file, minari: at most
+    seed: int | None = None  # random_policy only
+    path: str | None = None  # file only
+    id: str | None = None  # minari only
+    n_actions: int | None = None  # file, minari with env=none: A (None: max(a_t) + 1 / Discrete.n)
     cache_dir: str = MISSING
 
 
@@ -170,6 +178,7 @@ _LEARNED_RULES: list[tuple[str, Any, str]] = [
     ("dynamics.patience", lambda v: v >= 1, "an integer >= 1"),
     ("dynamics.val_fraction", lambda v: 0 < v < 1, "a number in (0, 1)"),
     ("dynamics.reward", lambda v: v is not None, "one of known, learned"),
+    ("dynamics.termination", lambda v: v is not None, "one of known, learned"),
     ("dynamics.members_use", lambda v: v is not None, "one of mean, random_step, random_rollout"),
     ("dynamics.pessimism", lambda v: v is not None, "one of none, min_members, penalty"),
     ("dynamics.penalty", lambda v: v >= 0, "a number >= 0"),
@@ -206,12 +215,12 @@ _RULES: list[tuple[str, Any, str]] = [
     ("fit.max_epochs", lambda v: v >= 1, "an integer >= 1"),
     ("rollout.horizon", lambda v: v >= 1, "an integer >= 1"),
     ("rollout.gamma", lambda v: 0 < v <= 1, "a number in (0, 1]"),
-    ("eval.episodes", lambda v: v >= 1, "an integer >= 1"),
+    ("eval.episodes", lambda v: v is None or v >= 1, "an integer >= 1"),
     ("eval.steps", lambda v: v >= 1, "an integer >= 1"),
-    ("eval.seed", lambda v: v >= 0, "an integer >= 0"),
+    ("eval.seed", lambda v: v is None or v >= 0, "an integer >= 0"),
     ("eval.probe_points", lambda v: v >= 2, "an integer >= 2"),
-    ("dataset.size", lambda v: v >= 10, "an integer >= 10"),
-    ("dataset.seed", lambda v: v >= 0, "an integer >= 0"),
+    ("dataset.size", lambda v: v is None or v >= 10, "an integer >= 10 (or null: all rows)"),
+    ("dataset.n_actions", lambda v: v is None or v >= 2, "an integer >= 2 (or null)"),
     ("tracking.experiment", lambda v: bool(v), "a non-empty name"),
     ("fqi.target_every", lambda v: v >= 1, "an integer >= 1"),
     ("fqi.cql_alpha", lambda v: v >= 0, "a number >= 0"),
@@ -278,6 +287,7 @@ def validate(cfg: DictConfig) -> None:
             "network.average > 1 is invalid with mode=fqi: it averages the policy of the rollout "
             "modes (baseline, max); the fqi remedies are the fqi node's"
         )
+    problems += _data_problems(cfg)
     if OmegaConf.select(cfg, "dynamics.name") == "learned":
         for key, ok, allowed in _LEARNED_RULES:
             value = OmegaConf.select(cfg, key)
@@ -285,6 +295,57 @@ def validate(cfg: DictConfig) -> None:
                 problems.append(f"{key}={value!r} is invalid: dynamics=learned needs {allowed}")
     if problems:
         raise ConfigError("invalid configuration:\n  " + "\n  ".join(problems))
+
+
+def _data_problems(cfg: DictConfig) -> list[str]:
+    """What a dataset source needs, and what a run without equations (env=none) or without a
+    simulator (eval=none) must give up."""
+    sel = lambda key: OmegaConf.select(cfg, key)  # noqa: E731
+    source = sel("dataset.name")
+    problems = []
+    if source == "random_policy":
+        if sel("dataset.size") is None:
+            problems.append("dataset.size=None is invalid: dataset=random_policy collects a number")
+        if sel("dataset.seed") is None or sel("dataset.seed") < 0:
+            problems.append(
+                f"dataset.seed={sel('dataset.seed')!r} is invalid: must be an integer >= 0"
+            )
+        if sel("env.name") == envs.NONE:
+            problems.append(
+                "env=none is invalid with dataset=random_policy: collecting data needs an "
+                "environment (use dataset=file or dataset=minari)"
+            )
+    if source == "file" and not sel("dataset.path"):
+        problems.append("dataset.path is missing: dataset=file needs dataset.path=FILE.npz")
+    if source == "minari" and not sel("dataset.id"):
+        problems.append("dataset.id is missing: dataset=minari needs dataset.id=NAMESPACE/NAME")
+    if (
+        source != "random_policy"
+        and sel("dataset.n_actions") is not None
+        and sel("env.name") != envs.NONE
+    ):
+        problems.append(
+            "dataset.n_actions is invalid with a named env: the env gives the action count"
+        )
+    if sel("env.name") == envs.NONE:
+        why = "env=none has no equations"
+        if sel("dynamics.name") != "learned":
+            problems.append(f"dynamics={sel('dynamics.name')} is invalid with env=none: {why} "
+                            "(use dynamics=learned)")  # fmt: skip
+        else:
+            for key in ("reward", "termination"):
+                if sel(f"dynamics.{key}") == "known":
+                    problems.append(
+                        f"dynamics.{key}=known is invalid with env=none: {why} "
+                        f"(use dynamics.{key}=learned)"
+                    )
+        if sel("eval.simulator"):
+            problems.append(f"eval.simulator=true is invalid with env=none: {why} to simulate")
+    if sel("eval.simulator"):
+        for key in ("episodes", "seed"):
+            if sel(f"eval.{key}") is None:
+                problems.append(f"eval.{key}=None is invalid: the simulator evaluation needs it")
+    return problems
 
 
 def is_identity_key(key: str) -> bool:

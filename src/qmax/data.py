@@ -32,11 +32,13 @@ class Transitions:
     r_t: torch.Tensor  # (N,) float64, the environment's reward R(s_t, a_t, s_tp1)
     s_tp1: torch.Tensor  # (N, d) float64
     terminal_t: torch.Tensor  # (N,) bool: s_tp1 is terminal (not set on time-limit truncation)
+    episode_start: torch.Tensor | None = None  # (N,) bool where the data says (a user's file)
 
     def __len__(self) -> int:
         return self.s_t.shape[0]
 
     def subset(self, idx: torch.Tensor) -> Transitions:
+        """The rows ``idx`` (``episode_start`` is dropped: a subset's episodes are not the data's)."""
         return Transitions(*(getattr(self, f)[idx] for f in _FIELDS))
 
 
@@ -44,12 +46,15 @@ _FIELDS = ("s_t", "a_t", "r_t", "s_tp1", "terminal_t")
 
 
 def episode_starts(tr: Transitions) -> torch.Tensor:
-    """Which transitions start a logged episode: the first one, and every one whose ``s_t`` is not
-    the previous transition's ``s_tp1`` or that follows a terminal transition (a reset). (N,) bool.
+    """Which transitions start a logged episode: ``tr.episode_start`` where the data gives it;
+    else the first one, and every one whose ``s_t`` is not the previous transition's ``s_tp1`` or
+    that follows a terminal transition (a reset). (N,) bool.
 
     In data collected by :func:`collect` (episodes back to back) these are exactly the resets,
     so their states are draws from the environment's reset distribution.
     """
+    if tr.episode_start is not None:
+        return tr.episode_start.clone()
     start = torch.ones(len(tr), dtype=torch.bool)
     if len(tr) > 1:
         continued = (tr.s_t[1:] == tr.s_tp1[:-1]).all(dim=1) & ~tr.terminal_t[:-1]

@@ -5,8 +5,8 @@
 1. ``pi_i = greedy(Q_i)``;
 2. ``v_i = V_MB^{pi_i}(s_tp1)`` for every non-terminal next state (Eq. 4);
 3. the mode's target ``y_i`` (Eq. 2, 5 or 6) and ``policy_value = mean(r_t + gamma v_i)``;
-4. the success rate of ``pi_i`` on the environment's equations, the Figure 1 probe targets, and
-   the diagnostics: ``model_survival`` (success from the dataset's episode starts on the rollout
+4. the success rate of ``pi_i`` on the environment's equations (unless ``eval=none``: no
+   simulator), the Figure 1 probe targets, and the diagnostics: ``model_survival`` (success from the dataset's episode starts on the rollout
    model, an offline metric) and ``action_gap_over_rmse`` (the median action gap over the fit's
    validation RMSE);
 5. ``Q_{i+1}`` fitted to ``y_i`` (skipped after the last iteration: it would not be evaluated).
@@ -262,7 +262,12 @@ def run_loop(
     boot_a = new_spare() if delayed else net
     boot_b = new_spare() if delayed and double else net_b
     clip = targets.clip_bounds(rows.r_t, rollout.gamma) if mode == "fqi" and fq.clip else None
-    start_states = env.reset_states(cfg.eval.episodes, torch.Generator().manual_seed(cfg.eval.seed))
+    simulate = cfg.eval.simulator
+    start_states = (
+        env.reset_states(cfg.eval.episodes, torch.Generator().manual_seed(cfg.eval.seed))
+        if simulate
+        else None
+    )
     probe_tr = probe_transitions(model, env.probe.states(cfg.eval.probe_points), env.n_actions)
     survival_starts = data.s_t[episode_starts(data)]  # (E_data, d): the logged resets
     gamma = rollout.gamma
@@ -360,7 +365,7 @@ def run_loop(
         y_probe, m_probe = _target(mode, probe_tr, v_probe, m_probe, boot, gamma)
 
         t0 = time.perf_counter()
-        ev = evaluate_greedy(env, pnet, start_states, cfg.eval.steps, backend)
+        ev = evaluate_greedy(env, pnet, start_states, cfg.eval.steps, backend) if simulate else None
         t_eval = time.perf_counter() - t0
         t0 = time.perf_counter()
         survival = model_survival(env, model, pnet, survival_starts, cfg.eval.steps, backend)
@@ -375,15 +380,16 @@ def run_loop(
             "fit_val_mse": fit_result.val_mse,
             "fit_epochs": float(fit_result.epochs),
             "fit_best_epoch": float(fit_result.best_epoch),
-            "success_rate": ev.success_rate,
-            "mean_episode_length": ev.mean_episode_length,
             "action_gap_median": float(action_gap(q).median()),
             "model_survival": survival,
             "time_fit_s": fit_seconds,
             "time_rollout_s": t_rollout,
-            "time_eval_s": t_eval,
             "time_survival_s": t_survival,
         }
+        if ev is not None:
+            metrics["success_rate"] = ev.success_rate
+            metrics["mean_episode_length"] = ev.mean_episode_length
+            metrics["time_eval_s"] = t_eval
         if all_actions:
             metrics["target_mean_logged"] = float(y[logged].mean())
             # does pi_i = greedy(Q_i) pick the action its own targets y_{i-1} rank first?
@@ -410,12 +416,15 @@ def run_loop(
             remember()
             y_prev = y if all_actions else None
         metrics["time_iteration_s"] = time.perf_counter() - t_start
+        evaluated = (
+            f"success {ev.success_rate:.3f}  len {ev.mean_episode_length:7.1f}"
+            if ev is not None
+            else f"model_survival {survival:.3f}"
+        )
         log.info(
-            "iter %3d/%d  target_mean %8.3f  policy_value %8.3f  success %.3f  len %7.1f  "
-            "val_mse %.4f  epochs %4d  %.1fs",
-            i, iterations - 1, metrics["target_mean"], policy_value, ev.success_rate,
-            ev.mean_episode_length, metrics["fit_val_mse"], int(metrics["fit_epochs"]),
-            metrics["time_iteration_s"],
+            "iter %3d/%d  target_mean %8.3f  policy_value %8.3f  %s  val_mse %.4f  epochs %4d  %.1fs",
+            i, iterations - 1, metrics["target_mean"], policy_value, evaluated,
+            metrics["fit_val_mse"], int(metrics["fit_epochs"]), metrics["time_iteration_s"],
         )  # fmt: skip
         state = None  # after the last iteration: nothing to continue (Q_{i+1} is not fitted)
         if i + 1 < iterations:

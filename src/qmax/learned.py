@@ -18,8 +18,13 @@ As a rollout model (``model(s_t, a_t) -> Transition``, the interface of :mod:`qm
   ``random_rollout`` (a random member per rollout row, fixed for its whole rollout);
 * reward and termination: ``reward=known`` applies the known formula
   (the environment's ``reward``) to the predicted ``s_tp1``; ``reward=learned`` uses the
-  ensemble's reward output (mean, or the chosen member's). Termination is always the known bounds
-  (the environment's ``terminal``) on the predicted ``s_tp1``;
+  ensemble's reward output (mean, or the chosen member's). ``termination=known`` applies the
+  known bounds (the environment's ``terminal``) to the predicted ``s_tp1``;
+  ``termination=learned`` a classifier on it: ``p(terminal | s) = sigmoid(f(z_s))``, an MLP
+  ``f`` (the members' hidden sizes and activation) on the standardised state, fitted by Adam on
+  the binary cross-entropy of the logged ``(s_tp1, terminal_t)`` of the same training part, with
+  early stopping on the validation part; ``s`` is terminal when ``p > 1/2`` (``f(z_s) > 0``).
+  With neither known (``env=none``) the model needs no environment equations at all;
 * pessimism: ``penalty`` subtracts ``c * u`` from every reward, with the disagreement
   ``u = mean_j std_e(z_e,j)``: the members' standard deviation of the standardised predicted
   state change, averaged over the d state variables; ``min_members`` makes the value of a rollout
@@ -59,6 +64,7 @@ CACHE_FORMAT = 1
 DTYPE = torch.float32  # network arithmetic; states and rewards stay float64
 ACTIVATIONS = {"relu": torch.relu, "tanh": torch.tanh, "silu": torch.nn.functional.silu}
 REWARDS = ("known", "learned")
+TERMINATIONS = ("known", "learned")
 MEMBERS_USE = ("mean", "random_step", "random_rollout")
 PESSIMISM = ("none", "min_members", "penalty")
 
@@ -77,6 +83,7 @@ class EnsembleSettings:
     patience: int
     val_fraction: float
     reward: str  # known | learned: does the ensemble also predict r_t
+    termination: str  # known | learned: is a termination classifier fitted too
     seed: int  # the model's split, initialisation and mini-batch order
 
 
@@ -103,6 +110,7 @@ def settings(d) -> tuple[EnsembleSettings, UseSettings]:
         patience=d.patience,
         val_fraction=d.val_fraction,
         reward=str(d.reward),
+        termination=str(d.termination),
         seed=d.seed,
     )
     use = UseSettings(
@@ -230,14 +238,80 @@ def _targets(data: Transitions, reward: str) -> torch.Tensor:
     return torch.cat((delta, data.r_t.unsqueeze(-1)), dim=-1) if reward == "learned" else delta
 
 
+def _mse(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Each member's mean squared error: (E, n, out), (E, n, out) -> (E,)."""
+    return (pred - target).square().mean(dim=(1, 2))
+
+
+def _bce(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Each member's mean binary cross-entropy of ``sigmoid(logits)`` against 0/1 targets: (E,)."""
+    loss = torch.nn.functional.binary_cross_entropy_with_logits(logits, target, reduction="none")
+    return loss.mean(dim=(1, 2))
+
+
+def _train(
+    ens: Ensemble,
+    zx_tr: torch.Tensor,
+    zy_tr: torch.Tensor,
+    zx_val: torch.Tensor,
+    zy_val: torch.Tensor,
+    fit: EnsembleSettings,
+    generator: torch.Generator,
+    loss_fn: Callable[[torch.Tensor, torch.Tensor], torch.Tensor],
+) -> tuple[Ensemble, torch.Tensor, torch.Tensor, int]:
+    """Adam on ``sum_e loss_fn(member e)`` over mini-batches, every member in its own order; a
+    member stops when its validation loss has not improved for ``patience`` epochs (its best
+    parameters are kept); the fit ends when all have stopped. Returns the best members, their
+    validation losses (E,), best epochs (E,) and the epochs run."""
+    params = [*ens.weights, *ens.biases]
+    for p in params:
+        p.requires_grad_(True)
+    opt = torch.optim.Adam(params, lr=fit.lr)
+    e = ens.members
+
+    def val_loss() -> torch.Tensor:
+        with torch.no_grad():
+            return loss_fn(ens.forward(zx_val), zy_val.expand(e, *zy_val.shape))  # (E,)
+
+    best = [p.detach().clone() for p in params]
+    best_val = val_loss()
+    best_epoch = torch.zeros(e, dtype=torch.int64)
+    stopped = torch.zeros(e, dtype=torch.bool)
+    n = zx_tr.shape[0]
+    epoch = 0
+    while epoch < fit.max_epochs and not bool(stopped.all()):
+        epoch += 1
+        perm = torch.rand((e, n), generator=generator).argsort(dim=1)  # (E, n): own order each
+        xs, ys = zx_tr[perm], zy_tr[perm]  # (E, n, in), (E, n, out)
+        for j in range(0, n, fit.batch_size):
+            pred = ens.forward(xs[:, j : j + fit.batch_size])
+            # Sum over members of each member's mean loss: the members' gradients are independent.
+            loss = loss_fn(pred, ys[:, j : j + fit.batch_size]).sum()
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+        val = val_loss()
+        improved = (val < best_val) & ~stopped
+        if bool(improved.any()):
+            best_val = torch.where(improved, val, best_val)
+            best_epoch[improved] = epoch
+            for b, p in zip(best, params, strict=True):
+                b[improved] = p.detach()[improved]
+        stopped |= (epoch - best_epoch) >= fit.patience
+    nw = len(ens.weights)
+    fitted = Ensemble(best[:nw], best[nw:], ens.activation, ens.norm)
+    return fitted, best_val, best_epoch, epoch
+
+
 def fit_ensemble(
     data: Transitions, fit: EnsembleSettings
-) -> tuple[Ensemble, FitReport, torch.Tensor]:
-    """Fit the ensemble to ``data``; returns it, its report and the validation indices (N_val,).
+) -> tuple[Ensemble, FitReport, torch.Tensor, TerminationClassifier | None]:
+    """Fit the ensemble to ``data``; returns it, its report, the validation indices (N_val,) and,
+    with ``termination=learned``, the termination classifier (fitted after the members, on the
+    same split, from the same generator).
 
     All members see the same training part; member ``e`` draws its own initialisation and its own
-    permutation every epoch. A member stops when its validation MSE has not improved for
-    ``patience`` epochs (its best parameters are kept); the fit ends when all have stopped.
+    permutation every epoch (:func:`_train`).
     """
     t0 = time.perf_counter()
     generator = torch.Generator().manual_seed(fit.seed)
@@ -258,43 +332,15 @@ def fit_ensemble(
     e = fit.members
     sizes = (x.shape[1], *fit.hidden, y.shape[1])
     weights, biases = Ensemble.init(e, sizes, generator)
-    params = [*weights, *biases]
-    for p in params:
-        p.requires_grad_(True)
     ens = Ensemble(weights, biases, fit.activation, norm)
-    opt = torch.optim.Adam(params, lr=fit.lr)
-
-    def val_mse() -> torch.Tensor:
-        with torch.no_grad():
-            return (ens.forward(zx_val) - zy_val).square().mean(dim=(1, 2))  # (E,)
-
-    best = [p.detach().clone() for p in params]
-    best_val = val_mse()
-    best_epoch = torch.zeros(e, dtype=torch.int64)
-    stopped = torch.zeros(e, dtype=torch.bool)
-    n = len(train_idx)
-    epoch = 0
-    while epoch < fit.max_epochs and not bool(stopped.all()):
-        epoch += 1
-        perm = torch.rand((e, n), generator=generator).argsort(dim=1)  # (E, n): own order each
-        xs, ys = zx_tr[perm], zy_tr[perm]  # (E, n, d + 1), (E, n, out)
-        for j in range(0, n, fit.batch_size):
-            pred = ens.forward(xs[:, j : j + fit.batch_size])
-            # Sum over members of each member's mean loss: the members' gradients are independent.
-            loss = (pred - ys[:, j : j + fit.batch_size]).square().mean(dim=(1, 2)).sum()
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-        val = val_mse()
-        improved = (val < best_val) & ~stopped
-        if bool(improved.any()):
-            best_val = torch.where(improved, val, best_val)
-            best_epoch[improved] = epoch
-            for b, p in zip(best, params, strict=True):
-                b[improved] = p.detach()[improved]
-        stopped |= (epoch - best_epoch) >= fit.patience
-    nw = len(weights)
-    fitted = Ensemble(best[:nw], best[nw:], fit.activation, norm)
+    fitted, best_val, best_epoch, epoch = _train(
+        ens, zx_tr, zy_tr, zx_val, zy_val, fit, generator, _mse
+    )
+    classifier = (
+        fit_termination(data, fit, train_idx, val_idx, generator)
+        if fit.termination == "learned"
+        else None
+    )
     report = FitReport(
         val_mse=best_val.tolist(),
         best_epoch=best_epoch.tolist(),
@@ -305,7 +351,62 @@ def fit_ensemble(
         "learned model: %d members fitted in %.1fs, %d epochs, val MSE (standardised) %s",
         e, report.seconds, epoch, " ".join(f"{v:.2e}" for v in report.val_mse),
     )  # fmt: skip
-    return fitted, report, val_idx
+    return fitted, report, val_idx, classifier
+
+
+# -- the termination classifier -----------------------------------------------------------------
+class TerminationClassifier:
+    """``terminal(s) = f(z_s) > 0`` with ``z_s = (s - mu_s) / sigma_s``: the MLP ``f`` is a
+    one-member :class:`Ensemble` with one output, the logit of ``p(terminal | s)``."""
+
+    def __init__(self, net: Ensemble):
+        self.net = net
+
+    def logits(self, s: torch.Tensor) -> torch.Tensor:
+        """``f(z_s)``: (N, d) float64 -> (N,) float32."""
+        z = ((s - self.net.norm.x_mean) / self.net.norm.x_std).to(DTYPE)
+        return self.net.forward(z)[0, :, 0]
+
+    def __call__(self, s: torch.Tensor) -> torch.Tensor:
+        """Whether each state is terminal (``p > 1/2``): (N, d) -> (N,) bool."""
+        return self.logits(s) > 0
+
+    def state(self) -> dict:
+        return self.net.state()
+
+    @classmethod
+    def from_state(cls, state: dict) -> TerminationClassifier:
+        return cls(Ensemble.from_state(state))
+
+
+def fit_termination(
+    data: Transitions,
+    fit: EnsembleSettings,
+    train_idx: torch.Tensor,
+    val_idx: torch.Tensor,
+    generator: torch.Generator,
+) -> TerminationClassifier:
+    """The termination classifier on the logged ``(s_tp1, terminal_t)``: the model's split and
+    settings (hidden sizes, activation, learning rate, batch size, patience), the binary
+    cross-entropy as the loss, inputs standardised on the training part."""
+    s = data.s_tp1
+    label = data.terminal_t.to(DTYPE).unsqueeze(-1)  # (N, 1) in {0, 1}
+    s_tr = s[train_idx]
+    one = torch.ones(1, dtype=torch.float64)
+    norm = Normaliser(
+        x_mean=s_tr.mean(0), x_std=s_tr.std(0).clamp_min(1e-12), y_mean=one * 0, y_std=one
+    )
+    z = ((s - norm.x_mean) / norm.x_std).to(DTYPE)
+    weights, biases = Ensemble.init(1, (s.shape[1], *fit.hidden, 1), generator)
+    net = Ensemble(weights, biases, fit.activation, norm)
+    fitted, best_val, _, epochs = _train(
+        net, z[train_idx], label[train_idx], z[val_idx], label[val_idx], fit, generator, _bce
+    )
+    log.info(
+        "learned model: termination classifier fitted, %d epochs, val cross-entropy %.3e",
+        epochs, float(best_val[0]),
+    )  # fmt: skip
+    return TerminationClassifier(fitted)
 
 
 # -- the on-disk cache --------------------------------------------------------------------------
@@ -336,10 +437,11 @@ def cache_paths(cache_dir: str | Path, metadata: dict) -> tuple[Path, Path]:
 
 def load_or_fit(
     data: Transitions, fit: EnsembleSettings, cache_dir: str | Path
-) -> tuple[Ensemble, FitReport, torch.Tensor, bool]:
+) -> tuple[Ensemble, FitReport, torch.Tensor, TerminationClassifier | None, bool]:
     """The fitted ensemble for ``(data, fit)``: from the cache when valid, else fitted and cached.
 
-    Returns ``(ensemble, report, val_idx, from_cache)``.
+    Returns ``(ensemble, report, val_idx, classifier, from_cache)`` (``classifier``: with
+    ``termination=learned``, else None).
     """
     expected = cache_metadata(data, fit)
     pt, meta_path = cache_paths(cache_dir, expected)
@@ -348,18 +450,25 @@ def load_or_fit(
         try:
             saved = torch.load(pt, weights_only=True)
             ens = Ensemble.from_state(saved["ensemble"])
+            term = saved.get("termination")
+            classifier = None if term is None else TerminationClassifier.from_state(term)
+            if (classifier is not None) != (fit.termination == "learned"):
+                raise ValueError("the termination classifier does not match the settings")
             if ens.members == fit.members:
                 log.info("learned model: using cache %s", pt)
-                return ens, FitReport(**saved["report"]), saved["val_idx"], True
+                report = FitReport(**saved["report"])
+                return ens, report, saved["val_idx"], classifier, True
             problem = f"cache holds {ens.members} members, not {fit.members}"
         except Exception as err:  # any unreadable content means: rebuild
             problem = f"cache {pt} is unreadable ({type(err).__name__}: {err})"
     if problem != cache.NO_CACHE:
         log.warning("learned model: rebuilding %s because %s", pt, problem)
-    ens, report, val_idx = fit_ensemble(data, fit)
+    ens, report, val_idx, classifier = fit_ensemble(data, fit)
     obj = {"ensemble": ens.state(), "report": asdict(report), "val_idx": val_idx}
+    if classifier is not None:
+        obj["termination"] = classifier.state()
     cache.write(pt, meta_path, expected, lambda tmp: torch.save(obj, tmp))
-    return ens, report, val_idx, False
+    return ens, report, val_idx, classifier, False
 
 
 # -- the ensemble as a rollout model ------------------------------------------------------------
@@ -380,11 +489,13 @@ class StepModel:
         reward: str,
         penalty: float = 0.0,
         generator: torch.Generator | None = None,
+        terminal: Callable[[torch.Tensor], torch.Tensor] | None = None,
     ):
         if select == "random_step" and generator is None:
             raise ValueError("select='random_step' needs a generator")
         self.ens, self.env, self.select, self.reward = ens, env, select, reward
         self.penalty, self.generator = penalty, generator
+        self.terminal = env.terminal if terminal is None else terminal  # known bounds or learned
 
     def __call__(self, s_t: torch.Tensor, a_t: torch.Tensor) -> Transition:
         n, d = s_t.shape
@@ -406,7 +517,7 @@ class StepModel:
         r_t = self.env.reward(s_t, a_t, s_tp1) if self.reward == "known" else y[:, d]
         if self.penalty > 0:
             r_t = r_t - self.penalty * u
-        return Transition(s_tp1=s_tp1, r_t=r_t, terminal_t=self.env.terminal(s_tp1))
+        return Transition(s_tp1=s_tp1, r_t=r_t, terminal_t=self.terminal(s_tp1))
 
 
 class LearnedModel:
@@ -430,6 +541,7 @@ class LearnedModel:
         report: FitReport | None = None,
         val_idx: torch.Tensor | None = None,
         from_cache: bool = False,
+        classifier: TerminationClassifier | None = None,
     ):
         if use.members_use not in MEMBERS_USE:
             raise ValueError(f"members_use must be one of {MEMBERS_USE}, got {use.members_use!r}")
@@ -438,6 +550,7 @@ class LearnedModel:
         self.ens, self.use, self.env = ens, use, env
         self.reward, self.generator = reward, generator
         self.report, self.val_idx, self.from_cache = report, val_idx, from_cache
+        self.classifier = classifier  # termination=learned (None: env's bounds)
         self.seed = seed  # the model seed (the random actions of the K-step error metrics)
         self.penalty = use.penalty if use.pessimism == "penalty" else 0.0
         one_step = {"mean": "mean", "random_step": "random_step", "random_rollout": "random_step"}
@@ -453,6 +566,7 @@ class LearnedModel:
             reward=self.reward,
             penalty=penalty,
             generator=self.generator,
+            terminal=self.classifier,
         )
 
     def __call__(self, s_t: torch.Tensor, a_t: torch.Tensor) -> Transition:
@@ -496,7 +610,7 @@ def build(
     """The learned model of the typed ``dynamics`` config, fitted on ``data`` (or from the cache);
     ``env`` supplies the known reward and termination applied to its predicted states."""
     fit, use = settings(dynamics)
-    ens, report, val_idx, cached = load_or_fit(data, fit, cache_dir)
+    ens, report, val_idx, classifier, cached = load_or_fit(data, fit, cache_dir)
     return LearnedModel(
         ens,
         use,
@@ -507,6 +621,7 @@ def build(
         report=report,
         val_idx=val_idx,
         from_cache=cached,
+        classifier=classifier,
     )
 
 
@@ -530,7 +645,23 @@ def one_step_errors(model: LearnedModel, data: Transitions) -> dict[str, float]:
         r_err = tr.r_t - data.r_t
         out["model_val_rmse_r"] = float(r_err.square().mean().sqrt())
         out["model_val_nmse_r"] = float(r_err.square().mean() / data.r_t.var())
+    if model.classifier is not None:
+        out.update(termination_errors(model.classifier, data))
     return out
+
+
+def termination_errors(classifier: TerminationClassifier, data: Transitions) -> dict[str, float]:
+    """The classifier on the logged next states ``data.s_tp1`` (e.g. the validation part):
+    ``model_val_terminal_accuracy`` (share classified right), ``model_val_terminal_recall``
+    (share of the terminal ones found; NaN without any) and ``model_val_terminal_false_rate``
+    (share of the non-terminal ones called terminal)."""
+    pred, true = classifier(data.s_tp1), data.terminal_t
+    pos, neg = int(true.sum()), int((~true).sum())
+    return {
+        "model_val_terminal_accuracy": float((pred == true).double().mean()),
+        "model_val_terminal_recall": float((pred & true).sum()) / pos if pos else math.nan,
+        "model_val_terminal_false_rate": float((pred & ~true).sum()) / neg if neg else math.nan,
+    }
 
 
 def open_loop_errors(
@@ -583,10 +714,11 @@ def quality_metrics(model: LearnedModel, data: Transitions, seed: int) -> dict[s
     def random_actions(s: torch.Tensor) -> torch.Tensor:
         return torch.randint(model.env.n_actions, (s.shape[0],), generator=generator)
 
-    rmse, counted = open_loop_errors(
-        model.mean, model.env, held_out.s_t, model.use.error_horizon, random_actions
-    )
-    out.update(_kstep_metrics("model_kstep_random", rmse, counted, model.env.state_names))
+    if model.env.equations:  # the K-step errors need the true equations
+        rmse, counted = open_loop_errors(
+            model.mean, model.env, held_out.s_t, model.use.error_horizon, random_actions
+        )
+        out.update(_kstep_metrics("model_kstep_random", rmse, counted, model.env.state_names))
     report = model.report
     out.update(
         {
@@ -620,10 +752,13 @@ def iteration_metrics(
 
     ``policy_value_true``: the policy value of ``pi_i`` with rollouts on the true equations (same
     states, horizon and gamma); ``policy_value_gap = policy_value - policy_value_true``; the
-    open-loop K-step error of the ensemble mean under the greedy actions of ``pi_i``.
+    open-loop K-step error of the ensemble mean under the greedy actions of ``pi_i``. Without
+    equations (``env=none``) there is nothing to compare with: ``{}``.
     """
     t0 = time.perf_counter()
     env = model.env
+    if not env.equations:
+        return {}
     shape = {"state_dim": env.state_dim, "n_actions": env.n_actions}
     net = QNetwork(network.hidden, network.activation, torch.Generator(), **shape)
     net.load_state_dict(q_state)

@@ -22,9 +22,9 @@ import torch
 from omegaconf import DictConfig
 
 import qmax
-from qmax import envs, learned, tracking
+from qmax import envs, learned, tracking, user_data
 from qmax.config import QmaxConfig, as_plain, flatten, is_identity_key, typed
-from qmax.data import load_or_collect
+from qmax.data import Transitions, load_or_collect
 from qmax.experiment import IterationResult, LoopState, run_loop
 from qmax.fit import FitResult
 
@@ -64,11 +64,13 @@ def code_version() -> str:
     return h.hexdigest()[:12]
 
 
-def run_key(plain_cfg: dict) -> str:
-    """Identity of a run: the resolved config minus where-it-goes keys, plus the code version."""
+def run_key(plain_cfg: dict, data_digest: str = "") -> str:
+    """Identity of a run: the resolved config minus where-it-goes keys, plus the code version
+    (and, for a user's dataset, the SHA-256 of its contents: a new file at the same path is a
+    new run)."""
     flat = flatten(plain_cfg)
     ident = {k: v for k, v in flat.items() if is_identity_key(k)}
-    blob = json.dumps(ident, sort_keys=True, default=str) + code_version()
+    blob = json.dumps(ident, sort_keys=True, default=str) + code_version() + data_digest
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
@@ -81,6 +83,45 @@ def git_commit() -> str:
         return out.stdout.strip()
     except (OSError, subprocess.SubprocessError):
         return "unknown"
+
+
+def _uses_reward_formula(cfg: QmaxConfig) -> bool:
+    return cfg.dynamics.name == "equations" or cfg.dynamics.reward == "known"
+
+
+def load_user_data(cfg: QmaxConfig) -> tuple[Transitions, envs.Env]:
+    """``dataset=file`` / ``dataset=minari``: the checked transitions, and the environment: the
+    named one (the data's states must be its states, and where the rollouts use its reward
+    formula, the logged rewards must be that formula's), or, for ``env=none``, one made from the
+    data (:func:`qmax.envs.from_data`). Raises :class:`qmax.user_data.DatasetError`."""
+    ds = cfg.dataset
+    named = None if cfg.env.name == envs.NONE else envs.get(cfg.env.name)
+    n_actions = named.n_actions if named is not None else ds.n_actions
+    min_rows = max(cfg.fit.batch_size, 10)
+    kwargs = {"n_actions": n_actions, "min_rows": min_rows, "limit": ds.size}
+    if ds.name == "file":
+        data = user_data.load_file(ds.path, **kwargs)
+        where = f"dataset.path={ds.path!r}"
+    else:
+        data = user_data.load_minari(ds.id, **kwargs)
+        where = f"dataset.id={ds.id!r}"
+    if named is None:
+        return data, envs.from_data(data.s_t, n_actions or int(data.a_t.max()) + 1)
+    if data.s_t.shape[1] != named.state_dim:
+        raise user_data.DatasetError(
+            f"{where}: array s_t has {data.s_t.shape[1]} state variables, env={named.name} has "
+            f"{named.state_dim} ({', '.join(named.state_names)}); use env=none for other data"
+        )
+    if _uses_reward_formula(cfg):
+        formula = named.reward(data.s_t, data.a_t, data.s_tp1)
+        gap = float((formula - data.r_t).abs().max())
+        if gap > 1e-6 * max(1.0, float(formula.abs().max())):
+            raise user_data.DatasetError(
+                f"{where}: array r_t is not env={named.name}'s reward formula "
+                f"({named.reward_definition}; largest difference {gap:.3g}), which the rollouts "
+                "would use: use dynamics=learned dynamics.reward=learned, or save that reward"
+            )
+    return data, named
 
 
 def make_model(cfg: QmaxConfig, env: envs.Env, data, cache_dir: str):
@@ -135,16 +176,25 @@ def run(cfg: DictConfig, job: JobInfo = JobInfo()) -> str | None:
     """Run (or skip, or continue) the experiment of ``cfg``; returns the MLflow run id."""
     c = typed(cfg)  # validated: every range checked before any work
     plain = as_plain(cfg)
-    env = envs.get(c.env.name)
     torch.set_num_threads(c.threads)
+    data = digest = None
+    if c.dataset.name == "random_policy":
+        env = envs.get(c.env.name)
+    else:  # a user's dataset: read and checked before the store is touched (cheap)
+        data, env = load_user_data(c)
+        digest = user_data.digest(data)
 
     uri = tracking.resolve_uri(c.tracking.uri, PROJECT_ROOT)
     client, experiment_id = tracking.connect(uri, c.tracking.experiment)
-    key = run_key(plain)
+    key = run_key(plain, digest or "")
     tags = {
         "mode": str(c.mode),
         "seed": str(c.seed),
         "env": env.name,
+        "state_dim": str(env.state_dim),
+        "n_actions": str(env.n_actions),
+        "dataset": str(c.dataset.name),
+        **({"dataset_sha256": digest} if digest else {}),
         "dynamics": c.dynamics.name,
         "sweep": job.sweep_dir,
         "job": str(job.job_num),
@@ -163,7 +213,8 @@ def run(cfg: DictConfig, job: JobInfo = JobInfo()) -> str | None:
         return found[0]
 
     ds = c.dataset
-    data = load_or_collect(env, ds.cache_dir, ds.size, ds.seed)
+    if data is None:
+        data = load_or_collect(env, ds.cache_dir, ds.size, ds.seed)
     model = make_model(c, env, data, ds.cache_dir)
     is_learned = isinstance(model, learned.LearnedModel)
     model_metrics = learned.quality_metrics(model, data, model.seed) if is_learned else {}

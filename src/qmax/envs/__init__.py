@@ -6,18 +6,27 @@ Adding one: a module beside these that builds an ``Env`` named ``ENV``, a line h
 
 from __future__ import annotations
 
-from qmax.envs import acrobot, cartpole, mountaincar
+from qmax.envs import acrobot, cartpole, logged, mountaincar
 from qmax.envs.base import Env, EquationsModel, Probe, Transition
+from qmax.envs.logged import NoEquationsError, from_data
 
 ENVS: dict[str, Env] = {m.ENV.name: m.ENV for m in (cartpole, acrobot, mountaincar)}
+NONE = logged.NAME  # env=none: a user's dataset with no equations (qmax.envs.logged)
+NAMES = (*ENVS, NONE)  # the `env` config group's options
 
 
 def get(name: str) -> Env:
-    """The environment called ``name``; a clear error naming the known ones otherwise."""
+    """The environment called ``name``; a clear error naming the known ones otherwise
+    (``none`` is made from the data: :func:`from_data`)."""
+    if name == NONE:
+        raise ValueError("env=none is defined by the dataset: build it with envs.from_data")
     try:
         return ENVS[name]
     except KeyError:
-        raise ValueError(f"unknown env {name!r}: known are {sorted(ENVS)}") from None
+        raise ValueError(f"unknown env {name!r}: known are {sorted(NAMES)}") from None
 
 
-__all__ = ["ENVS", "Env", "EquationsModel", "Probe", "Transition", "get"]
+__all__ = [
+    "ENVS", "NAMES", "NONE", "Env", "EquationsModel", "NoEquationsError", "Probe", "Transition",
+    "from_data", "get",
+]  # fmt: skip

@@ -74,6 +74,12 @@ class Env:
     jit_step: Any
     jit_reward: Any
     jit_terminal: Any
+    # Gymnasium observation -> internal state, for an exported controller: the name of a
+    # conversion in qmax.controller (``identity``: the observation is the state, as float32)
+    observation: str = "identity"
+    # False for the environment of a user's dataset (env=none): no step, reward, terminal,
+    # reset distribution or Gymnasium twin; only the dimensions, names and probe are real
+    equations: bool = True
 
     @property
     def state_dim(self) -> int:
