@@ -271,4 +271,5 @@ ENV = Env(
     jit_step=step_nb,
     jit_reward=reward_nb,
     jit_terminal=terminal_nb,
+    observation="acrobot",  # Gymnasium's [cos t1, sin t1, cos t2, sin t2, dt1, dt2] -> the state
 )
