@@ -5,8 +5,14 @@ python src/analyze.py --sweep /abs/multirun/2026-01-01/12-00-00 --mode baseline 
 python src/analyze.py --tracking-uri sqlite:////tmp/x/mlflow.db --group-by rollout.horizon
 
 Writes a report folder (figures as PNG and PDF, CSV tables, summary.md) and logs it back to the
-same MLflow experiment as an analysis run (tag qmax.analysis=true). Exit status 2 with a message
-when the selection or the store is unusable.
+same MLflow experiment as an analysis run (tag qmax.analysis=true). Registers every analysed run's
+selected policy in the MLflow Model Registry: one registered model per experiment,
+<experiment>-controller (e.g. qmax-cartpole-controller), one version per run and selected
+iteration (an MLflow pytorch model in the run's artifacts, controller/iter_NNN: observations
+(B, obs_dim) float32 -> actions (B,) int64), alias "selected" on the best run of this analysis by
+--select-by; re-running adds no duplicate versions. Load it with
+mlflow.pytorch.load_model("models:/qmax-cartpole-controller@selected"). Exit status 2 with a
+message when the selection, the store or a run's checkpoint is unusable.
 """
 
 from __future__ import annotations
@@ -17,7 +23,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # run from a checkout without installing
 
-from qmax import analysis  # noqa: E402
+from qmax import analysis, registry  # noqa: E402
+from qmax.controller import ControllerError  # noqa: E402
 
 PROJECT_ROOT = Path(__file__).resolve().parents[1]
 
@@ -133,7 +140,13 @@ def parser() -> argparse.ArgumentParser:
     )  # fmt: skip
     out.add_argument(
         "--no-log", action="store_true",
-        help="do not log the report back to MLflow as an analysis run",
+        help="do not log the report back to MLflow as an analysis run (the selected policies "
+        "are still registered: add --no-register for an analysis that writes nothing to MLflow)",
+    )  # fmt: skip
+    out.add_argument(
+        "--no-register", action="store_true",
+        help="do not register the runs' selected policies in the MLflow Model Registry "
+        "(<experiment>-controller, alias 'selected')",
     )  # fmt: skip
     return p
 
@@ -166,7 +179,14 @@ def main(argv: list[str] | None = None) -> int:
         if not args.no_log:
             run_id = analysis.log_report(selection, report)
             print(f"logged as MLflow run {run_id} (experiment {selection.experiment!r}, {uri})")
-    except analysis.AnalysisError as err:
+        if not args.no_register:
+            choices = registry.picks(report.selection, report.table, args.select_by)
+            done = registry.register(
+                client, selection.experiment, choices, select_by=args.select_by,
+                sweep=selection.sweep,
+            )  # fmt: skip
+            print(done.describe())
+    except (analysis.AnalysisError, ControllerError) as err:
         print(f"analyze: error: {err}", file=sys.stderr)
         return 2
     return 0
