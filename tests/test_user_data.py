@@ -14,10 +14,10 @@ import pytest
 import torch
 
 from conftest import ROOT, compose_config, typed_config
-from qmax import learned, user_data
+from qmax import analysis, learned, user_data
 from qmax.config import ConfigError, validate
 from qmax.data import Transitions, episode_starts
-from qmax.runner import run
+from qmax.runner import JobInfo, run
 
 # A learned model small enough for tests (its numbers are not a result).
 TINY_MODEL = [
@@ -183,7 +183,7 @@ def test_env_none_trains_on_a_learned_model_without_a_simulator(tmp_path, episod
     assert (c.dynamics.reward, c.dynamics.termination, c.eval.simulator) == (
         "learned", "learned", False,
     )  # fmt: skip
-    run_id = run(compose_config(*overrides(tmp_path, *extra)))
+    run_id = run(compose_config(*overrides(tmp_path, *extra)), JobInfo(sweep_dir=str(tmp_path)))
     client = mlflow.MlflowClient(f"sqlite:///{tmp_path}/mlflow.db")
     r = client.get_run(run_id)
     assert r.info.status == "FINISHED"
@@ -197,6 +197,15 @@ def test_env_none_trains_on_a_learned_model_without_a_simulator(tmp_path, episod
     assert 0.5 <= m["model_val_terminal_accuracy"] <= 1.0  # the classifier's held-out accuracy
     assert "policy_value_true" not in m and "model_kstep_random_counted" not in m  # no equations
     assert len(client.get_metric_history(run_id, "policy_value")) == 2
+    # the analysis copes: selection by policy value, model survival on Figure 2's y axis
+    uri = f"sqlite:///{tmp_path}/mlflow.db"
+    sel = analysis.select_runs(analysis.open_store(uri), uri, "qmax-none")
+    report = analysis.write_report(analysis.open_store(uri), sel, tmp_path / "report")
+    row = report.selection.iloc[0]
+    assert row["selected_iteration"] in (0, 1) and np.isnan(row["selected_success"])
+    assert set(report.correlations["y"]) == {"model_survival"}
+    assert "No simulator" in (tmp_path / "report" / "summary.md").read_text()
+    assert (tmp_path / "report" / "figure2_targets_success.png").stat().st_size > 0
     # a new file at the same path is new data: a new run, not a skip of the finished one
     again = run(compose_config(*overrides(tmp_path, *extra)))
     assert again == run_id  # same data: skipped

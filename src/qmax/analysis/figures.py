@@ -11,7 +11,13 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import pandas as pd
 
-from qmax.analysis.stats import MODE_ORDER, _iter_series, _mode_rank, _sort_key_value
+from qmax.analysis.stats import (
+    MODE_ORDER,
+    _iter_series,
+    _mode_rank,
+    _sort_key_value,
+    performance_metric,
+)
 
 if TYPE_CHECKING:
     from qmax.analysis.store import ProbeRow
@@ -145,6 +151,12 @@ def figure_targets_success(
     which sit under the panels (never on the data)."""
     from matplotlib.ticker import MaxNLocator
 
+    y_name = performance_metric(table)  # model_survival when no run had a simulator
+    y_label, y_axis = (
+        ("success rate", "success rate (fraction of episodes)")
+        if y_name == "success_rate"
+        else ("model survival", "model survival (no simulator, eval=none)")
+    )
     series = list(_iter_series(table, group_by))
     styles = series_styles([combo for _, combo, _ in series], group_by)
     legend_h = 0.04 + 0.07 * (len(series) + 1)  # a legend row, relative to a panel's height
@@ -184,18 +196,18 @@ def figure_targets_success(
     ax_a.xaxis.set_major_locator(MaxNLocator(integer=True))
 
     panels = (
-        (ax_b, "fit_val_mse", "(b) success rate vs validation fit error",
+        (ax_b, "fit_val_mse", f"(b) {y_label} vs validation fit error",
          "validation MSE of the fit of Q_i (return²)"),
-        (ax_c1, "target_mean", "(c) success rate vs target mean", "target mean (return)"),
-        (ax_c2, "policy_value", "(c) success rate vs policy value",
+        (ax_c1, "target_mean", f"(c) {y_label} vs target mean", "target mean (return)"),
+        (ax_c2, "policy_value", f"(c) {y_label} vs policy value",
          "policy value of π_i (rollout return)"),
     )  # fmt: skip
     for ax, x_name, title, xlabel in panels:
         for (label, combo, sub), st in zip(series, styles, strict=True):
-            pts = sub[[x_name, "success_rate"]].dropna()
+            pts = sub[[x_name, y_name]].dropna()
             ax.scatter(
                 pts[x_name],
-                pts["success_rate"],
+                pts[y_name],
                 s=22,
                 marker=st["marker"],
                 facecolors=st["color"] if st["filled"] else "none",
@@ -210,7 +222,7 @@ def figure_targets_success(
             xlabel += ", log scale"
         ax.set_title(title, fontsize=10)
         ax.set_xlabel(xlabel)
-        ax.set_ylabel("success rate (fraction of episodes)")
+        ax.set_ylabel(y_axis)
         ax.set_ylim(-0.05, 1.05)
     for ax, leg_ax in legend_axes.items():
         ax.grid(True, alpha=0.3)

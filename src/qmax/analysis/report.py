@@ -22,6 +22,7 @@ from qmax.analysis.stats import (
     _seed_list,
     convergence,
     correlations,
+    performance_metric,
     reliability,
     select_policies,
     selection_summary,
@@ -126,6 +127,12 @@ def summary_markdown(report_data: dict, selection: Selection) -> str:
             + "."
         )
 
+    if performance_metric(table) != "success_rate":
+        lines.append(
+            "- **No simulator** (`eval=none`): no success rates. The selection below reports "
+            "none; Figure 2 and the correlations use `model_survival` (the greedy policy on the "
+            "rollout model from the data's episode starts) in their place."
+        )
     by = sel["selected_by"].iloc[0] if len(sel) else "policy_value"
     meaning = {
         "policy_value": "the model-based value of π_i on the dataset's states",
@@ -262,7 +269,7 @@ def write_report(
     gb = list(selection.group_by)
     if table is None:
         table = iteration_table(client, selection)
-    corr = correlations(table, group_by=gb)
+    corr = correlations(table, y_metric=performance_metric(table), group_by=gb)
     sel = select_policies(table, group_by=gb, by=select_by)
     summ = selection_summary(sel, group_by=gb)
     rel = reliability(table, sel, group_by=gb)

@@ -132,6 +132,13 @@ def correlations(
     )
 
 
+def performance_metric(table: pd.DataFrame) -> str:
+    """What the figures and correlations put on their y axis: ``success_rate`` where any run had
+    a simulator, else (every run ``eval=none``) the offline ``model_survival``."""
+    has = lambda m: m in table and table[m].notna().any()  # noqa: E731
+    return "success_rate" if has("success_rate") or not has("model_survival") else "model_survival"
+
+
 SELECT_BY = ("policy_value", "model_survival")  # the offline metrics a policy can be selected by
 
 
@@ -220,7 +227,9 @@ def reliability(
     for _, combo, sub in _iter_series(selection, group_by):
         runs = table[table["run_id"].isin(sub["run_id"])]
         per_run = runs.groupby("run_id", sort=False)
-        works = per_run["success_rate"].apply(lambda v: float((v >= threshold).mean()))
+        works = per_run["success_rate"].apply(
+            lambda v: float((v.dropna() >= threshold).mean()) if v.notna().any() else np.nan
+        )  # NaN for a run without a simulator (eval=none)
         last = runs.loc[per_run["iteration"].idxmax()]
         gap = last["target_mean"] - last["policy_value"]
 
@@ -229,8 +238,11 @@ def reliability(
 
         row = {**combo, "runs": len(sub)}
         row["selected_success_mean"], row["selected_success_std"] = ms(sub["selected_success"])
-        row["selected_works"] = int((sub["selected_success"] >= threshold).sum())
-        row["best_works"] = int((sub["best_success"] >= threshold).sum())
+        known = sub["selected_success"].notna().any()
+        row["selected_works"] = (
+            int((sub["selected_success"] >= threshold).sum()) if known else np.nan
+        )
+        row["best_works"] = int((sub["best_success"] >= threshold).sum()) if known else np.nan
         row["iterations_working_mean"], row["iterations_working_std"] = ms(works)
         row["final_target_mean"], _ = ms(last["target_mean"])
         row["final_policy_value"], _ = ms(last["policy_value"])

@@ -33,8 +33,10 @@ from qmax.config import NON_IDENTITY_KEYS
 
 PROJECT_ROOT = Path(__file__).resolve().parents[3]
 ANALYSIS_TAG = "qmax.analysis"  # tag of the analysis runs: never part of a sweep's data
-# Metrics every analysed run must have: the figures and tables are built from these.
+# Metrics every analysed run must have: the figures and tables are built from these (a run
+# without a simulator, eval=none, has no success_rate: its column is NaN, see `simulated`).
 REQUIRED_METRICS = ("target_mean", "policy_value", "fit_val_mse", "success_rate")
+SIMULATOR_METRICS = ("success_rate",)
 # Column order of the per-iteration table (other metrics follow alphabetically).
 METRIC_ORDER = (
     "target_mean",
@@ -385,6 +387,16 @@ def _metric_order(names: Iterable[str]) -> list[str]:
     return [m for m in METRIC_ORDER if m in names] + sorted(names - set(METRIC_ORDER))
 
 
+def simulated(run) -> bool:
+    """Whether the run evaluated its policies on a simulator (not ``eval=none``; runs from before
+    the option always did)."""
+    return run.data.params.get("eval.simulator", "True") != "False"
+
+
+def _offline(metrics: Sequence[str]) -> tuple[str, ...]:
+    return tuple(m for m in metrics if m not in SIMULATOR_METRICS)
+
+
 def iteration_table(client, selection: Selection) -> pd.DataFrame:
     """One row per run and iteration: ``run_id, run_name, mode, seed, dynamics, <group-by
     params>, iteration`` and one column per metric (NaN where a run did not log it at that step,
@@ -396,12 +408,13 @@ def iteration_table(client, selection: Selection) -> pd.DataFrame:
     names: set[str] = set()
     for run in selection.runs:
         rid, rname = run.info.run_id, run.info.run_name or run.info.run_id
-        missing = [m for m in REQUIRED_METRICS if m not in run.data.metrics]
+        required = REQUIRED_METRICS if simulated(run) else _offline(REQUIRED_METRICS)
+        missing = [m for m in required if m not in run.data.metrics]
         if missing:
             raise MissingMetricError(
                 f"run {rname!r} ({rid}, status {run.info.status}) has no metric "
                 f"{', '.join(missing)} (it has: {sorted(run.data.metrics) or 'none'}); the "
-                "analysis needs " + ", ".join(REQUIRED_METRICS) + ". Exclude the run with "
+                "analysis needs " + ", ".join(required) + ". Exclude the run with "
                 "--filter, or rerun it."
             )
         base = {
@@ -421,6 +434,7 @@ def iteration_table(client, selection: Selection) -> pd.DataFrame:
             for m in history:
                 per_step.setdefault(int(m.step), {})[name] = float(m.value)
         rows.extend({**base, "iteration": step, **values} for step, values in per_step.items())
+    names |= set(SIMULATOR_METRICS)  # a NaN column where no run had a simulator
     columns = [*RUN_COLUMNS, *selection.group_by, "iteration", *_metric_order(names)]
     table = pd.DataFrame(rows, columns=columns)
     order = {r.info.run_id: j for j, r in enumerate(selection.runs)}
