@@ -65,6 +65,11 @@ def _pm(mean: float, std: float, digits: int = 3) -> str:
     return f"{mean:.{digits}f}" if np.isnan(std) else f"{mean:.{digits}f} ± {std:.{digits}f}"
 
 
+def _count(v: Any) -> str:
+    """A count, or n/a where it is undefined (NaN: no success rates)."""
+    return "n/a" if v is None or (isinstance(v, float) and np.isnan(v)) else str(int(v))
+
+
 def _plural(n: int, word: str) -> str:
     return f"{n} {word}{'' if n == 1 else 's'}"
 
@@ -127,7 +132,9 @@ def summary_markdown(report_data: dict, selection: Selection) -> str:
             + "."
         )
 
-    if performance_metric(table) != "success_rate":
+    y_name = "Success rate" if performance_metric(table) == "success_rate" else "Model survival"
+    simulated = y_name == "Success rate"
+    if not simulated:
         lines.append(
             "- **No simulator** (`eval=none`): no success rates. The selection below reports "
             "none; Figure 2 and the correlations use `model_survival` (the greedy policy on the "
@@ -153,6 +160,12 @@ def summary_markdown(report_data: dict, selection: Selection) -> str:
         def pm(col: str, row=row) -> str:
             return _pm(row[f"{col}_mean"], row[f"{col}_std"])
 
+        if not simulated:
+            lines.append(
+                f"- **{label}** ({_plural(row['runs'], 'run')}, seeds {row['seeds']}): no "
+                "success rates (no simulator); the selected iterations are in the table below."
+            )
+            continue
         lines.append(
             f"- **{label}** ({_plural(row['runs'], 'run')}, seeds {row['seeds']}): the selected "
             f"policy succeeds in {pm('selected_success')} of the episodes; the final "
@@ -183,8 +196,8 @@ def summary_markdown(report_data: dict, selection: Selection) -> str:
             {
                 "series": label,
                 "selected success": _pm(r["selected_success_mean"], r["selected_success_std"]),
-                "selected works": f"{r['selected_works']} / {r['runs']}",
-                "ever works": f"{r['best_works']} / {r['runs']}",
+                "selected works": f"{_count(r['selected_works'])} / {r['runs']}",
+                "ever works": f"{_count(r['best_works'])} / {r['runs']}",
                 "iterations working": _pm(
                     100 * r["iterations_working_mean"], 100 * r["iterations_working_std"], 0
                 ).replace(" ±", " % ±")
@@ -234,7 +247,7 @@ def summary_markdown(report_data: dict, selection: Selection) -> str:
 
     lines += ["", "## Correlations (Figure 2b, 2c)", ""]
     lines.append(
-        "Success rate against each quantity, one point per iteration and run; Pearson r on the "
+        f"{y_name} against each quantity, one point per iteration and run; Pearson r on the "
         "raw values, Spearman ρ = Pearson r of the average ranks. `n/a`: undefined (see note)."
     )
     lines.append("")
