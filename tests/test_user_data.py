@@ -312,3 +312,22 @@ def test_an_unknown_minari_id_names_the_local_datasets(tmp_path, minari_store):
     with pytest.raises(user_data.DatasetError, match="test/cartpole/random-v0"):
         run(compose_config(*overrides(tmp_path, *extra)))
     assert not (tmp_path / "mlflow.db").exists()
+
+
+def test_a_file_stored_in_minari_reads_back_as_the_same_transitions(
+    tmp_path, minari_store, episodes_npz
+):
+    """examples/npz_to_minari.py (a real subprocess) puts the file's episodes into the local
+    Minari store; dataset=minari then gives exactly the file's transitions (and so its runs)."""
+    import os
+
+    subprocess.run(
+        [sys.executable, str(ROOT / "examples/npz_to_minari.py"), str(episodes_npz),
+         "--id", "test/cartpole/from-file-v0"],
+        check=True, capture_output=True, text=True, env={**os.environ},
+    )  # fmt: skip
+    a = user_data.load_minari("test/cartpole/from-file-v0", n_actions=2, min_rows=10)
+    b = user_data.load_file(episodes_npz, n_actions=2, min_rows=10)
+    for k in (*user_data.REQUIRED, *user_data.OPTIONAL):
+        assert torch.equal(getattr(a, k), getattr(b, k)), k
+    assert user_data.digest(a) == user_data.digest(b)
