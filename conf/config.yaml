@@ -18,7 +18,7 @@ defaults:
 
 seed: 0  # run seed: train/validation split, network initialisation, mini-batch order
 iterations: 100  # Q-iterations; policies pi_0 .. pi_{iterations-1} are evaluated
-resume: auto  # auto: skip a FINISHED run of the same config, continue an interrupted one; never: always a new run
+resume: auto  # auto: skip a FINISHED run of the same config, continue an interrupted one, refuse one RUNNING under another launch's live lease; wait: as auto, but wait for that launch to end; never: always a new run
 backend: numba  # numba: compiled kernels for the fit, rollouts and evaluation of a 1-hidden-layer network on the environment's equations (torch elsewhere); torch: plain tensor ops throughout
 targets:
   actions: data  # data: one target per logged transition (the paper); all: a target for every action of every dataset state, the other actions' next states from the model (DESIGN 6.1; A x the rollouts)

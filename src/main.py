@@ -8,6 +8,7 @@ python src/main.py experiment=smoke                  # a tiny run, seconds
 from __future__ import annotations
 
 import logging
+import os
 import sys
 from pathlib import Path
 
@@ -18,8 +19,10 @@ from omegaconf import DictConfig, OmegaConf
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # run from a checkout without installing
 
-from qmax.config import QmaxConfig, run_name  # noqa: E402
+from qmax.config import ConfigError, QmaxConfig, run_name  # noqa: E402
 from qmax.runner import PROJECT_ROOT, JobInfo, run  # noqa: E402
+from qmax.tracking import LiveRunError, TrackingError  # noqa: E402
+from qmax.user_data import DatasetError  # noqa: E402
 
 ConfigStore.instance().store(name="qmax_schema", node=QmaxConfig)
 if not OmegaConf.has_resolver("project_root"):
@@ -31,17 +34,30 @@ log = logging.getLogger("qmax")
 def job_info() -> JobInfo:
     hc = HydraConfig.get()
     multirun = str(hc.mode) == "RunMode.MULTIRUN"
+    out = Path(hc.runtime.output_dir)
     return JobInfo(
         name=run_name(list(hc.overrides.task)),
         sweep_dir=str(Path(hc.sweep.dir if multirun else hc.run.dir).resolve()),
         job_num=int(hc.job.num) if multirun else 0,
-        hydra_dir=Path(hc.runtime.output_dir) / hc.output_subdir if hc.output_subdir else None,
+        hydra_dir=out / hc.output_subdir if hc.output_subdir else None,
+        log_file=out / f"{hc.job.name}.log",
     )
+
+
+# Errors about the user's input or the store: one line and exit status 2 (no traceback unless
+# HYDRA_FULL_ERROR=1); anything else is Hydra's usual report.
+USER_ERRORS = (ConfigError, DatasetError, TrackingError, LiveRunError)
 
 
 @hydra.main(version_base="1.3", config_path="../conf", config_name="config")
 def main(cfg: DictConfig) -> None:
-    run(cfg, job_info())
+    try:
+        run(cfg, job_info())
+    except USER_ERRORS as err:
+        if os.environ.get("HYDRA_FULL_ERROR") == "1":
+            raise
+        log.error("%s", err)  # one line, on the terminal and in the job's log
+        sys.exit(2)
 
 
 if __name__ == "__main__":

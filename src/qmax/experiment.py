@@ -71,6 +71,7 @@ class LoopState:
     boot_b_flat: torch.Tensor | None = None  # ... and Q^-_B with fqi.double
     y_prev: torch.Tensor | None = None  # targets.actions=all: the targets Q_{next_iteration} fits
     history: list[torch.Tensor] | None = None  # network.average > 1: the last fitted networks
+    model_generator_state: torch.Tensor | None = None  # a learned model's member draws
 
 
 def probe_transitions(model: Model, probe: torch.Tensor, n_actions: int) -> Transitions:
@@ -270,6 +271,8 @@ def run_loop(
     )
     probe_tr = probe_transitions(model, env.probe.states(cfg.eval.probe_points), env.n_actions)
     survival_starts = data.s_t[episode_starts(data)]  # (E_data, d): the logged resets
+    # a learned model's own random stream (members_use=random_*): saved with the resume state
+    model_generator = getattr(model, "generator", None)
     gamma = rollout.gamma
 
     def fit_one(q: QNetwork, y32: torch.Tensor) -> FitResult:
@@ -332,6 +335,8 @@ def run_loop(
             if double:
                 boot_b.flat.copy_(resume.boot_b_flat)
         generator.set_state(resume.generator_state)
+        if model_generator is not None and resume.model_generator_state is not None:
+            model_generator.set_state(resume.model_generator_state)
         fit_result, fit_seconds = resume.fit, resume.fit_seconds
         m_data, m_probe, greedy_prev = resume.m_data, resume.m_probe, resume.greedy_prev
         y_prev = resume.y_prev
@@ -437,6 +442,9 @@ def run_loop(
                 m_probe=m_probe,
                 greedy_prev=greedy_prev,
                 generator_state=generator.get_state(),
+                model_generator_state=(
+                    None if model_generator is None else model_generator.get_state()
+                ),
                 q_b_flat=None if net_b is None else net_b.flat.clone(),
                 boot_flat=boot_a.flat.clone() if delayed else None,
                 boot_b_flat=boot_b.flat.clone() if delayed and double else None,

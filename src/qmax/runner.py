@@ -1,8 +1,10 @@
 """One experiment run from a composed config: validate, connect, skip/resume, loop, log.
 
 This is where the config is read (once); everything below gets plain arguments. Order matters
-for the standards: the config is checked and the tracking store reached before any dataset or
-network work, and an MLflow run exists only once both succeeded.
+for the standards: the config (and a user's dataset file) is checked and the tracking store
+reached before any dataset collection or network work, and an MLflow run exists only once both
+succeeded; from then on the run is claimed (one live run per config, :func:`claim`) and any
+failure ends it FAILED (KILLED when interrupted) with the error as a tag and the log attached.
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ import logging
 import signal
 import subprocess
 import threading
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -41,6 +44,7 @@ class JobInfo:
     sweep_dir: str = ""  # the Hydra sweep (or run) output folder
     job_num: int = 0
     hydra_dir: Path | None = None  # the job's .hydra folder, logged as an artifact
+    log_file: Path | None = None  # the job's log file, logged as the artifact logs/ at the end
 
 
 # The modules (and packages) whose code determines a run's numbers; editing one of them gives a
@@ -203,36 +207,137 @@ def run(cfg: DictConfig, job: JobInfo = JobInfo()) -> str | None:
         "git_commit": git_commit(),
         **({"variant": c.variant} if c.variant else {}),
     }
-    found = tracking.find_run(client, experiment_id, key) if c.resume == "auto" else None
-    if found is not None and found[1] == tracking.FINISHED:
-        log.info(
-            "skip %s: run %s with the same config and code already FINISHED (resume=never reruns)",
-            job.name,
-            found[0],
-        )
-        return found[0]
+    claimed = claim(client, experiment_id, uri, key, c.resume, job, tags, flatten(plain))
+    if claimed.skipped:
+        return claimed.run_log.run_id
+    run_log, found_status = claimed.run_log, claimed.resumed_from
 
-    ds = c.dataset
-    if data is None:
-        data = load_or_collect(env, ds.cache_dir, ds.size, ds.seed)
-    model = make_model(c, env, data, ds.cache_dir)
+    in_main_thread = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, _raise_terminated) if in_main_thread else None
+    with tracking.Heartbeat(uri, run_log.run_id):
+        try:
+            ds = c.dataset
+            if data is None:
+                data = load_or_collect(env, ds.cache_dir, ds.size, ds.seed)
+            model = make_model(c, env, data, ds.cache_dir)
+            is_learned = isinstance(model, learned.LearnedModel)
+            model_metrics = learned.quality_metrics(model, data, model.seed) if is_learned else {}
+            resume_state = None
+            if found_status is not None:
+                saved = run_log.load_tensors(tracking.RESUME_ARTIFACT)
+                resume_state = None if saved is None else _state_from_dict(saved)
+                log.info(
+                    "resume %s: run %s (%s), continuing at iteration %d",
+                    job.name, run_log.run_id, found_status,
+                    0 if resume_state is None else resume_state.next_iteration,
+                )  # fmt: skip
+            else:
+                log.info("run %s: MLflow run %s in %s", job.name, run_log.run_id, uri)
+            _train(c, env, data, model, model_metrics, run_log, job, resume_state)
+        except BaseException as err:
+            _end_failed(run_log, job, err)
+            raise
+        finally:
+            if in_main_thread:
+                signal.signal(signal.SIGTERM, previous)
+        _attach_log(run_log, job)
+        run_log.end(tracking.FINISHED)
+    log.info("finished %s: MLflow run %s", job.name, run_log.run_id)
+    return run_log.run_id
+
+
+@dataclass(frozen=True)
+class Claim:
+    """What :func:`claim` decided: a FINISHED run to skip, or the run this launch now holds
+    (``resumed_from``: the status it continues from, None for a new run)."""
+
+    run_log: tracking.RunLog
+    skipped: bool = False
+    resumed_from: str | None = None
+
+
+def claim(
+    client, experiment_id: str, uri: str, key: str, resume: str, job: JobInfo, tags: dict,
+    params: dict, poll_s: float = 5.0,
+) -> Claim:  # fmt: skip
+    """Find the config's run and claim it (under the SQLite store's file lock, so that two
+    launches cannot both claim one config):
+
+    * FINISHED (``resume=auto|wait``): skip it; it joins this sweep (tag :func:`also_sweep_tag`);
+    * RUNNING under a fresh lease (another launch is working on it): :class:`LiveRunError`
+      naming the run and the holder, or with ``resume=wait`` wait until the lease ends;
+    * RUNNING with a stale lease, KILLED or FAILED: continue it (:meth:`RunLog.reopen`);
+    * none (or ``resume=never``): a new run. Either way the lease is this process's.
+    """
+    while True:
+        with tracking.store_lock(uri):
+            run = tracking.find_run(client, experiment_id, key) if resume != "never" else None
+            if run is None:
+                run_log = tracking.RunLog.create(
+                    client, experiment_id, job.name,
+                    {**tags, tracking.LEASE_TAG: tracking.lease_value()}, params,
+                )  # fmt: skip
+                return Claim(run_log)
+            rid, status = run.info.run_id, run.info.status
+            if status == tracking.FINISHED:
+                log.info(
+                    "skip %s: run %s with the same config and code already FINISHED "
+                    "(resume=never reruns)", job.name, rid,
+                )  # fmt: skip
+                if job.sweep_dir and run.data.tags.get("sweep") != job.sweep_dir:
+                    tracking.RunLog(client, rid).set_tags(
+                        {tracking.also_sweep_tag(job.sweep_dir): job.sweep_dir}
+                    )
+                return Claim(tracking.RunLog(client, rid), skipped=True)
+            lease = run.data.tags.get(tracking.LEASE_TAG)
+            now = time.time()
+            if status != tracking.RUNNING or not tracking.lease_is_fresh(lease, now):
+                run_log = tracking.RunLog.reopen(
+                    client, rid,
+                    {"sweep": job.sweep_dir, "job": str(job.job_num),
+                     tracking.LEASE_TAG: tracking.lease_value()},
+                )  # fmt: skip
+                return Claim(run_log, resumed_from=status)
+            holder = tracking.describe_lease(lease, now)
+        if resume != "wait":
+            raise tracking.LiveRunError(
+                f"{job.name}: run {rid} of this config is RUNNING, held by {holder}: not "
+                "touched (relaunch with resume=wait to wait for it, or resume=never for a "
+                "separate run)"
+            )
+        log.info("wait %s: run %s is RUNNING, held by %s", job.name, rid, holder)
+        time.sleep(poll_s)
+
+
+def _attach_log(run_log: tracking.RunLog, job: JobInfo) -> None:
+    """The job's log file as the artifact ``logs/`` (best effort: a missing file is skipped)."""
+    if job.log_file is not None and job.log_file.is_file():
+        try:
+            run_log.log_file(job.log_file, "logs")
+        except Exception as err:  # never hide the run's own outcome behind its log
+            log.warning("run %s: log not attached (%s)", run_log.run_id, err)
+
+
+def _end_failed(run_log: tracking.RunLog, job: JobInfo, err: BaseException) -> None:
+    """End the run KILLED (Ctrl-C, SIGTERM, submitit's exit after a requeue) or FAILED (an
+    error), with the error as the tag ``error`` and the log attached; the next launch continues
+    it from its last iteration."""
+    interrupted = isinstance(err, KeyboardInterrupt | SystemExit)
+    status = tracking.KILLED if interrupted else tracking.FAILED
+    log.error(
+        "%s: MLflow run %s ends %s: %s: %s",
+        job.name, run_log.run_id, status, type(err).__name__, err,
+    )  # fmt: skip
+    try:
+        run_log.set_tags({"error": f"{type(err).__name__}: {err}"[:4000]})
+        _attach_log(run_log, job)
+    finally:
+        run_log.end(status)
+
+
+def _train(c, env, data, model, model_metrics, run_log, job, resume_state) -> None:
+    """The loop of one claimed run, logging every iteration to ``run_log``."""
     is_learned = isinstance(model, learned.LearnedModel)
-    model_metrics = learned.quality_metrics(model, data, model.seed) if is_learned else {}
-
-    resume_state = None
-    if found is not None:
-        run_log = tracking.RunLog.reopen(
-            client, found[0], {"sweep": job.sweep_dir, "job": str(job.job_num)}
-        )
-        saved = run_log.load_tensors(tracking.RESUME_ARTIFACT)
-        resume_state = None if saved is None else _state_from_dict(saved)
-        log.info(
-            "resume %s: run %s (%s), continuing at iteration %d",
-            job.name, found[0], found[1], 0 if resume_state is None else resume_state.next_iteration,
-        )  # fmt: skip
-    else:
-        run_log = tracking.RunLog.create(client, experiment_id, job.name, tags, flatten(plain))
-        log.info("run %s: MLflow run %s in %s", job.name, run_log.run_id, uri)
 
     def on_iteration(result: IterationResult, state: LoopState | None) -> None:
         i = result.iteration
@@ -251,29 +356,9 @@ def run(cfg: DictConfig, job: JobInfo = JobInfo()) -> str | None:
         if state is not None:
             run_log.log_tensors(_state_to_dict(state), tracking.RESUME_ARTIFACT)
 
-    in_main_thread = threading.current_thread() is threading.main_thread()
-    previous = signal.signal(signal.SIGTERM, _raise_terminated) if in_main_thread else None
-    try:
-        if job.hydra_dir is not None and job.hydra_dir.is_dir():
-            run_log.log_dir(job.hydra_dir, "hydra")
-        if resume_state is None:
-            values = env.probe.states(c.eval.probe_points)[:, env.probe.variable]
-            run_log.log_arrays({"values": values.numpy(), **probe_grid(env)}, "probe/grid.npz")
-        run_loop(data, c, env=env, model=model, on_iteration=on_iteration, resume=resume_state)
-    except BaseException as err:
-        # Ctrl-C, SIGTERM, or submitit's exit after requeueing a preempted job: KILLED; an
-        # error: FAILED. Either way the next launch continues the run from its last iteration.
-        interrupted = isinstance(err, KeyboardInterrupt | SystemExit)
-        status = tracking.KILLED if interrupted else tracking.FAILED
-        log.error(
-            "%s: MLflow run %s ends %s: %s: %s",
-            job.name, run_log.run_id, status, type(err).__name__, err,
-        )  # fmt: skip
-        run_log.end(status)
-        raise
-    finally:
-        if in_main_thread:
-            signal.signal(signal.SIGTERM, previous)
-    run_log.end(tracking.FINISHED)
-    log.info("finished %s: MLflow run %s", job.name, run_log.run_id)
-    return run_log.run_id
+    if job.hydra_dir is not None and job.hydra_dir.is_dir():
+        run_log.log_dir(job.hydra_dir, "hydra")
+    if resume_state is None:
+        values = env.probe.states(c.eval.probe_points)[:, env.probe.variable]
+        run_log.log_arrays({"values": values.numpy(), **probe_grid(env)}, "probe/grid.npz")
+    run_loop(data, c, env=env, model=model, on_iteration=on_iteration, resume=resume_state)

@@ -4,16 +4,28 @@ One experiment run is one MLflow run. The store is an embedded SQLite file in th
 default (artifacts beside it); ``tracking.uri`` or ``MLFLOW_TRACKING_URI`` points elsewhere, e.g.
 at an MLflow server. Writes to SQLite are retried when another job holds the database lock, and
 the database and experiment are created under a file lock, so that parallel jobs do not race.
+
+One live run per config: a run holds a *lease*, the tag ``lease`` = ``{"host", "pid", "time"}``
+(JSON), written when the run is claimed and renewed by a :class:`Heartbeat` thread every
+:data:`LEASE_RENEW_S` seconds and with every iteration's metrics. A RUNNING run's lease is fresh
+(:func:`lease_is_fresh`) while it is younger than :data:`LEASE_TTL_S` and, on this host, its
+process is alive; a launch of the same config leaves a run with a fresh lease alone. A stale
+lease (SIGKILL, a lost node) is taken over. With a SQLite store, finding and claiming a run
+happen under the store's file lock, so two launches of one config cannot both claim it.
 """
 
 from __future__ import annotations
 
 import contextlib
 import fcntl
+import hashlib
+import json
 import logging
 import os
 import random
+import socket
 import tempfile
+import threading
 import time
 import urllib.parse
 from collections.abc import Callable, Iterator
@@ -31,10 +43,90 @@ log = logging.getLogger(__name__)
 T = TypeVar("T")
 FINISHED, RUNNING, FAILED, KILLED = "FINISHED", "RUNNING", "FAILED", "KILLED"
 RESUME_ARTIFACT = "resume/state.pt"
+LEASE_TAG = "lease"
+LEASE_RENEW_S = 15.0  # the heartbeat renews a run's lease this often
+LEASE_TTL_S = 120.0  # a lease not renewed for this long is stale (its holder is gone)
+ALSO_SWEEP_PREFIX = "also_sweep_"  # tag of a run that a later sweep skipped (it is part of it)
+SQLITE_MAGIC = b"SQLite format 3\x00"
 
 
 class TrackingError(RuntimeError):
     """The tracking store cannot be used; the message names the URI and the cause."""
+
+
+class LiveRunError(RuntimeError):
+    """The config's run is RUNNING under a fresh lease held by another launch: not touched."""
+
+
+# -- leases ----------------------------------------------------------------------------------
+def lease_value(now: float | None = None) -> str:
+    """This process's lease: ``{"host", "pid", "time"}`` as JSON."""
+    t = time.time() if now is None else now
+    return json.dumps({"host": socket.gethostname(), "pid": os.getpid(), "time": round(t, 3)})
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # alive, someone else's
+        return True
+    return True
+
+
+def lease_is_fresh(value: str | None, now: float, ttl: float = LEASE_TTL_S) -> bool:
+    """Whether a lease tag still holds: renewed less than ``ttl`` seconds ago and, when its holder
+    is on this host, that process is alive. No lease (a run from before leases), or an unreadable
+    one, is stale."""
+    try:
+        lease = json.loads(value) if value else None
+        host, pid, t = lease["host"], int(lease["pid"]), float(lease["time"])
+    except (ValueError, TypeError, KeyError):
+        return False
+    if now - t >= ttl:
+        return False
+    return _pid_alive(pid) if host == socket.gethostname() else True
+
+
+def describe_lease(value: str | None, now: float) -> str:
+    """``host pid N, renewed S s ago`` for messages."""
+    try:
+        lease = json.loads(value)
+        return f"host {lease['host']} pid {lease['pid']}, renewed {now - float(lease['time']):.0f} s ago"
+    except (ValueError, TypeError, KeyError):
+        return "an unknown holder"
+
+
+class Heartbeat:
+    """A daemon thread renewing ``run_id``'s lease every ``interval`` seconds until :meth:`stop`
+    (its own client: MLflow clients are not shared across threads here)."""
+
+    def __init__(self, uri: str, run_id: str, interval: float = LEASE_RENEW_S):
+        self.client = MlflowClient(tracking_uri=uri)
+        self.run_id, self.interval = run_id, interval
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._beat, name=f"lease-{run_id[:8]}", daemon=True)
+
+    def _beat(self) -> None:
+        while not self._stop.wait(self.interval):
+            try:
+                _retry(self.client.set_tag, self.run_id, LEASE_TAG, lease_value())
+            except Exception as err:  # a missed beat is not fatal: the next one may succeed
+                log.warning("run %s: lease not renewed (%s)", self.run_id, err)
+
+    def __enter__(self) -> Heartbeat:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._thread.join(timeout=10)
+
+
+def also_sweep_tag(sweep: str) -> str:
+    """The tag key that marks a run as part of ``sweep`` besides the one it was made in."""
+    return ALSO_SWEEP_PREFIX + hashlib.sha256(sweep.encode()).hexdigest()[:12]
 
 
 def default_uri(project_root: Path) -> str:
@@ -59,7 +151,7 @@ def _retry(fn: Callable[..., T], *args: Any, attempts: int = 30, **kwargs: Any) 
 
 
 @contextlib.contextmanager
-def _store_lock(uri: str) -> Iterator[None]:
+def store_lock(uri: str) -> Iterator[None]:
     """An exclusive file lock beside a SQLite store (no-op for other stores)."""
     if not uri.startswith("sqlite:///"):
         yield
@@ -117,7 +209,8 @@ def connect(uri: str, experiment: str) -> tuple[MlflowClient, str]:
     """
     check_scheme(uri)
     try:
-        with _store_lock(uri), fail_fast_http():
+        check_sqlite_file(uri)
+        with store_lock(uri), fail_fast_http():
             client = MlflowClient(tracking_uri=uri)
             exp = _retry(client.get_experiment_by_name, experiment)
             if exp is None:
@@ -136,9 +229,42 @@ def connect(uri: str, experiment: str) -> tuple[MlflowClient, str]:
     except TrackingError:
         raise
     except Exception as err:
-        raise TrackingError(
-            f"cannot use tracking store {uri!r}: {type(err).__name__}: {err}"
-        ) from err
+        raise TrackingError(f"cannot use tracking store {uri!r}: {_one_line(err)}") from err
+
+
+def _one_line(err: BaseException) -> str:
+    """The gist of a store error in one line (MLflow and SQLAlchemy add pages of context)."""
+    text = f"{err}"
+    for cause in (err, err.__cause__, err.__context__):
+        if isinstance(cause, ConnectionError) or "Connection refused" in str(cause):
+            return "no MLflow server answers there (Connection refused)"
+        if cause is not None and "Max retries exceeded" in str(cause):
+            return "no MLflow server answers there (no connection)"
+    first = text.strip().splitlines()[0] if text.strip() else type(err).__name__
+    return f"{type(err).__name__}: {first[:300]}"
+
+
+def check_sqlite_file(uri: str) -> None:
+    """TrackingError, before anything is written, for a SQLite URI whose path is a directory, a
+    file that is not an SQLite database or cannot be read, or a location that is read-only."""
+    if not uri.startswith("sqlite:///"):
+        return
+    db = Path(uri.removeprefix("sqlite:///"))
+    where = f"cannot use tracking store {uri!r}"
+    if db.is_dir():
+        raise TrackingError(f"{where}: {db} is a directory, not an SQLite file")
+    if db.exists():
+        try:
+            with open(db, "rb") as fh:
+                head = fh.read(len(SQLITE_MAGIC))
+        except OSError as err:
+            raise TrackingError(f"{where}: {db} cannot be read ({err.strerror})") from err
+        if head and head != SQLITE_MAGIC:
+            raise TrackingError(f"{where}: {db} is not an SQLite database (nothing was written)")
+        if not os.access(db, os.W_OK) or not os.access(db.parent, os.W_OK):
+            raise TrackingError(f"{where}: {db} is read-only (the store needs to write)")
+    elif db.parent.is_dir() and not os.access(db.parent, os.W_OK):
+        raise TrackingError(f"{where}: folder {db.parent} is read-only (cannot create the store)")
 
 
 class RunLog:
@@ -178,7 +304,8 @@ class RunLog:
         return cls(client, run_id, max((m.step for m in history), default=-1))
 
     def log_iteration(self, step: int, metrics: dict[str, float]) -> None:
-        """All of one iteration's metrics in one call (skipped if a previous attempt logged them)."""
+        """All of one iteration's metrics in one call (skipped if a previous attempt logged them),
+        with the lease renewed in the same call."""
         if step <= self.last_logged_step:
             return
         ts = int(time.time() * 1000)
@@ -186,8 +313,12 @@ class RunLog:
             self.client.log_batch,
             self.run_id,
             metrics=[Metric(k, float(v), ts, step) for k, v in metrics.items()],
+            tags=[RunTag(LEASE_TAG, lease_value())],
         )
         self.last_logged_step = step
+
+    def set_tags(self, tags: dict[str, str]) -> None:
+        _retry(self.client.log_batch, self.run_id, tags=[RunTag(k, v) for k, v in tags.items()])
 
     def log_file(self, local: Path, artifact_dir: str | None = None) -> None:
         _retry(self.client.log_artifact, self.run_id, str(local), artifact_dir)
@@ -225,8 +356,9 @@ class RunLog:
         _retry(self.client.set_terminated, self.run_id, status)
 
 
-def find_run(client: MlflowClient, experiment_id: str, run_key: str) -> tuple[str, str] | None:
-    """``(run_id, status)`` of the run with this key: a FINISHED one first, else the newest."""
+def find_run(client: MlflowClient, experiment_id: str, run_key: str):
+    """The run with this key (an ``mlflow.entities.Run``): a FINISHED one first, else the newest;
+    None if there is none."""
     runs = _retry(
         client.search_runs,
         [experiment_id],
@@ -236,5 +368,4 @@ def find_run(client: MlflowClient, experiment_id: str, run_key: str) -> tuple[st
     if not runs:
         return None
     finished = [r for r in runs if r.info.status == FINISHED]
-    run = finished[0] if finished else runs[0]
-    return run.info.run_id, run.info.status
+    return finished[0] if finished else runs[0]

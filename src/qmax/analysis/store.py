@@ -30,6 +30,7 @@ from qmax.analysis.stats import (
     probe_iterations,
 )
 from qmax.config import NON_IDENTITY_KEYS
+from qmax.tracking import also_sweep_tag
 
 PROJECT_ROOT = Path(__file__).resolve().parents[3]
 ANALYSIS_TAG = "qmax.analysis"  # tag of the analysis runs: never part of a sweep's data
@@ -337,7 +338,22 @@ def select_runs(
     candidates = _all_runs(
         client, [exp_id], f"tags.sweep = {quoted}" if quoted else "", ["attributes.start_time ASC"]
     )
-    in_sweep = [r for r in candidates if r.data.tags.get("sweep") in sweeps and not is_analysis(r)]
+    # runs a relaunch of the sweep skipped (FINISHED before it) carry the tag also_sweep_<hash>
+    seen = {r.info.run_id for r in candidates}
+    for name in sweeps:
+        key = also_sweep_tag(name)
+        for r in _all_runs(client, [exp_id], f"tags.{key} != ''", ["attributes.start_time ASC"]):
+            if r.info.run_id not in seen and r.data.tags.get(key) == name:
+                candidates.append(r)
+                seen.add(r.info.run_id)
+
+    def member(r) -> bool:
+        tags = r.data.tags
+        return tags.get("sweep") in sweeps or any(
+            tags.get(also_sweep_tag(name)) == name for name in sweeps
+        )
+
+    in_sweep = [r for r in candidates if member(r) and not is_analysis(r)]
     matching = [r for r in in_sweep if _matches(r, filters)]
     runs = [r for r in matching if include_unfinished or r.info.status == "FINISHED"]
     if not runs:
