@@ -5,7 +5,7 @@ python src/analyze.py --sweep /abs/multirun/2026-01-01/12-00-00 --mode baseline 
 python src/analyze.py --tracking-uri sqlite:////tmp/x/mlflow.db --group-by rollout.horizon
 
 Writes a report folder (figures as PNG and PDF, CSV tables, summary.md) and logs it back to the
-same MLflow experiment as an analysis run (tag qmax.analysis=true). Registers every analysed run's
+MLflow experiment <experiment>-analysis as an analysis run (tag qmax.analysis=true), linked both ways by tags. Registers every analysed run's
 selected policy in the MLflow Model Registry: one registered model per experiment,
 <experiment>-controller (e.g. qmax-cartpole-controller), one version per run and selected
 iteration (an MLflow pytorch model in the run's artifacts, controller/iter_NNN: observations
@@ -178,7 +178,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"report: {report.out_dir.resolve()} ({len(report.files)} files)")
         if not args.no_log:
             run_id = analysis.log_report(selection, report)
-            print(f"logged as MLflow run {run_id} (experiment {selection.experiment!r}, {uri})")
+            target = analysis.analysis_experiment(selection.experiment)
+            print(f"logged as MLflow run {run_id} (experiment {target!r}, {uri})")
         if not args.no_register:
             choices = registry.picks(report.selection, report.table, args.select_by)
             done = registry.register(

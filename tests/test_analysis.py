@@ -168,11 +168,19 @@ def test_max_mode_target_mean_never_decreases(store):
 
 
 def test_analysis_run_is_logged_and_excluded(store):
+    """The analysis run goes to its own experiment (the training runs' chart view shows training
+    curves only), and the two are linked both ways by tags."""
     client = MlflowClient(tracking_uri=store["uri"])
     exp = client.get_experiment_by_name(EXPERIMENT)
-    found = client.search_runs([exp.experiment_id], "tags.`qmax.analysis` = 'true'")
+    assert not client.search_runs([exp.experiment_id], "tags.`qmax.analysis` = 'true'")
+    target = client.get_experiment_by_name(f"{EXPERIMENT}-analysis")
+    assert exp.tags["qmax.analysis_experiment"] == f"{EXPERIMENT}-analysis"
+    found = client.search_runs([target.experiment_id], "tags.`qmax.analysis` = 'true'")
     assert len(found) == 1
     run = found[0]
+    assert run.data.tags["qmax.analysed_experiment"] == EXPERIMENT
+    analysed = client.search_runs([exp.experiment_id], f"tags.sweep = '{store['sweep']}'")
+    assert {r.data.tags["qmax.last_analysis"] for r in analysed} == {run.info.run_id}
     assert run.data.tags["sweep"] == store["sweep"] and run.info.status == "FINISHED"
     assert run.info.run_id in store["stdout"]
     arts = {a.path for a in client.list_artifacts(run.info.run_id)}

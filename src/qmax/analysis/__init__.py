@@ -38,7 +38,7 @@ from qmax.analysis.figures import (
     save_figure,
     series_styles,
 )
-from qmax.analysis.publish import log_report
+from qmax.analysis.publish import analysis_experiment, log_report
 from qmax.analysis.report import QUOTED_PARAMS, Report, summary_markdown, write_report
 from qmax.analysis.stats import (
     MODE_ORDER,
@@ -139,6 +139,7 @@ __all__ = [
     "DPI",
     "figure_probe",
     "figure_targets_success",
+    "analysis_experiment",
     "save_figure",
     "series_styles",
     # report and publish

@@ -39,22 +39,34 @@ def _truncate(text: str, limit: int = 7900) -> str:
     return text[:limit] + "\n\n... (truncated: the artifact summary.md has it all)\n"
 
 
-def log_report(selection: Selection, report: Report, run_name: str | None = None) -> str:
-    """Log ``report`` as an analysis run in the sweep's experiment; returns its run id.
+def analysis_experiment(experiment: str) -> str:
+    """The MLflow experiment the analyses of ``experiment`` are logged to (so that their scalar
+    summaries do not crowd the training runs' chart view)."""
+    return f"{experiment}-analysis"
 
-    Tags: ``qmax.analysis=true``, ``sweep=<sweep>``, and the summary as the run's description;
-    artifacts: every report file (the figures show in the MLflow UI next to the runs). The
-    runs loader never selects such a run.
+
+def log_report(selection: Selection, report: Report, run_name: str | None = None) -> str:
+    """Log ``report`` as an analysis run in :func:`analysis_experiment` of the sweep's
+    experiment; returns its run id.
+
+    Tags: ``qmax.analysis=true``, ``sweep=<sweep>``, ``qmax.analysed_experiment`` (name and id)
+    and the summary as the run's description; artifacts: every report file. The link back: the
+    analysed experiment's tag ``qmax.analysis_experiment`` and every analysed run's tag
+    ``qmax.last_analysis`` (this run's id). The runs loader never selects an analysis run.
     """
     from mlflow.tracking import MlflowClient
 
-    from qmax.tracking import FINISHED, RunLog
+    from qmax.tracking import FINISHED, RunLog, connect
 
     client = MlflowClient(tracking_uri=selection.uri)
+    target = analysis_experiment(selection.experiment)
+    _, target_id = connect(selection.uri, target)
     name = run_name or f"analysis sweep={Path(selection.sweep).name}"
     tags = {
         ANALYSIS_TAG: "true",
         "sweep": selection.sweep,
+        "qmax.analysed_experiment": selection.experiment,
+        "qmax.analysed_experiment_id": selection.experiment_id,
         "mlflow.note.content": _truncate((report.out_dir / "summary.md").read_text()),
     }
     params = {
@@ -65,7 +77,7 @@ def log_report(selection: Selection, report: Report, run_name: str | None = None
         "analysis.figure1_seed": report.probe_seed,
         "analysis.include_unfinished": selection.include_unfinished,
     }
-    run_log = RunLog.create(client, selection.experiment_id, name, tags, params)
+    run_log = RunLog.create(client, target_id, name, tags, params)
     try:
         run_log.log_iteration(0, _summary_metrics(report.summary, selection.group_by))
         for path in report.files:
@@ -74,4 +86,7 @@ def log_report(selection: Selection, report: Report, run_name: str | None = None
         run_log.end("FAILED")
         raise
     run_log.end(FINISHED)
+    client.set_experiment_tag(selection.experiment_id, "qmax.analysis_experiment", target)
+    for run in selection.runs:
+        RunLog(client, run.info.run_id).set_tags({"qmax.last_analysis": run_log.run_id})
     return run_log.run_id
