@@ -15,6 +15,7 @@ defaults:
   - env: cartpole  # the environment (after rollout/eval: it sets their environment-specific values)
   - _self_
   - experiment: paper  # bundle of values that differ from the above (paper: none; smoke: tiny)
+  - override hydra/launcher: joblib  # -m sweeps run their jobs in parallel on all local cores (hydra/launcher=basic: one after another)
 
 seed: 0  # run seed: train/validation split, network initialisation, mini-batch order
 iterations: 100  # Q-iterations; policies pi_0 .. pi_{iterations-1} are evaluated

@@ -75,6 +75,18 @@ def test_each_mode_composes_with_the_smoke_bundle(hydra_conf, option):
     assert cfg.mode.name == option and cfg.iterations == 3  # the bundle does not reset the mode
 
 
+def test_sweeps_use_every_local_core_by_default(hydra_conf):
+    """`python src/main.py -m ...` runs its jobs in parallel (joblib, all cores, one torch thread
+    per job); hydra/launcher=basic stays available."""
+    cfg = compose(config_name="config", return_hydra_config=True)
+    assert "JoblibLauncher" in cfg.hydra.launcher._target_ and cfg.hydra.launcher.n_jobs == -1
+    assert cfg.threads == 1
+    basic = compose(
+        config_name="config", overrides=["hydra/launcher=basic"], return_hydra_config=True
+    )
+    assert "BasicLauncher" in basic.hydra.launcher._target_
+
+
 @pytest.mark.parametrize("launcher", LAUNCHERS)
 def test_every_launcher_composes(hydra_conf, launcher):
     cfg = compose(

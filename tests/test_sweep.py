@@ -194,7 +194,7 @@ def sweeps(tmp_path_factory) -> Sweeps:
 
     uri = f"tracking.uri={uri_of(root)}"
     procs = {
-        "basic": start(args("basic", "-m", *grid, uri)),
+        "basic": start(args("basic", "-m", *grid, "hydra/launcher=basic", uri)),
         "joblib": start(
             args("joblib", "-m", *grid, "hydra/launcher=joblib", "hydra.launcher.n_jobs=2"),
             MLFLOW_TRACKING_URI=uri_of(root),
