@@ -11,7 +11,8 @@ from pathlib import Path
 
 import pytest
 
-from qmax import analysis, tracking
+from conftest import compose_config
+from qmax import analysis, runner, tracking
 from test_sweep import LONG, LONG_ITERATIONS, SMOKE, Store, finish, main, start, uri_of
 
 pytestmark = pytest.mark.slow
@@ -181,9 +182,8 @@ def test_a_learned_run_with_random_members_resumes_exactly(tmp_path, members_use
     relaunch continues the same MLflow run with the history of an uninterrupted run."""
     args = [*LEARNED, f"dynamics.members_use={members_use}"]
     ref = [*args, f"tracking.uri={uri_of(tmp_path)}", "tracking.experiment=reference",
-           f"dataset.cache_dir={tmp_path / 'cache'}", f"hydra.run.dir={tmp_path / 'ref'}"]  # fmt: skip
-    rc, out = main(ref)
-    assert rc == 0, out[-3000:]
+           f"dataset.cache_dir={tmp_path / 'cache'}"]  # fmt: skip
+    runner.run(compose_config(*ref))  # the uninterrupted reference, in this process
     killed = single(tmp_path, "k", *args)
     proc = start(killed)
     head = wait_for(proc, "iter   1/")
