@@ -101,7 +101,10 @@ def test_defaults_are_the_papers_experiment_in_max_mode(hydra_conf):
     c = OmegaConf.to_container(cfg, resolve=True, enum_to_str=True)
     assert c["mode"] == "max" and c["dynamics"]["name"] == "equations"
     assert c["seed"] == 0 and c["iterations"] == 100 and c["resume"] == "auto"
-    assert c["network"] == {"hidden": [64], "activation": "relu", "normalize": False, "average": 1}
+    assert c["network"] == {
+        "hidden": [64], "activation": "relu", "head": "action_input", "normalize": False,
+        "average": 1,
+    }  # fmt: skip
     assert c["targets"] == {"actions": "data"} and c["variant"] is None
     assert c["optimizer"]["lr"] == 0.01
     assert c["fit"] == {
@@ -113,7 +116,7 @@ def test_defaults_are_the_papers_experiment_in_max_mode(hydra_conf):
     }
     assert c["rollout"] == {"horizon": 500, "gamma": 0.99}
     assert c["eval"]["episodes"] == 1000 and c["eval"]["steps"] == 5000
-    assert c["eval"]["probe_points"] == 10000
+    assert c["eval"]["probe_points"] == 10000 and c["eval"]["probe_all"] is False
     assert c["env"] == {"name": "cartpole"} and c["tracking"]["experiment"] == "qmax-cartpole"
     assert c["dataset"]["size"] == 20000 and c["dataset"]["seed"] == 0
     assert c["dataset"]["cache_dir"] == str(ROOT / "data" / "cache")

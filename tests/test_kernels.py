@@ -59,15 +59,8 @@ def test_greedy_kernel_matches_torch_where_the_action_gap_is_not_a_rounding_tie(
     q = net.q_values(s)
     clear = action_gap(q) > 1e-5
     assert clear.float().mean() > 0.95
-    flat, n_h, act, n_a = kernels._layout(net)
-    scratch = np.empty(n_h, np.float32)
     rows = s[clear][:2000]
-    ours = torch.tensor(
-        [
-            kernels._greedy(flat, n_h, act, n_a, *kernels._input_map(net), row, scratch)
-            for row in rows.numpy()
-        ]
-    )
+    ours = kernels.greedy_actions(env, net, rows)
     assert torch.equal(ours, net.greedy(rows))
     assert len(set(ours.tolist())) >= 2  # an informative sample: the greedy action varies
 

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from conftest import compose_config, typed_config
-from qmax import data, kernels
+from qmax import data, envs, kernels
 from qmax import experiment as ex
 from qmax.config import ConfigError, validate
 from qmax.envs import EquationsModel, cartpole
@@ -49,12 +49,9 @@ def test_q_values_are_the_mlp_on_normalised_inputs(normalized_net):
 def test_kernel_greedy_applies_the_same_normalisation(normalized_net):
     net, s = normalized_net
     clear = action_gap(net.q_values(s)) > 1e-3
-    flat, n_h, act, n_a = kernels._layout(net)
-    shift, scale = kernels._input_map(net)
-    h = np.empty(n_h, np.float32)
-    ours = [kernels._greedy(flat, n_h, act, n_a, shift, scale, row, h) for row in s[clear].numpy()]
-    assert torch.equal(torch.tensor(ours), net.greedy(s[clear]))
-    assert 0.1 < float(torch.tensor(ours).double().mean()) < 0.9  # both actions occur
+    ours = kernels.greedy_actions(envs.get("cartpole"), net, s[clear])
+    assert torch.equal(ours, net.greedy(s[clear]))
+    assert 0.1 < float(ours.double().mean()) < 0.9  # both actions occur
 
 
 def test_checkpoints_carry_the_normalizer(normalized_net):

@@ -1,7 +1,13 @@
-"""The cart-pole paper run is unchanged by the environment seam: the first three iterations of
-the paper's settings (20,000 transitions, K = 500, 1,000 x 5,000-step evaluation, the default
-compiled backend) give exactly the numbers the code before the seam gave (measured at commit
-aceb009 with the same settings)."""
+"""The cart-pole paper run is pinned: the first three iterations of the paper's settings (20,000
+transitions, K = 500, 1,000 x 5,000-step evaluation, the default compiled backend) give exactly
+these numbers on this kind of machine.
+
+They were re-pinned when the compiled kernels were rewritten (issue 16: greedy policy and fit epoch
+generated per network shape, their float32 sums over the hidden units in vector lanes). The row
+kernels before gave other numbers (at aceb009: iteration 0's target mean 12.1914 against 13.7348
+here) because the run is chaotic in rounding: Q_0 fits the immediate rewards, its action gap is
+~1e-3, so a reordered float32 sum changes the fit's early-stopping epoch and then pi_0's choices.
+The paper sweep's statistics on the new kernels are in README "Speed"."""
 
 import pytest
 
@@ -9,22 +15,22 @@ from conftest import typed_config
 from qmax import data, envs
 from qmax import experiment as ex
 
-# iteration -> (target_mean, policy_value, success_rate, fit_val_mse, fit_epochs), at aceb009
+# iteration -> (target_mean, policy_value, success_rate, fit_val_mse, fit_epochs)
 PINNED = {
     "baseline": [
-        (12.191402845545985, 12.191402845545985, 0.0, 5.639307801175164e-06, 172.0),
-        (35.64046718567406, 35.64046718567406, 0.0, 56.069541931152344, 568.0),
-        (68.39924468856233, 68.39924468856233, 0.997, 26.13266944885254, 389.0),
+        (13.734833677094832, 13.734833677094832, 0.0, 5.009095275454456e-06, 215.0),
+        (58.101110722011605, 58.101110722011605, 0.463, 73.84818267822266, 597.0),
+        (67.39423443913444, 67.39423443913444, 0.019, 133.11074829101562, 572.0),
     ],
     "max": [
-        (12.191402845545985, 12.191402845545985, 0.0, 5.639307801175164e-06, 172.0),
-        (35.725694151180946, 35.64046718567406, 0.0, 56.069541931152344, 568.0),
-        (50.44440745675411, 50.022673649327885, 0.0, 26.07923126220703, 389.0),
+        (13.734833677094832, 13.734833677094832, 0.0, 5.009095275454456e-06, 215.0),
+        (58.117618456383326, 58.101110722011605, 0.463, 73.84818267822266, 597.0),
+        (69.81233498251784, 67.65261190274366, 0.088, 132.37747192382812, 572.0),
     ],
     "fqi": [  # also: the fqi remedies at their defaults are plain fqi
-        (1.7068973877329336, 12.191402845545985, 0.0, 5.639307801175164e-06, 172.0),
-        (2.4916669220856686, 53.07670239849961, 0.0, 0.0013251261552795768, 130.0),
-        (3.262862948182787, 74.33947042307753, 1.0, 0.0025778908748179674, 122.0),
+        (1.7064305987524497, 13.734833677094832, 0.0, 5.009095275454456e-06, 215.0),
+        (2.490613721810084, 55.10769541433047, 0.0, 0.0013145095435902476, 87.0),
+        (3.2514921441763303, 73.3938245570573, 0.0, 0.0016921987989917397, 241.0),
     ],
 }
 KEYS = ("target_mean", "policy_value", "success_rate", "fit_val_mse", "fit_epochs")
@@ -37,7 +43,7 @@ def paper_data(tmp_path_factory):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("mode", sorted(PINNED))
-def test_paper_settings_reproduce_the_numbers_from_before_the_seam(paper_data, mode):
+def test_paper_settings_reproduce_the_pinned_numbers(paper_data, mode):
     env = envs.get("cartpole")
     cfg = typed_config(f"mode={mode}", "iterations=3")
     results = ex.run_loop(paper_data, cfg, env=env, model=envs.EquationsModel(env))

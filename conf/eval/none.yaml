@@ -6,3 +6,4 @@ episodes: null  # unused (no simulator episodes)
 steps: 5000  # model_survival: an episode start succeeds when the policy keeps going this many steps on the model (goal tasks: reaches the goal within them)
 seed: null  # unused
 probe_points: 10000  # Figure 1: states along the env's probe variable
+probe_all: false  # false: baseline mode computes the probe's targets (2 x probe_points rollouts) only at the 4 iterations Figure 1 draws by default (max mode needs every iteration for its running max; fqi's cost nothing); true: at every iteration

@@ -4,3 +4,4 @@ episodes: 1000  # episodes from the environment's reset distribution (the same s
 steps: 5000  # cart-pole: an episode succeeds when it stays non-terminal for this many steps (goal tasks: reaches the goal within them)
 seed: 0  # seed of the start states
 probe_points: 10000  # Figure 1: states along the env's probe variable (cart-pole: pole angles in [-0.2095, 0.2095], rest 0; the end points are terminal, so their target is r)
+probe_all: false  # false: baseline mode computes the probe's targets (2 x probe_points rollouts) only at the 4 iterations Figure 1 draws by default (max mode needs every iteration for its running max; fqi's cost nothing); true: at every iteration

@@ -28,6 +28,7 @@ def _choices(name: str, values) -> type[StrEnum]:
 Mode = _choices("Mode", targets.MODES)
 EnvName = _choices("EnvName", envs.NAMES)
 Activation = _choices("Activation", networks.ACTIVATIONS)
+NetworkHead = _choices("NetworkHead", networks.HEADS)
 Backend = _choices("Backend", BACKENDS)
 Resume = _choices("Resume", ("auto", "wait", "never"))
 ModelActivation = _choices("ModelActivation", learned.ACTIVATIONS)
@@ -74,6 +75,7 @@ class DynamicsConfig:
 class NetworkConfig:
     hidden: list[int] = MISSING
     activation: Activation = MISSING  # type: ignore[valid-type]
+    head: NetworkHead = MISSING  # type: ignore[valid-type]
     normalize: bool = MISSING
     average: int = MISSING
 
@@ -107,6 +109,7 @@ class EvalConfig:
     steps: int = MISSING
     seed: int | None = None  # None only without a simulator
     probe_points: int = MISSING
+    probe_all: bool = MISSING  # true: the probe's targets at every iteration in every mode
 
 
 @dataclass
@@ -271,10 +274,12 @@ def validate(cfg: DictConfig) -> None:
     if (
         OmegaConf.select(cfg, "network.normalize")
         and (OmegaConf.select(cfg, "fqi.cql_alpha") or 0) > 0
+        and OmegaConf.select(cfg, "network.head") == networks.ACTION_INPUT
     ):
         problems.append(
-            "network.normalize=true is invalid with fqi.cql_alpha > 0: the CQL term is computed "
-            "on raw action inputs (not supported yet)"
+            "network.normalize=true is invalid with fqi.cql_alpha > 0 and "
+            "network.head=action_input: the CQL term is computed on raw action inputs (not "
+            "supported yet; network.head=per_action has no action input)"
         )
     if (OmegaConf.select(cfg, "network.average") or 1) > 1 and len(
         OmegaConf.select(cfg, "network.hidden") or []

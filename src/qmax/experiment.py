@@ -51,7 +51,8 @@ class IterationResult:
     iteration: int
     metrics: dict[str, float]  # the per-iteration metrics (names as logged)
     q_state: dict[str, torch.Tensor]  # state_dict of Q_i
-    probe_targets: torch.Tensor  # (A, P) float64: y_i of (probe state, action a), a = 0 .. A-1
+    probe_targets: torch.Tensor | None  # (A, P) float64: y_i of (probe state, action a); None
+    # where the probe was not computed (baseline mode outside probe_iterations, eval.probe_all=false)
 
 
 @dataclass
@@ -72,6 +73,16 @@ class LoopState:
     y_prev: torch.Tensor | None = None  # targets.actions=all: the targets Q_{next_iteration} fits
     history: list[torch.Tensor] | None = None  # network.average > 1: the last fitted networks
     model_generator_state: torch.Tensor | None = None  # a learned model's member draws
+
+
+def probe_iterations(iterations: int, count: int = 4) -> list[int]:
+    """The iterations whose probe targets Figure 1 draws by default: ``count`` evenly spread over
+    ``0 .. iterations - 1``, first and last included (as :func:`qmax.analysis.probe_iterations`
+    picks them from a run's iterations)."""
+    if iterations <= count:
+        return list(range(iterations))
+    picks = [round(j * (iterations - 1) / (count - 1)) for j in range(count)]
+    return sorted(set(picks))
 
 
 def probe_transitions(model: Model, probe: torch.Tensor, n_actions: int) -> Transitions:
@@ -230,12 +241,17 @@ def run_loop(
         val_rows = state_rows(val_idx, len(data), n_a)
     else:
         rows, logged, train_rows, val_rows = data, None, train_idx, val_idx
-    norm = Normalizer.of(data.s_t, rows.r_t, n_a, rollout.gamma) if cfg.network.normalize else None
+    head = cfg.network.head
+    norm = (
+        Normalizer.of(data.s_t, rows.r_t, n_a, rollout.gamma, head)
+        if cfg.network.normalize
+        else None
+    )
     x = inputs(rows.s_t, rows.a_t)  # (rows, d + 1) float32
     if norm is not None:  # the MLP regresses normalised targets on normalised inputs
         x = norm.inputs(x)
     x_train, x_val = x[train_rows], x[val_rows]
-    shape = {"state_dim": env.state_dim, "n_actions": n_a}
+    shape = {"state_dim": env.state_dim, "n_actions": n_a, "head": head}
 
     def with_normalizer(q: QNetwork) -> QNetwork:
         q.normalizer = norm
@@ -270,6 +286,7 @@ def run_loop(
         else None
     )
     probe_tr = probe_transitions(model, env.probe.states(cfg.eval.probe_points), env.n_actions)
+    probed = set(range(iterations)) if cfg.eval.probe_all else set(probe_iterations(iterations))
     survival_starts = data.s_t[episode_starts(data)]  # (E_data, d): the logged resets
     # a learned model's own random stream (members_use=random_*): saved with the resume state
     model_generator = getattr(model, "generator", None)
@@ -350,8 +367,13 @@ def run_loop(
         pnet = policy_network()  # pi_i = greedy(pnet)
         v_rows = next_state_values(model, pnet, rows, rollout, backend)
         v = v_rows if logged is None else v_rows[logged]  # the logged transitions' v_i
+        # the probe's targets: max mode's running max needs them at every iteration, fqi's cost
+        # no rollout, baseline's only where they are logged (probe_iterations)
+        probe_now = mode != "baseline" or i in probed
         v_probe = (
-            None if mode == "fqi" else next_state_values(model, pnet, probe_tr, rollout, backend)
+            next_state_values(model, pnet, probe_tr, rollout, backend)
+            if mode != "fqi" and probe_now
+            else None
         )
         t_rollout = time.perf_counter() - t0
 
@@ -367,7 +389,9 @@ def run_loop(
             running_max=mode == "fqi" and fq.running_max,
         )
         y, m_data = _target(mode, rows, v_rows, m_data, boot, gamma)
-        y_probe, m_probe = _target(mode, probe_tr, v_probe, m_probe, boot, gamma)
+        y_probe, m_probe = (
+            _target(mode, probe_tr, v_probe, m_probe, boot, gamma) if probe_now else (None, None)
+        )
 
         t0 = time.perf_counter()
         ev = evaluate_greedy(env, pnet, start_states, cfg.eval.steps, backend) if simulate else None
@@ -413,7 +437,7 @@ def run_loop(
             iteration=i,
             metrics=metrics,
             q_state=pnet.state_dict(),
-            probe_targets=y_probe.view(env.n_actions, -1).clone(),
+            probe_targets=None if y_probe is None else y_probe.view(env.n_actions, -1).clone(),
         )
 
         if i + 1 < iterations:

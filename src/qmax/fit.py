@@ -82,7 +82,11 @@ def fit(
         raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
     if cql_alpha < 0:
         raise ValueError(f"cql_alpha must be >= 0, got {cql_alpha}")
-    compiled = backend == "numba" and len(net.hidden) == 1
+    compiled = (
+        backend == "numba"
+        and len(net.hidden) == 1
+        and (cql_alpha == 0 or net.head == "action_input")  # CQL's kernel: action input only
+    )
     if cql_alpha > 0 and not compiled:
         return _fit_cql(
             net, x_train, y_train, x_val, y_val, lr=lr, betas=betas, eps=eps,

@@ -41,6 +41,8 @@ from qmax.networks import QNetwork
 
 RELU, TANH = 0, 1
 _ACT = {"relu": RELU, "tanh": TANH}
+ACTION_INPUT, PER_ACTION = 0, 1
+_HEAD = {"action_input": ACTION_INPUT, "per_action": PER_ACTION}
 
 
 def applies(net: QNetwork, model: object) -> bool:
@@ -50,6 +52,11 @@ def applies(net: QNetwork, model: object) -> bool:
 
 def _layout(net: QNetwork) -> tuple[np.ndarray, int, int, int]:
     return net.flat.numpy(), net.hidden[0], _ACT[net.activation], net.n_actions
+
+
+def _shape(net: QNetwork) -> tuple[int, int, int, int, int]:
+    """What a generated kernel is specialised to: ``(d, n_a, act, n_h, head)``."""
+    return net.state_dim, net.n_actions, _ACT[net.activation], net.hidden[0], _HEAD[net.head]
 
 
 def _input_map(net: QNetwork) -> tuple[np.ndarray, np.ndarray]:
@@ -204,6 +211,98 @@ def _fit_epoch(
     return t
 
 
+@functools.cache
+def fit_epoch_kernel(n_in: int, n_h: int, act: int, head: int = ACTION_INPUT, n_a: int = 1):
+    """The compiled epoch of mini-batch Adam on the MSE for a one-hidden-layer network with
+    ``n_in`` input columns ``x = [s, a]`` and ``n_h`` hidden units, as
+    ``epoch(flat, grad, m, v, t, x, y, perm, batch_size, lr, beta1, beta2, eps) -> t``.
+
+    Per mini-batch ``B`` of rows, each row in turn (forward, then its gradient added):
+
+        ``z_j = b1_j + sum_k x_k W1_kj``, ``h_j = act(z_j)``, ``q = b2 + sum_j h_j w2_j``,
+        ``dq = 2 (q - y) / B``  (``dL/dq`` of ``L = mean_B (q - y)^2``),
+        ``g_w2 += dq h``, ``g_b2 += dq``, ``dz_j = dq w2_j act'(z_j)``,
+        ``g_b1 += dz``, ``g_W1_k += x_k dz``;
+
+    then one Adam step, as ``torch.optim.Adam``. The per-action head (``head=PER_ACTION``, ``n_a``
+    outputs) sums ``k`` over the state columns only, and ``w2``, ``b2`` are the logged action's
+    column ``W2_{., a}``, ``b2_a`` (``a`` = the last column of ``x``). Generated for the shape so
+    that a row's inputs are scalars and each pass over ``j`` vectorises (float32, fast-math: the
+    sum over ``j`` runs in the vector's lanes, so a fit agrees with torch's to rounding).
+    """
+    per_action = head == PER_ACTION
+    n_s = n_in - 1 if per_action else n_in  # the columns that are first-layer inputs
+    xs = [f"x{k}" for k in range(n_s)]
+    w2 = f"o_w2 + j * {n_a} + a" if per_action else "o_w2 + j"  # W2[j, a] or w2[j]
+    body = [
+        "def epoch(flat, grad, m, v, t, x, y, perm, batch_size, lr, beta1, beta2, eps):",
+        f"    n_h = {n_h}",
+        f"    o_b1 = {n_s} * n_h",
+        "    o_w2 = o_b1 + n_h",
+        f"    o_b2 = o_w2 + n_h * {n_a if per_action else 1}",
+        f"    n_par = o_b2 + {n_a if per_action else 1}",
+        "    z = np.empty(n_h, np.float32)",
+        "    n = perm.shape[0]",
+        "    for start in range(0, n, batch_size):",
+        "        nb = min(batch_size, n - start)",
+        "        scale = np.float32(2.0 / nb)",
+        "        for p in range(n_par):",
+        "            grad[p] = np.float32(0.0)",
+        "        for bi in range(nb):",
+        "            r = perm[start + bi]",
+        *(f"            {xk} = x[r, {k}]" for k, xk in enumerate(xs)),
+        f"            a = int(x[r, {n_s}])" if per_action else "            a = 0",
+        "            q = flat[o_b2 + a]",
+        "            for j in range(n_h):",
+        "                zj = "
+        + " + ".join(
+            ["flat[o_b1 + j]", *(f"{xk} * flat[{k} * n_h + j]" for k, xk in enumerate(xs))]
+        ),
+        "                z[j] = zj",
+    ]
+    if act == RELU:
+        body += [
+            f"                q += (zj if zj > np.float32(0.0) else np.float32(0.0)) * flat[{w2}]"
+        ]
+    else:
+        body += [f"                q += np.float32(math.tanh(zj)) * flat[{w2}]"]
+    body += [
+        "            dq = (q - y[r]) * scale",
+        "            grad[o_b2 + a] += dq",
+        "            for j in range(n_h):",
+        "                zj = z[j]",
+    ]
+    if act == RELU:
+        body += [
+            "                hj = zj if zj > np.float32(0.0) else np.float32(0.0)",
+            f"                dz = dq * flat[{w2}] if zj > np.float32(0.0) else np.float32(0.0)",
+        ]
+    else:
+        body += [
+            "                hj = np.float32(math.tanh(zj))",
+            f"                dz = dq * flat[{w2}] * (np.float32(1.0) - hj * hj)",
+        ]
+    body += [
+        f"                grad[{w2}] += dq * hj",
+        "                grad[o_b1 + j] += dz",
+        *(f"                grad[{k} * n_h + j] += {xk} * dz" for k, xk in enumerate(xs)),
+        "        t += 1",
+        "        bc1 = 1.0 - beta1**t",
+        "        bc2_sqrt = math.sqrt(1.0 - beta2**t)",
+        "        step = lr / bc1",
+        "        for p in range(n_par):",
+        "            g = grad[p]",
+        "            m[p] += (g - m[p]) * (1.0 - beta1)",
+        "            v[p] = v[p] * beta2 + (1.0 - beta2) * g * g",
+        "            flat[p] -= step * m[p] / (math.sqrt(v[p]) / bc2_sqrt + eps)",
+        "    return t",
+    ]
+    namespace = {"np": np, "math": math}
+    name = f"<fit epoch n_in={n_in} n_h={n_h} act={act} head={head} n_a={n_a}>"
+    exec(compile("\n".join(body), name, "exec"), namespace)
+    return njit(nogil=True, fastmath=True)(namespace["epoch"])
+
+
 class EpochRunner:
     """Holds Adam's state for one fit and runs epochs of it through the compiled kernel."""
 
@@ -220,6 +319,9 @@ class EpochRunner:
         cql_alpha: float = 0.0,
     ):
         self.flat, self.n_h, self.act, self.n_a = _layout(net)
+        self.head = _HEAD[net.head]
+        if self.head == PER_ACTION and cql_alpha > 0:
+            raise ValueError("the compiled CQL fit has the action-input head only")
         self.cql_alpha = cql_alpha
         self.grad = np.zeros_like(self.flat)
         self.m = np.zeros_like(self.flat)
@@ -230,6 +332,12 @@ class EpochRunner:
         self.lr, self.betas, self.eps, self.batch_size = lr, betas, eps, batch_size
 
     def epoch(self, perm: torch.Tensor) -> None:
+        if self.cql_alpha == 0:
+            self.t = fit_epoch_kernel(self.x.shape[1], self.n_h, self.act, self.head, self.n_a)(
+                self.flat, self.grad, self.m, self.v, self.t, self.x, self.y, perm.numpy(),
+                self.batch_size, self.lr, self.betas[0], self.betas[1], self.eps,
+            )  # fmt: skip
+            return
         self.t = _fit_epoch(
             self.flat, self.grad, self.m, self.v, self.t, self.x, self.y, perm.numpy(),
             self.batch_size, self.lr, self.betas[0], self.betas[1], self.eps, self.n_h, self.act,
@@ -238,45 +346,64 @@ class EpochRunner:
 
 
 # -- greedy policy, per state ------------------------------------------------------------------
-@njit(cache=True, nogil=True, fastmath=True)
-def _greedy(flat, n_h, act, n_a, shift, scale, s, h):
-    """``argmax_a Q([s, a])`` for one state ``s`` (d,); ties to the lowest action.
+@functools.cache
+def greedy_kernel(d: int, n_a: int, act: int, n_h: int, head: int = ACTION_INPUT):
+    """The compiled ``argmax_a Q([s, a])`` for ``d`` state variables and ``n_a`` actions, as
+    ``greedy(flat, shift, scale, s)`` for one state ``s`` (d,) float64; ties to the lowest
+    action.
 
-    The inputs are normalised as ``(x - shift) * scale`` (shift 0, scale 1: exactly the raw
-    inputs); a positive output scale does not move the argmax, so it is left out.
+    The inputs are normalised as ``x_k = (s_k - shift_k) scale_k`` (shift 0, scale 1: exactly the
+    raw inputs) and the action's input is ``f_a = (a - shift_d) scale_d``. One pass over the
+    hidden units ``j`` computes, with the state's share of unit ``j``
+    ``z_j = b1_j + sum_k x_k W1_kj``,
 
-    ``h`` (n_h,) float32 is scratch for the shared part of the hidden layer,
-    ``h_j = b1_j + sum_k s_k W1_kj``; action ``a`` adds ``a W1_dj`` before the activation, and
-    ``Q(s, a) = sum_j act(h_j + a W1_dj) w2_j`` (the output bias is left out: it does not move
-    the max). Float32 arithmetic, as the torch network; every loop runs over contiguous slices
-    of ``flat`` (one per weight row), so it vectorises.
+        ``Q(s, a) = sum_j act(z_j + f_a W1_dj) w2_j``   for every action at once
+
+    (the output bias is left out: it does not move the argmax, nor does a normaliser's positive
+    output scale). The per-action head (``head=PER_ACTION``) has no action input:
+    ``Q(s, a) = b2_a + sum_j act(z_j) W2_ja``. Float32 arithmetic, as the torch network. The function is generated for
+    ``(d, n_a, act)`` so that the state's inputs and the actions' sums are scalars (registers),
+    not arrays: the pass over ``j`` then vectorises (fast-math: the sums over ``j`` run in the
+    vector's lanes, so they agree with torch to rounding, not bit for bit).
     """
-    d = s.shape[0]
-    o_b1 = (d + 1) * n_h
-    o_w2 = o_b1 + n_h
-    b1 = flat[o_b1:o_w2]
-    for j in range(n_h):
-        h[j] = b1[j]
-    for k in range(d):
-        s_k = (np.float32(s[k]) - shift[k]) * scale[k]
-        w_k = flat[k * n_h : (k + 1) * n_h]
-        for j in range(n_h):
-            h[j] += s_k * w_k[j]
-    w_a = flat[d * n_h : (d + 1) * n_h]
-    w2 = flat[o_w2 : o_w2 + n_h]
-    best, best_q = 0, np.float32(0.0)
-    for a in range(n_a):
-        f_a = (np.float32(a) - shift[d]) * scale[d]
-        q = np.float32(0.0)
+    lines = ["def greedy(flat, shift, scale, s):", f"    n_h = {n_h}"]
+    lines += [f"    x{k} = (np.float32(s[{k}]) - shift[{k}]) * scale[{k}]" for k in range(d)]
+    n_in = d + 1 if head == ACTION_INPUT else d
+    lines += [f"    o_b1 = {n_in} * n_h", "    o_w2 = o_b1 + n_h"]
+    if head == ACTION_INPUT:
+        lines += [f"    f{a} = (np.float32({a}) - shift[{d}]) * scale[{d}]" for a in range(n_a)]
+        lines += [f"    q{a} = np.float32(0.0)" for a in range(n_a)]
+    else:  # the output biases b2_a count here: they differ between actions
+        lines += [f"    q{a} = flat[o_w2 + n_h * {n_a} + {a}]" for a in range(n_a)]
+    lines += ["    for j in range(n_h):"]
+    share = " + ".join(["flat[o_b1 + j]", *(f"x{k} * flat[{k} * n_h + j]" for k in range(d))])
+    lines += [f"        z = {share}"]
+    if head == ACTION_INPUT:
+        lines += [f"        w_a = flat[{d} * n_h + j]", "        w2 = flat[o_w2 + j]"]
+        for a in range(n_a):
+            if act == RELU:
+                lines += [f"        v{a} = z + f{a} * w_a",
+                          f"        q{a} += (v{a} if v{a} > np.float32(0.0) else np.float32(0.0)) * w2"]  # fmt: skip
+            else:
+                lines += [f"        q{a} += np.float32(math.tanh(z + f{a} * w_a)) * w2"]
+    else:
         if act == RELU:
-            for j in range(n_h):
-                q += max(h[j] + f_a * w_a[j], np.float32(0.0)) * w2[j]
+            lines += ["        h = z if z > np.float32(0.0) else np.float32(0.0)"]
         else:
-            for j in range(n_h):
-                q += np.float32(math.tanh(h[j] + f_a * w_a[j])) * w2[j]
-        if a == 0 or q > best_q:
-            best, best_q = a, q
-    return best
+            lines += ["        h = np.float32(math.tanh(z))"]
+        lines += [f"        q{a} += h * flat[o_w2 + j * {n_a} + {a}]" for a in range(n_a)]
+    lines += ["    best, best_q = 0, q0"]
+    for a in range(1, n_a):
+        lines += [f"    if q{a} > best_q:", f"        best, best_q = {a}, q{a}"]
+    lines += ["    return best"]
+    namespace = {"np": np, "math": math}
+    exec(
+        compile(
+            "\n".join(lines), f"<greedy d={d} n_a={n_a} act={act} n_h={n_h} head={head}>", "exec"
+        ),
+        namespace,
+    )
+    return njit(nogil=True, fastmath=True, inline="always")(namespace["greedy"])
 
 
 @dataclass(frozen=True)
@@ -285,50 +412,61 @@ class EnvKernels:
 
     rollout: object
     episodes: object
+    actions: object  # greedy(net) on a batch of states
+
+
+@njit(cache=True, nogil=True)
+def _discounted_sum(value, discount, r):
+    """``value + discount r`` in plain IEEE arithmetic (the kernels calling it are fast-math)."""
+    return value + discount * r
+
+
+@njit(cache=True, nogil=True)
+def _product(a, b):
+    """``a b`` in plain IEEE arithmetic (no fast-math reassociation across iterations)."""
+    return a * b
 
 
 @functools.cache
-def for_env(env: Env) -> EnvKernels:
-    """Build (once per process) the kernels that run ``env``'s compiled equations."""
+def for_env(env: Env, act: int = RELU, n_h: int = 64, head: int = ACTION_INPUT) -> EnvKernels:
+    """Build (once per process) the kernels that run ``env``'s compiled equations under the greedy
+    policy of a network with activation ``act``, ``n_h`` hidden units and head ``head`` (see
+    :func:`greedy_kernel`; it is inlined into each kernel)."""
     step, reward, terminal = env.jit_step, env.jit_reward, env.jit_terminal
+    greedy = greedy_kernel(env.state_dim, env.n_actions, act, n_h, head)
 
-    @njit(nogil=True)
-    def rollout(flat, n_h, act, n_a, shift, scale, s_0, horizon, gamma):
+    @njit(nogil=True, fastmath=True)
+    def rollout(flat, shift, scale, s_0, horizon, gamma):
         n, d = s_0.shape
         out = np.zeros(n, np.float64)
         s = np.empty(d, np.float64)
         s_next = np.empty(d, np.float64)
-        h = np.empty(n_h, np.float32)
         for r in range(n):
-            for k in range(d):
-                s[k] = s_0[r, k]
+            s[:] = s_0[r]
             value = 0.0
             discount = 1.0
             for _ in range(horizon):
-                a = _greedy(flat, n_h, act, n_a, shift, scale, s, h)
+                a = greedy(flat, shift, scale, s)
                 step(s, a, s_next)
-                value += discount * reward(s, a, s_next)
-                discount *= gamma
+                value = _discounted_sum(value, discount, reward(s, a, s_next))
+                discount = _product(discount, gamma)
                 if terminal(s_next):
                     break
                 s, s_next = s_next, s
             out[r] = value
         return out
 
-    @njit(nogil=True)
-    def episodes(flat, n_h, act, n_a, shift, scale, s_0, steps):
+    @njit(nogil=True, fastmath=True)
+    def episodes(flat, shift, scale, s_0, steps):
         n, d = s_0.shape
         lengths = np.full(n, steps, np.int64)
         terminated = np.zeros(n, np.bool_)
         s = np.empty(d, np.float64)
         s_next = np.empty(d, np.float64)
-        h = np.empty(n_h, np.float32)
         for r in range(n):
-            for k in range(d):
-                s[k] = s_0[r, k]
+            s[:] = s_0[r]
             for t in range(1, steps + 1):
-                a = _greedy(flat, n_h, act, n_a, shift, scale, s, h)
-                step(s, a, s_next)
+                step(s, greedy(flat, shift, scale, s), s_next)
                 if terminal(s_next):
                     lengths[r] = t
                     terminated[r] = True
@@ -336,19 +474,29 @@ def for_env(env: Env) -> EnvKernels:
                 s, s_next = s_next, s
         return lengths, terminated
 
-    return EnvKernels(rollout=rollout, episodes=episodes)
+    @njit(nogil=True, fastmath=True)
+    def actions(flat, shift, scale, s):
+        out = np.empty(s.shape[0], np.int64)
+        for r in range(s.shape[0]):
+            out[r] = greedy(flat, shift, scale, s[r])
+        return out
+
+    return EnvKernels(rollout=rollout, episodes=episodes, actions=actions)
+
+
+def _kernels(env: Env, net: QNetwork) -> tuple[EnvKernels, tuple]:
+    """``env``'s kernels for ``net``'s activation and the network's leading arguments."""
+    _, _, act, n_h, head = _shape(net)
+    return for_env(env, act, n_h, head), (net.flat.numpy(), *_input_map(net))
 
 
 def rollout_values(
     env: Env, net: QNetwork, s_0: torch.Tensor, horizon: int, gamma: float
 ) -> torch.Tensor:
     """``V_MB^pi(s_0)`` of ``pi = greedy(net)`` on ``env``'s equations: (N, d) -> (N,) float64."""
-    flat, n_h, act, n_a = _layout(net)
-    shift, scale = _input_map(net)
+    ker, args = _kernels(env, net)
     s = np.ascontiguousarray(s_0.numpy())
-    return torch.from_numpy(
-        for_env(env).rollout(flat, n_h, act, n_a, shift, scale, s, horizon, gamma)
-    )
+    return torch.from_numpy(ker.rollout(*args, s, horizon, gamma))
 
 
 def episode_lengths(
@@ -356,8 +504,14 @@ def episode_lengths(
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Episode lengths (capped at ``steps``) and termination flags of ``greedy(net)`` on
     ``env``'s equations: (E,) int64, (E,) bool."""
-    flat, n_h, act, n_a = _layout(net)
-    shift, scale = _input_map(net)
+    ker, args = _kernels(env, net)
     s = np.ascontiguousarray(start_states.numpy())
-    lengths, terminated = for_env(env).episodes(flat, n_h, act, n_a, shift, scale, s, steps)
+    lengths, terminated = ker.episodes(*args, s, steps)
     return torch.from_numpy(lengths), torch.from_numpy(terminated)
+
+
+def greedy_actions(env: Env, net: QNetwork, states: torch.Tensor) -> torch.Tensor:
+    """``greedy(net)`` on ``states`` (N, d) as the compiled kernels compute it: (N,) int64."""
+    ker, args = _kernels(env, net)
+    s = np.ascontiguousarray(states.numpy(), dtype=np.float64)
+    return torch.from_numpy(ker.actions(*args, s))

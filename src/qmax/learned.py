@@ -759,7 +759,7 @@ def iteration_metrics(
     env = model.env
     if not env.equations:
         return {}
-    shape = {"state_dim": env.state_dim, "n_actions": env.n_actions}
+    shape = {"state_dim": env.state_dim, "n_actions": env.n_actions, "head": network.head}
     net = QNetwork(network.hidden, network.activation, torch.Generator(), **shape)
     net.load_state_dict(q_state)
     true_value = true_policy_value(env, net, data, rollout, backend)

@@ -1,4 +1,6 @@
-"""The Q-network: an MLP on ``(state, action)`` with one output, on one flat parameter vector.
+"""The Q-network: an MLP on ``(state, action)`` with one output (``network.head=action_input``,
+the paper's) or on the state with one output per action (``per_action``), on one flat parameter
+vector.
 
 The parameters live in one flat float32 tensor with per-layer views, so that the fit can run
 Adam on a single tensor and copy the best parameters with one ``clone``; forward and backward
@@ -18,6 +20,8 @@ import torch
 DTYPE = torch.float32  # network arithmetic; dynamics and rollout sums stay float64
 
 ACTIVATIONS = {"relu": torch.nn.ReLU, "tanh": torch.nn.Tanh}
+ACTION_INPUT, PER_ACTION = "action_input", "per_action"
+HEADS = (ACTION_INPUT, PER_ACTION)  # network.head: [s, a] -> Q(s, a), or s -> Q(s, .)
 
 
 def _act_forward_(h: torch.Tensor, activation: str) -> torch.Tensor:
@@ -37,18 +41,28 @@ class Normalizer:
     and outputs ``Q / out_scale``. From the dataset: ``shift``, ``1 / scale`` are the state
     variables' mean and standard deviation, and ``(A - 1) / 2`` for the action input (which
     ``scale = 2 / (A - 1)`` maps to [-1, 1]); ``out_scale = max_t |r_t| / (1 - gamma)``, the
-    largest return the rewards allow, fixed for the run (so warm starts see one scale)."""
+    largest return the rewards allow, fixed for the run (so warm starts see one scale).
+    With ``network.head=per_action`` the action is not an input but the output's index: its
+    column passes unchanged (shift 0, scale 1)."""
 
     shift: torch.Tensor  # (d + 1,) float32
     scale: torch.Tensor  # (d + 1,) float32
     out_scale: float
 
     @classmethod
-    def of(cls, s_t: torch.Tensor, r_t: torch.Tensor, n_actions: int, gamma: float) -> Normalizer:
+    def of(
+        cls,
+        s_t: torch.Tensor,
+        r_t: torch.Tensor,
+        n_actions: int,
+        gamma: float,
+        head: str = ACTION_INPUT,
+    ) -> Normalizer:
         half = (n_actions - 1) / 2.0
+        a_shift, a_scale = (half, 1.0 / half) if head == ACTION_INPUT else (0.0, 1.0)
         std = s_t.std(0).clamp_min(1e-12)
-        shift = torch.cat((s_t.mean(0), torch.tensor([half], dtype=s_t.dtype))).to(DTYPE)
-        scale = torch.cat((1.0 / std, torch.tensor([1.0 / half], dtype=s_t.dtype))).to(DTYPE)
+        shift = torch.cat((s_t.mean(0), torch.tensor([a_shift], dtype=s_t.dtype))).to(DTYPE)
+        scale = torch.cat((1.0 / std, torch.tensor([a_scale], dtype=s_t.dtype))).to(DTYPE)
         horizon = 1.0 / (1.0 - gamma) if gamma < 1 else float(len(r_t))
         return cls(shift, scale, max(float(r_t.abs().max()), 1e-12) * horizon)
 
@@ -58,8 +72,16 @@ class Normalizer:
 
 
 class QNetwork:
-    """``Q(s, a)`` as an MLP with input ``[s, a]`` (d + 1 inputs, the action index as a number)
-    and one output, for ``n_actions`` actions ``a = 0 .. A-1``.
+    """``Q(s, a)`` for ``n_actions`` actions ``a = 0 .. A-1`` as an MLP, with one of two heads:
+
+    * ``action_input`` (the paper's): input ``[s, a]`` (d + 1 inputs, the action index as a
+      number), one output;
+    * ``per_action``: input ``s`` (d inputs), ``A`` outputs, ``Q(s, a)`` the ``a``-th (the DQN
+      head: actions share the hidden layers but no input, so nothing forces their values to
+      move together).
+
+    Every method that takes network inputs takes ``x = [s, a]`` (N, d + 1) for both heads; the
+    ``per_action`` head reads the action column as the output's index.
 
     Layer ``l`` computes ``h_{l+1} = act(h_l W_l + b_l)`` (no activation on the last layer),
     with ``W_l`` stored as ``(in, out)``. With a :class:`Normalizer` (``network.normalize``),
@@ -78,7 +100,10 @@ class QNetwork:
         *,
         state_dim: int,
         n_actions: int,
+        head: str = ACTION_INPUT,
     ):
+        if head not in HEADS:
+            raise ValueError(f"network.head must be one of {list(HEADS)}, got {head!r}")
         if activation not in ACTIVATIONS:
             raise ValueError(
                 f"network.activation must be one of {sorted(ACTIVATIONS)}, got {activation!r}"
@@ -89,7 +114,11 @@ class QNetwork:
         self.activation = str(activation)
         self.state_dim = int(state_dim)
         self.n_actions = int(n_actions)
-        self.sizes = (self.state_dim + 1, *self.hidden, 1)
+        self.head = head
+        if head == ACTION_INPUT:
+            self.sizes = (self.state_dim + 1, *self.hidden, 1)
+        else:
+            self.sizes = (self.state_dim, *self.hidden, self.n_actions)
         n = sum(i * o + o for i, o in zip(self.sizes[:-1], self.sizes[1:], strict=True))
         self.flat = torch.empty(n, dtype=DTYPE)
         self.weights, self.biases = self.views(self.flat)
@@ -112,13 +141,7 @@ class QNetwork:
     # -- evaluation -------------------------------------------------------------------------
     def __call__(self, x: torch.Tensor) -> torch.Tensor:
         """``Q`` on inputs ``x = [s, a]``: (N, d + 1) float32 -> (N,)."""
-        h = x
-        last = len(self.weights) - 1
-        for layer, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
-            h = torch.addmm(b, h, w)
-            if layer < last:
-                h = _act_forward_(h, self.activation)
-        return h.squeeze(-1)
+        return self.forward_train(x)[-1].squeeze(-1)
 
     def q_values(self, s: torch.Tensor) -> torch.Tensor:
         """``Q(s, a)`` for every action: (N, d) -> (N, A) float32.
@@ -128,6 +151,13 @@ class QNetwork:
         d, n_a, norm = self.state_dim, self.n_actions, self.normalizer
         w0, b0 = self.weights[0], self.biases[0]
         s32 = s.to(DTYPE)
+        if self.head == PER_ACTION:  # s -> (Q(s, 0), ..., Q(s, A-1))
+            h = torch.addmm(
+                b0, s32 if norm is None else (s32 - norm.shift[:d]) * norm.scale[:d], w0
+            )
+            for w, b in zip(self.weights[1:], self.biases[1:], strict=True):
+                h = torch.addmm(b, _act_forward_(h, self.activation), w)
+            return h if norm is None else h * norm.out_scale
         if norm is None:
             base = torch.addmm(b0, s32, w0[:d])  # (N, H)
             h = torch.stack([base] + [base + a * w0[d] for a in range(1, n_a)])  # (A, N, H)
@@ -152,15 +182,21 @@ class QNetwork:
     def forward_train(
         self, x: torch.Tensor, flat: torch.Tensor | None = None
     ) -> list[torch.Tensor]:
-        """All layer outputs for ``x`` (B, d + 1), the last one (B, 1) being Q."""
+        """The layers' inputs and the output for ``x = [s, a]`` (B, d + 1): ``acts[l]`` is layer
+        ``l``'s input (``acts[0]``: ``x`` itself, or ``s`` for the per-action head), and the last
+        entry is Q (B, 1); the per-action head also keeps its (B, A) outputs and the action
+        index (B, 1) before it, for :meth:`backward`."""
         weights, biases = (self.weights, self.biases) if flat is None else self.views(flat)
-        acts = [x]
+        acts = [x if self.head == ACTION_INPUT else x[:, : self.state_dim]]
         last = len(weights) - 1
         for layer, (w, b) in enumerate(zip(weights, biases, strict=True)):
             h = torch.addmm(b, acts[-1], w)
             if layer < last:
                 h = _act_forward_(h, self.activation)
             acts.append(h)
+        if self.head == PER_ACTION:
+            index = x[:, self.state_dim :].long()
+            acts += [index, acts[-1].gather(1, index)]
         return acts
 
     def backward(
@@ -170,8 +206,12 @@ class QNetwork:
         grad_w: list[torch.Tensor],
         grad_b: list[torch.Tensor],
     ) -> None:
-        """Write ``dL/dW_l``, ``dL/db_l`` into the given views, from ``d_out = dL/dQ`` (B, 1)."""
+        """Write ``dL/dW_l``, ``dL/db_l`` into the given views, from ``d_out = dL/dQ`` (B, 1)
+        (per-action head: into the logged action's output, the others' gradients being 0)."""
         d = d_out
+        if self.head == PER_ACTION:
+            index = acts[-2]
+            d = torch.zeros_like(acts[-3]).scatter_(1, index, d_out)
         for layer in range(len(self.weights) - 1, -1, -1):
             torch.mm(acts[layer].T, d, out=grad_w[layer])
             torch.sum(d, 0, out=grad_b[layer])
@@ -206,8 +246,8 @@ class QNetwork:
             )
 
     def to_module(self) -> torch.nn.Sequential:
-        """The MLP as a plain ``nn.Module`` (input (N, d + 1), output (N, 1); with a normalizer,
-        its normalised input and output)."""
+        """The MLP as a plain ``nn.Module`` (input (N, d + 1), output (N, 1); per-action head:
+        input (N, d), output (N, A); with a normalizer, its normalised input and output)."""
         layers: list[torch.nn.Module] = []
         for i, o in zip(self.sizes[:-1], self.sizes[1:], strict=True):
             layers += [torch.nn.Linear(i, o), ACTIVATIONS[self.activation]()]
@@ -245,7 +285,7 @@ def average(nets: Sequence[QNetwork]) -> QNetwork:
         raise ValueError("network.average needs networks with one hidden layer")
     out = QNetwork(
         (sum(n.hidden[0] for n in nets),), first.activation, torch.Generator(),
-        state_dim=first.state_dim, n_actions=first.n_actions,
+        state_dim=first.state_dim, n_actions=first.n_actions, head=first.head,
     )  # fmt: skip
     (w1, w2), (b1, b2) = out.weights, out.biases
     w1.copy_(torch.cat([n.weights[0] for n in nets], dim=1))

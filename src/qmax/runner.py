@@ -350,9 +350,10 @@ def _train(c, env, data, model, model_metrics, run_log, job, resume_state) -> No
             metrics = {**metrics, **extra, **(model_metrics if i == 0 else {})}
         run_log.log_iteration(i, metrics)
         run_log.log_tensors(result.q_state, f"checkpoints/q_iter_{i:03d}.pt")
-        run_log.log_arrays(
-            {"targets": result.probe_targets.float().numpy()}, f"probe/probe_iter_{i:03d}.npz"
-        )
+        if result.probe_targets is not None:
+            run_log.log_arrays(
+                {"targets": result.probe_targets.float().numpy()}, f"probe/probe_iter_{i:03d}.npz"
+            )
         if state is not None:
             run_log.log_tensors(_state_to_dict(state), tracking.RESUME_ARTIFACT)
 

@@ -565,7 +565,8 @@ def load_probe(
         except (MlflowException, OSError) as err:
             raise MissingArtifactError(
                 f"run {run_id} has no artifact {path!r} (Figure 1 needs probe/grid.npz and "
-                f"probe/probe_iter_NNN.npz): {err}"
+                f"probe/probe_iter_NNN.npz; baseline runs log the probe only at the 4 iterations "
+                f"Figure 1 draws by default unless run with eval.probe_all=true): {err}"
             ) from err
         with np.load(local) as npz:
             return {k: npz[k] for k in npz.files}
