@@ -3,6 +3,9 @@
     python src/bench.py            # cart-pole, the paper's settings (about 3-5 minutes on 2 cores)
     python src/bench.py --quick    # smaller workloads, for a first look (about 1 minute)
     python src/bench.py --env cartpole --env acrobot --env mountaincar   # every environment
+    python src/bench.py --paths        # each new path (levers, envs, fqi remedies): torch / numba
+    python src/bench.py --scaling      # 20k/100k/500k rows x K = 100/500/2,000: s/iteration, memory
+    python src/bench.py --against ../prev   # the same iteration on another checkout, side by side
 
 Each environment runs with its own protocol (``conf/env/<name>.yaml``: horizon, evaluation
 length, probe size) on 20,000 random-policy transitions (``--quick``: smaller), and gets its own
@@ -42,9 +45,15 @@ from omegaconf import OmegaConf  # noqa: E402
 
 from qmax import envs, targets  # noqa: E402
 from qmax.config import QmaxConfig, typed  # noqa: E402
-from qmax.data import collect  # noqa: E402
+from qmax.data import collect, episode_starts, load_or_collect  # noqa: E402
 from qmax.envs import EquationsModel  # noqa: E402
-from qmax.experiment import evaluate_greedy, greedy_rollout_values, run_loop  # noqa: E402
+from qmax.experiment import (  # noqa: E402
+    evaluate_greedy,
+    greedy_rollout_values,
+    next_state_values,
+    probe_transitions,
+    run_loop,
+)
 from qmax.fit import fit, split_indices  # noqa: E402
 from qmax.networks import QNetwork, inputs  # noqa: E402
 
@@ -398,6 +407,261 @@ def bench_env(env_name: str, quick: bool) -> dict:
     }  # fmt: skip
 
 
+# -- the new paths: torch against compiled, whole iterations ---------------------------------------
+PATHS = {  # name -> overrides of a small cart-pole (or other env) experiment
+    "paper settings (action-input head)": (),
+    "targets.actions=all": ("targets.actions=all",),
+    "network.head=per_action": ("network.head=per_action",),
+    "network.normalize=true": ("network.normalize=true",),
+    "network.average=3": ("network.average=3",),
+    "all four levers together": ("targets.actions=all", "network.head=per_action",
+                                 "network.normalize=true", "network.average=3"),
+    "env=acrobot": ("env=acrobot",),
+    "env=mountaincar": ("env=mountaincar",),
+    "fqi double + clip + delayed": ("mode=fqi", "fqi.double=true", "fqi.clip=true",
+                                    "fqi.target_every=2"),
+    "fqi cql_alpha=1": ("mode=fqi", "fqi.cql_alpha=1.0"),
+}  # fmt: skip
+PATH_WORKLOAD = (  # small enough for the torch path, the same for both backends
+    "dataset.size=5000", "rollout.horizon=200", "eval.episodes=200", "eval.steps=1000",
+    "eval.probe_points=500", "iterations=4", "fit.max_epochs=20", "fit.patience=1000",
+)  # fmt: skip
+
+
+def compose_typed(overrides):
+    ConfigStore.instance().store(name="qmax_schema", node=QmaxConfig)
+    if not OmegaConf.has_resolver("project_root"):
+        OmegaConf.register_new_resolver("project_root", lambda: str(ROOT))
+    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+        return typed(compose(config_name="config", overrides=list(overrides)))
+
+
+def bench_paths() -> list[dict]:
+    """CPU seconds of a 4-iteration run (fixed 20 fit epochs each) per path and backend."""
+    print(f"\n===== new paths: torch against compiled =====\nworkload: {' '.join(PATH_WORKLOAD)}")
+    print(f"{'path':40s} {'torch s':>9s} {'numba s':>9s} {'torch/numba':>12s}  same targets?")
+    rows = []
+    for name, overrides in PATHS.items():
+        c = compose_typed([*PATH_WORKLOAD, *overrides])
+        env = envs.get(c.env.name)
+        data = collect(env, c.dataset.size, 0)
+        secs, means = {}, {}
+        for backend in ("numba", "torch"):
+            cb = compose_typed([*PATH_WORKLOAD, *overrides, f"backend={backend}"])
+            if backend == "numba":  # compile outside the timing
+                tiny = compose_typed([*PATH_WORKLOAD, *overrides, "iterations=2", "rollout.horizon=3",
+                                      "eval.steps=3", "fit.max_epochs=1"])  # fmt: skip
+                run_loop(data, tiny, env=env, model=EquationsModel(env))
+            results, secs[backend] = timed(
+                lambda cb=cb, data=data, env=env: run_loop(
+                    data, cb, env=env, model=EquationsModel(env)
+                )
+            )
+            means[backend] = [r.metrics["target_mean"] for r in results]
+        agree = max(
+            abs(a - b) / max(abs(b), 1e-9)
+            for a, b in zip(means["numba"], means["torch"], strict=True)
+        )
+        ratio = secs["torch"] / secs["numba"]
+        print(f"{name:40s} {secs['torch']:9.2f} {secs['numba']:9.2f} {ratio:11.1f}x  "
+              f"target means within {agree:.1e} (relative)")  # fmt: skip
+        rows.append({"path": name, "overrides": list(overrides), **{f"{k}_s": v for k, v in secs.items()},
+                     "ratio": ratio, "target_mean_rel_diff": agree})  # fmt: skip
+    return rows
+
+
+# -- scaling: seconds per iteration and peak memory against data size and horizon ----------------
+SIZES = (20_000, 100_000, 500_000)
+HORIZONS = (100, 500, 2_000)
+SCALING_EPOCHS = 20  # fit epochs timed per configuration (the per-epoch cost scales the rest)
+
+
+def scaling_child(size: int, horizon: int, net_file: str) -> dict:
+    """One (size, K) configuration in this (fresh) process: the phases of one paper iteration
+    with a balancing policy (rollouts of the data and the probe, evaluation, model survival, fit
+    epochs), and the process's peak RSS."""
+    env = envs.get("cartpole")
+    data = load_or_collect(env, ROOT / "data" / "cache", size, 0)
+    net = QNetwork((64,), "relu", torch.Generator(), state_dim=4, n_actions=2)
+    net.flat.copy_(torch.load(net_file)["flat"])
+    c = compose_typed([f"dataset.size={size}", f"rollout.horizon={horizon}"])
+    model = EquationsModel(env)
+    probe = probe_transitions(model, env.probe.states(c.eval.probe_points), env.n_actions)
+    start = env.reset_states(c.eval.episodes, torch.Generator().manual_seed(0))
+    starts = data.s_t[episode_starts(data)]
+    greedy_rollout_values(model, net, data.s_tp1[:2], c.rollout, "numba")  # compile
+    evaluate_greedy(env, net, start[:2], 2, "numba")
+    t = {}
+    v, t["rollout"] = timed(lambda: next_state_values(model, net, data, c.rollout, "numba"))
+    _, t["probe"] = timed(lambda: next_state_values(model, net, probe, c.rollout, "numba"))
+    _, t["eval"] = timed(lambda: evaluate_greedy(env, net, start, c.eval.steps, "numba"))
+    _, t["survival"] = timed(lambda: evaluate_greedy(env, net, starts, c.eval.steps, "numba"))
+    y = targets.baseline_target(data.r_t, v, data.terminal_t, c.rollout.gamma).float()
+    g = torch.Generator().manual_seed(0)
+    tr, va = split_indices(len(data), 0.3, g)
+    x = inputs(data.s_t, data.a_t)
+    _, t_fit = timed(
+        lambda: fit(
+            net,
+            x[tr],
+            y[tr],
+            x[va],
+            y[va],
+            **ADAM,
+            batch_size=BATCH,
+            patience=10**6,
+            max_epochs=SCALING_EPOCHS,
+            generator=g,
+            backend="numba",
+        )  # fmt: skip
+    )
+    t["fit_epoch"] = t_fit / SCALING_EPOCHS
+    return {"size": size, "horizon": horizon, **t,
+            "peak_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}  # fmt: skip
+
+
+def bench_scaling(fit_epochs: int = 100) -> list[dict]:
+    """Every (size, K) in a fresh process; the table and the fitted growth exponents."""
+    import math
+    import tempfile
+
+    w = workload("cartpole", False)
+    env, data, net = setup(w)
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        net_file = str(Path(tmp) / "net.pt")
+        torch.save({"flat": net.flat.clone()}, net_file)
+        for size in SIZES:
+            for horizon in HORIZONS:
+                code = (f"import sys, json; sys.path.insert(0, 'src'); import bench, torch;"
+                        f"torch.set_num_threads(1);"
+                        f"print(json.dumps(bench.scaling_child({size}, {horizon}, {net_file!r})))")  # fmt: skip
+                out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                                     check=True, cwd=ROOT)  # fmt: skip
+                rows.append(json.loads(out.stdout.strip().splitlines()[-1]))
+    print(f"\n===== scaling (cart-pole, a balancing policy, one job, numba) =====\n"
+          f"iteration = rollouts of the data's next states and the probe (2 x 10,000) + evaluation "
+          f"(1,000 x 5,000) + model survival (the data's episode starts x 5,000) + {fit_epochs} fit "
+          f"epochs")  # fmt: skip
+    print(f"{'rows':>8s} {'K':>6s} {'rollout s':>10s} {'probe s':>8s} {'eval s':>7s} "
+          f"{'surv. s':>8s} {'epoch s':>8s} {'iteration s':>12s} {'peak MiB':>9s}")  # fmt: skip
+    for r in rows:
+        r["iteration"] = (
+            r["rollout"] + r["probe"] + r["eval"] + r["survival"] + fit_epochs * r["fit_epoch"]
+        )
+        print(f"{r['size']:8d} {r['horizon']:6d} {r['rollout']:10.2f} {r['probe']:8.2f} "
+              f"{r['eval']:7.2f} {r['survival']:8.2f} {r['fit_epoch']:8.4f} {r['iteration']:12.2f} "
+              f"{r['peak_mib']:9.0f}")  # fmt: skip
+
+    def slope(xs, ys):  # least squares in log-log: the growth exponent
+        lx, ly = [math.log(v) for v in xs], [math.log(v) for v in ys]
+        mx, my = sum(lx) / len(lx), sum(ly) / len(ly)
+        return sum((a - mx) * (b - my) for a, b in zip(lx, ly, strict=True)) / sum(
+            (a - mx) ** 2 for a in lx
+        )
+
+    k_mid = HORIZONS[1]
+    by_size = [r for r in rows if r["horizon"] == k_mid]
+    by_k = [r for r in rows if r["size"] == SIZES[0]]
+    growth = {
+        "rollout_vs_rows": slope([r["size"] for r in by_size], [r["rollout"] for r in by_size]),
+        "fit_epoch_vs_rows": slope([r["size"] for r in by_size], [r["fit_epoch"] for r in by_size]),
+        "rollout_vs_K": slope([r["horizon"] for r in by_k], [r["rollout"] for r in by_k]),
+        "probe_vs_K": slope([r["horizon"] for r in by_k], [r["probe"] for r in by_k]),
+    }
+    print("growth exponents (log-log least squares; 1 = linear): " +
+          ", ".join(f"{k} {v:.2f}" for k, v in growth.items()))  # fmt: skip
+    return [{"rows": rows, "growth": growth}]
+
+
+# -- side by side with another checkout ------------------------------------------------------------
+AGAINST_PHASES = ("rollout", "probe", "eval", "fit_epoch")
+
+
+def speed_child(code_dir: str, shared_file: str) -> dict:
+    """The per-iteration phases of the paper's workload on ``code_dir``'s qmax package, with the
+    dataset, policy network and targets from ``shared_file`` (the same for every checkout). Only
+    functions that every version has are called: ``greedy_rollout_values``,
+    ``evaluate_greedy``, ``fit``."""
+    for name in [m for m in sys.modules if m == "qmax" or m.startswith("qmax.")]:
+        del sys.modules[name]
+    sys.path.insert(0, str(Path(code_dir) / "src"))
+    import qmax
+    from qmax import envs as e
+    from qmax import experiment as x
+    from qmax import fit as f
+    from qmax import networks as n
+
+    assert Path(qmax.__file__).resolve().is_relative_to(Path(code_dir).resolve()), qmax.__file__
+    shared = torch.load(shared_file)
+    env = e.get("cartpole")
+    net = n.QNetwork((64,), "relu", torch.Generator(), state_dim=4, n_actions=2)
+    net.flat.copy_(shared["flat"])
+    model = e.EquationsModel(env)
+    roll = SimpleNamespace(horizon=500, gamma=0.99)
+    x.greedy_rollout_values(model, net, shared["s_next"][:2], roll, "numba")  # compile
+    x.evaluate_greedy(env, net, shared["start"][:2], 2, "numba")
+    t = {}
+    _, t["rollout"] = timed(
+        lambda: x.greedy_rollout_values(model, net, shared["s_next"], roll, "numba")
+    )
+    _, t["probe"] = timed(
+        lambda: x.greedy_rollout_values(model, net, shared["probe_next"], roll, "numba")
+    )
+    _, t["eval"] = timed(lambda: x.evaluate_greedy(env, net, shared["start"], 5000, "numba"))
+    g = torch.Generator().manual_seed(0)
+    xs, ys = shared["x"], shared["y"]
+    fit_args = dict(lr=0.01, betas=(0.9, 0.999), eps=1e-8, batch_size=BATCH, patience=10**6,
+                    generator=g, backend="numba")  # fmt: skip
+    f.fit(net, xs[:200], ys[:200], xs[200:300], ys[200:300], max_epochs=1, **fit_args)  # compile
+    n_tr = int(0.7 * len(xs))
+    _, t_fit = timed(lambda: f.fit(net, xs[:n_tr], ys[:n_tr], xs[n_tr:], ys[n_tr:],
+                                   max_epochs=30, **fit_args))  # fmt: skip
+    t["fit_epoch"] = t_fit / 30
+    return t
+
+
+def bench_against(other: Path, rounds: int = 2) -> dict:
+    """The paper iteration's phases on this checkout and on ``other``, alternating, in fresh
+    processes on the same inputs; the ratios other / this."""
+    import tempfile
+
+    w = workload("cartpole", False)
+    env, data, net = setup(w)
+    live = ~data.terminal_t
+    nxt, term = probe_next(env, env.probe.states(w["probe"]))
+    y = data.r_t.float() + 50.0 * torch.rand(len(data), generator=torch.Generator().manual_seed(1))
+    shared = {"flat": net.flat.clone(), "s_next": data.s_tp1[live].clone(),
+              "probe_next": nxt[~term].clone(), "x": inputs(data.s_t, data.a_t), "y": y,
+              "start": env.reset_states(w["episodes"], torch.Generator().manual_seed(0))}  # fmt: skip
+    times = {"this": [], "other": []}
+    with tempfile.TemporaryDirectory() as tmp:
+        shared_file = str(Path(tmp) / "shared.pt")
+        torch.save(shared, shared_file)
+        for _ in range(rounds):
+            for label, code_dir in (("other", other), ("this", ROOT)):
+                code = (f"import sys, json; sys.path.insert(0, {str(ROOT / 'src')!r}); import bench,"
+                        f" torch; torch.set_num_threads(1); print(json.dumps(bench.speed_child("
+                        f"{str(code_dir)!r}, {shared_file!r})))")  # fmt: skip
+                out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                                     check=True, cwd=code_dir)  # fmt: skip
+                times[label].append(json.loads(out.stdout.strip().splitlines()[-1]))
+    best = {k: {p: min(r[p] for r in v) for p in AGAINST_PHASES} for k, v in times.items()}
+    rev = subprocess.run(["git", "-C", str(other), "rev-parse", "--short", "HEAD"],
+                         capture_output=True, text=True).stdout.strip()  # fmt: skip
+    print(f"\n===== this checkout against {other} ({rev or 'not a git checkout'}) =====")
+    print(
+        f"the paper's iteration, a balancing policy, CPU seconds (best of {rounds}, fresh processes)"
+    )
+    print(f"{'phase':34s} {'other':>9s} {'this':>9s} {'other/this':>11s}")
+    names = {"rollout": "rollouts, data (19k rows x K=500)", "probe": "rollouts, probe (20k rows)",
+             "eval": "evaluation (1,000 x 5,000)", "fit_epoch": "fit epoch (14k rows)"}  # fmt: skip
+    for p in AGAINST_PHASES:
+        o, t = best["other"][p], best["this"][p]
+        print(f"{names[p]:34s} {o:9.3f} {t:9.3f} {o / t:10.2f}x")
+    return {"other": str(other), "rev": rev, "times": times, "best": best}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -408,9 +672,32 @@ def main() -> None:
         help="environment to benchmark (repeat for several, one table each; default: cartpole)",
     )  # fmt: skip
     parser.add_argument("--json", type=Path, help="also write the figures to this JSON file")
+    parser.add_argument(
+        "--paths",
+        action="store_true",
+        help="only: each new path (levers, envs, fqi remedies), torch against numba",
+    )
+    parser.add_argument(
+        "--scaling",
+        action="store_true",
+        help="only: seconds per iteration and peak memory for 20k/100k/500k rows x "
+        "K = 100/500/2,000",
+    )
+    parser.add_argument("--against", type=Path, metavar="CHECKOUT",
+                        help="only: the paper iteration's phases on this checkout and on CHECKOUT "
+                             "(e.g. a worktree of the previous commit), side by side")  # fmt: skip
     args = parser.parse_args()
     torch.set_num_threads(1)
-    results = {name: bench_env(name, args.quick) for name in args.env or ["cartpole"]}
+    if args.paths or args.scaling or args.against:
+        results = {}
+        if args.against:
+            results["against"] = bench_against(args.against)
+        if args.paths:
+            results["paths"] = bench_paths()
+        if args.scaling:
+            results["scaling"] = bench_scaling()
+    else:
+        results = {name: bench_env(name, args.quick) for name in args.env or ["cartpole"]}
     print(
         f"\nthis process's peak RSS: {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MiB"
     )

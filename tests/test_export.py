@@ -66,10 +66,14 @@ def store(tmp_path_factory):
     return {"uri": uri, "tmp": tmp, "run_id": small_run(uri, tmp, "mode=max")}
 
 
-def network_of(state: dict, activation: str, state_dim: int, n_actions: int) -> QNetwork:
+def network_of(
+    state: dict, activation: str, state_dim: int, n_actions: int, head: str = "action_input"
+) -> QNetwork:
     """A checkpoint as the project's own network (one hidden layer, its width from the shapes)."""
     hidden = (state["0.weight"].shape[0],)
-    net = QNetwork(hidden, activation, torch.Generator(), state_dim=state_dim, n_actions=n_actions)
+    net = QNetwork(
+        hidden, activation, torch.Generator(), state_dim=state_dim, n_actions=n_actions, head=head
+    )
     net.load_state_dict(state)
     return net
 
@@ -192,6 +196,26 @@ def test_normalized_averaged_tanh_network(tmp_path):
     actions = module(obs)
     assert torch.equal(actions, net.greedy(s))
     assert 0 < int(actions.sum()) < len(actions)  # both actions occur: the test can tell them apart
+
+
+def test_per_action_head_normalized(tmp_path):
+    uri = f"sqlite:///{tmp_path}/mlflow.db"
+    overrides = ("network.head=per_action", "network.normalize=true", "targets.actions=all")
+    run_id = small_run(uri, tmp_path, "mode=max", *overrides)
+    client = analysis.open_store(uri)
+    state = controller.load_checkpoint(client, run_id, 2)
+    assert state["0.weight"].shape == (64, 4) and state["2.weight"].shape == (2, 64)  # s -> A
+    module = controller.script(controller.from_run(client, run_id, 2))
+    assert module.per_action
+    net = network_of(state, "relu", 4, 2, head="per_action")
+    g = torch.Generator().manual_seed(0)
+    s = (torch.rand(4000, 4, generator=g, dtype=torch.float64) * 2 - 1) * torch.tensor(
+        [2.4, 2.0, 0.21, 2.0], dtype=torch.float64
+    )
+    assert torch.equal(module.q_values(s.float()), net.q_values(s))
+    actions = module(s.float())
+    assert torch.equal(actions, net.greedy(s))
+    assert 0 < int(actions.sum()) < len(actions)
 
 
 def test_info_from_run_sizes_from_tags_or_registry():

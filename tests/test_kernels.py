@@ -1,6 +1,11 @@
 """The compiled kernels compute what the torch definitions compute (to float rounding), on every
 environment: the cart-pole-shaped fast path of the greedy policy and the general one."""
 
+import json
+import os
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 import torch
@@ -199,3 +204,37 @@ def test_cql_fit_kernel_follows_the_autograd_fit(n_actions, activation):
     assert numba_r.val_mse == pytest.approx(torch_r.val_mse, rel=1e-3)
     assert numba_r.val_cql_gap == pytest.approx(torch_r.val_cql_gap, rel=1e-3)
     assert np.allclose(nets[0].flat.numpy(), nets[1].flat.numpy(), atol=1e-3)
+
+
+def test_generated_kernels_are_cached_on_disk_for_the_next_process(tmp_path):
+    """The first process compiles the generated modules, a second one loads them from disk."""
+    code = (
+        "import json, torch; from qmax import envs, kernels; from qmax.networks import QNetwork;"
+        "env = envs.get('cartpole');"
+        "net = QNetwork((8,), 'relu', torch.Generator().manual_seed(0), state_dim=4, n_actions=2);"
+        "s = env.reset_states(5, torch.Generator().manual_seed(0));"
+        "v = kernels.rollout_values(env, net, s, 20, 0.9);"
+        "k = kernels.for_env(env, kernels.RELU, 8);"
+        "print(json.dumps({'v': v.tolist(), 'hits': sum(k.rollout.stats.cache_hits.values()),"
+        " 'misses': sum(k.rollout.stats.cache_misses.values())}))"
+    )
+    env = {**os.environ, "QMAX_KERNEL_DIR": str(tmp_path)}
+    runs = [
+        json.loads(
+            subprocess.run(
+                [sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True
+            ).stdout.splitlines()[-1]
+        )
+        for _ in range(2)
+    ]
+    assert runs[0]["misses"] == 1 and runs[0]["hits"] == 0
+    assert runs[1]["hits"] == 1 and runs[1]["misses"] == 0
+    assert runs[0]["v"] == runs[1]["v"]
+    assert len(list(tmp_path.glob("qmax_kernel_cartpole_*.py"))) == 1
+
+
+def test_a_generated_module_is_named_by_what_it_depends_on():
+    a = kernels._generated("probe_test", "X = 1\n")
+    b = kernels._generated("probe_test", "X = 2\n")
+    assert (a.X, b.X) == (1, 2) and a.__name__ != b.__name__
+    assert kernels._generated("probe_test", "X = 1\n") is a

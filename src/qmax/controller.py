@@ -209,10 +209,6 @@ def layer_tensors(state: Mapping[str, torch.Tensor]) -> list[tuple[torch.Tensor,
         k += 1
     if not layers:
         raise ControllerError(f"checkpoint has no layer '0.weight' (keys: {sorted(state)})")
-    if layers[-1][0].shape[1] != 1:
-        raise ControllerError(
-            f"checkpoint's last layer has {layers[-1][0].shape[1]} outputs, not 1"
-        )
     return layers
 
 
@@ -224,7 +220,8 @@ class Controller(torch.nn.Module):
     (``h_0 = base``); normalised, ``base = b_0 + ((s - shift[:d]) * scale[:d]) W_s`` and
     ``h_a = base + ((a - shift[d]) * scale[d]) W_0[d]``; then per later layer
     ``h <- b_l + act(h) W_l`` (batched over the actions), ``Q = h`` (``* out_scale`` when
-    normalised). Scripted by :func:`script`; the metadata are attributes too (``env``,
+    normalised). A per-action head (``network.head=per_action``: ``W_0`` (d, H), the last layer
+    A outputs) is an MLP on the (normalised) state whose outputs are the actions' values. Scripted by :func:`script`; the metadata are attributes too (``env``,
     ``run_id``, ``iteration``, ``action_names``, ...).
     """
 
@@ -234,6 +231,7 @@ class Controller(torch.nn.Module):
     state_dim: int
     n_actions: int
     normalized: bool
+    per_action: bool
     out_scale: float
     env: str
     run_id: str
@@ -249,10 +247,24 @@ class Controller(torch.nn.Module):
         super().__init__()
         layers = layer_tensors(state)
         w0, b0 = layers[0]
-        if w0.shape[0] != info.state_dim + 1:
+        # the head, from the shapes: [s, a] -> 1 (action_input) or s -> A (per_action)
+        n_out = layers[-1][0].shape[1]
+        self.per_action = w0.shape[0] == info.state_dim and n_out > 1
+        if not self.per_action and n_out != 1:
+            raise ControllerError(
+                f"run {info.run_id}: the checkpoint's last layer has {n_out} outputs and its "
+                f"first {w0.shape[0]} inputs: neither [s, a] -> 1 nor s -> {info.n_actions}"
+            )
+        if not self.per_action and w0.shape[0] != info.state_dim + 1:
             raise ControllerError(
                 f"run {info.run_id}: the checkpoint's first layer has {w0.shape[0]} inputs, but "
-                f"env {info.env!r} has state_dim {info.state_dim} (+1 for the action)"
+                f"env {info.env!r} has state_dim {info.state_dim} (+1 for the action with "
+                f"network.head=action_input)"
+            )
+        if self.per_action and layers[-1][0].shape[1] != info.n_actions:
+            raise ControllerError(
+                f"run {info.run_id}: the checkpoint's last layer has {layers[-1][0].shape[1]} "
+                f"outputs, but env {info.env!r} has {info.n_actions} actions"
             )
         self.register_buffer("w0", w0)
         self.register_buffer("b0", b0)
@@ -313,6 +325,12 @@ class Controller(torch.nn.Module):
         d, n_a = self.state_dim, self.n_actions
         w0, b0 = self.w0, self.b0
         s32 = s.to(torch.float32)
+        if self.per_action:  # network.head=per_action: s -> (Q(s, 0), ..., Q(s, A-1))
+            x = (s32 - self.shift[:d]) * self.scale[:d] if self.normalized else s32
+            h = torch.addmm(b0, x, w0)
+            for layer in self.layers:
+                h = torch.addmm(layer.bias, self._act(h), layer.weight)
+            return h * self.out_scale if self.normalized else h
         if not self.normalized:
             base = torch.addmm(b0, s32, w0[:d])
             hs = [base]

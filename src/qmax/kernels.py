@@ -3,35 +3,48 @@
 The torch code in :mod:`qmax.fit`, :mod:`qmax.rollout` and :mod:`qmax.evaluate` is the
 definition; these kernels compute the same things without per-op overhead:
 
-* :func:`fit_epoch` (through :class:`EpochRunner`): one epoch of mini-batch Adam on the MSE (the
-  inner loop of ``fit.fit``); it does not depend on the environment;
-* :func:`for_env` builds, once per environment and process, the kernels that step an
-  environment's compiled equations (:attr:`qmax.envs.Env.jit_step`, ``jit_reward``,
-  ``jit_terminal``) under the greedy policy of ``Q``, row by row, each row stopping at its own
-  termination:
+* :func:`fit_epoch_kernel` (through :class:`EpochRunner`): one epoch of mini-batch Adam on the
+  MSE (the inner loop of ``fit.fit``); with the CQL term, :func:`_fit_epoch`;
+* :func:`for_env`: the kernels that step an environment's compiled equations
+  (:attr:`qmax.envs.Env.jit_step`, ``jit_reward``, ``jit_terminal``) under the greedy policy of
+  ``Q`` (:func:`greedy_source`), row by row, each row stopping at its own termination:
 
-  - ``rollout(flat, n_h, act, n_a, shift, scale, s_0, horizon, gamma)``: Eq. 4,
+  - ``rollout(flat, shift, scale, s_0, horizon, gamma)``: Eq. 4,
     ``V_MB^pi(s) = sum_{k=0}^{K-1} gamma^k R(s_k, pi(s_k), s_{k+1})``, termination absorbing
     (the reward into a terminal state counts, nothing after it);
-  - ``episodes(flat, n_h, act, n_a, shift, scale, s_0, steps)``: the evaluator's episode lengths (steps until
-    termination, capped at ``steps``) and whether each episode terminated.
+  - ``episodes(flat, shift, scale, s_0, steps)``: the evaluator's episode lengths (steps until
+    termination, capped at ``steps``) and whether each episode terminated;
+  - ``actions(flat, shift, scale, s)``: the greedy actions.
 
 They apply to a :class:`~qmax.networks.QNetwork` with exactly one hidden layer (the paper's
-5-64-1) and to an :class:`~qmax.envs.EquationsModel`; :func:`applies` says when. Arithmetic is
-float32 for the network (as in torch) and float64 for the dynamics; sums run in another order
-than torch's BLAS, so results agree to rounding, not bit for bit.
+5-64-1, either head) and to an :class:`~qmax.envs.EquationsModel`; :func:`applies` says when.
+Arithmetic is float32 for the network (as in torch) and float64 for the dynamics.
 
-The environment kernels are closures over the env's jitted functions, so they are compiled in
-each process on first use (numba's on-disk cache keys a closure by its code, not by the
-functions it closes over, and would hand one environment's kernel to another).
+Speed comes from specialising: the greedy policy and the fit epoch are generated as source for
+the network's shape (state width, actions, hidden units, activation, head), so that a state's
+inputs and each action's sum are scalars in registers and the one pass over the hidden units
+vectorises (fast-math: those float32 sums run in the vector's lanes, so they agree with torch's
+BLAS to rounding, not bit for bit; the same machine gives the same numbers). The generated
+modules are files in :func:`kernel_dir` that import the env's jitted functions by name, so
+numba caches them on disk: a process loads a kernel in well under a second instead of
+compiling it (:func:`_generated` names each file by a digest of everything it depends on).
 """
 
 from __future__ import annotations
 
 import functools
+import hashlib
+import importlib
+import importlib.util
 import math
+import os
+import sys
+import tempfile
 from dataclasses import dataclass
+from pathlib import Path
+from types import ModuleType
 
+import numba
 import numpy as np
 import torch
 from numba import njit
@@ -66,6 +79,55 @@ def _input_map(net: QNetwork) -> tuple[np.ndarray, np.ndarray]:
         n_in = net.state_dim + 1
         return np.zeros(n_in, np.float32), np.ones(n_in, np.float32)
     return norm.shift.numpy(), norm.scale.numpy()
+
+
+# -- generated kernels -------------------------------------------------------------------------
+def kernel_dir() -> Path:
+    """Where generated kernel modules (and numba's cache of them) live: ``$QMAX_KERNEL_DIR``, else
+    ``~/.cache/qmax/kernels`` (the system's temp folder if that cannot be made)."""
+    chosen = os.environ.get("QMAX_KERNEL_DIR")
+    folder = Path(chosen) if chosen else Path.home() / ".cache" / "qmax" / "kernels"
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError:
+        folder = Path(tempfile.gettempdir()) / "qmax-kernels"
+        folder.mkdir(parents=True, exist_ok=True)
+    return folder
+
+
+def _generated(name: str, source: str, depends_on: tuple[str, ...] = ()) -> ModuleType:
+    """Import ``source`` as a module from a file, so that numba caches its ``cache=True``
+    functions on disk like any module's: the first process compiles, the others load.
+
+    The file's name carries a digest of the source, of this file, of the files of the modules in
+    ``depends_on`` (whose functions the source imports: numba's cache does not notice when they
+    change) and of numba's version, so an edit anywhere gives a new module, never a stale
+    kernel. Written atomically (concurrent jobs may generate the same module)."""
+    digest = hashlib.sha256(source.encode())
+    for module in (__name__, *depends_on):
+        digest.update(Path(importlib.import_module(module).__file__).read_bytes())
+    digest.update(numba.__version__.encode())
+    module_name = f"qmax_kernel_{name}_{digest.hexdigest()[:16]}"
+    if module_name in sys.modules:
+        return sys.modules[module_name]
+    path = kernel_dir() / f"{module_name}.py"
+    if not path.exists():
+        tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
+        tmp.write_text(source)
+        os.replace(tmp, path)
+    spec = importlib.util.spec_from_file_location(module_name, path)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[module_name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+_HEADER = """import math
+
+import numpy as np
+from numba import njit
+
+"""
 
 
 # -- fitting ------------------------------------------------------------------------------------
@@ -297,10 +359,8 @@ def fit_epoch_kernel(n_in: int, n_h: int, act: int, head: int = ACTION_INPUT, n_
         "            flat[p] -= step * m[p] / (math.sqrt(v[p]) / bc2_sqrt + eps)",
         "    return t",
     ]
-    namespace = {"np": np, "math": math}
-    name = f"<fit epoch n_in={n_in} n_h={n_h} act={act} head={head} n_a={n_a}>"
-    exec(compile("\n".join(body), name, "exec"), namespace)
-    return njit(nogil=True, fastmath=True)(namespace["epoch"])
+    source = _HEADER + "\n@njit(cache=True, nogil=True, fastmath=True)\n" + "\n".join(body) + "\n"
+    return _generated(f"fit_{n_in}_{n_h}_{act}_{head}_{n_a}", source).epoch
 
 
 class EpochRunner:
@@ -333,7 +393,10 @@ class EpochRunner:
 
     def epoch(self, perm: torch.Tensor) -> None:
         if self.cql_alpha == 0:
-            self.t = fit_epoch_kernel(self.x.shape[1], self.n_h, self.act, self.head, self.n_a)(
+            self.t = fit_epoch_kernel(
+                self.x.shape[1], self.n_h, self.act, self.head,
+                self.n_a if self.head == PER_ACTION else 1,
+            )(
                 self.flat, self.grad, self.m, self.v, self.t, self.x, self.y, perm.numpy(),
                 self.batch_size, self.lr, self.betas[0], self.betas[1], self.eps,
             )  # fmt: skip
@@ -346,10 +409,9 @@ class EpochRunner:
 
 
 # -- greedy policy, per state ------------------------------------------------------------------
-@functools.cache
-def greedy_kernel(d: int, n_a: int, act: int, n_h: int, head: int = ACTION_INPUT):
-    """The compiled ``argmax_a Q([s, a])`` for ``d`` state variables and ``n_a`` actions, as
-    ``greedy(flat, shift, scale, s)`` for one state ``s`` (d,) float64; ties to the lowest
+def greedy_source(d: int, n_a: int, act: int, n_h: int, head: int = ACTION_INPUT) -> str:
+    """The source of the compiled ``argmax_a Q([s, a])`` for ``d`` state variables and ``n_a``
+    actions, ``greedy(flat, shift, scale, s)`` for one state ``s`` (d,) float64; ties to the lowest
     action.
 
     The inputs are normalised as ``x_k = (s_k - shift_k) scale_k`` (shift 0, scale 1: exactly the
@@ -396,14 +458,7 @@ def greedy_kernel(d: int, n_a: int, act: int, n_h: int, head: int = ACTION_INPUT
     for a in range(1, n_a):
         lines += [f"    if q{a} > best_q:", f"        best, best_q = {a}, q{a}"]
     lines += ["    return best"]
-    namespace = {"np": np, "math": math}
-    exec(
-        compile(
-            "\n".join(lines), f"<greedy d={d} n_a={n_a} act={act} n_h={n_h} head={head}>", "exec"
-        ),
-        namespace,
-    )
-    return njit(nogil=True, fastmath=True, inline="always")(namespace["greedy"])
+    return '@njit(nogil=True, fastmath=True, inline="always")\n' + "\n".join(lines) + "\n"
 
 
 @dataclass(frozen=True)
@@ -427,61 +482,91 @@ def _product(a, b):
     return a * b
 
 
+_ENV_KERNELS = """
+
+@njit(cache=True, nogil=True, fastmath=True)
+def rollout(flat, shift, scale, s_0, horizon, gamma):
+    n, d = s_0.shape
+    out = np.zeros(n, np.float64)
+    s = np.empty(d, np.float64)
+    s_next = np.empty(d, np.float64)
+    for r in range(n):
+        s[:] = s_0[r]
+        value = 0.0
+        discount = 1.0
+        for _ in range(horizon):
+            a = greedy(flat, shift, scale, s)
+            step(s, a, s_next)
+            value = discounted_sum(value, discount, reward(s, a, s_next))
+            discount = product(discount, gamma)
+            if terminal(s_next):
+                break
+            s, s_next = s_next, s
+        out[r] = value
+    return out
+
+
+@njit(cache=True, nogil=True, fastmath=True)
+def episodes(flat, shift, scale, s_0, steps):
+    n, d = s_0.shape
+    lengths = np.full(n, steps, np.int64)
+    terminated = np.zeros(n, np.bool_)
+    s = np.empty(d, np.float64)
+    s_next = np.empty(d, np.float64)
+    for r in range(n):
+        s[:] = s_0[r]
+        for t in range(1, steps + 1):
+            step(s, greedy(flat, shift, scale, s), s_next)
+            if terminal(s_next):
+                lengths[r] = t
+                terminated[r] = True
+                break
+            s, s_next = s_next, s
+    return lengths, terminated
+
+
+@njit(cache=True, nogil=True, fastmath=True)
+def actions(flat, shift, scale, s):
+    out = np.empty(s.shape[0], np.int64)
+    for r in range(s.shape[0]):
+        out[r] = greedy(flat, shift, scale, s[r])
+    return out
+"""
+
+
+def _import_line(fn, alias: str) -> str:
+    """``from <module> import <name> as <alias>`` for a module-level jitted function."""
+    py = fn.py_func
+    if getattr(sys.modules[py.__module__], py.__name__, None) is not fn:
+        raise ValueError(f"{py.__module__}.{py.__name__} is not a module-level jitted function")
+    return f"from {py.__module__} import {py.__name__} as {alias}\n"
+
+
 @functools.cache
 def for_env(env: Env, act: int = RELU, n_h: int = 64, head: int = ACTION_INPUT) -> EnvKernels:
-    """Build (once per process) the kernels that run ``env``'s compiled equations under the greedy
-    policy of a network with activation ``act``, ``n_h`` hidden units and head ``head`` (see
-    :func:`greedy_kernel`; it is inlined into each kernel)."""
-    step, reward, terminal = env.jit_step, env.jit_reward, env.jit_terminal
-    greedy = greedy_kernel(env.state_dim, env.n_actions, act, n_h, head)
+    """The kernels that run ``env``'s compiled equations under the greedy policy of a network with
+    activation ``act``, ``n_h`` hidden units and head ``head`` (:func:`greedy_source`, inlined
+    into each), generated once per shape and cached on disk by numba:
 
-    @njit(nogil=True, fastmath=True)
-    def rollout(flat, shift, scale, s_0, horizon, gamma):
-        n, d = s_0.shape
-        out = np.zeros(n, np.float64)
-        s = np.empty(d, np.float64)
-        s_next = np.empty(d, np.float64)
-        for r in range(n):
-            s[:] = s_0[r]
-            value = 0.0
-            discount = 1.0
-            for _ in range(horizon):
-                a = greedy(flat, shift, scale, s)
-                step(s, a, s_next)
-                value = _discounted_sum(value, discount, reward(s, a, s_next))
-                discount = _product(discount, gamma)
-                if terminal(s_next):
-                    break
-                s, s_next = s_next, s
-            out[r] = value
-        return out
-
-    @njit(nogil=True, fastmath=True)
-    def episodes(flat, shift, scale, s_0, steps):
-        n, d = s_0.shape
-        lengths = np.full(n, steps, np.int64)
-        terminated = np.zeros(n, np.bool_)
-        s = np.empty(d, np.float64)
-        s_next = np.empty(d, np.float64)
-        for r in range(n):
-            s[:] = s_0[r]
-            for t in range(1, steps + 1):
-                step(s, greedy(flat, shift, scale, s), s_next)
-                if terminal(s_next):
-                    lengths[r] = t
-                    terminated[r] = True
-                    break
-                s, s_next = s_next, s
-        return lengths, terminated
-
-    @njit(nogil=True, fastmath=True)
-    def actions(flat, shift, scale, s):
-        out = np.empty(s.shape[0], np.int64)
-        for r in range(s.shape[0]):
-            out[r] = greedy(flat, shift, scale, s[r])
-        return out
-
-    return EnvKernels(rollout=rollout, episodes=episodes, actions=actions)
+    * ``rollout(flat, shift, scale, s_0, horizon, gamma)``: Eq. 4, row by row, each row stopping
+      at its own termination (the sum and the discount in plain IEEE arithmetic);
+    * ``episodes(flat, shift, scale, s_0, steps)``: episode lengths and termination flags;
+    * ``actions(flat, shift, scale, s)``: the greedy action of each state.
+    """
+    fns = (env.jit_step, env.jit_reward, env.jit_terminal)
+    source = (
+        _HEADER
+        + f"from {__name__} import _discounted_sum as discounted_sum, _product as product\n"
+        + "".join(
+            _import_line(f, a) for f, a in zip(fns, ("step", "reward", "terminal"), strict=True)
+        )
+        + "\n\n"
+        + greedy_source(env.state_dim, env.n_actions, act, n_h, head)
+        + _ENV_KERNELS
+    )
+    deps = tuple(dict.fromkeys(f.py_func.__module__ for f in fns))
+    module = _generated(f"{env.name}_{act}_{n_h}_{head}", source, deps)
+    return EnvKernels(rollout=module.rollout, episodes=module.episodes, actions=module.actions)
 
 
 def _kernels(env: Env, net: QNetwork) -> tuple[EnvKernels, tuple]:
