@@ -658,7 +658,7 @@ def bench_against(other: Path, rounds: int = 2) -> dict:
              "eval": "evaluation (1,000 x 5,000)", "fit_epoch": "fit epoch (14k rows)"}  # fmt: skip
     for p in AGAINST_PHASES:
         o, t = best["other"][p], best["this"][p]
-        print(f"{names[p]:34s} {o:9.3f} {t:9.3f} {o / t:10.2f}x")
+        print(f"{names[p]:34s} {o:9.4f} {t:9.4f} {o / t:10.2f}x")
     return {"other": str(other), "rev": rev, "times": times, "best": best}
 
 
