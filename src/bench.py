@@ -458,15 +458,14 @@ def bench_paths() -> list[dict]:
                 )
             )
             means[backend] = [r.metrics["target_mean"] for r in results]
-        agree = max(
-            abs(a - b) / max(abs(b), 1e-9)
-            for a, b in zip(means["numba"], means["torch"], strict=True)
-        )
+        # iteration 0 (Q_0 fitted to the rewards by each backend): later iterations may part
+        # where a greedy decision is a rounding-level tie, and the runs are chaotic from there
+        agree = abs(means["numba"][0] - means["torch"][0]) / max(abs(means["torch"][0]), 1e-9)
         ratio = secs["torch"] / secs["numba"]
         print(f"{name:40s} {secs['torch']:9.2f} {secs['numba']:9.2f} {ratio:11.1f}x  "
-              f"target means within {agree:.1e} (relative)")  # fmt: skip
+              f"iteration 0's target mean within {agree:.1e} (relative)")  # fmt: skip
         rows.append({"path": name, "overrides": list(overrides), **{f"{k}_s": v for k, v in secs.items()},
-                     "ratio": ratio, "target_mean_rel_diff": agree})  # fmt: skip
+                     "ratio": ratio, "target_mean_rel_diff_it0": agree})  # fmt: skip
     return rows
 
 
