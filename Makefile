@@ -3,6 +3,8 @@
 PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
+# the suite on every core, a test file per worker (its module fixtures run once); PYTEST_ARGS= for one process
+PYTEST_ARGS ?= -n auto --dist loadfile
 
 .PHONY: run test lint ui bench clean-venv
 
@@ -15,7 +17,7 @@ run: $(VENV)/.installed
 	$(PY) src/main.py $(ARGS)
 
 test: $(VENV)/.installed
-	$(PY) -m pytest $(ARGS)
+	$(PY) -m pytest $(PYTEST_ARGS) $(ARGS)
 
 lint: $(VENV)/.installed
 	$(VENV)/bin/ruff check src tests
