@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from conftest import typed_config
-from qmax import data, envs
+from qmax import analysis, data, envs
 from qmax import experiment as ex
 from qmax.envs import EquationsModel, cartpole
 from qmax.evaluate import evaluate
@@ -206,3 +206,22 @@ def test_loop_runs_on_every_environment_with_all_its_actions(tmp_path_factory, n
     if mode == "max":
         for a, b in zip(results, results[1:], strict=False):
             assert bool((b.probe_targets >= a.probe_targets).all())
+
+
+def test_baseline_computes_the_probe_only_where_figure_1_draws_it(small_data):
+    """eval.probe_all=false: baseline's probe targets at the analysis's default picks only; max
+    mode (its running max) and eval.probe_all=true at every iteration; the rest is unchanged."""
+    n = 6
+    for k in range(1, 120):
+        assert ex.probe_iterations(k) == analysis.probe_iterations(range(k))
+    picks = ex.probe_iterations(n)
+    assert picks == [0, 2, 3, 5]
+    cut = run(small_data, "mode=baseline", f"iterations={n}")
+    every = run(small_data, "mode=baseline", f"iterations={n}", "eval.probe_all=true")
+    assert [r.probe_targets is not None for r in cut] == [i in picks for i in range(n)]
+    assert all(r.probe_targets is not None for r in every)
+    for a, b in zip(cut, every, strict=True):
+        assert untimed(a.metrics) == untimed(b.metrics)
+        if a.probe_targets is not None:
+            assert torch.equal(a.probe_targets, b.probe_targets)
+    assert all(r.probe_targets is not None for r in run(small_data, f"iterations={n}"))  # max
