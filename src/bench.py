@@ -63,14 +63,19 @@ QUICK = ("dataset.size=5000", "rollout.horizon=200", "eval.episodes=200", "eval.
          "eval.probe_points=2000")  # fmt: skip
 
 
-def workload(env_name: str, quick: bool) -> dict:
-    """The numbers of one env's protocol, from conf/ (composed as src/main.py does)."""
+def compose_typed(overrides):
+    """The typed config of ``overrides``, composed from conf/ as src/main.py does."""
     ConfigStore.instance().store(name="qmax_schema", node=QmaxConfig)
     if not OmegaConf.has_resolver("project_root"):
         OmegaConf.register_new_resolver("project_root", lambda: str(ROOT))
-    overrides = [f"env={env_name}", *(QUICK if quick else ())]
     with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
-        c = typed(compose(config_name="config", overrides=overrides))
+        return typed(compose(config_name="config", overrides=list(overrides)))
+
+
+def workload(env_name: str, quick: bool) -> dict:
+    """The numbers of one env's protocol, from conf/ (composed as src/main.py does)."""
+    overrides = [f"env={env_name}", *(QUICK if quick else ())]
+    c = compose_typed(overrides)
     return {
         "env": env_name,
         "size": c.dataset.size,
@@ -203,8 +208,7 @@ def setup(w):
     """
     env = envs.get(w["env"])
     data = collect(env, w["size"], 0)
-    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
-        cfg = typed(compose(config_name="config", overrides=[*w["overrides"], "iterations=6"]))
+    cfg = compose_typed([*w["overrides"], "iterations=6"])
     results = run_loop(data, cfg, env=env, model=EquationsModel(env))
     shape = {"state_dim": env.state_dim, "n_actions": env.n_actions}
     net = QNetwork((64,), "relu", torch.Generator().manual_seed(0), **shape)
@@ -426,14 +430,6 @@ PATH_WORKLOAD = (  # small enough for the torch path, the same for both backends
     "dataset.size=5000", "rollout.horizon=200", "eval.episodes=200", "eval.steps=1000",
     "eval.probe_points=500", "iterations=4", "fit.max_epochs=20", "fit.patience=1000",
 )  # fmt: skip
-
-
-def compose_typed(overrides):
-    ConfigStore.instance().store(name="qmax_schema", node=QmaxConfig)
-    if not OmegaConf.has_resolver("project_root"):
-        OmegaConf.register_new_resolver("project_root", lambda: str(ROOT))
-    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
-        return typed(compose(config_name="config", overrides=list(overrides)))
 
 
 def bench_paths() -> list[dict]:

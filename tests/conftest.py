@@ -37,3 +37,28 @@ def compose_config(*overrides: str):
 def typed_config(*overrides: str) -> QmaxConfig:
     """The typed config object of ``overrides`` (what ``qmax.runner.run`` hands the loop)."""
     return typed(compose_config(*overrides))
+
+
+def cartpole_loop(d, *overrides: str, on_iteration=None, resume=None):
+    """``run_loop`` on data ``d`` with cart-pole's true equations and the config ``overrides``."""
+    from qmax import experiment
+    from qmax.envs import EquationsModel, cartpole
+
+    return experiment.run_loop(
+        d, typed_config(*overrides), env=cartpole.ENV, model=EquationsModel(cartpole.ENV),
+        on_iteration=on_iteration, resume=resume,
+    )  # fmt: skip
+
+
+def untimed(metrics: dict[str, float]) -> dict[str, float]:
+    """The metrics without the wall times (which differ between equal runs)."""
+    return {k: v for k, v in metrics.items() if not k.startswith("time_")}
+
+
+@pytest.fixture(scope="module")
+def small_cartpole_data(tmp_path_factory):
+    """1,500 random-policy cart-pole transitions."""
+    from qmax import data
+    from qmax.envs import cartpole
+
+    return data.load_or_collect(cartpole.ENV, tmp_path_factory.mktemp("data"), 1500, 0)

@@ -4,11 +4,8 @@ wider one-hidden-layer network (so the compiled kernels run it); exact resumes; 
 import pytest
 import torch
 
-from conftest import compose_config, typed_config
-from qmax import data
-from qmax import experiment as ex
+from conftest import cartpole_loop, compose_config, untimed
 from qmax.config import ConfigError, validate
-from qmax.envs import EquationsModel, cartpole
 from qmax.networks import QNetwork, average
 
 SMALL = (
@@ -28,21 +25,13 @@ def test_average_network_is_the_mean_of_the_q_values():
     assert average(nets[:1]) is nets[0]
 
 
-@pytest.fixture(scope="module")
-def small_data(tmp_path_factory) -> data.Transitions:
-    return data.load_or_collect(cartpole.ENV, tmp_path_factory.mktemp("data"), 1500, 0)
+@pytest.fixture
+def small_data(small_cartpole_data):
+    return small_cartpole_data
 
 
 def run(d, *overrides, on_iteration=None, resume=None):
-    cfg = typed_config(*SMALL, *overrides)
-    return ex.run_loop(
-        d, cfg, env=cartpole.ENV, model=EquationsModel(cartpole.ENV), on_iteration=on_iteration,
-        resume=resume,
-    )  # fmt: skip
-
-
-def untimed(m):
-    return {k: v for k, v in m.items() if not k.startswith("time_")}
+    return cartpole_loop(d, *SMALL, *overrides, on_iteration=on_iteration, resume=resume)
 
 
 def test_the_policy_averages_the_last_networks(small_data):

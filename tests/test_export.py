@@ -78,6 +78,13 @@ def network_of(
     return net
 
 
+def cartpole_states(n: int) -> torch.Tensor:
+    """``n`` seeded states spread over cart-pole's non-terminal box (n, 4) float64."""
+    g = torch.Generator().manual_seed(0)
+    box = torch.tensor([2.4, 2.0, 0.21, 2.0], dtype=torch.float64)
+    return (torch.rand(n, 4, generator=g, dtype=torch.float64) * 2 - 1) * box
+
+
 def test_exported_controller_plays_cartpole_like_the_evaluator(store, tmp_path):
     out = tmp_path / "controller.pt"
     export = cli("export")
@@ -187,10 +194,7 @@ def test_normalized_averaged_tanh_network(tmp_path):
     module = controller.script(controller.from_run(client, run_id, 2))
     net = network_of(state, "tanh", 4, 2)
     assert net.normalizer is not None
-    g = torch.Generator().manual_seed(0)
-    s = (torch.rand(4000, 4, generator=g, dtype=torch.float64) * 2 - 1) * torch.tensor(
-        [2.4, 2.0, 0.21, 2.0], dtype=torch.float64
-    )
+    s = cartpole_states(4000)
     obs = s.float()  # what Gymnasium observes: the state as float32
     assert torch.equal(module.q_values(obs), net.q_values(s))
     actions = module(obs)
@@ -208,10 +212,7 @@ def test_per_action_head_normalized(tmp_path):
     module = controller.script(controller.from_run(client, run_id, 2))
     assert module.per_action
     net = network_of(state, "relu", 4, 2, head="per_action")
-    g = torch.Generator().manual_seed(0)
-    s = (torch.rand(4000, 4, generator=g, dtype=torch.float64) * 2 - 1) * torch.tensor(
-        [2.4, 2.0, 0.21, 2.0], dtype=torch.float64
-    )
+    s = cartpole_states(4000)
     assert torch.equal(module.q_values(s.float()), net.q_values(s))
     actions = module(s.float())
     assert torch.equal(actions, net.greedy(s))

@@ -6,10 +6,8 @@ all-action targets; a resume is exact."""
 import pytest
 import torch
 
-from conftest import typed_config
-from qmax import data, envs, kernels
-from qmax import experiment as ex
-from qmax.envs import EquationsModel, cartpole
+from conftest import cartpole_loop, untimed
+from qmax import envs, kernels
 from qmax.fit import fit
 from qmax.networks import Normalizer, QNetwork, action_gap, average, inputs
 
@@ -105,21 +103,13 @@ def test_average_of_per_action_networks_is_the_mean():
                           atol=1e-5)  # fmt: skip
 
 
-@pytest.fixture(scope="module")
-def small_data(tmp_path_factory) -> data.Transitions:
-    return data.load_or_collect(cartpole.ENV, tmp_path_factory.mktemp("data"), 1500, 0)
+@pytest.fixture
+def small_data(small_cartpole_data):
+    return small_cartpole_data
 
 
 def run(d, *overrides, on_iteration=None, resume=None):
-    cfg = typed_config(*SMALL, *overrides)
-    return ex.run_loop(
-        d, cfg, env=cartpole.ENV, model=EquationsModel(cartpole.ENV), on_iteration=on_iteration,
-        resume=resume,
-    )  # fmt: skip
-
-
-def untimed(m):
-    return {k: v for k, v in m.items() if not k.startswith("time_")}
+    return cartpole_loop(d, *SMALL, *overrides, on_iteration=on_iteration, resume=resume)
 
 
 def test_the_loop_runs_the_head_with_every_other_lever(small_data):
