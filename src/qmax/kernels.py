@@ -470,13 +470,13 @@ class EnvKernels:
     actions: object  # greedy(net) on a batch of states
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, fastmath=False)
 def _discounted_sum(value, discount, r):
     """``value + discount r`` in plain IEEE arithmetic (the kernels calling it are fast-math)."""
     return value + discount * r
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, fastmath=False)
 def _product(a, b):
     """``a b`` in plain IEEE arithmetic (no fast-math reassociation across iterations)."""
     return a * b

@@ -184,7 +184,7 @@ def _pow(typingctx, x, y):
     return sig, codegen
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, fastmath=False)
 def _dsdt_nb(theta1, theta2, dtheta1, dtheta2, a):
     """:func:`_dsdt` on floats: the same expressions, squares of variables by the C ``pow``."""
     d1 = m1 * lc1**2 + m2 * (l1**2 + lc2**2 + 2 * l1 * lc2 * math.cos(theta2)) + I1 + I2
@@ -203,7 +203,7 @@ def _dsdt_nb(theta1, theta2, dtheta1, dtheta2, a):
     return dtheta1, dtheta2, ddtheta1, ddtheta2
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, fastmath=False)
 def _wrap_nb(x, m, M):
     """Gymnasium's ``wrap`` on a float."""
     diff = M - m
@@ -214,7 +214,7 @@ def _wrap_nb(x, m, M):
     return x
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, fastmath=False)
 def step_nb(s, a, out):
     """:func:`step` for one state ``s`` (4,), written into ``out`` (4,)."""
     if a == 0:
@@ -240,13 +240,13 @@ def step_nb(s, a, out):
     out[3] = min(max(n3, -MAX_VEL_2), MAX_VEL_2)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, fastmath=False)
 def terminal_nb(s):
     """:func:`terminal` of one state."""
     return -math.cos(s[0]) - math.cos(s[1] + s[0]) > 1.0
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, fastmath=False)
 def reward_nb(s, a, s_next):
     """:func:`reward` of one transition (it depends on ``s_next`` only)."""
     return 0.0 if terminal_nb(s_next) else -1.0

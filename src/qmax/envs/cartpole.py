@@ -81,7 +81,7 @@ def reset_states(n: int, generator: torch.Generator) -> torch.Tensor:
 
 
 # -- compiled twins (numba): one state (4,) float64 at a time ------------------------------------
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, fastmath=False)
 def step_nb(s, a, out):
     """:func:`step` for one state ``s`` (4,), written into ``out`` (4,)."""
     x, x_dot, theta, theta_dot = s[0], s[1], s[2], s[3]
@@ -99,7 +99,7 @@ def step_nb(s, a, out):
     out[3] = theta_dot + TAU * thetaacc
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, fastmath=False)
 def reward_nb(s, a, s_next):
     """:func:`reward` of one transition (it depends on ``s_next`` only)."""
     xs = s_next[0] / X_THRESHOLD
@@ -107,7 +107,7 @@ def reward_nb(s, a, s_next):
     return (2.0 - xs * xs - ts * ts) / 2.0
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, fastmath=False)
 def terminal_nb(s):
     """:func:`terminal` of one state."""
     return abs(s[0]) > X_THRESHOLD or abs(s[2]) > THETA_THRESHOLD

@@ -75,7 +75,7 @@ def reset_states(n: int, generator: torch.Generator) -> torch.Tensor:
 
 
 # -- compiled twins (numba): one state (2,) float64 at a time ------------------------------------
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, fastmath=False)
 def step_nb(s, a, out):
     """:func:`step` for one state ``s`` (2,), written into ``out`` (2,)."""
     position, velocity = s[0], s[1]
@@ -89,13 +89,13 @@ def step_nb(s, a, out):
     out[1] = velocity
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, fastmath=False)
 def terminal_nb(s):
     """:func:`terminal` of one state."""
     return s[0] >= GOAL_POSITION and s[1] >= GOAL_VELOCITY
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, fastmath=False)
 def reward_nb(s, a, s_next):
     """:func:`reward` of one transition: -1."""
     return -1.0
