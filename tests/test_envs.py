@@ -51,7 +51,7 @@ def jit_step_all(env, states: np.ndarray, actions: np.ndarray) -> np.ndarray:
     """``env.jit_step`` row by row: (N, d) float64."""
     out = np.empty_like(states)
     for i in range(len(states)):
-        env.jit_step(states[i], int(actions[i]), out[i])
+        out[i] = env.jit_step(*states[i], int(actions[i]))
     return out
 
 
@@ -93,7 +93,7 @@ def test_one_step_matches_gymnasium_on_random_states(name):
         assert d_torch <= TOL
         assert d_jit <= TOL
         np.testing.assert_array_equal(env.terminal(ours).numpy(), gym_term)
-        np.testing.assert_array_equal([env.jit_terminal(s) for s in jit], gym_term)
+        np.testing.assert_array_equal([env.jit_terminal(*s) for s in jit], gym_term)
         # the sample is informative: both outcomes occur, and the bounds act
         assert 0.02 < gym_term.mean() < 0.98
         if name == "acrobot":
@@ -152,10 +152,10 @@ def test_batched_model_replays_gymnasium_episodes(name, seed):
                 diff[key] = max(diff[key], float(np.abs(ours - gym_s[k]).max()))
             assert bool(tr.terminal_t[k]) == terminated
             assert bool(forced.terminal_t[k]) == terminated
-            assert env.jit_terminal(s_jit[k]) == terminated
+            assert env.jit_terminal(*s_jit[k]) == terminated
             if name != "cartpole":
                 assert float(tr.r_t[k]) == reward
-                assert env.jit_reward(s_jit_t[k], int(actions[k]), s_jit[k]) == reward
+                assert env.jit_reward(*s_jit_t[k], int(actions[k]), *s_jit[k]) == reward
             alive[k] = not (terminated or truncated)
         s = tr.s_tp1
         steps += 1
@@ -280,13 +280,15 @@ def test_numba_twins_agree_with_torch(name):
     assert unequal <= 0.05 * len(states)
     # reward and terminal on the same transitions
     s_next = torch.from_numpy(jit)
-    jit_r = np.array([env.jit_reward(states[i], int(actions[i]), jit[i]) for i in range(len(jit))])
+    jit_r = np.array(
+        [env.jit_reward(*states[i], int(actions[i]), *jit[i]) for i in range(len(jit))]
+    )
     np.testing.assert_array_equal(jit_r, env.reward(s_t, a_t, s_next).numpy())
-    jit_term = np.array([env.jit_terminal(s) for s in states])
+    jit_term = np.array([env.jit_terminal(*s) for s in states])
     np.testing.assert_array_equal(jit_term, env.terminal(s_t).numpy())
     assert 0 < jit_term.sum() < len(states)
-    assert isinstance(env.jit_terminal(states[0]), bool)
-    assert isinstance(env.jit_reward(states[0], 0, jit[0]), float)
+    assert isinstance(env.jit_terminal(*states[0]), bool)
+    assert isinstance(env.jit_reward(*states[0], 0, *jit[0]), float)
 
 
 # -- (f) the probe and the interface ---------------------------------------------------------------
@@ -349,7 +351,7 @@ def test_acrobot_terminal_and_reward_hand_values():
     }
     s = torch.tensor(list(cases), dtype=torch.float64)
     assert acrobot.terminal(s).tolist() == list(cases.values())
-    assert [acrobot.terminal_nb(row) for row in s.numpy()] == list(cases.values())
+    assert [acrobot.terminal_nb(*row) for row in s.numpy()] == list(cases.values())
     r = acrobot.reward(s, torch.zeros(len(s), dtype=torch.long), s)
     assert r.tolist() == [0.0 if t else -1.0 for t in cases.values()]
 
@@ -377,7 +379,7 @@ def test_mountaincar_hand_values():
     }
     s = torch.tensor(list(cases), dtype=torch.float64)
     assert mountaincar.terminal(s).tolist() == list(cases.values())
-    assert [mountaincar.terminal_nb(row) for row in s.numpy()] == list(cases.values())
+    assert [mountaincar.terminal_nb(*row) for row in s.numpy()] == list(cases.values())
     assert mountaincar.reward(s, torch.zeros(len(s)), s).tolist() == [-1.0] * len(cases)
     # the left wall stops the car; the speed limit holds
     x = -math.pi / 6  # cos(3 x) = 0: no gravity, the push alone would take v to 0.071

@@ -102,6 +102,35 @@ def test_evaluation_kernel_matches_the_generic_evaluator(env_net):
     assert fast.mean_episode_length == pytest.approx(plain.mean_episode_length, rel=0.03)
 
 
+@pytest.mark.parametrize("name", ENV_NAMES)
+def test_lanes_give_each_row_what_it_gets_alone(name):
+    """The rollout and episode kernels advance kernels.LANES rows together, refilling a lane as
+    its row ends: a row's result does not depend on its lane, on its neighbours, on the order of
+    the rows or on how many there are (the same compiled code, so bit for bit)."""
+    env = envs.get(name)
+    net = net_for(env)
+    # 23 rows, not a multiple of the lanes (idle lanes at the end), spread so they end apart
+    s = spread_states(env, 23, 4, widen=20.0 if name == "acrobot" else 2.0)
+    values = kernels.rollout_values(env, net, s, horizon=150, gamma=0.99)
+    lengths, ended = kernels.episode_lengths(env, net, s, 300)
+    assert len(set(lengths.tolist())) > 3  # rows end at different steps: lanes are refilled
+    alone = [kernels.rollout_values(env, net, s[i : i + 1], 150, 0.99) for i in range(len(s))]
+    assert torch.equal(values, torch.cat(alone))
+    back = torch.arange(len(s) - 1, -1, -1)
+    assert torch.equal(kernels.rollout_values(env, net, s[back], 150, 0.99), values[back])
+    rev_lengths, rev_ended = kernels.episode_lengths(env, net, s[back], 300)
+    assert torch.equal(rev_lengths, lengths[back]) and torch.equal(rev_ended, ended[back])
+    for i in (0, 7, 22):
+        one = kernels.episode_lengths(env, net, s[i : i + 1], 300)
+        assert (int(one[0]), bool(one[1])) == (int(lengths[i]), bool(ended[i]))
+    # nothing to do: no rows, no steps
+    assert kernels.rollout_values(env, net, s[:0], 150, 0.99).shape == (0,)
+    no_horizon = kernels.rollout_values(env, net, s, 0, 0.99)
+    assert torch.equal(no_horizon, torch.zeros(len(s), dtype=torch.float64))
+    zero_len, zero_ended = kernels.episode_lengths(env, net, s, 0)
+    assert not zero_len.any() and not zero_ended.any()
+
+
 def constant_action_net(env, action: int) -> QNetwork:
     """A network whose greedy action is ``action`` everywhere (Q grows with the action input for
     the last action, shrinks for the first; hidden units see only the action input)."""

@@ -7,7 +7,12 @@ generated per network shape, their float32 sums over the hidden units in vector 
 kernels before gave other numbers (at aceb009: iteration 0's target mean 12.1914 against 13.7348
 here) because the run is chaotic in rounding: Q_0 fits the immediate rewards, its action gap is
 ~1e-3, so a reordered float32 sum changes the fit's early-stopping epoch and then pi_0's choices.
-The paper sweep's statistics on the new kernels are in README "Speed"."""
+The paper sweep's statistics on the new kernels are in README "Speed".
+
+Iteration 2 moved once more (in the 4th significant digit of its target mean: 67.39423 before)
+when the rollout kernels began to advance 4 rows together: the compiler vectorises the greedy
+policy's sum over the hidden units of the new loop in another order, so a few rollouts' near-tie
+choices went the other way. Iterations 0 and 1, and every fit, are unchanged."""
 
 import pytest
 
@@ -20,12 +25,12 @@ PINNED = {
     "baseline": [
         (13.734833677094832, 13.734833677094832, 0.0, 5.009095275454456e-06, 215.0),
         (58.101110722011605, 58.101110722011605, 0.463, 73.84818267822266, 597.0),
-        (67.39423443913444, 67.39423443913444, 0.019, 133.11074829101562, 572.0),
+        (67.39405438143037, 67.39405438143037, 0.019, 133.11074829101562, 572.0),
     ],
     "max": [
         (13.734833677094832, 13.734833677094832, 0.0, 5.009095275454456e-06, 215.0),
         (58.117618456383326, 58.101110722011605, 0.463, 73.84818267822266, 597.0),
-        (69.81233498251784, 67.65261190274366, 0.088, 132.37747192382812, 572.0),
+        (69.81233670330334, 67.65261362352918, 0.088, 132.37747192382812, 572.0),
     ],
     "fqi": [  # also: the fqi remedies at their defaults are plain fqi
         (1.7064305987524497, 13.734833677094832, 0.0, 5.009095275454456e-06, 215.0),

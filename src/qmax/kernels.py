@@ -7,7 +7,7 @@ definition; these kernels compute the same things without per-op overhead:
   MSE (the inner loop of ``fit.fit``); with the CQL term, :func:`_fit_epoch`;
 * :func:`for_env`: the kernels that step an environment's compiled equations
   (:attr:`qmax.envs.Env.jit_step`, ``jit_reward``, ``jit_terminal``) under the greedy policy of
-  ``Q`` (:func:`greedy_source`), row by row, each row stopping at its own termination:
+  ``Q`` (:func:`greedy_lines`), a few rows at a time, each row stopping at its own termination:
 
   - ``rollout(flat, shift, scale, s_0, horizon, gamma)``: Eq. 4,
     ``V_MB^pi(s) = sum_{k=0}^{K-1} gamma^k R(s_k, pi(s_k), s_{k+1})``, termination absorbing
@@ -409,56 +409,73 @@ class EpochRunner:
 
 
 # -- greedy policy, per state ------------------------------------------------------------------
-def greedy_source(d: int, n_a: int, act: int, n_h: int, head: int = ACTION_INPUT) -> str:
-    """The source of the compiled ``argmax_a Q([s, a])`` for ``d`` state variables and ``n_a``
-    actions, ``greedy(flat, shift, scale, s)`` for one state ``s`` (d,) float64; ties to the lowest
-    action.
+LANES = 4  # rows a rollout / episode kernel advances together (4 measured fastest of 1-8)
+
+
+def greedy_lines(
+    d: int, n_a: int, act: int, n_h: int, head: int = ACTION_INPUT, lanes: int = 1
+) -> tuple[list[str], list[str]]:
+    """Source lines of the compiled ``argmax_a Q([s, a])`` for ``lanes`` states at once, as
+    ``(setup, step)``: ``setup`` once per kernel call (constants of the network), ``step`` sets
+    ``a{l}`` from the state ``s{l}_0 .. s{l}_{d-1}`` (float64 scalars) of each lane ``l``; ties
+    go to the lowest action. Both without indentation.
 
     The inputs are normalised as ``x_k = (s_k - shift_k) scale_k`` (shift 0, scale 1: exactly the
     raw inputs) and the action's input is ``f_a = (a - shift_d) scale_d``. One pass over the
     hidden units ``j`` computes, with the state's share of unit ``j``
     ``z_j = b1_j + sum_k x_k W1_kj``,
 
-        ``Q(s, a) = sum_j act(z_j + f_a W1_dj) w2_j``   for every action at once
+        ``Q(s, a) = sum_j act(z_j + f_a W1_dj) w2_j``   for every action (and lane) at once
 
     (the output bias is left out: it does not move the argmax, nor does a normaliser's positive
     output scale). The per-action head (``head=PER_ACTION``) has no action input:
-    ``Q(s, a) = b2_a + sum_j act(z_j) W2_ja``. Float32 arithmetic, as the torch network. The function is generated for
-    ``(d, n_a, act)`` so that the state's inputs and the actions' sums are scalars (registers),
-    not arrays: the pass over ``j`` then vectorises (fast-math: the sums over ``j`` run in the
-    vector's lanes, so they agree with torch to rounding, not bit for bit).
+    ``Q(s, a) = b2_a + sum_j act(z_j) W2_ja``. Float32 arithmetic, as the torch network. The
+    inputs and the sums are scalars (registers), not arrays: the pass over ``j`` then vectorises
+    (fast-math: the sums over ``j`` run in the vector's lanes, so they agree with torch to
+    rounding, not bit for bit), and the lanes' independent sums keep the core busy while one
+    lane's reduction or environment step waits on its latency. Within a kernel every lane runs
+    the same code, so a row's result does not depend on its lane (tests/test_kernels.py checks
+    it); a kernel of another shape or lane count may be vectorised in another order.
     """
-    lines = ["def greedy(flat, shift, scale, s):", f"    n_h = {n_h}"]
-    lines += [f"    x{k} = (np.float32(s[{k}]) - shift[{k}]) * scale[{k}]" for k in range(d)]
     n_in = d + 1 if head == ACTION_INPUT else d
-    lines += [f"    o_b1 = {n_in} * n_h", "    o_w2 = o_b1 + n_h"]
+    setup = [f"n_h = {n_h}", f"o_b1 = {n_in} * n_h", "o_w2 = o_b1 + n_h"]
     if head == ACTION_INPUT:
-        lines += [f"    f{a} = (np.float32({a}) - shift[{d}]) * scale[{d}]" for a in range(n_a)]
-        lines += [f"    q{a} = np.float32(0.0)" for a in range(n_a)]
+        setup += [f"f{a} = (np.float32({a}) - shift[{d}]) * scale[{d}]" for a in range(n_a)]
     else:  # the output biases b2_a count here: they differ between actions
-        lines += [f"    q{a} = flat[o_w2 + n_h * {n_a} + {a}]" for a in range(n_a)]
-    lines += ["    for j in range(n_h):"]
-    share = " + ".join(["flat[o_b1 + j]", *(f"x{k} * flat[{k} * n_h + j]" for k in range(d))])
-    lines += [f"        z = {share}"]
+        setup += [f"b2_{a} = flat[o_w2 + n_h * {n_a} + {a}]" for a in range(n_a)]
+    step = []
+    for lane in range(lanes):
+        step += [
+            f"x{lane}_{k} = (np.float32(s{lane}_{k}) - shift[{k}]) * scale[{k}]" for k in range(d)
+        ]
+        init = "np.float32(0.0)" if head == ACTION_INPUT else "b2_{a}"
+        step += [f"q{lane}_{a} = " + init.format(a=a) for a in range(n_a)]
+    step += ["for j in range(n_h):", "    b = flat[o_b1 + j]"]
+    step += [f"    u{k} = flat[{k} * n_h + j]" for k in range(d)]
     if head == ACTION_INPUT:
-        lines += [f"        w_a = flat[{d} * n_h + j]", "        w2 = flat[o_w2 + j]"]
-        for a in range(n_a):
-            if act == RELU:
-                lines += [f"        v{a} = z + f{a} * w_a",
-                          f"        q{a} += (v{a} if v{a} > np.float32(0.0) else np.float32(0.0)) * w2"]  # fmt: skip
-            else:
-                lines += [f"        q{a} += np.float32(math.tanh(z + f{a} * w_a)) * w2"]
+        step += [f"    w_a = flat[{d} * n_h + j]", "    w_out = flat[o_w2 + j]"]
     else:
-        if act == RELU:
-            lines += ["        h = z if z > np.float32(0.0) else np.float32(0.0)"]
+        step += [f"    w_out{a} = flat[o_w2 + j * {n_a} + {a}]" for a in range(n_a)]
+    for lane in range(lanes):
+        step += ["    z = " + " + ".join(["b", *(f"x{lane}_{k} * u{k}" for k in range(d))])]
+        if head == ACTION_INPUT:
+            for a in range(n_a):
+                if act == RELU:
+                    step += [f"    v = z + f{a} * w_a",
+                             f"    q{lane}_{a} += (v if v > np.float32(0.0) else np.float32(0.0)) * w_out"]  # fmt: skip
+                else:
+                    step += [f"    q{lane}_{a} += np.float32(math.tanh(z + f{a} * w_a)) * w_out"]
         else:
-            lines += ["        h = np.float32(math.tanh(z))"]
-        lines += [f"        q{a} += h * flat[o_w2 + j * {n_a} + {a}]" for a in range(n_a)]
-    lines += ["    best, best_q = 0, q0"]
-    for a in range(1, n_a):
-        lines += [f"    if q{a} > best_q:", f"        best, best_q = {a}, q{a}"]
-    lines += ["    return best"]
-    return '@njit(nogil=True, fastmath=True, inline="always")\n' + "\n".join(lines) + "\n"
+            if act == RELU:
+                step += ["    h = z if z > np.float32(0.0) else np.float32(0.0)"]
+            else:
+                step += ["    h = np.float32(math.tanh(z))"]
+            step += [f"    q{lane}_{a} += h * w_out{a}" for a in range(n_a)]
+    for lane in range(lanes):
+        step += [f"a{lane} = 0", f"best = q{lane}_0"]
+        for a in range(1, n_a):
+            step += [f"if q{lane}_{a} > best:", f"    a{lane} = {a}", f"    best = q{lane}_{a}"]
+    return setup, step
 
 
 @dataclass(frozen=True)
@@ -482,56 +499,120 @@ def _product(a, b):
     return a * b
 
 
-_ENV_KERNELS = """
-
-@njit(cache=True, nogil=True, fastmath=True)
-def rollout(flat, shift, scale, s_0, horizon, gamma):
-    n, d = s_0.shape
-    out = np.zeros(n, np.float64)
-    s = np.empty(d, np.float64)
-    s_next = np.empty(d, np.float64)
-    for r in range(n):
-        s[:] = s_0[r]
-        value = 0.0
-        discount = 1.0
-        for _ in range(horizon):
-            a = greedy(flat, shift, scale, s)
-            step(s, a, s_next)
-            value = discounted_sum(value, discount, reward(s, a, s_next))
-            discount = product(discount, gamma)
-            if terminal(s_next):
-                break
-            s, s_next = s_next, s
-        out[r] = value
-    return out
+def _indent(lines: list[str], n: int) -> list[str]:
+    return [" " * n + line for line in lines]
 
 
-@njit(cache=True, nogil=True, fastmath=True)
-def episodes(flat, shift, scale, s_0, steps):
-    n, d = s_0.shape
-    lengths = np.full(n, steps, np.int64)
-    terminated = np.zeros(n, np.bool_)
-    s = np.empty(d, np.float64)
-    s_next = np.empty(d, np.float64)
-    for r in range(n):
-        s[:] = s_0[r]
-        for t in range(1, steps + 1):
-            step(s, greedy(flat, shift, scale, s), s_next)
-            if terminal(s_next):
-                lengths[r] = t
-                terminated[r] = True
-                break
-            s, s_next = s_next, s
-    return lengths, terminated
+def env_kernels_source(
+    d: int, n_a: int, act: int, n_h: int, head: int = ACTION_INPUT, lanes: int = LANES
+) -> str:
+    """The source of ``rollout``, ``episodes`` and ``actions`` (see :func:`for_env`), calling the
+    names ``step``, ``reward``, ``terminal`` (the env's twins) and ``discounted_sum``, ``product``.
 
+    ``rollout`` and ``episodes`` advance ``lanes`` rows together: lane ``l`` holds row ``r{l}``
+    (``-1``: idle), its state ``s{l}_k``, its step count ``t{l}`` and (rollout) its value and
+    discount, all scalars. One step computes the greedy actions of every lane in one pass over
+    the hidden units (:func:`greedy_lines`), then steps each busy lane; a lane whose row ends
+    (terminal, or at the horizon) writes the row's result and takes the next row. So every row
+    goes through exactly the operations of a row-by-row loop, in the same order: the lanes only
+    interleave independent rows (which hides each step's latency: the pole's sin/cos and
+    divisions, the greedy sum's reduction).
+    """
+    setup, greedy = greedy_lines(d, n_a, act, n_h, head, lanes)
 
-@njit(cache=True, nogil=True, fastmath=True)
-def actions(flat, shift, scale, s):
-    out = np.empty(s.shape[0], np.int64)
-    for r in range(s.shape[0]):
-        out[r] = greedy(flat, shift, scale, s[r])
-    return out
-"""
+    def state(lane: int, prefix: str = "s") -> str:
+        return ", ".join(f"{prefix}{lane}_{k}" for k in range(d))
+
+    def take(lane: int, fresh: list[str]) -> list[str]:
+        """Lane ``lane`` takes row ``nxt``, or goes idle when none is left."""
+        return [
+            "if nxt < n:",
+            *(f"    s{lane}_{k} = s_0[nxt, {k}]" for k in range(d)),
+            f"    r{lane} = nxt",
+            f"    t{lane} = 0",
+            *(f"    {x}" for x in fresh),
+            "    nxt += 1",
+            "else:",
+            f"    r{lane} = -1",
+            "    live -= 1",
+        ]
+
+    def kernel(name, args, result, returns, empty, fresh, advance) -> list[str]:
+        """``fresh``: what a lane resets when it takes a row (besides its state, row, count)."""
+        lines = [
+            "@njit(cache=True, nogil=True, fastmath=True)",
+            f"def {name}(flat, shift, scale, s_0, {args}):",
+            "    n = s_0.shape[0]",
+            *_indent(result, 4),
+            f"    if n == 0 or {empty}:",
+            f"        return {returns}",
+            *_indent(setup, 4),
+            "    nxt = 0",
+            f"    live = {lanes}",
+        ]
+        for lane in range(lanes):
+            reset = [v.format(l=lane) for v in fresh]
+            lines += _indent([*(f"s{lane}_{k} = 0.0" for k in range(d)), f"t{lane} = 0", *reset], 4)
+            lines += _indent(take(lane, reset), 4)
+        lines += ["    while live > 0:", *_indent(greedy, 8)]
+        for lane in range(lanes):
+            lines += [f"        if r{lane} >= 0:", *_indent(advance(lane), 12)]
+        lines += [f"    return {returns}"]
+        return lines
+
+    def rollout_step(lane: int) -> list[str]:
+        # V_MB = sum_k gamma^k R(s_k, a_k, s_{k+1}), the sum and the discount in IEEE arithmetic
+        return [
+            f"{state(lane, 'n')}, = step({state(lane)}, a{lane})" if d == 1
+            else f"{state(lane, 'n')} = step({state(lane)}, a{lane})",
+            f"v{lane} = discounted_sum(v{lane}, g{lane}, reward({state(lane)}, a{lane}, {state(lane, 'n')}))",
+            f"g{lane} = product(g{lane}, gamma)",
+            f"t{lane} += 1",
+            f"if terminal({state(lane, 'n')}) or t{lane} == horizon:",
+            f"    out[r{lane}] = v{lane}",
+            *_indent(take(lane, [f"v{lane} = 0.0", f"g{lane} = 1.0"]), 4),
+            "else:",
+            f"    {state(lane)} = {state(lane, 'n')}",
+        ]  # fmt: skip
+
+    def episode_step(lane: int) -> list[str]:
+        return [
+            f"{state(lane, 'n')}, = step({state(lane)}, a{lane})"
+            if d == 1
+            else f"{state(lane, 'n')} = step({state(lane)}, a{lane})",
+            f"t{lane} += 1",
+            f"ended = terminal({state(lane, 'n')})",
+            f"if ended or t{lane} == steps:",
+            "    if ended:",
+            f"        lengths[r{lane}] = t{lane}",
+            f"        terminated[r{lane}] = True",
+            *_indent(take(lane, []), 4),
+            "else:",
+            f"    {state(lane)} = {state(lane, 'n')}",
+        ]
+
+    rollout = kernel(
+        "rollout", "horizon, gamma", ["out = np.zeros(n, np.float64)"], "out", "horizon <= 0",
+        ["v{l} = 0.0", "g{l} = 1.0"], rollout_step,
+    )  # fmt: skip
+    episodes = kernel(
+        "episodes", "steps",
+        ["lengths = np.full(n, steps, np.int64)", "terminated = np.zeros(n, np.bool_)"],
+        "lengths, terminated", "steps <= 0", [], episode_step,
+    )  # fmt: skip
+    setup1, greedy1 = greedy_lines(d, n_a, act, n_h, head, 1)
+    actions = [
+        "@njit(cache=True, nogil=True, fastmath=True)",
+        "def actions(flat, shift, scale, s):",
+        "    out = np.empty(s.shape[0], np.int64)",
+        *_indent(setup1, 4),
+        "    for r in range(s.shape[0]):",
+        *(f"        s0_{k} = s[r, {k}]" for k in range(d)),
+        *_indent(greedy1, 8),
+        "        out[r] = a0",
+        "    return out",
+    ]
+    return "\n\n".join("\n".join(k) for k in (rollout, episodes, actions)) + "\n"
 
 
 def _import_line(fn, alias: str) -> str:
@@ -543,13 +624,15 @@ def _import_line(fn, alias: str) -> str:
 
 
 @functools.cache
-def for_env(env: Env, act: int = RELU, n_h: int = 64, head: int = ACTION_INPUT) -> EnvKernels:
+def for_env(
+    env: Env, act: int = RELU, n_h: int = 64, head: int = ACTION_INPUT, lanes: int = LANES
+) -> EnvKernels:
     """The kernels that run ``env``'s compiled equations under the greedy policy of a network with
-    activation ``act``, ``n_h`` hidden units and head ``head`` (:func:`greedy_source`, inlined
-    into each), generated once per shape and cached on disk by numba:
+    activation ``act``, ``n_h`` hidden units and head ``head`` (:func:`env_kernels_source`),
+    generated once per shape and cached on disk by numba:
 
-    * ``rollout(flat, shift, scale, s_0, horizon, gamma)``: Eq. 4, row by row, each row stopping
-      at its own termination (the sum and the discount in plain IEEE arithmetic);
+    * ``rollout(flat, shift, scale, s_0, horizon, gamma)``: Eq. 4, each row stopping at its own
+      termination (the sum and the discount in plain IEEE arithmetic), ``lanes`` rows at a time;
     * ``episodes(flat, shift, scale, s_0, steps)``: episode lengths and termination flags;
     * ``actions(flat, shift, scale, s)``: the greedy action of each state.
     """
@@ -561,11 +644,10 @@ def for_env(env: Env, act: int = RELU, n_h: int = 64, head: int = ACTION_INPUT) 
             _import_line(f, a) for f, a in zip(fns, ("step", "reward", "terminal"), strict=True)
         )
         + "\n\n"
-        + greedy_source(env.state_dim, env.n_actions, act, n_h, head)
-        + _ENV_KERNELS
+        + env_kernels_source(env.state_dim, env.n_actions, act, n_h, head, lanes)
     )
     deps = tuple(dict.fromkeys(f.py_func.__module__ for f in fns))
-    module = _generated(f"{env.name}_{act}_{n_h}_{head}", source, deps)
+    module = _generated(f"{env.name}_{act}_{n_h}_{head}_{lanes}", source, deps)
     return EnvKernels(rollout=module.rollout, episodes=module.episodes, actions=module.actions)
 
 

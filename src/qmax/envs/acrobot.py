@@ -163,7 +163,7 @@ def reset_states(n: int, generator: torch.Generator) -> torch.Tensor:
     return s.to(torch.float32).to(torch.float64)
 
 
-# -- compiled twins (numba): one state (4,) float64 at a time ------------------------------------
+# -- compiled twins (numba): one state as 4 floats, the next state returned as a tuple -----------
 @intrinsic
 def _pow(typingctx, x, y):
     """The C library's ``pow(x, y)`` on float64, as Python's and NumPy's scalar ``x**2``.
@@ -215,8 +215,8 @@ def _wrap_nb(x, m, M):
 
 
 @njit(cache=True, nogil=True, fastmath=False)
-def step_nb(s, a, out):
-    """:func:`step` for one state ``s`` (4,), written into ``out`` (4,)."""
+def step_nb(y0, y1, y2, y3, a):
+    """:func:`step` for one state ``(theta1, theta2, dtheta1, dtheta2)``: the next one."""
     if a == 0:
         torque = AVAIL_TORQUE[0]
     elif a == 1:
@@ -225,7 +225,6 @@ def step_nb(s, a, out):
         torque = AVAIL_TORQUE[2]
     dt = DT
     dt2 = dt / 2.0
-    y0, y1, y2, y3 = s[0], s[1], s[2], s[3]
     a0, a1, a2, a3 = _dsdt_nb(y0, y1, y2, y3, torque)
     b0, b1, b2, b3 = _dsdt_nb(y0 + dt2 * a0, y1 + dt2 * a1, y2 + dt2 * a2, y3 + dt2 * a3, torque)
     c0, c1, c2, c3 = _dsdt_nb(y0 + dt2 * b0, y1 + dt2 * b1, y2 + dt2 * b2, y3 + dt2 * b3, torque)
@@ -234,22 +233,24 @@ def step_nb(s, a, out):
     n1 = y1 + dt / 6.0 * (a1 + 2 * b1 + 2 * c1 + d1)
     n2 = y2 + dt / 6.0 * (a2 + 2 * b2 + 2 * c2 + d2)
     n3 = y3 + dt / 6.0 * (a3 + 2 * b3 + 2 * c3 + d3)
-    out[0] = _wrap_nb(n0, -PI, PI)
-    out[1] = _wrap_nb(n1, -PI, PI)
-    out[2] = min(max(n2, -MAX_VEL_1), MAX_VEL_1)  # Gymnasium's `bound`
-    out[3] = min(max(n3, -MAX_VEL_2), MAX_VEL_2)
+    return (
+        _wrap_nb(n0, -PI, PI),
+        _wrap_nb(n1, -PI, PI),
+        min(max(n2, -MAX_VEL_1), MAX_VEL_1),  # Gymnasium's `bound`
+        min(max(n3, -MAX_VEL_2), MAX_VEL_2),
+    )
 
 
 @njit(cache=True, nogil=True, fastmath=False)
-def terminal_nb(s):
+def terminal_nb(theta1, theta2, dtheta1, dtheta2):
     """:func:`terminal` of one state."""
-    return -math.cos(s[0]) - math.cos(s[1] + s[0]) > 1.0
+    return -math.cos(theta1) - math.cos(theta2 + theta1) > 1.0
 
 
 @njit(cache=True, nogil=True, fastmath=False)
-def reward_nb(s, a, s_next):
-    """:func:`reward` of one transition (it depends on ``s_next`` only)."""
-    return 0.0 if terminal_nb(s_next) else -1.0
+def reward_nb(theta1, theta2, dtheta1, dtheta2, a, theta1_n, theta2_n, dtheta1_n, dtheta2_n):
+    """:func:`reward` of one transition (it depends on the next state only)."""
+    return 0.0 if terminal_nb(theta1_n, theta2_n, dtheta1_n, dtheta2_n) else -1.0
 
 
 ENV = Env(

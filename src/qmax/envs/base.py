@@ -69,8 +69,9 @@ class Env:
     probe: Probe
     get_state: Callable[[Any], np.ndarray]  # gymnasium env.unwrapped -> (d,) float64
     set_state: Callable[[Any, np.ndarray], None]  # write (d,) float64 into env.unwrapped
-    # compiled twins (numba, one state at a time): step(s, a, out) -> None,
-    # reward(s, a, s_next) -> float, terminal(s) -> bool
+    # compiled twins (numba, one state at a time, as d floats s_0 .. s_{d-1}: the kernels keep a
+    # row's state in registers): step(*s, a) -> next state (tuple of d floats),
+    # reward(*s, a, *s_next) -> float, terminal(*s) -> bool
     jit_step: Any
     jit_reward: Any
     jit_terminal: Any

@@ -80,11 +80,10 @@ def reset_states(n: int, generator: torch.Generator) -> torch.Tensor:
     return (2.0 * u - 1.0) * RESET_BOUND
 
 
-# -- compiled twins (numba): one state (4,) float64 at a time ------------------------------------
+# -- compiled twins (numba): one state as 4 floats, the next state returned as a tuple -----------
 @njit(cache=True, nogil=True, fastmath=False)
-def step_nb(s, a, out):
-    """:func:`step` for one state ``s`` (4,), written into ``out`` (4,)."""
-    x, x_dot, theta, theta_dot = s[0], s[1], s[2], s[3]
+def step_nb(x, x_dot, theta, theta_dot, a):
+    """:func:`step` for one state: ``(x, x_dot, theta, theta_dot)`` of the next."""
     force = FORCE_MAG if a == 1 else -FORCE_MAG
     costheta = math.cos(theta)
     sintheta = math.sin(theta)
@@ -93,24 +92,26 @@ def step_nb(s, a, out):
         HALF_LENGTH * (4.0 / 3.0 - MASS_POLE * (costheta * costheta) / TOTAL_MASS)
     )
     xacc = temp - POLEMASS_LENGTH * thetaacc * costheta / TOTAL_MASS
-    out[0] = x + TAU * x_dot
-    out[1] = x_dot + TAU * xacc
-    out[2] = theta + TAU * theta_dot
-    out[3] = theta_dot + TAU * thetaacc
+    return (
+        x + TAU * x_dot,
+        x_dot + TAU * xacc,
+        theta + TAU * theta_dot,
+        theta_dot + TAU * thetaacc,
+    )
 
 
 @njit(cache=True, nogil=True, fastmath=False)
-def reward_nb(s, a, s_next):
-    """:func:`reward` of one transition (it depends on ``s_next`` only)."""
-    xs = s_next[0] / X_THRESHOLD
-    ts = s_next[2] / REWARD_THETA_SCALE
+def reward_nb(x, x_dot, theta, theta_dot, a, x_next, x_dot_next, theta_next, theta_dot_next):
+    """:func:`reward` of one transition (it depends on the next state only)."""
+    xs = x_next / X_THRESHOLD
+    ts = theta_next / REWARD_THETA_SCALE
     return (2.0 - xs * xs - ts * ts) / 2.0
 
 
 @njit(cache=True, nogil=True, fastmath=False)
-def terminal_nb(s):
+def terminal_nb(x, x_dot, theta, theta_dot):
     """:func:`terminal` of one state."""
-    return abs(s[0]) > X_THRESHOLD or abs(s[2]) > THETA_THRESHOLD
+    return abs(x) > X_THRESHOLD or abs(theta) > THETA_THRESHOLD
 
 
 def _set_state(env, s: np.ndarray) -> None:

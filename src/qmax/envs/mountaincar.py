@@ -74,29 +74,27 @@ def reset_states(n: int, generator: torch.Generator) -> torch.Tensor:
     return torch.stack((position, torch.zeros_like(position)), dim=-1)
 
 
-# -- compiled twins (numba): one state (2,) float64 at a time ------------------------------------
+# -- compiled twins (numba): one state as 2 floats, the next state returned as a tuple -----------
 @njit(cache=True, nogil=True, fastmath=False)
-def step_nb(s, a, out):
-    """:func:`step` for one state ``s`` (2,), written into ``out`` (2,)."""
-    position, velocity = s[0], s[1]
+def step_nb(position, velocity, a):
+    """:func:`step` for one state: ``(position, velocity)`` of the next."""
     velocity += (a - 1) * FORCE + math.cos(3 * position) * (-GRAVITY)
     velocity = min(max(velocity, -MAX_SPEED), MAX_SPEED)  # np.clip
     position += velocity
     position = min(max(position, MIN_POSITION), MAX_POSITION)
     if position == MIN_POSITION and velocity < 0:
         velocity = 0.0
-    out[0] = position
-    out[1] = velocity
+    return position, velocity
 
 
 @njit(cache=True, nogil=True, fastmath=False)
-def terminal_nb(s):
+def terminal_nb(position, velocity):
     """:func:`terminal` of one state."""
-    return s[0] >= GOAL_POSITION and s[1] >= GOAL_VELOCITY
+    return position >= GOAL_POSITION and velocity >= GOAL_VELOCITY
 
 
 @njit(cache=True, nogil=True, fastmath=False)
-def reward_nb(s, a, s_next):
+def reward_nb(position, velocity, a, position_next, velocity_next):
     """:func:`reward` of one transition: -1."""
     return -1.0
 
