@@ -100,13 +100,22 @@ def fit(
             net, x_train, y_train, lr=lr, betas=betas, eps=eps, batch_size=batch_size,
             cql_alpha=cql_alpha,
         )  # fmt: skip
-        objective = None
+        objective = None  # the validation MSE, by torch
         if cql_alpha > 0:
 
             def objective() -> float:
                 with torch.no_grad():
                     mse_, gap = cql_terms(net, net.flat, x_val, y_val)
                 return float(mse_ + cql_alpha * gap)
+
+        elif net.activation == "relu":
+            # the validation MSE, compiled: torch's took a fifth of an epoch (a compiled tanh is
+            # a scalar libm call per unit, slower than torch's vectorised one: tanh stays there)
+            x_val_np = x_val.numpy()
+            y_val_np = y_val.numpy()
+
+            def objective() -> float:
+                return runner.mse(x_val_np, y_val_np)
 
         result = _early_stopping(
             net,

@@ -131,6 +131,8 @@ from numba import njit
 
 
 # -- fitting ------------------------------------------------------------------------------------
+
+
 @njit(cache=True, nogil=True, fastmath=True)
 def _fit_epoch(
     flat, grad, m, v, t, x, y, perm, batch_size, lr, beta1, beta2, eps, n_h, act, cql_alpha, n_a
@@ -276,8 +278,9 @@ def _fit_epoch(
 @functools.cache
 def fit_epoch_kernel(n_in: int, n_h: int, act: int, head: int = ACTION_INPUT, n_a: int = 1):
     """The compiled epoch of mini-batch Adam on the MSE for a one-hidden-layer network with
-    ``n_in`` input columns ``x = [s, a]`` and ``n_h`` hidden units, as
-    ``epoch(flat, grad, m, v, t, x, y, perm, batch_size, lr, beta1, beta2, eps) -> t``.
+    ``n_in`` input columns ``x = [s, a]`` and ``n_h`` hidden units, and its validation loss, as
+    ``(epoch, mse)``: ``epoch(flat, grad, m, v, t, x, y, perm, batch_size, lr, beta1, beta2, eps)
+    -> t`` and ``mse(flat, x, y) -> float`` (:func:`_mse_source`).
 
     Per mini-batch ``B`` of rows, each row in turn (forward, then its gradient added):
 
@@ -359,8 +362,60 @@ def fit_epoch_kernel(n_in: int, n_h: int, act: int, head: int = ACTION_INPUT, n_
         "            flat[p] -= step * m[p] / (math.sqrt(v[p]) / bc2_sqrt + eps)",
         "    return t",
     ]
-    source = _HEADER + "\n@njit(cache=True, nogil=True, fastmath=True)\n" + "\n".join(body) + "\n"
-    return _generated(f"fit_{n_in}_{n_h}_{act}_{head}_{n_a}", source).epoch
+    source = (
+        _HEADER
+        + "\n@njit(cache=True, nogil=True, fastmath=True)\n"
+        + "\n".join(body)
+        + "\n\n\n"
+        + _mse_source(n_s, n_h, act, per_action, n_a)
+    )
+    module = _generated(f"fit_{n_in}_{n_h}_{act}_{head}_{n_a}", source)
+    return module.epoch, module.mse
+
+
+def _mse_source(n_s: int, n_h: int, act: int, per_action: bool, n_a: int) -> str:
+    """``mse(flat, x, y) -> mean_r (Q(x_r) - y_r)^2``: the fit's validation loss, as torch's
+    ``mse_loss`` of the network (float32 errors; their squares summed in float64). Four rows go
+    through each pass over the hidden units, so their sums' latencies overlap."""
+    lanes = 4
+    w2 = "o_w2 + j * {n_a} + a{l}" if per_action else "o_w2 + j"
+    lines = [
+        "@njit(cache=True, nogil=True, fastmath=True)",
+        "def mse(flat, x, y):",
+        f"    n_h = {n_h}",
+        f"    o_b1 = {n_s} * n_h",
+        "    o_w2 = o_b1 + n_h",
+        f"    o_b2 = o_w2 + n_h * {n_a if per_action else 1}",
+        "    n = x.shape[0]",
+        "    total = 0.0",
+        f"    for start in range(0, n, {lanes}):",
+    ]
+    for lane in range(lanes):  # a lane past the end repeats the last row, and is not counted
+        lines += [f"        r{lane} = min(start + {lane}, n - 1)"]
+        lines += [f"        x{lane}_{k} = x[r{lane}, {k}]" for k in range(n_s)]
+        a = f"int(x[r{lane}, {n_s}])" if per_action else "0"
+        lines += [f"        a{lane} = {a}", f"        q{lane} = flat[o_b2 + a{lane}]"]
+    lines += ["        for j in range(n_h):", "            b = flat[o_b1 + j]"]
+    lines += [f"            u{k} = flat[{k} * n_h + j]" for k in range(n_s)]
+    for lane in range(lanes):
+        z = " + ".join(["b", *(f"x{lane}_{k} * u{k}" for k in range(n_s))])
+        h = (
+            "z if z > np.float32(0.0) else np.float32(0.0)"
+            if act == RELU
+            else "np.float32(math.tanh(z))"
+        )
+        lines += [
+            f"            z = {z}",
+            f"            q{lane} += ({h}) * flat[{w2.format(n_a=n_a, l=lane)}]",
+        ]
+    for lane in range(lanes):
+        lines += [
+            f"        if start + {lane} < n:",
+            f"            e = np.float64(q{lane} - y[r{lane}])",
+            "            total += e * e",
+        ]
+    lines += ["    return total / n if n > 0 else 0.0"]
+    return "\n".join(lines) + "\n"
 
 
 class EpochRunner:
@@ -391,12 +446,19 @@ class EpochRunner:
         self.y = np.ascontiguousarray(y_train.numpy())
         self.lr, self.betas, self.eps, self.batch_size = lr, betas, eps, batch_size
 
+    def _kernels(self):
+        return fit_epoch_kernel(
+            self.x.shape[1], self.n_h, self.act, self.head,
+            self.n_a if self.head == PER_ACTION else 1,
+        )  # fmt: skip
+
+    def mse(self, x: np.ndarray, y: np.ndarray) -> float:
+        """The MSE of the network's current parameters on ``x`` (N, n_in), ``y`` (N,), compiled."""
+        return self._kernels()[1](self.flat, x, y)
+
     def epoch(self, perm: torch.Tensor) -> None:
         if self.cql_alpha == 0:
-            self.t = fit_epoch_kernel(
-                self.x.shape[1], self.n_h, self.act, self.head,
-                self.n_a if self.head == PER_ACTION else 1,
-            )(
+            self.t = self._kernels()[0](
                 self.flat, self.grad, self.m, self.v, self.t, self.x, self.y, perm.numpy(),
                 self.batch_size, self.lr, self.betas[0], self.betas[1], self.eps,
             )  # fmt: skip
