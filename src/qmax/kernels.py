@@ -298,7 +298,60 @@ def fit_epoch_kernel(n_in: int, n_h: int, act: int, head: int = ACTION_INPUT, n_
     per_action = head == PER_ACTION
     n_s = n_in - 1 if per_action else n_in  # the columns that are first-layer inputs
     xs = [f"x{k}" for k in range(n_s)]
-    w2 = f"o_w2 + j * {n_a} + a" if per_action else "o_w2 + j"  # W2[j, a] or w2[j]
+    relu = act == RELU
+
+    def row(a: int) -> list[str]:
+        """Forward and gradient of row ``r`` whose output is ``a`` (the per-action head: the
+        logged action, a literal here so every offset is a constant and the loops vectorise; its
+        output weights W2[:, a] come from ``w2_t``, a copy by action made per mini-batch, as W2 is
+        (H, A) row-major, and their gradient is gathered in ``g2_t`` likewise)."""
+        w2 = f"w2_t[{a} * n_h + j]" if per_action else "flat[o_w2 + j]"
+        g2 = f"g2_t[{a} * n_h + j]" if per_action else "grad[o_w2 + j]"
+        share = " + ".join(
+            ["flat[o_b1 + j]", *(f"{xk} * flat[{k} * n_h + j]" for k, xk in enumerate(xs))]
+        )
+        h = (
+            "zj if zj > np.float32(0.0) else np.float32(0.0)"
+            if relu
+            else "np.float32(math.tanh(zj))"
+        )
+        lines = [
+            f"q = flat[o_b2 + {a}]",
+            "for j in range(n_h):",
+            f"    zj = {share}",
+            "    z[j] = zj",
+        ]
+        lines += [f"    q += ({h}) * {w2}", "dq = (q - y[r]) * scale", f"grad[o_b2 + {a}] += dq"]
+        lines += ["for j in range(n_h):", "    zj = z[j]"]
+        if relu:
+            lines += ["    hj = zj if zj > np.float32(0.0) else np.float32(0.0)",
+                      f"    dz = dq * {w2} if zj > np.float32(0.0) else np.float32(0.0)"]  # fmt: skip
+        else:
+            lines += ["    hj = np.float32(math.tanh(zj))",
+                      f"    dz = dq * {w2} * (np.float32(1.0) - hj * hj)"]  # fmt: skip
+        lines += [f"    {g2} += dq * hj", "    grad[o_b1 + j] += dz"]
+        lines += [f"    grad[{k} * n_h + j] += {xk} * dz" for k, xk in enumerate(xs)]
+        return lines
+
+    if per_action:  # branch on the logged action (the last one takes any other value)
+        rows = []
+        for a in range(n_a):
+            test = "if" if a == 0 else "elif"
+            rows += [f"{test} a == {a}:" if a < n_a - 1 else "else:", *_indent(row(a), 4)]
+        rows = [f"a = int(x[r, {n_s}])", *rows]
+        transpose = [
+            f"for a in range({n_a}):",
+            "    for j in range(n_h):",
+            f"        w2_t[a * n_h + j] = flat[o_w2 + j * {n_a} + a]",
+            "        g2_t[a * n_h + j] = np.float32(0.0)",
+        ]
+        untranspose = [
+            f"for a in range({n_a}):",
+            "    for j in range(n_h):",
+            f"        grad[o_w2 + j * {n_a} + a] = g2_t[a * n_h + j]",
+        ]
+    else:
+        rows, transpose, untranspose = row(0), [], []
     body = [
         "def epoch(flat, grad, m, v, t, x, y, perm, batch_size, lr, beta1, beta2, eps):",
         f"    n_h = {n_h}",
@@ -307,50 +360,20 @@ def fit_epoch_kernel(n_in: int, n_h: int, act: int, head: int = ACTION_INPUT, n_
         f"    o_b2 = o_w2 + n_h * {n_a if per_action else 1}",
         f"    n_par = o_b2 + {n_a if per_action else 1}",
         "    z = np.empty(n_h, np.float32)",
+        f"    w2_t = np.empty({n_a if per_action else 0} * n_h, np.float32)",
+        f"    g2_t = np.empty({n_a if per_action else 0} * n_h, np.float32)",
         "    n = perm.shape[0]",
         "    for start in range(0, n, batch_size):",
         "        nb = min(batch_size, n - start)",
         "        scale = np.float32(2.0 / nb)",
         "        for p in range(n_par):",
         "            grad[p] = np.float32(0.0)",
+        *_indent(transpose, 8),
         "        for bi in range(nb):",
         "            r = perm[start + bi]",
         *(f"            {xk} = x[r, {k}]" for k, xk in enumerate(xs)),
-        f"            a = int(x[r, {n_s}])" if per_action else "            a = 0",
-        "            q = flat[o_b2 + a]",
-        "            for j in range(n_h):",
-        "                zj = "
-        + " + ".join(
-            ["flat[o_b1 + j]", *(f"{xk} * flat[{k} * n_h + j]" for k, xk in enumerate(xs))]
-        ),
-        "                z[j] = zj",
-    ]
-    if act == RELU:
-        body += [
-            f"                q += (zj if zj > np.float32(0.0) else np.float32(0.0)) * flat[{w2}]"
-        ]
-    else:
-        body += [f"                q += np.float32(math.tanh(zj)) * flat[{w2}]"]
-    body += [
-        "            dq = (q - y[r]) * scale",
-        "            grad[o_b2 + a] += dq",
-        "            for j in range(n_h):",
-        "                zj = z[j]",
-    ]
-    if act == RELU:
-        body += [
-            "                hj = zj if zj > np.float32(0.0) else np.float32(0.0)",
-            f"                dz = dq * flat[{w2}] if zj > np.float32(0.0) else np.float32(0.0)",
-        ]
-    else:
-        body += [
-            "                hj = np.float32(math.tanh(zj))",
-            f"                dz = dq * flat[{w2}] * (np.float32(1.0) - hj * hj)",
-        ]
-    body += [
-        f"                grad[{w2}] += dq * hj",
-        "                grad[o_b1 + j] += dz",
-        *(f"                grad[{k} * n_h + j] += {xk} * dz" for k, xk in enumerate(xs)),
+        *_indent(rows, 12),
+        *_indent(untranspose, 8),
         "        t += 1",
         "        bc1 = 1.0 - beta1**t",
         "        bc2_sqrt = math.sqrt(1.0 - beta2**t)",
@@ -503,8 +526,11 @@ def greedy_lines(
     setup = [f"n_h = {n_h}", f"o_b1 = {n_in} * n_h", "o_w2 = o_b1 + n_h"]
     if head == ACTION_INPUT:
         setup += [f"f{a} = (np.float32({a}) - shift[{d}]) * scale[{d}]" for a in range(n_a)]
-    else:  # the output biases b2_a count here: they differ between actions
+    else:  # the output biases b2_a count here: they differ between actions; W2 (H, A) is
+        # row-major, so its columns are copied out once (a column read in place strides by A)
         setup += [f"b2_{a} = flat[o_w2 + n_h * {n_a} + {a}]" for a in range(n_a)]
+        setup += [f"w2_t = np.empty({n_a} * n_h, np.float32)", f"for a in range({n_a}):",
+                  "    for j in range(n_h):", f"        w2_t[a * n_h + j] = flat[o_w2 + j * {n_a} + a]"]  # fmt: skip
     step = []
     for lane in range(lanes):
         step += [
@@ -517,7 +543,7 @@ def greedy_lines(
     if head == ACTION_INPUT:
         step += [f"    w_a = flat[{d} * n_h + j]", "    w_out = flat[o_w2 + j]"]
     else:
-        step += [f"    w_out{a} = flat[o_w2 + j * {n_a} + {a}]" for a in range(n_a)]
+        step += [f"    w_out{a} = w2_t[{a} * n_h + j]" for a in range(n_a)]
     for lane in range(lanes):
         step += ["    z = " + " + ".join(["b", *(f"x{lane}_{k} * u{k}" for k in range(d))])]
         if head == ACTION_INPUT:
