@@ -7,7 +7,8 @@ generated per network shape, their float32 sums over the hidden units in vector 
 kernels before gave other numbers (at aceb009: iteration 0's target mean 12.1914 against 13.7348
 here) because the run is chaotic in rounding: Q_0 fits the immediate rewards, its action gap is
 ~1e-3, so a reordered float32 sum changes the fit's early-stopping epoch and then pi_0's choices.
-The paper sweep's statistics on the new kernels are in README "Speed".
+The paper sweep's statistics on the new kernels are in README "The same sweep on the generated
+kernels (commit f2dad6b)".
 
 Iteration 2 moved once more (in the 4th significant digit of its target mean: 67.39423 before)
 when the rollout kernels began to advance 4 rows together: the compiler vectorises the greedy

@@ -2,7 +2,7 @@
 
     python docs/results/stability2/table.py
 
-Per variant (max mode unless named): selected success (policy_value selection, ties to the earliest
+Per variant and mode: selected success (policy_value selection, ties to the earliest
 iteration; mean ± sample std over seeds), runs whose selected policy works (success >= 0.99),
 % of iterations that work (mean over runs), median action_gap_over_rmse and
 target_greedy_agreement over all iterations, mean seconds per iteration. The paper variant's rows
@@ -70,7 +70,10 @@ def main() -> None:
     if study.exists():
         variants = sorted({r.get("variant") for r in csv.DictReader(study.open())} - {None, ""})
         for v in variants:
-            print(row(v, runs(study, variant=v)))
+            for mode in ("max", "baseline"):
+                rs = runs(study, mode=mode, variant=v)
+                if rs:
+                    print(row(v if mode == "max" else f"baseline, {v}", rs))
 
 
 if __name__ == "__main__":
