@@ -131,8 +131,6 @@ from numba import njit
 
 
 # -- fitting ------------------------------------------------------------------------------------
-
-
 @njit(cache=True, nogil=True, fastmath=True)
 def _fit_epoch(
     flat, grad, m, v, t, x, y, perm, batch_size, lr, beta1, beta2, eps, n_h, act, cql_alpha, n_a
@@ -275,6 +273,15 @@ def _fit_epoch(
     return t
 
 
+def _activation(act: int, x: str) -> str:
+    """The source of ``act(x)`` in float32 (relu or tanh), for the generated kernels."""
+    return (
+        f"{x} if {x} > np.float32(0.0) else np.float32(0.0)"
+        if act == RELU
+        else f"np.float32(math.tanh({x}))"
+    )
+
+
 @functools.cache
 def fit_epoch_kernel(n_in: int, n_h: int, act: int, head: int = ACTION_INPUT, n_a: int = 1):
     """The compiled epoch of mini-batch Adam on the MSE for a one-hidden-layer network with
@@ -310,11 +317,7 @@ def fit_epoch_kernel(n_in: int, n_h: int, act: int, head: int = ACTION_INPUT, n_
         share = " + ".join(
             ["flat[o_b1 + j]", *(f"{xk} * flat[{k} * n_h + j]" for k, xk in enumerate(xs))]
         )
-        h = (
-            "zj if zj > np.float32(0.0) else np.float32(0.0)"
-            if relu
-            else "np.float32(math.tanh(zj))"
-        )
+        h = _activation(act, "zj")
         lines = [
             f"q = flat[o_b2 + {a}]",
             "for j in range(n_h):",
@@ -323,12 +326,11 @@ def fit_epoch_kernel(n_in: int, n_h: int, act: int, head: int = ACTION_INPUT, n_
         ]
         lines += [f"    q += ({h}) * {w2}", "dq = (q - y[r]) * scale", f"grad[o_b2 + {a}] += dq"]
         lines += ["for j in range(n_h):", "    zj = z[j]"]
+        lines += [f"    hj = {h}"]
         if relu:
-            lines += ["    hj = zj if zj > np.float32(0.0) else np.float32(0.0)",
-                      f"    dz = dq * {w2} if zj > np.float32(0.0) else np.float32(0.0)"]  # fmt: skip
+            lines += [f"    dz = dq * {w2} if zj > np.float32(0.0) else np.float32(0.0)"]
         else:
-            lines += ["    hj = np.float32(math.tanh(zj))",
-                      f"    dz = dq * {w2} * (np.float32(1.0) - hj * hj)"]  # fmt: skip
+            lines += [f"    dz = dq * {w2} * (np.float32(1.0) - hj * hj)"]
         lines += [f"    {g2} += dq * hj", "    grad[o_b1 + j] += dz"]
         lines += [f"    grad[{k} * n_h + j] += {xk} * dz" for k, xk in enumerate(xs)]
         return lines
@@ -422,14 +424,9 @@ def _mse_source(n_s: int, n_h: int, act: int, per_action: bool, n_a: int) -> str
     lines += [f"            u{k} = flat[{k} * n_h + j]" for k in range(n_s)]
     for lane in range(lanes):
         z = " + ".join(["b", *(f"x{lane}_{k} * u{k}" for k in range(n_s))])
-        h = (
-            "z if z > np.float32(0.0) else np.float32(0.0)"
-            if act == RELU
-            else "np.float32(math.tanh(z))"
-        )
         lines += [
             f"            z = {z}",
-            f"            q{lane} += ({h}) * flat[{w2.format(n_a=n_a, l=lane)}]",
+            f"            q{lane} += ({_activation(act, 'z')}) * flat[{w2.format(n_a=n_a, l=lane)}]",
         ]
     for lane in range(lanes):
         lines += [
@@ -549,15 +546,14 @@ def greedy_lines(
         if head == ACTION_INPUT:
             for a in range(n_a):
                 if act == RELU:
-                    step += [f"    v = z + f{a} * w_a",
-                             f"    q{lane}_{a} += (v if v > np.float32(0.0) else np.float32(0.0)) * w_out"]  # fmt: skip
+                    step += [
+                        f"    v = z + f{a} * w_a",
+                        f"    q{lane}_{a} += ({_activation(act, 'v')}) * w_out",
+                    ]
                 else:
-                    step += [f"    q{lane}_{a} += np.float32(math.tanh(z + f{a} * w_a)) * w_out"]
+                    step += [f"    q{lane}_{a} += {_activation(act, f'z + f{a} * w_a')} * w_out"]
         else:
-            if act == RELU:
-                step += ["    h = z if z > np.float32(0.0) else np.float32(0.0)"]
-            else:
-                step += ["    h = np.float32(math.tanh(z))"]
+            step += [f"    h = {_activation(act, 'z')}"]
             step += [f"    q{lane}_{a} += h * w_out{a}" for a in range(n_a)]
     for lane in range(lanes):
         step += [f"a{lane} = 0", f"best = q{lane}_0"]
@@ -611,6 +607,11 @@ def env_kernels_source(
     def state(lane: int, prefix: str = "s") -> str:
         return ", ".join(f"{prefix}{lane}_{k}" for k in range(d))
 
+    def step_call(lane: int) -> str:
+        """The lane's next state ``n{l}_k`` from the env's step (a 1-tuple unpacks with a comma)."""
+        comma = "," if d == 1 else ""
+        return f"{state(lane, 'n')}{comma} = step({state(lane)}, a{lane})"
+
     def take(lane: int, fresh: list[str]) -> list[str]:
         """Lane ``lane`` takes row ``nxt``, or goes idle when none is left."""
         return [
@@ -651,8 +652,7 @@ def env_kernels_source(
     def rollout_step(lane: int) -> list[str]:
         # V_MB = sum_k gamma^k R(s_k, a_k, s_{k+1}), the sum and the discount in IEEE arithmetic
         return [
-            f"{state(lane, 'n')}, = step({state(lane)}, a{lane})" if d == 1
-            else f"{state(lane, 'n')} = step({state(lane)}, a{lane})",
+            step_call(lane),
             f"v{lane} = discounted_sum(v{lane}, g{lane}, reward({state(lane)}, a{lane}, {state(lane, 'n')}))",
             f"g{lane} = product(g{lane}, gamma)",
             f"t{lane} += 1",
@@ -665,9 +665,7 @@ def env_kernels_source(
 
     def episode_step(lane: int) -> list[str]:
         return [
-            f"{state(lane, 'n')}, = step({state(lane)}, a{lane})"
-            if d == 1
-            else f"{state(lane, 'n')} = step({state(lane)}, a{lane})",
+            step_call(lane),
             f"t{lane} += 1",
             f"ended = terminal({state(lane, 'n')})",
             f"if ended or t{lane} == steps:",
