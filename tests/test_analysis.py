@@ -50,7 +50,7 @@ def _analyze(*args: str) -> subprocess.CompletedProcess:
 def store(tmp_path_factory):
     """baseline, max x seeds 0, 1 (3 iterations each), analysed once by the CLI."""
     tmp = tmp_path_factory.mktemp("ana")
-    uri, sweep = _sweep(tmp, "mode=baseline,max", "seed=0,1")
+    uri, sweep = _sweep(tmp, "mode=baseline,max", "seed=0,1", "eval.survival=true")
     out = tmp / "report"
     proc = _analyze("--tracking-uri", uri, "--out", str(out))  # default: the newest sweep
     assert proc.returncode == 0, proc.stderr[-3000:]
@@ -470,3 +470,9 @@ def test_select_by_model_survival(store, tmp_path):
     # the default stays the paper's
     default = pd.read_csv(store["out"] / "selection.csv")
     assert set(default["selected_by"]) == {"policy_value"}
+
+
+def test_select_by_model_survival_without_it_says_how_to_log_it(store):
+    table = analysis.load_runs(store["uri"], EXPERIMENT).drop(columns="model_survival")
+    with pytest.raises(analysis.MissingMetricError, match="eval.survival=true"):
+        analysis.select_policies(table, by="model_survival")

@@ -49,6 +49,20 @@ def max_run(small_data):
     return run(small_data, "mode=max", "seed=0")
 
 
+def test_model_survival_is_logged_where_it_is_more_than_the_evaluation(max_run, small_data):
+    # eval.survival=null (default): under the true equations with a simulator it is not computed
+    assert all("model_survival" not in r.metrics for r in max_run)
+    assert all("time_survival_s" not in r.metrics for r in max_run)
+    asked = run(small_data, "mode=max", "seed=0", "eval.survival=true")
+    for with_it, without in zip(asked, max_run, strict=True):
+        assert 0.0 <= with_it.metrics.pop("model_survival") <= 1.0
+        assert with_it.metrics["time_survival_s"] >= 0.0
+        assert_same_results(with_it, without)  # it draws nothing from any random stream
+    pick = lambda *o: ex.survival_logged(typed_config(*o))  # noqa: E731
+    assert not pick() and pick("eval.survival=true") and not pick("eval=none", "eval.survival=false")
+    assert pick("dynamics=learned") and pick("eval=none")  # auto: where it is the offline metric
+
+
 def test_results_have_the_documented_shape(max_run):
     assert [r.iteration for r in max_run] == [0, 1, 2]
     for r in max_run:

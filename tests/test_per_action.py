@@ -113,7 +113,8 @@ def run(d, *overrides, on_iteration=None, resume=None):
 
 
 def test_the_loop_runs_the_head_with_every_other_lever(small_data):
-    both = run(small_data, "targets.actions=all", "network.normalize=true", "network.average=2")
+    both = run(small_data, "targets.actions=all", "network.normalize=true", "network.average=2",
+               "eval.survival=true")  # fmt: skip
     assert both[-1].q_state["0.weight"].shape == (128, 4)  # 2 x 64 hidden units on s alone
     assert both[-1].q_state["2.weight"].shape == (2, 128)  # one output per action
     for key in ("target_greedy_agreement", "action_gap_over_rmse", "model_survival"):

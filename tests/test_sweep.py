@@ -51,8 +51,8 @@ LONG_ITERATIONS = 8
 CORE = [
     "target_mean", "policy_value", "fit_train_mse", "fit_val_mse", "fit_epochs",
     "fit_best_epoch", "success_rate", "mean_episode_length", "action_gap_median",
-    "model_survival", "action_gap_over_rmse",
-    "time_fit_s", "time_rollout_s", "time_eval_s", "time_survival_s", "time_iteration_s",
+    "action_gap_over_rmse",
+    "time_fit_s", "time_rollout_s", "time_eval_s", "time_iteration_s",
 ]  # fmt: skip
 NAMES = [f"experiment=smoke,mode={m},seed={s}" for m in ("baseline", "max") for s in (0, 1)]
 
@@ -253,6 +253,7 @@ def test_every_iteration_logs_every_metric_once_in_one_call(sweeps, launcher):
         for key in CORE:
             assert [s for s, _ in hist[key]] == steps, (run.info.run_name, key)
         assert [s for s, _ in hist["greedy_changed"]] == steps[1:]
+        assert "model_survival" not in hist  # eval.survival=null: not under the true equations
         assert all(v >= 0 for _, v in hist["time_iteration_s"])
         # one log_batch per iteration: all of a step's metrics carry one timestamp
         assert all(len(ts) == 1 for ts in store.timestamps(run.info.run_id).values())

@@ -7,3 +7,4 @@ steps: 5000  # model_survival: an episode start succeeds when the policy keeps g
 seed: null  # unused
 probe_points: 10000  # Figure 1: states along the env's probe variable
 probe_all: false  # false: baseline mode computes the probe's targets (2 x probe_points rollouts) only at the 4 iterations Figure 1 draws by default (max mode needs every iteration for its running max; fqi's cost nothing); true: at every iteration
+survival: null  # model_survival (the greedy policy on the rollout model from the data's episode starts, 5000 steps): null: only with dynamics=learned or without a simulator (under the true equations it is this evaluation again from other starts, and costs as much); true / false: always / never

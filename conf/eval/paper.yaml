@@ -5,3 +5,4 @@ steps: 5000  # cart-pole: an episode succeeds when it stays non-terminal for thi
 seed: 0  # seed of the start states
 probe_points: 10000  # Figure 1: states along the env's probe variable (cart-pole: pole angles in [-0.2095, 0.2095], rest 0; the end points are terminal, so their target is r)
 probe_all: false  # false: baseline mode computes the probe's targets (2 x probe_points rollouts) only at the 4 iterations Figure 1 draws by default (max mode needs every iteration for its running max; fqi's cost nothing); true: at every iteration
+survival: null  # model_survival (the greedy policy on the rollout model from the data's episode starts, 5000 steps): null: only with dynamics=learned or without a simulator (under the true equations it is this evaluation again from other starts, and costs as much); true / false: always / never

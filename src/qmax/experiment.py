@@ -6,9 +6,10 @@
 2. ``v_i = V_MB^{pi_i}(s_tp1)`` for every non-terminal next state (Eq. 4);
 3. the mode's target ``y_i`` (Eq. 2, 5 or 6) and ``policy_value = mean(r_t + gamma v_i)``;
 4. the success rate of ``pi_i`` on the environment's equations (unless ``eval=none``: no
-   simulator), the Figure 1 probe targets, and the diagnostics: ``model_survival`` (success from the dataset's episode starts on the rollout
-   model, an offline metric) and ``action_gap_over_rmse`` (the median action gap over the fit's
-   validation RMSE);
+   simulator), the Figure 1 probe targets, and the diagnostics: ``model_survival`` (success from
+   the dataset's episode starts on the rollout model, an offline metric; by default only with a
+   learned model or without a simulator, :func:`survival_logged`) and ``action_gap_over_rmse``
+   (the median action gap over the fit's validation RMSE);
 5. ``Q_{i+1}`` fitted to ``y_i`` (skipped after the last iteration: it would not be evaluated).
 
 Every iteration's numbers (all about ``Q_i`` / ``pi_i``) go to ``on_iteration`` together with the
@@ -161,6 +162,17 @@ def model_survival(
     return summarise(*greedy_episodes(step, net, starts, steps, backend), env.success).success_rate
 
 
+def survival_logged(cfg: QmaxConfig) -> bool:
+    """Whether the runs log ``model_survival``: ``eval.survival`` when set; when null (the default),
+    only where it says more than the success rate: a learned model (``dynamics=learned``), or no
+    simulator (``eval=none``). Under the environment's own equations with a simulator it is the
+    evaluation again from other start states (the logged resets, drawn from the same reset
+    distribution), at the cost of another evaluation (13 % of the paper sweep)."""
+    if cfg.eval.survival is not None:
+        return cfg.eval.survival
+    return cfg.dynamics.name != "equations" or not cfg.eval.simulator
+
+
 def next_state_values(
     model: Model, net: QNetwork, tr: Transitions, rollout: RolloutConfig, backend: str
 ) -> torch.Tensor:
@@ -288,6 +300,7 @@ def run_loop(
     probe_tr = probe_transitions(model, env.probe.states(cfg.eval.probe_points), env.n_actions)
     probed = set(range(iterations)) if cfg.eval.probe_all else set(probe_iterations(iterations))
     survival_starts = data.s_t[episode_starts(data)]  # (E_data, d): the logged resets
+    with_survival = survival_logged(cfg)
     # a learned model's own random stream (members_use=random_*): saved with the resume state
     model_generator = getattr(model, "generator", None)
     gamma = rollout.gamma
@@ -397,7 +410,11 @@ def run_loop(
         ev = evaluate_greedy(env, pnet, start_states, cfg.eval.steps, backend) if simulate else None
         t_eval = time.perf_counter() - t0
         t0 = time.perf_counter()
-        survival = model_survival(env, model, pnet, survival_starts, cfg.eval.steps, backend)
+        survival = (
+            model_survival(env, model, pnet, survival_starts, cfg.eval.steps, backend)
+            if with_survival
+            else None
+        )
         t_survival = time.perf_counter() - t0
 
         q = pnet.q_values(data.s_t)  # (N, A)
@@ -410,11 +427,12 @@ def run_loop(
             "fit_epochs": float(fit_result.epochs),
             "fit_best_epoch": float(fit_result.best_epoch),
             "action_gap_median": float(action_gap(q).median()),
-            "model_survival": survival,
             "time_fit_s": fit_seconds,
             "time_rollout_s": t_rollout,
-            "time_survival_s": t_survival,
         }
+        if survival is not None:
+            metrics["model_survival"] = survival
+            metrics["time_survival_s"] = t_survival
         if ev is not None:
             metrics["success_rate"] = ev.success_rate
             metrics["mean_episode_length"] = ev.mean_episode_length
@@ -449,6 +467,8 @@ def run_loop(
             f"success {ev.success_rate:.3f}  len {ev.mean_episode_length:7.1f}"
             if ev is not None
             else f"model_survival {survival:.3f}"
+            if survival is not None
+            else "no evaluation"
         )
         log.info(
             "iter %3d/%d  target_mean %8.3f  policy_value %8.3f  %s  val_mse %.4f  epochs %4d  %.1fs",

@@ -158,7 +158,12 @@ def select_policies(
         raise ValueError(f"select by one of {SELECT_BY}, got {by!r}")
     if by not in table:
         raise MissingMetricError(
-            f"--select-by {by}: the runs have no `{by}` metric (runs of an older version?)"
+            f"--select-by {by}: the runs have no `{by}` metric"
+            + (
+                " (the true equations with a simulator log it only with eval.survival=true)"
+                if by == "model_survival"
+                else " (runs of an older version?)"
+            )
         )
     rows = []
     for run_id, run in table.groupby("run_id", sort=False):
