@@ -289,6 +289,13 @@ def test_numba_twins_agree_with_torch(name):
     assert 0 < jit_term.sum() < len(states)
     assert isinstance(env.jit_terminal(*states[0]), bool)
     assert isinstance(env.jit_reward(*states[0], 0, *jit[0]), float)
+    # the kernels' split step (prepare before the greedy pass), where the env has one: bit-equal
+    assert (env.jit_prepare is None) == (env.jit_step_prepared is None)
+    if env.jit_prepare is not None:
+        split = np.array(
+            [env.jit_step_prepared(*s, int(a), env.jit_prepare(*s)) for s, a in zip(states, actions)]
+        )
+        np.testing.assert_array_equal(split, jit)
 
 
 # -- (f) the probe and the interface ---------------------------------------------------------------

@@ -243,7 +243,7 @@ def test_generated_kernels_are_cached_on_disk_for_the_next_process(tmp_path):
         "net = QNetwork((8,), 'relu', torch.Generator().manual_seed(0), state_dim=4, n_actions=2);"
         "s = env.reset_states(5, torch.Generator().manual_seed(0));"
         "v = kernels.rollout_values(env, net, s, 20, 0.9);"
-        "k = kernels.for_env(env, kernels.RELU, 8);"
+        "k = kernels.for_env(env, kernels.RELU, 8, identity=True);"
         "print(json.dumps({'v': v.tolist(), 'hits': sum(k.rollout.stats.cache_hits.values()),"
         " 'misses': sum(k.rollout.stats.cache_misses.values())}))"
     )

@@ -122,6 +122,11 @@ def _generated(name: str, source: str, depends_on: tuple[str, ...] = ()) -> Modu
     return module
 
 
+# The decorator of every generated kernel. error_model="numpy": a float division by zero gives
+# inf / nan instead of raising, so no division carries a zero test, and loops with one (Adam's
+# update) vectorise; no kernel divides by a value that can be zero, so the numbers are the same.
+_JIT = '@njit(cache=True, nogil=True, fastmath=True, error_model="numpy")'
+
 _HEADER = """import math
 
 import numpy as np
@@ -131,7 +136,7 @@ from numba import njit
 
 
 # -- fitting ------------------------------------------------------------------------------------
-@njit(cache=True, nogil=True, fastmath=True)
+@njit(cache=True, nogil=True, fastmath=True, error_model="numpy")
 def _fit_epoch(
     flat, grad, m, v, t, x, y, perm, batch_size, lr, beta1, beta2, eps, n_h, act, cql_alpha, n_a
 ):
@@ -389,7 +394,7 @@ def fit_epoch_kernel(n_in: int, n_h: int, act: int, head: int = ACTION_INPUT, n_
     ]
     source = (
         _HEADER
-        + "\n@njit(cache=True, nogil=True, fastmath=True)\n"
+        + "\n" + _JIT + "\n"
         + "\n".join(body)
         + "\n\n\n"
         + _mse_source(n_s, n_h, act, per_action, n_a)
@@ -405,7 +410,7 @@ def _mse_source(n_s: int, n_h: int, act: int, per_action: bool, n_a: int) -> str
     lanes = 4
     w2 = "o_w2 + j * {n_a} + a{l}" if per_action else "o_w2 + j"
     lines = [
-        "@njit(cache=True, nogil=True, fastmath=True)",
+        _JIT,
         "def mse(flat, x, y):",
         f"    n_h = {n_h}",
         f"    o_b1 = {n_s} * n_h",
@@ -495,7 +500,13 @@ LANES = 4  # rows a rollout / episode kernel advances together (4 measured faste
 
 
 def greedy_lines(
-    d: int, n_a: int, act: int, n_h: int, head: int = ACTION_INPUT, lanes: int = 1
+    d: int,
+    n_a: int,
+    act: int,
+    n_h: int,
+    head: int = ACTION_INPUT,
+    lanes: int = 1,
+    identity: bool = False,
 ) -> tuple[list[str], list[str]]:
     """Source lines of the compiled ``argmax_a Q([s, a])`` for ``lanes`` states at once, as
     ``(setup, step)``: ``setup`` once per kernel call (constants of the network), ``step`` sets
@@ -503,7 +514,9 @@ def greedy_lines(
     go to the lowest action. Both without indentation.
 
     The inputs are normalised as ``x_k = (s_k - shift_k) scale_k`` (shift 0, scale 1: exactly the
-    raw inputs) and the action's input is ``f_a = (a - shift_d) scale_d``. One pass over the
+    raw inputs) and the action's input is ``f_a = (a - shift_d) scale_d``; ``identity=True`` (a
+    network without a normaliser) writes ``x_k = s_k``, ``f_a = a`` as constants, so that the
+    compiler drops the ``0 W1_dj`` and ``1 W1_dj`` products: the same numbers. One pass over the
     hidden units ``j`` computes, with the state's share of unit ``j``
     ``z_j = b1_j + sum_k x_k W1_kj``,
 
@@ -521,7 +534,9 @@ def greedy_lines(
     """
     n_in = d + 1 if head == ACTION_INPUT else d
     setup = [f"n_h = {n_h}", f"o_b1 = {n_in} * n_h", "o_w2 = o_b1 + n_h"]
-    if head == ACTION_INPUT:
+    if head == ACTION_INPUT and identity:
+        setup += [f"f{a} = np.float32({a})" for a in range(n_a)]
+    elif head == ACTION_INPUT:
         setup += [f"f{a} = (np.float32({a}) - shift[{d}]) * scale[{d}]" for a in range(n_a)]
     else:  # the output biases b2_a count here: they differ between actions; W2 (H, A) is
         # row-major, so its columns are copied out once (a column read in place strides by A)
@@ -531,7 +546,10 @@ def greedy_lines(
     step = []
     for lane in range(lanes):
         step += [
-            f"x{lane}_{k} = (np.float32(s{lane}_{k}) - shift[{k}]) * scale[{k}]" for k in range(d)
+            f"x{lane}_{k} = np.float32(s{lane}_{k})"
+            if identity
+            else f"x{lane}_{k} = (np.float32(s{lane}_{k}) - shift[{k}]) * scale[{k}]"
+            for k in range(d)
         ]
         init = "np.float32(0.0)" if head == ACTION_INPUT else "b2_{a}"
         step += [f"q{lane}_{a} = " + init.format(a=a) for a in range(n_a)]
@@ -588,10 +606,21 @@ def _indent(lines: list[str], n: int) -> list[str]:
 
 
 def env_kernels_source(
-    d: int, n_a: int, act: int, n_h: int, head: int = ACTION_INPUT, lanes: int = LANES
+    d: int,
+    n_a: int,
+    act: int,
+    n_h: int,
+    head: int = ACTION_INPUT,
+    lanes: int = LANES,
+    identity: bool = False,
+    prepared: bool = False,
 ) -> str:
     """The source of ``rollout``, ``episodes`` and ``actions`` (see :func:`for_env`), calling the
-    names ``step``, ``reward``, ``terminal`` (the env's twins) and ``discounted_sum``, ``product``.
+    names ``step``, ``reward``, ``terminal`` (the env's twins) and ``discounted_sum``, ``product``;
+    with ``prepared``, also ``prepare``, and ``step`` is the env's ``step_prepared``: every lane's
+    ``p{l} = prepare(s{l})`` comes before the greedy pass (the env's libm calls together, outside
+    the vector code; 1.07x on cart-pole), and the step takes it. ``identity``: see
+    :func:`greedy_lines`.
 
     ``rollout`` and ``episodes`` advance ``lanes`` rows together: lane ``l`` holds row ``r{l}``
     (``-1``: idle), its state ``s{l}_k``, its step count ``t{l}`` and (rollout) its value and
@@ -602,7 +631,7 @@ def env_kernels_source(
     interleave independent rows (which hides each step's latency: the pole's sin/cos and
     divisions, the greedy sum's reduction).
     """
-    setup, greedy = greedy_lines(d, n_a, act, n_h, head, lanes)
+    setup, greedy = greedy_lines(d, n_a, act, n_h, head, lanes, identity)
 
     def state(lane: int, prefix: str = "s") -> str:
         return ", ".join(f"{prefix}{lane}_{k}" for k in range(d))
@@ -610,7 +639,8 @@ def env_kernels_source(
     def step_call(lane: int) -> str:
         """The lane's next state ``n{l}_k`` from the env's step (a 1-tuple unpacks with a comma)."""
         comma = "," if d == 1 else ""
-        return f"{state(lane, 'n')}{comma} = step({state(lane)}, a{lane})"
+        extra = f", p{lane}" if prepared else ""
+        return f"{state(lane, 'n')}{comma} = step({state(lane)}, a{lane}{extra})"
 
     def take(lane: int, fresh: list[str]) -> list[str]:
         """Lane ``lane`` takes row ``nxt``, or goes idle when none is left."""
@@ -629,7 +659,7 @@ def env_kernels_source(
     def kernel(name, args, result, returns, empty, fresh, advance) -> list[str]:
         """``fresh``: what a lane resets when it takes a row (besides its state, row, count)."""
         lines = [
-            "@njit(cache=True, nogil=True, fastmath=True)",
+            _JIT,
             f"def {name}(flat, shift, scale, s_0, {args}):",
             "    n = s_0.shape[0]",
             *_indent(result, 4),
@@ -643,7 +673,10 @@ def env_kernels_source(
             reset = [v.format(l=lane) for v in fresh]
             lines += _indent([*(f"s{lane}_{k} = 0.0" for k in range(d)), f"t{lane} = 0", *reset], 4)
             lines += _indent(take(lane, reset), 4)
-        lines += ["    while live > 0:", *_indent(greedy, 8)]
+        lines += ["    while live > 0:"]
+        if prepared:  # idle lanes too: their (stale) state costs a call, not a branch
+            lines += [f"        p{lane} = prepare({state(lane)})" for lane in range(lanes)]
+        lines += _indent(greedy, 8)
         for lane in range(lanes):
             lines += [f"        if r{lane} >= 0:", *_indent(advance(lane), 12)]
         lines += [f"    return {returns}"]
@@ -686,9 +719,9 @@ def env_kernels_source(
         ["lengths = np.full(n, steps, np.int64)", "terminated = np.zeros(n, np.bool_)"],
         "lengths, terminated", "steps <= 0", [], episode_step,
     )  # fmt: skip
-    setup1, greedy1 = greedy_lines(d, n_a, act, n_h, head, 1)
+    setup1, greedy1 = greedy_lines(d, n_a, act, n_h, head, 1, identity)
     actions = [
-        "@njit(cache=True, nogil=True, fastmath=True)",
+        _JIT,
         "def actions(flat, shift, scale, s):",
         "    out = np.empty(s.shape[0], np.int64)",
         *_indent(setup1, 4),
@@ -711,36 +744,50 @@ def _import_line(fn, alias: str) -> str:
 
 @functools.cache
 def for_env(
-    env: Env, act: int = RELU, n_h: int = 64, head: int = ACTION_INPUT, lanes: int = LANES
+    env: Env,
+    act: int = RELU,
+    n_h: int = 64,
+    head: int = ACTION_INPUT,
+    lanes: int = LANES,
+    identity: bool = False,
 ) -> EnvKernels:
     """The kernels that run ``env``'s compiled equations under the greedy policy of a network with
-    activation ``act``, ``n_h`` hidden units and head ``head`` (:func:`env_kernels_source`),
-    generated once per shape and cached on disk by numba:
+    activation ``act``, ``n_h`` hidden units and head ``head`` (:func:`env_kernels_source`;
+    ``identity``: the network has no input normaliser, its ``shift``, ``scale`` arguments are
+    not read), generated once per shape and cached on disk by numba, on the env's
+    ``jit_prepare`` / ``jit_step_prepared`` where it has them:
 
     * ``rollout(flat, shift, scale, s_0, horizon, gamma)``: Eq. 4, each row stopping at its own
       termination (the sum and the discount in plain IEEE arithmetic), ``lanes`` rows at a time;
     * ``episodes(flat, shift, scale, s_0, steps)``: episode lengths and termination flags;
     * ``actions(flat, shift, scale, s)``: the greedy action of each state.
     """
-    fns = (env.jit_step, env.jit_reward, env.jit_terminal)
+    prepared = env.jit_prepare is not None
+    fns = {
+        "step": env.jit_step_prepared if prepared else env.jit_step,
+        "reward": env.jit_reward,
+        "terminal": env.jit_terminal,
+        **({"prepare": env.jit_prepare} if prepared else {}),
+    }
     source = (
         _HEADER
         + f"from {__name__} import _discounted_sum as discounted_sum, _product as product\n"
-        + "".join(
-            _import_line(f, a) for f, a in zip(fns, ("step", "reward", "terminal"), strict=True)
-        )
+        + "".join(_import_line(f, alias) for alias, f in fns.items())
         + "\n\n"
-        + env_kernels_source(env.state_dim, env.n_actions, act, n_h, head, lanes)
+        + env_kernels_source(
+            env.state_dim, env.n_actions, act, n_h, head, lanes, identity, prepared
+        )
     )
-    deps = tuple(dict.fromkeys(f.py_func.__module__ for f in fns))
-    module = _generated(f"{env.name}_{act}_{n_h}_{head}_{lanes}", source, deps)
+    deps = tuple(dict.fromkeys(f.py_func.__module__ for f in fns.values()))
+    module = _generated(f"{env.name}_{act}_{n_h}_{head}_{lanes}_{int(identity)}", source, deps)
     return EnvKernels(rollout=module.rollout, episodes=module.episodes, actions=module.actions)
 
 
 def _kernels(env: Env, net: QNetwork) -> tuple[EnvKernels, tuple]:
     """``env``'s kernels for ``net``'s activation and the network's leading arguments."""
     _, _, act, n_h, head = _shape(net)
-    return for_env(env, act, n_h, head), (net.flat.numpy(), *_input_map(net))
+    kernels = for_env(env, act, n_h, head, identity=net.normalizer is None)
+    return kernels, (net.flat.numpy(), *_input_map(net))
 
 
 def rollout_values(

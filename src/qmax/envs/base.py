@@ -75,6 +75,13 @@ class Env:
     jit_step: Any
     jit_reward: Any
     jit_terminal: Any
+    # optional split of jit_step for the kernels: prepare(*s) -> a tuple of what the step needs
+    # that does not depend on the action (cart-pole: sin and cos of the pole angle), computed for
+    # every lane before the greedy pass (the libm calls together, outside the vector code), and
+    # step_prepared(*s, a, p) -> the next state, with step(*s, a) == step_prepared(*s, a,
+    # prepare(*s)) bit for bit. None: the kernels call jit_step
+    jit_prepare: Any = None
+    jit_step_prepared: Any = None
     # Gymnasium observation -> internal state, for an exported controller: the name of a
     # conversion in qmax.controller (``identity``: the observation is the state, as float32)
     observation: str = "identity"

@@ -82,11 +82,16 @@ def reset_states(n: int, generator: torch.Generator) -> torch.Tensor:
 
 # -- compiled twins (numba): one state as 4 floats, the next state returned as a tuple -----------
 @njit(cache=True, nogil=True, fastmath=False)
-def step_nb(x, x_dot, theta, theta_dot, a):
-    """:func:`step` for one state: ``(x, x_dot, theta, theta_dot)`` of the next."""
+def prepare_nb(x, x_dot, theta, theta_dot):
+    """What :func:`step_prepared_nb` needs that no action changes: ``(sin theta, cos theta)``."""
+    return math.sin(theta), math.cos(theta)
+
+
+@njit(cache=True, nogil=True, fastmath=False)
+def step_prepared_nb(x, x_dot, theta, theta_dot, a, prepared):
+    """:func:`step` for one state, given ``prepared = prepare_nb(state)``: the next state."""
+    sintheta, costheta = prepared
     force = FORCE_MAG if a == 1 else -FORCE_MAG
-    costheta = math.cos(theta)
-    sintheta = math.sin(theta)
     temp = (force + POLEMASS_LENGTH * (theta_dot * theta_dot) * sintheta) / TOTAL_MASS
     thetaacc = (GRAVITY * sintheta - costheta * temp) / (
         HALF_LENGTH * (4.0 / 3.0 - MASS_POLE * (costheta * costheta) / TOTAL_MASS)
@@ -98,6 +103,13 @@ def step_nb(x, x_dot, theta, theta_dot, a):
         theta + TAU * theta_dot,
         theta_dot + TAU * thetaacc,
     )
+
+
+@njit(cache=True, nogil=True, fastmath=False)
+def step_nb(x, x_dot, theta, theta_dot, a):
+    """:func:`step` for one state: ``(x, x_dot, theta, theta_dot)`` of the next."""
+    prepared = prepare_nb(x, x_dot, theta, theta_dot)
+    return step_prepared_nb(x, x_dot, theta, theta_dot, a, prepared)
 
 
 @njit(cache=True, nogil=True, fastmath=False)
@@ -141,5 +153,7 @@ ENV = Env(
     set_state=_set_state,
     jit_step=step_nb,
     jit_reward=reward_nb,
+    jit_prepare=prepare_nb,
+    jit_step_prepared=step_prepared_nb,
     jit_terminal=terminal_nb,
 )
