@@ -293,7 +293,10 @@ def test_numba_twins_agree_with_torch(name):
     assert (env.jit_prepare is None) == (env.jit_step_prepared is None)
     if env.jit_prepare is not None:
         split = np.array(
-            [env.jit_step_prepared(*s, int(a), env.jit_prepare(*s)) for s, a in zip(states, actions)]
+            [
+                env.jit_step_prepared(*s, int(a), env.jit_prepare(*s))
+                for s, a in zip(states, actions, strict=True)
+            ]
         )
         np.testing.assert_array_equal(split, jit)
 

@@ -131,6 +131,43 @@ def test_lanes_give_each_row_what_it_gets_alone(name):
     assert not zero_len.any() and not zero_ended.any()
 
 
+@pytest.mark.parametrize("name", ENV_NAMES)
+def test_a_floor_stops_rows_only_where_the_running_max_keeps_its_value(name):
+    """rollout_values(..., floor): a row may come back -inf, and only where its value cannot
+    exceed its floor (the env's reward bound); max(floor, .) is then bit for bit the same."""
+    env = envs.get(name)
+    net = net_for(env)
+    s = spread_states(env, 400, 5, widen=20.0 if name == "acrobot" else 2.0)
+    v = kernels.rollout_values(env, net, s, 150, 0.99)
+    assert env.reward_max is not None
+    g = torch.Generator().manual_seed(1)
+    shifts = (torch.rand(len(s), generator=g, dtype=torch.float64) - 0.5) * 2.0
+    pruned = 0
+    for floor in (
+        v - 1,
+        v - 1e-12,
+        v,
+        v + 1e-12,
+        v + 0.5,
+        v + 50 * shifts,
+        v.max() + 0 * v,
+        v + 100,
+    ):
+        out = kernels.rollout_values(env, net, s, 150, 0.99, floor=floor)
+        kept = out != -torch.inf
+        assert torch.equal(out[kept], v[kept])  # a row either runs to its end or gives -inf
+        assert torch.equal(torch.maximum(floor, out), torch.maximum(floor, v))
+        pruned += int((~kept).sum())
+    assert pruned > len(s) // 2  # the bound does stop rows
+    never = kernels.rollout_values(env, net, s, 150, 0.99, floor=torch.full_like(v, -torch.inf))
+    assert torch.equal(never, v)
+    always = kernels.rollout_values(env, net, s, 150, 0.99, floor=torch.full_like(v, torch.inf))
+    _, first_step_ends = kernels.episode_lengths(env, net, s, 1)
+    assert torch.equal(always != -torch.inf, first_step_ends)  # the others stop at once
+    nan = kernels.rollout_values(env, net, s, 150, 0.99, floor=torch.full_like(v, torch.nan))
+    assert torch.equal(nan, v)  # no floor
+
+
 def constant_action_net(env, action: int) -> QNetwork:
     """A network whose greedy action is ``action`` everywhere (Q grows with the action input for
     the last action, shrinks for the first; hidden units see only the action input)."""

@@ -59,8 +59,20 @@ def test_model_survival_is_logged_where_it_is_more_than_the_evaluation(max_run, 
         assert with_it.metrics["time_survival_s"] >= 0.0
         assert_same_results(with_it, without)  # it draws nothing from any random stream
     pick = lambda *o: ex.survival_logged(typed_config(*o))  # noqa: E731
-    assert not pick() and pick("eval.survival=true") and not pick("eval=none", "eval.survival=false")
+    assert (
+        not pick() and pick("eval.survival=true") and not pick("eval=none", "eval.survival=false")
+    )
     assert pick("dynamics=learned") and pick("eval=none")  # auto: where it is the offline metric
+
+
+@pytest.mark.parametrize("actions", ["data", "all"])
+def test_max_mode_rollouts_stopped_at_the_running_max_change_no_number(small_data, actions):
+    """With the env's reward bound, max mode stops the probe's rollouts (and all-action targets'
+    other actions') once they cannot exceed m_{i-1}: the results equal those without the bound."""
+    unbounded = dataclasses.replace(cartpole.ENV, reward_max=None)
+    extra = ("mode=max", "seed=1", f"targets.actions={actions}", "iterations=4")
+    for a, b in zip(run(small_data, *extra), run(small_data, *extra, env=unbounded), strict=True):
+        assert_same_results(a, b)
 
 
 def test_results_have_the_documented_shape(max_run):

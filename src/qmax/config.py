@@ -110,7 +110,9 @@ class EvalConfig:
     seed: int | None = None  # None only without a simulator
     probe_points: int = MISSING
     probe_all: bool = MISSING  # true: the probe's targets at every iteration in every mode
-    survival: bool | None = None  # model_survival: None (auto): only where it is more than the evaluation again (see survival_logged); true / false: always / never
+    # model_survival: None (auto) only where it is more than the evaluation again
+    # (qmax.experiment.survival_logged); true / false: always / never
+    survival: bool | None = None
 
 
 @dataclass

@@ -122,11 +122,21 @@ def state_rows(idx: torch.Tensor, n: int, n_actions: int) -> torch.Tensor:
 
 
 def greedy_rollout_values(
-    model: Model, net: QNetwork, s_0: torch.Tensor, rollout: RolloutConfig, backend: str
+    model: Model,
+    net: QNetwork,
+    s_0: torch.Tensor,
+    rollout: RolloutConfig,
+    backend: str,
+    floor: torch.Tensor | None = None,
 ) -> torch.Tensor:
-    """``V_MB^{greedy(net)}(s_0)`` (Eq. 4), through the compiled kernel where it applies."""
+    """``V_MB^{greedy(net)}(s_0)`` (Eq. 4), through the compiled kernel where it applies. With
+    ``floor`` (N,), a row's value may come back as ``-inf`` where it cannot exceed its floor
+    (the compiled kernel on an env with a reward bound stops such rows early; the running max
+    ``max(floor, v)`` is the same either way)."""
     if backend == "numba" and kernels.applies(net, model):
-        return kernels.rollout_values(model.env, net, s_0, rollout.horizon, rollout.gamma)
+        return kernels.rollout_values(
+            model.env, net, s_0, rollout.horizon, rollout.gamma, floor=floor
+        )
     if hasattr(model, "rollout_values"):  # a model with its own rollouts (qmax.learned ensembles)
         return model.rollout_values(net.greedy, s_0, rollout.horizon, rollout.gamma)
     return rollout_values(model, net.greedy, s_0, rollout.horizon, rollout.gamma)
@@ -162,6 +172,19 @@ def model_survival(
     return summarise(*greedy_episodes(step, net, starts, steps, backend), env.success).success_rate
 
 
+def max_floor(m_prev: torch.Tensor | None, keep: torch.Tensor | None = None) -> torch.Tensor | None:
+    """The floor below which max mode needs no rollout value (:func:`greedy_rollout_values`):
+    the running max ``m_{i-1}`` (None before the first iteration), with ``-inf`` at the rows
+    ``keep`` whose own value is needed (the logged rows of all-action targets: ``policy_value``)."""
+    if m_prev is None:
+        return None
+    if keep is None:
+        return m_prev
+    floor = m_prev.clone()
+    floor[keep] = -math.inf
+    return floor
+
+
 def survival_logged(cfg: QmaxConfig) -> bool:
     """Whether the runs log ``model_survival``: ``eval.survival`` when set; when null (the default),
     only where it says more than the success rate: a learned model (``dynamics=learned``), or no
@@ -174,12 +197,19 @@ def survival_logged(cfg: QmaxConfig) -> bool:
 
 
 def next_state_values(
-    model: Model, net: QNetwork, tr: Transitions, rollout: RolloutConfig, backend: str
+    model: Model,
+    net: QNetwork,
+    tr: Transitions,
+    rollout: RolloutConfig,
+    backend: str,
+    floor: torch.Tensor | None = None,
 ) -> torch.Tensor:
-    """``v_i = V_MB^{pi_i}(s_tp1)`` on the non-terminal rows, 0 on the terminal ones. (N,)."""
+    """``v_i = V_MB^{pi_i}(s_tp1)`` on the non-terminal rows, 0 on the terminal ones. (N,).
+    ``floor`` (N,): see :func:`greedy_rollout_values` (max mode passes its running max)."""
     v = torch.zeros(len(tr), dtype=torch.float64)
     live = ~tr.terminal_t
-    v[live] = greedy_rollout_values(model, net, tr.s_tp1[live], rollout, backend)
+    low = None if floor is None else floor[live]
+    v[live] = greedy_rollout_values(model, net, tr.s_tp1[live], rollout, backend, low)
     return v
 
 
@@ -378,13 +408,24 @@ def run_loop(
         t_start = time.perf_counter()
         t0 = time.perf_counter()
         pnet = policy_network()  # pi_i = greedy(pnet)
-        v_rows = next_state_values(model, pnet, rows, rollout, backend)
+        # max mode: v_i counts only through max(m_{i-1}, v_i), except on the logged transitions
+        # (policy_value): the other actions' rows (all-action targets) and the probe's rollouts
+        # may stop where they cannot exceed m_{i-1}
+        floor = max_floor(m_data, logged) if mode == "max" and logged is not None else None
+        v_rows = next_state_values(model, pnet, rows, rollout, backend, floor)
         v = v_rows if logged is None else v_rows[logged]  # the logged transitions' v_i
         # the probe's targets: max mode's running max needs them at every iteration, fqi's cost
         # no rollout, baseline's only where they are logged (probe_iterations)
         probe_now = mode != "baseline" or i in probed
         v_probe = (
-            next_state_values(model, pnet, probe_tr, rollout, backend)
+            next_state_values(
+                model,
+                pnet,
+                probe_tr,
+                rollout,
+                backend,
+                max_floor(m_probe) if mode == "max" else None,
+            )
             if mode != "fqi" and probe_now
             else None
         )

@@ -12,6 +12,10 @@ definition; these kernels compute the same things without per-op overhead:
   - ``rollout(flat, shift, scale, s_0, horizon, gamma)``: Eq. 4,
     ``V_MB^pi(s) = sum_{k=0}^{K-1} gamma^k R(s_k, pi(s_k), s_{k+1})``, termination absorbing
     (the reward into a terminal state counts, nothing after it);
+  - ``rollout_above(flat, shift, scale, s_0, horizon, gamma, floor, reward_max)``: the same
+    and a flag per row: a row stops (flagged, its value left at 0) once its value cannot
+    exceed ``floor[row]`` (finite) even if every later reward were ``reward_max`` (>= 0; max
+    mode's running max: ``max(m, V) = m`` then);
   - ``episodes(flat, shift, scale, s_0, steps)``: the evaluator's episode lengths (steps until
     termination, capped at ``steps``) and whether each episode terminated;
   - ``actions(flat, shift, scale, s)``: the greedy actions.
@@ -394,7 +398,9 @@ def fit_epoch_kernel(n_in: int, n_h: int, act: int, head: int = ACTION_INPUT, n_
     ]
     source = (
         _HEADER
-        + "\n" + _JIT + "\n"
+        + "\n"
+        + _JIT
+        + "\n"
         + "\n".join(body)
         + "\n\n\n"
         + _mse_source(n_s, n_h, act, per_action, n_a)
@@ -585,6 +591,7 @@ class EnvKernels:
     """The compiled rollout and episode kernels of one environment (see the module docstring)."""
 
     rollout: object
+    rollout_above: object  # rollout, and which rows stopped where they could not exceed a floor
     episodes: object
     actions: object  # greedy(net) on a batch of states
 
@@ -682,8 +689,15 @@ def env_kernels_source(
         lines += [f"    return {returns}"]
         return lines
 
-    def rollout_step(lane: int) -> list[str]:
-        # V_MB = sum_k gamma^k R(s_k, a_k, s_{k+1}), the sum and the discount in IEEE arithmetic
+    def rollout_step(lane: int, floor: bool = False) -> list[str]:
+        # V_MB = sum_k gamma^k R(s_k, a_k, s_{k+1}), the sum and the discount in IEEE arithmetic;
+        # with a floor (rollout_above), a row also stops once even the best rewards from here on
+        # (reward_max gamma^t + ... + reward_max gamma^(K-1) = reward_max tail[t]) cannot lift
+        # its value above its floor (finite: fast-math assumes no inf; the margin covers the
+        # sums' rounding)
+        fresh = [f"v{lane} = 0.0", f"g{lane} = 1.0"]
+        below = f"v{lane} + reward_max * tail[t{lane}] < floor[r{lane}] - 1e-9 * (1.0 + abs(floor[r{lane}]))"
+        stop = [f"elif {below}:", f"    stopped[r{lane}] = True", *_indent(take(lane, fresh), 4)]
         return [
             step_call(lane),
             f"v{lane} = discounted_sum(v{lane}, g{lane}, reward({state(lane)}, a{lane}, {state(lane, 'n')}))",
@@ -691,7 +705,8 @@ def env_kernels_source(
             f"t{lane} += 1",
             f"if terminal({state(lane, 'n')}) or t{lane} == horizon:",
             f"    out[r{lane}] = v{lane}",
-            *_indent(take(lane, [f"v{lane} = 0.0", f"g{lane} = 1.0"]), 4),
+            *_indent(take(lane, fresh), 4),
+            *(stop if floor else []),
             "else:",
             f"    {state(lane)} = {state(lane, 'n')}",
         ]  # fmt: skip
@@ -714,6 +729,20 @@ def env_kernels_source(
         "rollout", "horizon, gamma", ["out = np.zeros(n, np.float64)"], "out", "horizon <= 0",
         ["v{l} = 0.0", "g{l} = 1.0"], rollout_step,
     )  # fmt: skip
+    tail = [  # tail[t] = gamma^t + ... + gamma^(K-1), the discounts by the rollout's own product
+        "out = np.zeros(n, np.float64)",
+        "stopped = np.zeros(n, np.bool_)",
+        "tail = np.zeros(max(horizon, 0) + 1, np.float64)",
+        "disc = np.ones(max(horizon, 0), np.float64)",
+        "for k in range(1, horizon):",
+        "    disc[k] = product(disc[k - 1], gamma)",
+        "for k in range(horizon - 1, -1, -1):",
+        "    tail[k] = tail[k + 1] + disc[k]",
+    ]
+    rollout_above = kernel(
+        "rollout_above", "horizon, gamma, floor, reward_max", tail, "out, stopped", "horizon <= 0",
+        ["v{l} = 0.0", "g{l} = 1.0"], functools.partial(rollout_step, floor=True),
+    )  # fmt: skip
     episodes = kernel(
         "episodes", "steps",
         ["lengths = np.full(n, steps, np.int64)", "terminated = np.zeros(n, np.bool_)"],
@@ -731,7 +760,8 @@ def env_kernels_source(
         "        out[r] = a0",
         "    return out",
     ]
-    return "\n\n".join("\n".join(k) for k in (rollout, episodes, actions)) + "\n"
+    kernels = (rollout, rollout_above, episodes, actions)
+    return "\n\n".join("\n".join(k) for k in kernels) + "\n"
 
 
 def _import_line(fn, alias: str) -> str:
@@ -780,7 +810,12 @@ def for_env(
     )
     deps = tuple(dict.fromkeys(f.py_func.__module__ for f in fns.values()))
     module = _generated(f"{env.name}_{act}_{n_h}_{head}_{lanes}_{int(identity)}", source, deps)
-    return EnvKernels(rollout=module.rollout, episodes=module.episodes, actions=module.actions)
+    return EnvKernels(
+        rollout=module.rollout,
+        rollout_above=module.rollout_above,
+        episodes=module.episodes,
+        actions=module.actions,
+    )
 
 
 def _kernels(env: Env, net: QNetwork) -> tuple[EnvKernels, tuple]:
@@ -790,13 +825,36 @@ def _kernels(env: Env, net: QNetwork) -> tuple[EnvKernels, tuple]:
     return kernels, (net.flat.numpy(), *_input_map(net))
 
 
+FLOOR_CAP = 1e300  # |floor| beyond this is clipped to it (the kernel's arithmetic stays finite)
+
+
 def rollout_values(
-    env: Env, net: QNetwork, s_0: torch.Tensor, horizon: int, gamma: float
+    env: Env,
+    net: QNetwork,
+    s_0: torch.Tensor,
+    horizon: int,
+    gamma: float,
+    floor: torch.Tensor | None = None,
 ) -> torch.Tensor:
-    """``V_MB^pi(s_0)`` of ``pi = greedy(net)`` on ``env``'s equations: (N, d) -> (N,) float64."""
+    """``V_MB^pi(s_0)`` of ``pi = greedy(net)`` on ``env``'s equations: (N, d) -> (N,) float64.
+
+    With ``floor`` (N,) and an env that bounds its reward (:attr:`Env.reward_max`), a row whose
+    value cannot exceed its floor gives ``-inf`` as soon as that is certain (``rollout_above``):
+    ``max(floor, value)`` is unchanged, and max mode's running max needs nothing else."""
     ker, args = _kernels(env, net)
     s = np.ascontiguousarray(s_0.numpy())
-    return torch.from_numpy(ker.rollout(*args, s, horizon, gamma))
+    if floor is None or env.reward_max is None:
+        return torch.from_numpy(ker.rollout(*args, s, horizon, gamma))
+    # the kernel is fast-math, which assumes finite numbers: no floor (-inf, nan) is -FLOOR_CAP
+    low = np.nan_to_num(floor.numpy().astype(np.float64), nan=-FLOOR_CAP).clip(
+        -FLOOR_CAP, FLOOR_CAP
+    )
+    # the rest of a row's value is at most reward_max (tail[t]) where the rewards are positive;
+    # where they are not, termination may end the sum at once: at most 0
+    best = max(env.reward_max, 0.0)
+    out, stopped = ker.rollout_above(*args, s, horizon, gamma, low, best)
+    out[stopped] = -np.inf
+    return torch.from_numpy(out)
 
 
 def episode_lengths(

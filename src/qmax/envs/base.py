@@ -82,6 +82,9 @@ class Env:
     # prepare(*s)) bit for bit. None: the kernels call jit_step
     jit_prepare: Any = None
     jit_step_prepared: Any = None
+    # an upper bound of the reward of any transition (None: none known). It lets max mode stop a
+    # rollout whose value can no longer exceed the running max (the same numbers, fewer steps)
+    reward_max: float | None = None
     # Gymnasium observation -> internal state, for an exported controller: the name of a
     # conversion in qmax.controller (``identity``: the observation is the state, as float32)
     observation: str = "identity"

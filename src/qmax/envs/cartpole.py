@@ -156,4 +156,5 @@ ENV = Env(
     jit_prepare=prepare_nb,
     jit_step_prepared=step_prepared_nb,
     jit_terminal=terminal_nb,
+    reward_max=1.0,  # the paper's reward: 1 at the origin, less elsewhere
 )

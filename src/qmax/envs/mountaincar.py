@@ -118,4 +118,5 @@ ENV = Env(
     jit_step=step_nb,
     jit_reward=reward_nb,
     jit_terminal=terminal_nb,
+    reward_max=-1.0,  # -1 on every step
 )
