@@ -236,6 +236,29 @@ def test_fit_kernel_follows_the_torch_fit(activation):
     assert numba_r.val_mse < 0.75 * float(((y[va] - y[tr].mean()) ** 2).mean())  # it did learn
 
 
+@pytest.mark.parametrize("activation", ["relu", "tanh"])
+def test_fit_epoch_of_rows_together_is_the_row_by_row_epoch_bit_for_bit(activation):
+    """kernels.FIT_ROWS rows share one pass over the gradient: the same sums in the same order."""
+    net = net_for(envs.get("cartpole"), activation, hidden=(16,))
+    g = torch.Generator().manual_seed(4)
+    x = inputs(
+        spread_states(envs.get("cartpole"), 203, 6), torch.randint(0, 2, (203,), generator=g)
+    )
+    x, y = x.numpy(), torch.rand(203, generator=g).float().numpy() * 10
+    act = kernels.RELU if activation == "relu" else kernels.TANH
+    results = []
+    for rows in (1, kernels.FIT_ROWS, 3):
+        epoch, _ = kernels.fit_epoch_kernel(5, 16, act, kernels.ACTION_INPUT, 1, rows)
+        flat = net.flat.numpy().copy()
+        grad, m, v, t = np.zeros_like(flat), np.zeros_like(flat), np.zeros_like(flat), 0
+        for _ in range(3):  # batches of 50: 2 rows left over in each, 3 in the last (203 rows)
+            perm = torch.randperm(203, generator=torch.Generator().manual_seed(t)).numpy()
+            t = epoch(flat, grad, m, v, t, x, y, perm, 50, 0.01, 0.9, 0.999, 1e-8)
+        results.append(flat)
+    assert not np.array_equal(results[0], net.flat.numpy())  # it trained
+    assert np.array_equal(results[0], results[1]) and np.array_equal(results[0], results[2])
+
+
 def test_unknown_backend_is_refused():
     net = QNetwork((4,), "relu", torch.Generator().manual_seed(0), **CARTPOLE_SHAPE)
     x = torch.zeros(10, 5)

@@ -292,7 +292,14 @@ def _activation(act: int, x: str) -> str:
 
 
 @functools.cache
-def fit_epoch_kernel(n_in: int, n_h: int, act: int, head: int = ACTION_INPUT, n_a: int = 1):
+def fit_epoch_kernel(
+    n_in: int,
+    n_h: int,
+    act: int,
+    head: int = ACTION_INPUT,
+    n_a: int = 1,
+    rows: int = 0,
+):
     """The compiled epoch of mini-batch Adam on the MSE for a one-hidden-layer network with
     ``n_in`` input columns ``x = [s, a]`` and ``n_h`` hidden units, and its validation loss, as
     ``(epoch, mse)``: ``epoch(flat, grad, m, v, t, x, y, perm, batch_size, lr, beta1, beta2, eps)
@@ -309,9 +316,13 @@ def fit_epoch_kernel(n_in: int, n_h: int, act: int, head: int = ACTION_INPUT, n_
     outputs) sums ``k`` over the state columns only, and ``w2``, ``b2`` are the logged action's
     column ``W2_{., a}``, ``b2_a`` (``a`` = the last column of ``x``). Generated for the shape so
     that a row's inputs are scalars and each pass over ``j`` vectorises (float32, fast-math: the
-    sum over ``j`` runs in the vector's lanes, so a fit agrees with torch's to rounding).
+    sum over ``j`` runs in the vector's lanes, so a fit agrees with torch's to rounding). With
+    the action-input head, ``rows`` rows (0: :data:`FIT_ROWS`) share one pass that adds their
+    gradients, in the rows' order: bit for bit the epoch of ``rows=1`` (row by row).
     """
     per_action = head == PER_ACTION
+    # rows whose gradients one pass adds (the action-input head; 0: FIT_ROWS, 1: row by row)
+    rows = 1 if per_action else rows or FIT_ROWS
     n_s = n_in - 1 if per_action else n_in  # the columns that are first-layer inputs
     xs = [f"x{k}" for k in range(n_s)]
     relu = act == RELU
@@ -344,12 +355,47 @@ def fit_epoch_kernel(n_in: int, n_h: int, act: int, head: int = ACTION_INPUT, n_
         lines += [f"    grad[{k} * n_h + j] += {xk} * dz" for k, xk in enumerate(xs)]
         return lines
 
+    def fused(rows_n: int) -> list[str]:
+        """``rows_n`` rows of the batch at once (the action-input head): each row's forward is
+        the single row's loop, then one pass over ``j`` adds every row's gradient to each
+        parameter, row after row, through ``fma_rows`` / ``add_rows`` (only ``contract``
+        fast-math: ``((g + a_0 b_0) + a_1 b_1) + ...``, each product fused into its add, as the
+        single row's ``g += a b``): the same sums in the same order, so the same numbers, with
+        a quarter of the loads and stores of the gradient."""
+        share = lambda t: " + ".join(  # noqa: E731
+            ["flat[o_b1 + j]", *(f"{xk}_{t} * flat[{k} * n_h + j]" for k, xk in enumerate(xs))]
+        )
+        h = _activation(act, "zj")
+        lines = []
+        for t in range(rows_n):
+            lines += [f"r_{t} = perm[start + bi + {t}]"]
+            lines += [f"{xk}_{t} = x[r_{t}, {k}]" for k, xk in enumerate(xs)]
+            lines += [f"q_{t} = flat[o_b2]", "for j in range(n_h):", f"    zj = {share(t)}"]
+            lines += [f"    z_{t}[j] = zj", f"    q_{t} += ({h}) * flat[o_w2 + j]"]
+            lines += [f"dq_{t} = (q_{t} - y[r_{t}]) * scale"]
+        each = lambda fmt: ", ".join(fmt.format(t=t) for t in range(rows_n))  # noqa: E731
+        lines += [f"grad[o_b2] = add_rows(grad[o_b2], {each('dq_{t}')})"]
+        lines += ["for j in range(n_h):", "    w2j = flat[o_w2 + j]"]
+        for t in range(rows_n):
+            lines += [f"    zj = z_{t}[j]", f"    h_{t} = {h}"]
+            if relu:
+                lines += [f"    d_{t} = dq_{t} * w2j if zj > np.float32(0.0) else np.float32(0.0)"]
+            else:
+                lines += [f"    d_{t} = dq_{t} * w2j * (np.float32(1.0) - h_{t} * h_{t})"]
+        lines += [f"    grad[o_w2 + j] = fma_rows(grad[o_w2 + j], {each('dq_{t}, h_{t}')})"]
+        lines += [f"    grad[o_b1 + j] = add_rows(grad[o_b1 + j], {each('d_{t}')})"]
+        lines += [
+            f"    grad[{k} * n_h + j] = fma_rows(grad[{k} * n_h + j], {each(xk + '_{t}, d_{t}')})"
+            for k, xk in enumerate(xs)
+        ]
+        return lines
+
     if per_action:  # branch on the logged action (the last one takes any other value)
-        rows = []
+        row_lines = []
         for a in range(n_a):
             test = "if" if a == 0 else "elif"
-            rows += [f"{test} a == {a}:" if a < n_a - 1 else "else:", *_indent(row(a), 4)]
-        rows = [f"a = int(x[r, {n_s}])", *rows]
+            row_lines += [f"{test} a == {a}:" if a < n_a - 1 else "else:", *_indent(row(a), 4)]
+        row_lines = [f"a = int(x[r, {n_s}])", *row_lines]
         transpose = [
             f"for a in range({n_a}):",
             "    for j in range(n_h):",
@@ -362,7 +408,7 @@ def fit_epoch_kernel(n_in: int, n_h: int, act: int, head: int = ACTION_INPUT, n_
             f"        grad[o_w2 + j * {n_a} + a] = g2_t[a * n_h + j]",
         ]
     else:
-        rows, transpose, untranspose = row(0), [], []
+        row_lines, transpose, untranspose = row(0), [], []
     body = [
         "def epoch(flat, grad, m, v, t, x, y, perm, batch_size, lr, beta1, beta2, eps):",
         f"    n_h = {n_h}",
@@ -371,6 +417,7 @@ def fit_epoch_kernel(n_in: int, n_h: int, act: int, head: int = ACTION_INPUT, n_
         f"    o_b2 = o_w2 + n_h * {n_a if per_action else 1}",
         f"    n_par = o_b2 + {n_a if per_action else 1}",
         "    z = np.empty(n_h, np.float32)",
+        *(f"    z_{t} = np.empty(n_h, np.float32)" for t in range(rows if rows > 1 else 0)),
         f"    w2_t = np.empty({n_a if per_action else 0} * n_h, np.float32)",
         f"    g2_t = np.empty({n_a if per_action else 0} * n_h, np.float32)",
         "    n = perm.shape[0]",
@@ -380,10 +427,16 @@ def fit_epoch_kernel(n_in: int, n_h: int, act: int, head: int = ACTION_INPUT, n_
         "        for p in range(n_par):",
         "            grad[p] = np.float32(0.0)",
         *_indent(transpose, 8),
-        "        for bi in range(nb):",
+        *(
+            [f"        for bi in range(0, nb - {rows - 1}, {rows}):"]
+            + _indent(fused(rows), 12)
+            + [f"        for bi in range(nb - nb % {rows}, nb):"]
+            if rows > 1
+            else ["        for bi in range(nb):"]
+        ),
         "            r = perm[start + bi]",
         *(f"            {xk} = x[r, {k}]" for k, xk in enumerate(xs)),
-        *_indent(rows, 12),
+        *_indent(row_lines, 12),
         *_indent(untranspose, 8),
         "        t += 1",
         "        bc1 = 1.0 - beta1**t",
@@ -398,6 +451,7 @@ def fit_epoch_kernel(n_in: int, n_h: int, act: int, head: int = ACTION_INPUT, n_
     ]
     source = (
         _HEADER
+        + (_rows_helpers(rows) if rows > 1 else "")
         + "\n"
         + _JIT
         + "\n"
@@ -405,8 +459,27 @@ def fit_epoch_kernel(n_in: int, n_h: int, act: int, head: int = ACTION_INPUT, n_
         + "\n\n\n"
         + _mse_source(n_s, n_h, act, per_action, n_a)
     )
-    module = _generated(f"fit_{n_in}_{n_h}_{act}_{head}_{n_a}", source)
+    module = _generated(f"fit_{n_in}_{n_h}_{act}_{head}_{n_a}_{rows}", source)
     return module.epoch, module.mse
+
+
+FIT_ROWS = 4  # rows of a mini-batch whose gradients one pass adds (2-8 measured: 4, 1.8x)
+
+
+def _rows_helpers(n: int) -> str:
+    """``fma_rows(g, a_0, b_0, ..)`` = ``((g + a_0 b_0) + a_1 b_1) + ..`` with each product fused
+    into its add and nothing reordered, and ``add_rows(g, a_0, ..)`` = ``(g + a_0) + a_1 ..`` in
+    IEEE order: the single row's ``g += a b`` / ``g += a``, ``n`` rows in turn."""
+    pairs = ", ".join(f"a{i}, b{i}" for i in range(n))
+    terms = ", ".join(f"a{i}" for i in range(n))
+    fma = "(" * (n - 1) + "g + " + ") + ".join(f"a{i} * b{i}" for i in range(n))
+    add = "(" * (n - 1) + "g + " + ") + ".join(f"a{i}" for i in range(n))
+    return (
+        '\n@njit(cache=True, nogil=True, fastmath={"contract"})\n'
+        f"def fma_rows(g, {pairs}):\n    return {fma}\n\n\n"
+        "@njit(cache=True, nogil=True, fastmath=False)\n"
+        f"def add_rows(g, {terms}):\n    return {add}\n\n"
+    )
 
 
 def _mse_source(n_s: int, n_h: int, act: int, per_action: bool, n_a: int) -> str:

@@ -7,9 +7,10 @@ the database and experiment are created under a file lock, so that parallel jobs
 
 One live run per config: a run holds a *lease*, the tag ``lease`` = ``{"host", "pid", "time"}``
 (JSON), written when the run is claimed and renewed by a :class:`Heartbeat` thread every
-:data:`LEASE_RENEW_S` seconds and with every iteration's metrics. A RUNNING run's lease is fresh
-(:func:`lease_is_fresh`) while it is younger than :data:`LEASE_TTL_S` and, on this host, its
-process is alive; a launch of the same config leaves a run with a fresh lease alone. A stale
+:data:`LEASE_RENEW_S` seconds (not with every iteration's metrics: in MLflow's SQL store a tag
+costs a fifth of a metrics batch, and iterations come faster than that). A RUNNING run's lease
+is fresh (:func:`lease_is_fresh`) while it is younger than :data:`LEASE_TTL_S` and, on this
+host, its process is alive; a launch of the same config leaves a run with a fresh lease alone. A stale
 lease (SIGKILL, a lost node) is taken over. With a SQLite store, finding and claiming a run
 happen under the store's file lock, so two launches of one config cannot both claim it.
 """
@@ -304,8 +305,8 @@ class RunLog:
         return cls(client, run_id, max((m.step for m in history), default=-1))
 
     def log_iteration(self, step: int, metrics: dict[str, float]) -> None:
-        """All of one iteration's metrics in one call (skipped if a previous attempt logged them),
-        with the lease renewed in the same call."""
+        """All of one iteration's metrics in one call (skipped if a previous attempt logged them);
+        the :class:`Heartbeat` renews the lease."""
         if step <= self.last_logged_step:
             return
         ts = int(time.time() * 1000)
@@ -313,7 +314,6 @@ class RunLog:
             self.client.log_batch,
             self.run_id,
             metrics=[Metric(k, float(v), ts, step) for k, v in metrics.items()],
-            tags=[RunTag(LEASE_TAG, lease_value())],
         )
         self.last_logged_step = step
 
