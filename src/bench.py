@@ -536,14 +536,13 @@ def bench_scaling(fit_epochs: int = 100) -> list[dict]:
                 rows.append(json.loads(out.stdout.strip().splitlines()[-1]))
     print(f"\n===== scaling (cart-pole, a balancing policy, one job, numba) =====\n"
           f"iteration = rollouts of the data's next states and the probe (2 x 10,000) + evaluation "
-          f"(1,000 x 5,000) + model survival (the data's episode starts x 5,000) + {fit_epochs} fit "
-          f"epochs")  # fmt: skip
+          f"(1,000 x 5,000) + {fit_epochs} fit epochs; surv. s: model survival (the data's episode "
+          f"starts x 5,000), not in the iteration: under the true equations it is logged only with "
+          f"eval.survival=true")  # fmt: skip
     print(f"{'rows':>8s} {'K':>6s} {'rollout s':>10s} {'probe s':>8s} {'eval s':>7s} "
           f"{'surv. s':>8s} {'epoch s':>8s} {'iteration s':>12s} {'peak MiB':>9s}")  # fmt: skip
     for r in rows:
-        r["iteration"] = (
-            r["rollout"] + r["probe"] + r["eval"] + r["survival"] + fit_epochs * r["fit_epoch"]
-        )
+        r["iteration"] = r["rollout"] + r["probe"] + r["eval"] + fit_epochs * r["fit_epoch"]
         print(f"{r['size']:8d} {r['horizon']:6d} {r['rollout']:10.2f} {r['probe']:8.2f} "
               f"{r['eval']:7.2f} {r['survival']:8.2f} {r['fit_epoch']:8.4f} {r['iteration']:12.2f} "
               f"{r['peak_mib']:9.0f}")  # fmt: skip
