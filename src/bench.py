@@ -444,8 +444,10 @@ def bench_paths() -> list[dict]:
         secs, means = {}, {}
         for backend in ("numba", "torch"):
             cb = compose_typed([*PATH_WORKLOAD, *overrides, f"backend={backend}"])
-            if backend == "numba":  # compile outside the timing
-                tiny = compose_typed([*PATH_WORKLOAD, *overrides, "iterations=2", "rollout.horizon=3",
+            if backend == "numba":  # compile outside the timing (network.average=n: the policy
+                # network of iteration i has min(i + 1, n) x 64 hidden units, a kernel each)
+                warm = f"iterations={max(2, c.network.average + 1)}"
+                tiny = compose_typed([*PATH_WORKLOAD, *overrides, warm, "rollout.horizon=3",
                                       "eval.steps=3", "fit.max_epochs=1"])  # fmt: skip
                 run_loop(data, tiny, env=env, model=EquationsModel(env))
             results, secs[backend] = timed(
