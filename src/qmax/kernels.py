@@ -326,6 +326,18 @@ def fit_epoch_kernel(
     n_s = n_in - 1 if per_action else n_in  # the columns that are first-layer inputs
     xs = [f"x{k}" for k in range(n_s)]
     relu = act == RELU
+    h = _activation(act, "zj")
+
+    def share(suffix: str = "") -> str:
+        """``z_j = b1_j + sum_k x_k W1_kj`` of the row whose inputs are ``x{k}{suffix}``."""
+        terms = (f"{xk}{suffix} * flat[{k} * n_h + j]" for k, xk in enumerate(xs))
+        return " + ".join(["flat[o_b1 + j]", *terms])
+
+    def dz(dq: str, w2: str, hj: str) -> str:
+        """``dz_j = dq w2_j act'(z_j)`` (relu: ``zj > 0``; tanh: ``1 - h_j^2``)."""
+        if relu:
+            return f"{dq} * {w2} if zj > np.float32(0.0) else np.float32(0.0)"
+        return f"{dq} * {w2} * (np.float32(1.0) - {hj} * {hj})"
 
     def row(a: int) -> list[str]:
         """Forward and gradient of row ``r`` whose output is ``a`` (the per-action head: the
@@ -334,23 +346,15 @@ def fit_epoch_kernel(
         (H, A) row-major, and their gradient is gathered in ``g2_t`` likewise)."""
         w2 = f"w2_t[{a} * n_h + j]" if per_action else "flat[o_w2 + j]"
         g2 = f"g2_t[{a} * n_h + j]" if per_action else "grad[o_w2 + j]"
-        share = " + ".join(
-            ["flat[o_b1 + j]", *(f"{xk} * flat[{k} * n_h + j]" for k, xk in enumerate(xs))]
-        )
-        h = _activation(act, "zj")
         lines = [
             f"q = flat[o_b2 + {a}]",
             "for j in range(n_h):",
-            f"    zj = {share}",
+            f"    zj = {share()}",
             "    z[j] = zj",
         ]
         lines += [f"    q += ({h}) * {w2}", "dq = (q - y[r]) * scale", f"grad[o_b2 + {a}] += dq"]
         lines += ["for j in range(n_h):", "    zj = z[j]"]
-        lines += [f"    hj = {h}"]
-        if relu:
-            lines += [f"    dz = dq * {w2} if zj > np.float32(0.0) else np.float32(0.0)"]
-        else:
-            lines += [f"    dz = dq * {w2} * (np.float32(1.0) - hj * hj)"]
+        lines += [f"    hj = {h}", f"    dz = {dz('dq', w2, 'hj')}"]
         lines += [f"    {g2} += dq * hj", "    grad[o_b1 + j] += dz"]
         lines += [f"    grad[{k} * n_h + j] += {xk} * dz" for k, xk in enumerate(xs)]
         return lines
@@ -362,26 +366,22 @@ def fit_epoch_kernel(
         fast-math: ``((g + a_0 b_0) + a_1 b_1) + ...``, each product fused into its add, as the
         single row's ``g += a b``): the same sums in the same order, so the same numbers, with
         a quarter of the loads and stores of the gradient."""
-        share = lambda t: " + ".join(  # noqa: E731
-            ["flat[o_b1 + j]", *(f"{xk}_{t} * flat[{k} * n_h + j]" for k, xk in enumerate(xs))]
-        )
-        h = _activation(act, "zj")
         lines = []
         for t in range(rows_n):
             lines += [f"r_{t} = perm[start + bi + {t}]"]
             lines += [f"{xk}_{t} = x[r_{t}, {k}]" for k, xk in enumerate(xs)]
-            lines += [f"q_{t} = flat[o_b2]", "for j in range(n_h):", f"    zj = {share(t)}"]
+            lines += [f"q_{t} = flat[o_b2]", "for j in range(n_h):", f"    zj = {share(f'_{t}')}"]
             lines += [f"    z_{t}[j] = zj", f"    q_{t} += ({h}) * flat[o_w2 + j]"]
             lines += [f"dq_{t} = (q_{t} - y[r_{t}]) * scale"]
         each = lambda fmt: ", ".join(fmt.format(t=t) for t in range(rows_n))  # noqa: E731
         lines += [f"grad[o_b2] = add_rows(grad[o_b2], {each('dq_{t}')})"]
         lines += ["for j in range(n_h):", "    w2j = flat[o_w2 + j]"]
         for t in range(rows_n):
-            lines += [f"    zj = z_{t}[j]", f"    h_{t} = {h}"]
-            if relu:
-                lines += [f"    d_{t} = dq_{t} * w2j if zj > np.float32(0.0) else np.float32(0.0)"]
-            else:
-                lines += [f"    d_{t} = dq_{t} * w2j * (np.float32(1.0) - h_{t} * h_{t})"]
+            lines += [
+                f"    zj = z_{t}[j]",
+                f"    h_{t} = {h}",
+                f"    d_{t} = {dz(f'dq_{t}', 'w2j', f'h_{t}')}",
+            ]
         lines += [f"    grad[o_w2 + j] = fma_rows(grad[o_w2 + j], {each('dq_{t}, h_{t}')})"]
         lines += [f"    grad[o_b1 + j] = add_rows(grad[o_b1 + j], {each('d_{t}')})"]
         lines += [
@@ -681,6 +681,9 @@ def _product(a, b):
     return a * b
 
 
+ROLLOUT_FRESH = ("v{l} = 0.0", "g{l} = 1.0")  # a rollout lane's value and discount, per new row
+
+
 def _indent(lines: list[str], n: int) -> list[str]:
     return [" " * n + line for line in lines]
 
@@ -768,7 +771,7 @@ def env_kernels_source(
         # (reward_max gamma^t + ... + reward_max gamma^(K-1) = reward_max tail[t]) cannot lift
         # its value above its floor (finite: fast-math assumes no inf; the margin covers the
         # sums' rounding)
-        fresh = [f"v{lane} = 0.0", f"g{lane} = 1.0"]
+        fresh = [v.format(l=lane) for v in ROLLOUT_FRESH]
         below = f"v{lane} + reward_max * tail[t{lane}] < floor[r{lane}] - 1e-9 * (1.0 + abs(floor[r{lane}]))"
         stop = [f"elif {below}:", f"    stopped[r{lane}] = True", *_indent(take(lane, fresh), 4)]
         return [
@@ -798,12 +801,12 @@ def env_kernels_source(
             f"    {state(lane)} = {state(lane, 'n')}",
         ]
 
+    values = ["out = np.zeros(n, np.float64)"]
     rollout = kernel(
-        "rollout", "horizon, gamma", ["out = np.zeros(n, np.float64)"], "out", "horizon <= 0",
-        ["v{l} = 0.0", "g{l} = 1.0"], rollout_step,
+        "rollout", "horizon, gamma", values, "out", "horizon <= 0", ROLLOUT_FRESH, rollout_step,
     )  # fmt: skip
-    tail = [  # tail[t] = gamma^t + ... + gamma^(K-1), the discounts by the rollout's own product
-        "out = np.zeros(n, np.float64)",
+    above = [  # tail[t] = gamma^t + ... + gamma^(K-1), the discounts by the rollout's own product
+        *values,
         "stopped = np.zeros(n, np.bool_)",
         "tail = np.zeros(max(horizon, 0) + 1, np.float64)",
         "disc = np.ones(max(horizon, 0), np.float64)",
@@ -813,8 +816,8 @@ def env_kernels_source(
         "    tail[k] = tail[k + 1] + disc[k]",
     ]
     rollout_above = kernel(
-        "rollout_above", "horizon, gamma, floor, reward_max", tail, "out, stopped", "horizon <= 0",
-        ["v{l} = 0.0", "g{l} = 1.0"], functools.partial(rollout_step, floor=True),
+        "rollout_above", "horizon, gamma, floor, reward_max", above, "out, stopped", "horizon <= 0",
+        ROLLOUT_FRESH, functools.partial(rollout_step, floor=True),
     )  # fmt: skip
     episodes = kernel(
         "episodes", "steps",
