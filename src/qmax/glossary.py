@@ -1,0 +1,143 @@
+"""Every metric a run logs, with its meaning: the one table the documentation's metric page and
+the analysis's column order are generated from (this module imports nothing).
+
+Names are MLflow metric keys, logged with ``step = iteration``; all are about ``Q_i`` / ``pi_i``
+unless they say otherwise. A name ending in ``_*`` stands for one metric per state variable
+(``_x``, ``_theta``, ...; ``_r`` for a learned reward). :data:`ORDER` is the column order of the
+analysis's per-iteration table (names not in it follow alphabetically).
+"""
+
+from __future__ import annotations
+
+# name -> (when it is logged, meaning); the order is the table's
+METRICS: dict[str, tuple[str, str]] = {
+    "target_mean": (
+        "always",
+        "`mean_t y_i`, the mean fitted target (never decreases in max mode)",
+    ),
+    "policy_value": (
+        "always",
+        "`mean_t (r_t + gamma v_i)` (terminal: `r_t`): the rollout value of `pi_i` itself on the "
+        "model, an off-policy evaluation on the dataset's states; equals `target_mean` in "
+        "baseline mode; in fqi mode `target_mean - policy_value` is the overestimation "
+        "bootstrapping builds up. Policy selection picks the iteration with the highest value",
+    ),
+    "success_rate": (
+        "with a simulator (not `eval=none`)",
+        "fraction of `eval.episodes` episodes from the environment's reset distribution (seeded, "
+        "the same every iteration) that succeed: cart-pole: `pi_i` keeps it non-terminal for "
+        "`eval.steps` steps; acrobot, mountain car: `pi_i` reaches the goal within `eval.steps`",
+    ),
+    "mean_episode_length": (
+        "with a simulator",
+        "mean steps until termination, capped at `eval.steps` (goal tasks: lower is better)",
+    ),
+    "fit_train_mse": (
+        "always",
+        "`mean (Q_i(s_t, a_t) - y_{i-1})^2` on the fit's training part (for `Q_0`: against `r_t`)",
+    ),
+    "fit_val_mse": ("always", "the same on the validation part"),
+    "fit_epochs": ("always", "epochs the fit of `Q_i` ran"),
+    "fit_best_epoch": (
+        "always",
+        "the epoch whose parameters the fit kept (0: the starting ones)",
+    ),
+    "action_gap_median": (
+        "always",
+        "`median_t (Q_i(s_t, a_(1)) - Q_i(s_t, a_(2)))`, the gap between the two largest "
+        "Q-values of a dataset state: how decisive the greedy choice is",
+    ),
+    "greedy_changed": (
+        "from iteration 1",
+        "fraction of dataset states whose greedy action differs from `pi_{i-1}`'s",
+    ),
+    "action_gap_over_rmse": (
+        "when `fit_val_mse > 0`",
+        "`action_gap_median / sqrt(fit_val_mse)`: the greedy choice's margin against the fit's "
+        "error (below 1: the fit's noise can flip it)",
+    ),
+    "model_survival": (
+        "`eval.survival`; by default with `dynamics=learned` or `eval=none`",
+        "fraction of the dataset's episode starts from which `pi_i` succeeds on the rollout "
+        "model (a learned ensemble: its mean) within `eval.steps` steps: needs only the data and "
+        "the model, so it is an offline selection metric",
+    ),
+    "target_greedy_agreement": (
+        "with `targets.actions=all`",
+        "fraction of dataset states where `argmax_a Q_i(s_t, a)` equals `argmax_a y_{i-1}(s_t, a)`,"
+        " the action the targets `Q_i` was fitted to rank first",
+    ),
+    "target_mean_logged": (
+        "with `targets.actions=all`",
+        "the mean target of the logged actions (`target_mean` is then over every action's)",
+    ),
+    "fit_val_cql_gap": (
+        "with `fqi.cql_alpha > 0`",
+        "`mean_t (logsumexp_a Q_i(s_t, a) - Q_i(s_t, a_t))` on the validation part",
+    ),
+    "policy_value_true": (
+        "with `dynamics=learned` and a named environment",
+        "`policy_value` of `pi_i` with the rollouts on the environment's true equations",
+    ),
+    "policy_value_gap": (
+        "with `policy_value_true`",
+        "`policy_value - policy_value_true`: the learned model's optimism about `pi_i`",
+    ),
+    "model_kstep_greedy_rmse_*": (
+        "with `policy_value_true`",
+        "open-loop `dynamics.error_horizon`-step error of the ensemble mean against the true "
+        "equations under `pi_i`'s actions, from the model's held-out states, per state variable",
+    ),
+    "model_kstep_greedy_counted": (
+        "with `policy_value_true`",
+        "share of those start states whose true trajectory did not terminate early",
+    ),
+    "model_val_rmse_*": (
+        "`dynamics=learned`, once (step 0)",
+        "the model's one-step RMSE on its held-out part, per state variable",
+    ),
+    "model_val_nmse_*": (
+        "`dynamics=learned`, once",
+        "the one-step squared error over the variance of the state change, per state variable",
+    ),
+    "model_val_terminal_accuracy": (
+        "`dynamics.termination=learned`, once",
+        "the termination classifier on the held-out logged next states: share right",
+    ),
+    "model_val_terminal_recall": ("the same", "share of the terminal next states found"),
+    "model_val_terminal_false_rate": (
+        "the same",
+        "share of the non-terminal next states called terminal",
+    ),
+    "model_kstep_random_rmse_*": (
+        "`dynamics=learned` with a named environment, once",
+        "open-loop K-step error of the ensemble mean under random actions, per state variable",
+    ),
+    "model_kstep_random_counted": (
+        "the same",
+        "share of those start states whose true trajectory did not terminate early",
+    ),
+    "model_fit_val_mse": (
+        "`dynamics=learned`, once",
+        "the members' mean validation MSE (standardised outputs)",
+    ),
+    "model_fit_epochs": ("the same", "epochs the ensemble's fit ran"),
+    "model_fit_best_epoch": ("the same", "the members' mean best epoch"),
+    "model_fit_s": ("the same", "wall seconds of the ensemble's fit (a cached ensemble: the time its fit took)"),
+    "model_from_cache": ("the same", "1 when the fitted ensemble came from the cache"),
+    "time_fit_s": ("always", "wall seconds of the fit that produced `Q_i`"),
+    "time_rollout_s": ("always", "wall seconds of iteration `i`'s rollouts (data and probe)"),
+    "time_eval_s": ("with a simulator", "wall seconds of the evaluation"),
+    "time_survival_s": ("with `model_survival`", "wall seconds of `model_survival`"),
+    "time_iteration_s": ("always", "wall seconds of the whole iteration"),
+    "time_model_check_s": ("with `policy_value_true`", "wall seconds of the learned-model checks"),
+}
+
+ORDER = tuple(name for name in METRICS if not name.endswith("*"))
+
+
+def known(name: str) -> bool:
+    """Whether ``name`` is in the glossary (directly or through a ``_*`` pattern)."""
+    if name in METRICS:
+        return True
+    return any(p.endswith("*") and name.startswith(p[:-1]) for p in METRICS)
