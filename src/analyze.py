@@ -24,10 +24,8 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # run from a checkout without installing
 
 from qmax import analysis, registry  # noqa: E402
+from qmax.choices import PROJECT_ROOT  # noqa: E402
 from qmax.controller import ControllerError  # noqa: E402
-
-PROJECT_ROOT = Path(__file__).resolve().parents[1]
-
 
 TRACKING_YAML = PROJECT_ROOT / "conf" / "tracking" / "local.yaml"
 

@@ -44,17 +44,13 @@ from hydra.core.config_store import ConfigStore  # noqa: E402
 from omegaconf import OmegaConf  # noqa: E402
 
 from qmax import envs, targets  # noqa: E402
+from qmax.backends import evaluate, next_state_values, rollout_values  # noqa: E402
 from qmax.config import QmaxConfig, typed  # noqa: E402
 from qmax.data import collect, episode_starts, load_or_collect  # noqa: E402
 from qmax.envs import EquationsModel  # noqa: E402
-from qmax.experiment import (  # noqa: E402
-    evaluate_greedy,
-    greedy_rollout_values,
-    next_state_values,
-    probe_transitions,
-    run_loop,
-)
 from qmax.fit import fit, split_indices  # noqa: E402
+from qmax.loop import Settings, run_loop  # noqa: E402
+from qmax.loop.rows import probe_transitions  # noqa: E402
 from qmax.networks import QNetwork, inputs  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -209,7 +205,7 @@ def setup(w):
     env = envs.get(w["env"])
     data = collect(env, w["size"], 0)
     cfg = compose_typed([*w["overrides"], "iterations=6"])
-    results = run_loop(data, cfg, env=env, model=EquationsModel(env))
+    results = run_loop(data, Settings.of(cfg), env=env, model=EquationsModel(env))
     shape = {"state_dim": env.state_dim, "n_actions": env.n_actions}
     net = QNetwork((64,), "relu", torch.Generator().manual_seed(0), **shape)
     net.load_state_dict(max(results, key=lambda r: r.metrics["success_rate"]).q_state)
@@ -228,17 +224,17 @@ def one_iteration_ours(env, data, net, w, backend, start, probe_s):
     """Rollouts (data + probe), max targets, evaluation and the next fit: one iteration."""
     t = {}
     live = ~data.terminal_t
-    rollout = SimpleNamespace(horizon=w["horizon"], gamma=w["gamma"])
+    k, gamma = w["horizon"], w["gamma"]
     model = EquationsModel(env)
     v = torch.zeros(len(data), dtype=torch.float64)
     (v_live, t["rollout"]) = timed(
-        lambda: greedy_rollout_values(model, net, data.s_tp1[live], rollout, backend)
+        lambda: rollout_values(model, net, data.s_tp1[live], k, gamma, backend)
     )
     v[live] = v_live
     nxt, term = probe_next(env, probe_s)
-    _, t["probe"] = timed(lambda: greedy_rollout_values(model, net, nxt[~term], rollout, backend))
+    _, t["probe"] = timed(lambda: rollout_values(model, net, nxt[~term], k, gamma, backend))
     y, _ = targets.max_target(data.r_t, v, None, data.terminal_t, w["gamma"])
-    ev, t["eval"] = timed(lambda: evaluate_greedy(env, net, start, w["steps"], backend))
+    ev, t["eval"] = timed(lambda: evaluate(env, net, start, w["steps"], backend))
     g = torch.Generator().manual_seed(0)
     tr, va = split_indices(len(data), 0.3, g)
     x = inputs(data.s_t, data.a_t)
@@ -449,10 +445,10 @@ def bench_paths() -> list[dict]:
                 warm = f"iterations={max(2, c.network.average + 1)}"
                 tiny = compose_typed([*PATH_WORKLOAD, *overrides, warm, "rollout.horizon=3",
                                       "eval.steps=3", "fit.max_epochs=1"])  # fmt: skip
-                run_loop(data, tiny, env=env, model=EquationsModel(env))
+                run_loop(data, Settings.of(tiny), env=env, model=EquationsModel(env))
             results, secs[backend] = timed(
                 lambda cb=cb, data=data, env=env: run_loop(
-                    data, cb, env=env, model=EquationsModel(env)
+                    data, Settings.of(cb), env=env, model=EquationsModel(env)
                 )
             )
             means[backend] = [r.metrics["target_mean"] for r in results]
@@ -486,13 +482,14 @@ def scaling_child(size: int, horizon: int, net_file: str) -> dict:
     probe = probe_transitions(model, env.probe.states(c.eval.probe_points), env.n_actions)
     start = env.reset_states(c.eval.episodes, torch.Generator().manual_seed(0))
     starts = data.s_t[episode_starts(data)]
-    greedy_rollout_values(model, net, data.s_tp1[:2], c.rollout, "numba")  # compile
-    evaluate_greedy(env, net, start[:2], 2, "numba")
+    k, gamma = c.rollout.horizon, c.rollout.gamma
+    rollout_values(model, net, data.s_tp1[:2], k, gamma, "numba")  # compile
+    evaluate(env, net, start[:2], 2, "numba")
     t = {}
-    v, t["rollout"] = timed(lambda: next_state_values(model, net, data, c.rollout, "numba"))
-    _, t["probe"] = timed(lambda: next_state_values(model, net, probe, c.rollout, "numba"))
-    _, t["eval"] = timed(lambda: evaluate_greedy(env, net, start, c.eval.steps, "numba"))
-    _, t["survival"] = timed(lambda: evaluate_greedy(env, net, starts, c.eval.steps, "numba"))
+    v, t["rollout"] = timed(lambda: next_state_values(model, net, data, k, gamma, "numba"))
+    _, t["probe"] = timed(lambda: next_state_values(model, net, probe, k, gamma, "numba"))
+    _, t["eval"] = timed(lambda: evaluate(env, net, start, c.eval.steps, "numba"))
+    _, t["survival"] = timed(lambda: evaluate(env, net, starts, c.eval.steps, "numba"))
     y = targets.baseline_target(data.r_t, v, data.terminal_t, c.rollout.gamma).float()
     g = torch.Generator().manual_seed(0)
     tr, va = split_indices(len(data), 0.3, g)
@@ -584,9 +581,20 @@ def speed_child(code_dir: str, shared_file: str) -> dict:
     sys.path.insert(0, str(Path(code_dir) / "src"))
     import qmax
     from qmax import envs as e
-    from qmax import experiment as x
     from qmax import fit as f
     from qmax import networks as n
+
+    try:  # this layout: the compiled-or-torch choice in qmax.backends
+        from qmax import backends
+
+        def rollouts(model, net, s, roll, backend):
+            return backends.rollout_values(model, net, s, roll.horizon, roll.gamma, backend)
+
+        evaluate_greedy = backends.evaluate
+    except ImportError:  # older checkouts: qmax.experiment
+        from qmax import experiment
+
+        rollouts, evaluate_greedy = experiment.greedy_rollout_values, experiment.evaluate_greedy
 
     assert Path(qmax.__file__).resolve().is_relative_to(Path(code_dir).resolve()), qmax.__file__
     shared = torch.load(shared_file)
@@ -595,16 +603,12 @@ def speed_child(code_dir: str, shared_file: str) -> dict:
     net.flat.copy_(shared["flat"])
     model = e.EquationsModel(env)
     roll = SimpleNamespace(horizon=500, gamma=0.99)
-    x.greedy_rollout_values(model, net, shared["s_next"][:2], roll, "numba")  # compile
-    x.evaluate_greedy(env, net, shared["start"][:2], 2, "numba")
+    rollouts(model, net, shared["s_next"][:2], roll, "numba")  # compile
+    evaluate_greedy(env, net, shared["start"][:2], 2, "numba")
     t = {}
-    _, t["rollout"] = timed(
-        lambda: x.greedy_rollout_values(model, net, shared["s_next"], roll, "numba")
-    )
-    _, t["probe"] = timed(
-        lambda: x.greedy_rollout_values(model, net, shared["probe_next"], roll, "numba")
-    )
-    _, t["eval"] = timed(lambda: x.evaluate_greedy(env, net, shared["start"], 5000, "numba"))
+    _, t["rollout"] = timed(lambda: rollouts(model, net, shared["s_next"], roll, "numba"))
+    _, t["probe"] = timed(lambda: rollouts(model, net, shared["probe_next"], roll, "numba"))
+    _, t["eval"] = timed(lambda: evaluate_greedy(env, net, shared["start"], 5000, "numba"))
     g = torch.Generator().manual_seed(0)
     xs, ys = shared["x"], shared["y"]
     fit_args = dict(lr=0.01, betas=(0.9, 0.999), eps=1e-8, batch_size=BATCH, patience=10**6,

@@ -22,8 +22,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # run from a checkout without installing
 
 from qmax import controller  # noqa: E402
-
-PROJECT_ROOT = Path(__file__).resolve().parents[1]
+from qmax.choices import PROJECT_ROOT  # noqa: E402
 
 
 def parser() -> argparse.ArgumentParser:

@@ -19,9 +19,14 @@ from omegaconf import DictConfig, OmegaConf
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # run from a checkout without installing
 
+from qmax.choices import PROJECT_ROOT  # noqa: E402
 from qmax.config import ConfigError, QmaxConfig, run_name  # noqa: E402
-from qmax.runner import PROJECT_ROOT, JobInfo, run  # noqa: E402
-from qmax.tracking import LiveRunError, TrackingError  # noqa: E402
+from qmax.runner import run  # noqa: E402
+from qmax.tracking import (  # noqa: E402
+    JobInfo,  # noqa: E402
+    LiveRunError,
+    TrackingError,
+)
 from qmax.user_data import DatasetError  # noqa: E402
 
 ConfigStore.instance().store(name="qmax_schema", node=QmaxConfig)

@@ -40,12 +40,12 @@ def typed_config(*overrides: str) -> QmaxConfig:
 
 
 def cartpole_loop(d, *overrides: str, on_iteration=None, resume=None):
-    """``run_loop`` on data ``d`` with cart-pole's true equations and the config ``overrides``."""
-    from qmax import experiment
+    """``qmax.loop.run_loop`` on data ``d`` with cart-pole's true equations and the config ``overrides``."""
+    from qmax import loop
     from qmax.envs import EquationsModel, cartpole
 
-    return experiment.run_loop(
-        d, typed_config(*overrides), env=cartpole.ENV, model=EquationsModel(cartpole.ENV),
+    return loop.run_loop(
+        d, loop.Settings.of(typed_config(*overrides)), env=cartpole.ENV, model=EquationsModel(cartpole.ENV),
         on_iteration=on_iteration, resume=resume,
     )  # fmt: skip
 

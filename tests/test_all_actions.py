@@ -9,9 +9,10 @@ import pytest
 import torch
 
 from conftest import typed_config
-from qmax import data, envs
-from qmax import experiment as ex
+from qmax import backends, data, envs, loop
 from qmax.envs import EquationsModel, cartpole
+from qmax.loop import modes
+from qmax.loop import rows as ex
 from qmax.networks import QNetwork
 
 SMALL = (
@@ -27,8 +28,13 @@ def small_data(tmp_path_factory) -> data.Transitions:
 
 def run(d, *overrides, env=cartpole.ENV, on_iteration=None, resume=None):
     cfg = typed_config(*SMALL, *overrides)
-    return ex.run_loop(
-        d, cfg, env=env, model=EquationsModel(env), on_iteration=on_iteration, resume=resume
+    return loop.run_loop(
+        d,
+        loop.Settings.of(cfg),
+        env=env,
+        model=EquationsModel(env),
+        on_iteration=on_iteration,
+        resume=resume,
     )
 
 
@@ -58,15 +64,14 @@ def test_logged_actions_get_exactly_the_data_only_targets(small_data, mode):
     model = EquationsModel(env)
     net = QNetwork((64,), "relu", torch.Generator().manual_seed(0), state_dim=4, n_actions=2)
     net.flat.mul_(3.0)  # a policy that does something
-    cfg = typed_config(*SMALL)
     rows = ex.all_action_transitions(model, small_data, 2)
     logged = ex.logged_rows(small_data, 2)
-    boot = ex.Bootstrap(a=net, b=None, clip=None, running_max=False)
-    v_rows = ex.next_state_values(model, net, rows, cfg.rollout, "numba")
-    v_data = ex.next_state_values(model, net, small_data, cfg.rollout, "numba")
+    boot = modes.Bootstrap(a=net, b=None, clip=None, running_max=False)
+    v_rows = backends.next_state_values(model, net, rows, 30, 0.99, "numba")
+    v_data = backends.next_state_values(model, net, small_data, 30, 0.99, "numba")
     assert torch.equal(v_rows[logged], v_data)
-    y_rows, _ = ex._target(mode, rows, v_rows, None, boot, 0.99)
-    y_data, _ = ex._target(mode, small_data, v_data, None, boot, 0.99)
+    y_rows, _ = modes.get(mode).targets(rows, v_rows, None, boot, 0.99)
+    y_data, _ = modes.get(mode).targets(small_data, v_data, None, boot, 0.99)
     assert torch.equal(y_rows[logged], y_data)
 
 

@@ -13,7 +13,6 @@ import pytest
 from hydra import compose, initialize_config_dir
 from hydra.core.config_store import ConfigStore
 from omegaconf import OmegaConf
-from omegaconf.errors import ValidationError
 
 from qmax.config import ConfigError, QmaxConfig, as_plain, validate
 
@@ -63,7 +62,7 @@ def test_every_option_composes_and_validates(hydra_conf, group, option):
     validate(cfg)
     assert as_plain(cfg)["dataset"]["cache_dir"]  # every interpolation resolves
     if group == "mode":
-        assert cfg.mode.name == option
+        assert cfg.mode == option
     if group == "dynamics":
         assert cfg.dynamics.name == option
 
@@ -72,7 +71,7 @@ def test_every_option_composes_and_validates(hydra_conf, group, option):
 def test_each_mode_composes_with_the_smoke_bundle(hydra_conf, option):
     cfg = compose(config_name="config", overrides=["experiment=smoke", f"mode={option}"])
     validate(cfg)
-    assert cfg.mode.name == option and cfg.iterations == 3  # the bundle does not reset the mode
+    assert cfg.mode == option and cfg.iterations == 3  # the bundle does not reset the mode
 
 
 def test_sweeps_use_every_local_core_by_default(hydra_conf):
@@ -231,10 +230,13 @@ def test_a_key_appended_with_plus_is_rejected(hydra_conf, override):
         validate(cfg)
 
 
-def test_an_unknown_mode_is_rejected_by_the_schema(hydra_conf):
+def test_an_unknown_mode_is_rejected_before_any_work(hydra_conf):
     cfg = compose(config_name="config")
-    with pytest.raises(ValidationError, match=r"expected one of \[baseline, max, fqi\]"):
-        cfg.mode = "foo"  # e.g. an experiment bundle that sets `mode: foo`
+    cfg.mode = "foo"  # e.g. an experiment bundle that sets `mode: foo`
+    with pytest.raises(
+        ConfigError, match=r"mode='foo' is invalid: must be one of \['baseline', 'max', 'fqi'\]"
+    ):
+        validate(cfg)
 
 
 @pytest.mark.slow

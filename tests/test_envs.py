@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 import torch
 
+from qmax.backends import evaluate as evaluate_greedy
 from qmax.envs import ENVS, EquationsModel, acrobot, mountaincar
-from qmax.experiment import evaluate_greedy
 from qmax.networks import QNetwork
 
 NAMES = sorted(ENVS)

@@ -8,8 +8,7 @@ import pytest
 import torch
 
 from conftest import compose_config, typed_config
-from qmax import data, targets
-from qmax import experiment as ex
+from qmax import data, loop, targets
 from qmax.config import FQI_PLAIN, ConfigError, validate
 from qmax.envs import EquationsModel, cartpole
 from qmax.fit import cql_terms, fit, split_indices
@@ -103,8 +102,13 @@ def small_data(tmp_path_factory) -> data.Transitions:
 def run(d, *overrides, on_iteration=None, resume=None):
     cfg = typed_config(*SMALL, *overrides)
     model = EquationsModel(cartpole.ENV)
-    return ex.run_loop(
-        d, cfg, env=cartpole.ENV, model=model, on_iteration=on_iteration, resume=resume
+    return loop.run_loop(
+        d,
+        loop.Settings.of(cfg),
+        env=cartpole.ENV,
+        model=model,
+        on_iteration=on_iteration,
+        resume=resume,
     )
 
 

@@ -11,10 +11,10 @@ import pytest
 import torch
 
 from qmax import envs, kernels
-from qmax.config import RolloutConfig
+from qmax.backends import evaluate as evaluate_greedy
+from qmax.backends import rollout_values as greedy_rollout_values
 from qmax.envs import EquationsModel, cartpole
 from qmax.evaluate import evaluate
-from qmax.experiment import evaluate_greedy, greedy_rollout_values
 from qmax.fit import fit, split_indices
 from qmax.networks import QNetwork, action_gap, inputs
 from qmax.rollout import rollout_values
@@ -84,7 +84,7 @@ def test_rollout_kernel_matches_the_generic_rollout(env_net):
     env, net = env_net
     s = spread_states(env, 3000, 2)
     model = EquationsModel(env)
-    fast = greedy_rollout_values(model, net, s, RolloutConfig(horizon=200, gamma=0.97), "numba")
+    fast = greedy_rollout_values(model, net, s, 200, 0.97, "numba")
     plain = rollout_values(model, net.greedy, s, 200, 0.97)
     same = (fast - plain).abs() <= 1e-9
     # Rows whose trajectories pass a near-tie of Q may take another action: rare, not wrong.

@@ -1,4 +1,4 @@
-"""qmax.experiment.run_loop on a small real dataset: determinism, the modes' invariants, the
+"""qmax.loop.run_loop on a small real dataset: determinism, the modes' invariants, the
 per-iteration callback, resuming, and that max-mode targets learn to balance."""
 
 import dataclasses
@@ -8,8 +8,7 @@ import pytest
 import torch
 
 from conftest import typed_config
-from qmax import analysis, data, envs
-from qmax import experiment as ex
+from qmax import analysis, choices, data, envs, loop
 from qmax.envs import EquationsModel, cartpole
 from qmax.evaluate import evaluate
 
@@ -29,14 +28,16 @@ def run(d, *overrides, env=cartpole.ENV, on_iteration=None, resume=None):
     """The loop on ``d`` with the small settings plus ``overrides`` (Hydra syntax)."""
     cfg = typed_config(*SMALL, *overrides)
     model = EquationsModel(env)
-    return ex.run_loop(d, cfg, env=env, model=model, on_iteration=on_iteration, resume=resume)
+    return loop.run_loop(
+        d, loop.Settings.of(cfg), env=env, model=model, on_iteration=on_iteration, resume=resume
+    )
 
 
 def untimed(metrics: dict[str, float]) -> dict[str, float]:
     return {k: v for k, v in metrics.items() if not k.startswith("time_")}
 
 
-def assert_same_results(a: ex.IterationResult, b: ex.IterationResult) -> None:
+def assert_same_results(a: loop.IterationResult, b: loop.IterationResult) -> None:
     assert a.iteration == b.iteration
     assert untimed(a.metrics) == untimed(b.metrics)
     assert a.q_state.keys() == b.q_state.keys()
@@ -58,7 +59,7 @@ def test_model_survival_is_logged_where_it_is_more_than_the_evaluation(max_run, 
         assert 0.0 <= with_it.metrics.pop("model_survival") <= 1.0
         assert with_it.metrics["time_survival_s"] >= 0.0
         assert_same_results(with_it, without)  # it draws nothing from any random stream
-    pick = lambda *o: ex.survival_logged(typed_config(*o))  # noqa: E731
+    pick = lambda *o: loop.Settings.of(typed_config(*o)).eval.survival  # noqa: E731
     assert (
         not pick() and pick("eval.survival=true") and not pick("eval=none", "eval.survival=false")
     )
@@ -143,7 +144,9 @@ def test_fqi_mode_runs(small_data):
 def test_unknown_mode_is_rejected(small_data):
     cfg = dataclasses.replace(typed_config(*SMALL), mode="maximum")
     with pytest.raises(ValueError, match="mode"):
-        ex.run_loop(small_data, cfg, env=cartpole.ENV, model=EquationsModel(cartpole.ENV))
+        loop.run_loop(
+            small_data, loop.Settings.of(cfg), env=cartpole.ENV, model=EquationsModel(cartpole.ENV)
+        )
 
 
 def test_on_iteration_gets_each_result_with_the_state_to_continue(small_data):
@@ -152,7 +155,7 @@ def test_on_iteration_gets_each_result_with_the_state_to_continue(small_data):
     assert len(calls) == 3
     for i, (r, s) in enumerate(calls[:-1]):
         assert r is results[i] and r.iteration == i
-        assert isinstance(s, ex.LoopState) and s.next_iteration == i + 1
+        assert isinstance(s, loop.LoopState) and s.next_iteration == i + 1
         assert s.m_data is not None and s.m_data.shape == (len(small_data),)
     assert calls[-1][0] is results[-1] and calls[-1][1] is None
 
@@ -239,8 +242,8 @@ def test_baseline_computes_the_probe_only_where_figure_1_draws_it(small_data):
     mode (its running max) and eval.probe_all=true at every iteration; the rest is unchanged."""
     n = 6
     for k in range(1, 120):
-        assert ex.probe_iterations(k) == analysis.probe_iterations(range(k))
-    picks = ex.probe_iterations(n)
+        assert choices.probe_iterations(range(k)) == analysis.probe_iterations(range(k))
+    picks = choices.probe_iterations(range(n))
     assert picks == [0, 2, 3, 5]
     cut = run(small_data, "mode=baseline", f"iterations={n}")
     every = run(small_data, "mode=baseline", f"iterations={n}", "eval.probe_all=true")

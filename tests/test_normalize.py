@@ -7,8 +7,7 @@ import pytest
 import torch
 
 from conftest import compose_config, typed_config
-from qmax import data, envs, kernels
-from qmax import experiment as ex
+from qmax import data, envs, kernels, loop
 from qmax.config import ConfigError, validate
 from qmax.envs import EquationsModel, cartpole
 from qmax.networks import Normalizer, QNetwork, action_gap, inputs
@@ -72,7 +71,9 @@ def test_loop_with_normalisation(tmp_path):
         "rollout.horizon=50", "eval.episodes=50", "eval.steps=500", "eval.probe_points=101",
         "iterations=3",
     )  # fmt: skip
-    results = ex.run_loop(d, cfg, env=cartpole.ENV, model=EquationsModel(cartpole.ENV))
+    results = loop.run_loop(
+        d, loop.Settings.of(cfg), env=cartpole.ENV, model=EquationsModel(cartpole.ENV)
+    )
     for r in results:
         assert "normalizer.out_scale" in r.q_state
         assert float(r.q_state["normalizer.out_scale"]) == pytest.approx(

@@ -18,8 +18,7 @@ choices went the other way. Iterations 0 and 1, and every fit, are unchanged."""
 import pytest
 
 from conftest import typed_config
-from qmax import data, envs
-from qmax import experiment as ex
+from qmax import data, envs, loop
 
 # iteration -> (target_mean, policy_value, success_rate, fit_val_mse, fit_epochs)
 PINNED = {
@@ -52,6 +51,8 @@ def paper_data(tmp_path_factory):
 def test_paper_settings_reproduce_the_pinned_numbers(paper_data, mode):
     env = envs.get("cartpole")
     cfg = typed_config(f"mode={mode}", "iterations=3")
-    results = ex.run_loop(paper_data, cfg, env=env, model=envs.EquationsModel(env))
+    results = loop.run_loop(
+        paper_data, loop.Settings.of(cfg), env=env, model=envs.EquationsModel(env)
+    )
     got = [tuple(r.metrics[k] for k in KEYS) for r in results]
     assert got == PINNED[mode]

@@ -27,11 +27,11 @@ from mlflow.entities import ViewType
 from mlflow.tracking import MlflowClient
 from omegaconf import OmegaConf
 
-from qmax import runner, tracking
+from qmax import choices, runner, tracking
+from qmax.backends import evaluate as evaluate_greedy
 from qmax.config import QmaxConfig, as_plain
 from qmax.envs import EquationsModel, cartpole
 from qmax.evaluate import evaluate
-from qmax.experiment import evaluate_greedy
 from qmax.networks import QNetwork
 
 CARTPOLE_SHAPE = {
@@ -338,7 +338,7 @@ def test_probe_hydra_and_resume_artifacts(sweeps, tmp_path):
         assert {"hydra/config.yaml", "hydra/overrides.yaml", "hydra/hydra.yaml"} <= files
         checkpoints = store.client.list_artifacts(rid, "checkpoints")
         assert len(checkpoints) == SMOKE_ITERATIONS
-        assert store.load(rid, tracking.RESUME_ARTIFACT, tmp_path / rid)["next_iteration"] >= 2
+        assert store.load(rid, choices.RESUME_ARTIFACT, tmp_path / rid)["next_iteration"] >= 2
 
 
 def test_relaunching_a_finished_sweep_skips_every_job(sweeps):

@@ -15,30 +15,29 @@ from typing import Any
 
 from omegaconf import MISSING, DictConfig, OmegaConf
 
-from qmax import envs, learned, networks, targets
-from qmax.fit import BACKENDS
+from qmax import choices
+from qmax.choices import ACTION_INPUT, DYNAMICS, NO_ENV
 
 
 def _choices(name: str, values) -> type[StrEnum]:
-    """A string enum of ``values``, made from the code's own registry (defined once there)."""
+    """A string enum of ``values`` (defined once, in :mod:`qmax.choices`)."""
     return StrEnum(name, {v: v for v in values})
 
 
-# Enumerations: each made from the registry of the module that implements it.
-Mode = _choices("Mode", targets.MODES)
-EnvName = _choices("EnvName", envs.NAMES)
-Activation = _choices("Activation", networks.ACTIVATIONS)
-NetworkHead = _choices("NetworkHead", networks.HEADS)
-Backend = _choices("Backend", BACKENDS)
-Resume = _choices("Resume", ("auto", "wait", "never"))
-ModelActivation = _choices("ModelActivation", learned.ACTIVATIONS)
-ModelReward = _choices("ModelReward", learned.REWARDS)
-MembersUse = _choices("MembersUse", learned.MEMBERS_USE)
-Pessimism = _choices("Pessimism", learned.PESSIMISM)
-TargetActions = _choices("TargetActions", ("data", "all"))
-ModelTermination = _choices("ModelTermination", learned.TERMINATIONS)
-DatasetName = _choices("DatasetName", ("random_policy", "file", "minari"))
-DYNAMICS = ("equations", "learned")  # the rollout models this version knows
+# Enumerations, from qmax.choices. The target mode is a plain string checked by `validate`
+# against choices.MODES, so a mode is added without touching this schema.
+EnvName = _choices("EnvName", choices.ENV_NAMES)
+Activation = _choices("Activation", choices.ACTIVATIONS)
+NetworkHead = _choices("NetworkHead", choices.HEADS)
+Backend = _choices("Backend", choices.BACKENDS)
+Resume = _choices("Resume", choices.RESUME)
+ModelActivation = _choices("ModelActivation", choices.MODEL_ACTIVATIONS)
+ModelReward = _choices("ModelReward", choices.MODEL_REWARDS)
+MembersUse = _choices("MembersUse", choices.MEMBERS_USE)
+Pessimism = _choices("Pessimism", choices.PESSIMISM)
+TargetActions = _choices("TargetActions", choices.TARGET_ACTIONS)
+ModelTermination = _choices("ModelTermination", choices.MODEL_TERMINATIONS)
+DatasetName = _choices("DatasetName", choices.DATASETS)
 
 # Keys that say where results go, not what is computed: left out of a run's identity (its run
 # key) and of its name. Defined here once; the runner and the entry point both use it.
@@ -111,7 +110,7 @@ class EvalConfig:
     probe_points: int = MISSING
     probe_all: bool = MISSING  # true: the probe's targets at every iteration in every mode
     # model_survival: None (auto) only where it is more than the evaluation again
-    # (qmax.experiment.survival_logged); true / false: always / never
+    # (qmax.loop.settings.survival_logged); true / false: always / never
     survival: bool | None = None
 
 
@@ -148,7 +147,7 @@ class TrackingConfig:
 
 @dataclass
 class QmaxConfig:
-    mode: Mode = MISSING  # type: ignore[valid-type]
+    mode: str = MISSING  # one of qmax.choices.MODES (checked by `validate`)
     env: EnvConfig = field(default_factory=EnvConfig)
     dynamics: DynamicsConfig = field(default_factory=DynamicsConfig)
     network: NetworkConfig = field(default_factory=NetworkConfig)
@@ -262,6 +261,9 @@ def validate(cfg: DictConfig) -> None:
     if unknown:
         raise ConfigError("invalid configuration: unknown keys\n  " + "\n  ".join(unknown))
     problems = []
+    mode = OmegaConf.select(cfg, "mode")
+    if mode not in choices.MODES:  # read here, so that a mode added to choices.MODES is known
+        problems.append(f"mode={mode!r} is invalid: must be one of {list(choices.MODES)}")
     for key, ok, allowed in _RULES:
         value = OmegaConf.select(cfg, key)
         if not ok(value):
@@ -277,7 +279,7 @@ def validate(cfg: DictConfig) -> None:
     if (
         OmegaConf.select(cfg, "network.normalize")
         and (OmegaConf.select(cfg, "fqi.cql_alpha") or 0) > 0
-        and OmegaConf.select(cfg, "network.head") == networks.ACTION_INPUT
+        and OmegaConf.select(cfg, "network.head") == ACTION_INPUT
     ):
         problems.append(
             "network.normalize=true is invalid with fqi.cql_alpha > 0 and "
@@ -318,7 +320,7 @@ def _data_problems(cfg: DictConfig) -> list[str]:
             problems.append(
                 f"dataset.seed={sel('dataset.seed')!r} is invalid: must be an integer >= 0"
             )
-        if sel("env.name") == envs.NONE:
+        if sel("env.name") == NO_ENV:
             problems.append(
                 "env=none is invalid with dataset=random_policy: collecting data needs an "
                 "environment (use dataset=file or dataset=minari)"
@@ -330,12 +332,12 @@ def _data_problems(cfg: DictConfig) -> list[str]:
     if (
         source != "random_policy"
         and sel("dataset.n_actions") is not None
-        and sel("env.name") != envs.NONE
+        and sel("env.name") != NO_ENV
     ):
         problems.append(
             "dataset.n_actions is invalid with a named env: the env gives the action count"
         )
-    if sel("env.name") == envs.NONE:
+    if sel("env.name") == NO_ENV:
         why = "env=none has no equations"
         if sel("dynamics.name") != "learned":
             problems.append(f"dynamics={sel('dynamics.name')} is invalid with env=none: {why} "

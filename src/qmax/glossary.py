@@ -123,7 +123,10 @@ METRICS: dict[str, tuple[str, str]] = {
     ),
     "model_fit_epochs": ("the same", "epochs the ensemble's fit ran"),
     "model_fit_best_epoch": ("the same", "the members' mean best epoch"),
-    "model_fit_s": ("the same", "wall seconds of the ensemble's fit (a cached ensemble: the time its fit took)"),
+    "model_fit_s": (
+        "the same",
+        "wall seconds of the ensemble's fit (a cached ensemble: the time its fit took)",
+    ),
     "model_from_cache": ("the same", "1 when the fitted ensemble came from the cache"),
     "time_fit_s": ("always", "wall seconds of the fit that produced `Q_i`"),
     "time_rollout_s": ("always", "wall seconds of iteration `i`'s rollouts (data and probe)"),

@@ -50,10 +50,9 @@ from pathlib import Path
 
 import torch
 
-from qmax import cache, targets
+from qmax import backends, cache
 from qmax.data import Transitions
 from qmax.envs import Env, EquationsModel, Transition
-from qmax.experiment import next_state_values
 from qmax.fit import split_indices
 from qmax.networks import QNetwork
 from qmax.rollout import Policy, rollout_values
@@ -528,6 +527,7 @@ class LearnedModel:
     """
 
     name = "learned"
+    kernels = False  # the compiled kernels step an environment's equations only
 
     def __init__(
         self,
@@ -571,6 +571,17 @@ class LearnedModel:
 
     def __call__(self, s_t: torch.Tensor, a_t: torch.Tensor) -> Transition:
         return self.step(s_t, a_t)
+
+    def quality_metrics(self, data: Transitions) -> dict[str, float]:
+        """The once-per-run model metrics (:func:`quality_metrics`)."""
+        return quality_metrics(self, data, self.seed)
+
+    def iteration_metrics(
+        self, net: QNetwork, data: Transitions, policy_value: float, horizon: int, gamma: float,
+        backend: str,
+    ) -> dict[str, float]:  # fmt: skip
+        """The per-iteration checks against the true equations (:func:`iteration_metrics`)."""
+        return iteration_metrics(self, net, data, policy_value, horizon, gamma, backend)
 
     def rollout_values(
         self, policy: Policy, s_0: torch.Tensor, horizon: int, gamma: float
@@ -732,23 +743,16 @@ def quality_metrics(model: LearnedModel, data: Transitions, seed: int) -> dict[s
     return out
 
 
-def true_policy_value(env: Env, net: QNetwork, data: Transitions, rollout, backend: str) -> float:
-    """``mean(r_t + gamma V_MB^pi(s_tp1))`` of ``pi = greedy(net)``, rolled out on ``env``'s true
-    equations (the same computation as the loop's ``policy_value``, on the other model)."""
-    v = next_state_values(EquationsModel(env), net, data, rollout, backend)
-    return float(targets.bootstrap(data.r_t, v, data.terminal_t, rollout.gamma).mean())
-
-
 def iteration_metrics(
     model: LearnedModel,
-    q_state: dict[str, torch.Tensor],
-    network,
+    net: QNetwork,
     data: Transitions,
     policy_value: float,
-    rollout,
+    horizon: int,
+    gamma: float,
     backend: str,
 ) -> dict[str, float]:
-    """Per-iteration metrics of a learned-model run about ``pi_i = greedy(Q_i)``, Q_i's state dict.
+    """Per-iteration metrics of a learned-model run about ``pi_i = greedy(net)``.
 
     ``policy_value_true``: the policy value of ``pi_i`` with rollouts on the true equations (same
     states, horizon and gamma); ``policy_value_gap = policy_value - policy_value_true``; the
@@ -759,10 +763,7 @@ def iteration_metrics(
     env = model.env
     if not env.equations:
         return {}
-    shape = {"state_dim": env.state_dim, "n_actions": env.n_actions, "head": network.head}
-    net = QNetwork(network.hidden, network.activation, torch.Generator(), **shape)
-    net.load_state_dict(q_state)
-    true_value = true_policy_value(env, net, data, rollout, backend)
+    true_value = backends.policy_value(EquationsModel(env), net, data, horizon, gamma, backend)
     held_out = data.subset(model.val_idx)
     rmse, counted = open_loop_errors(
         model.mean, env, held_out.s_t, model.use.error_horizon, net.greedy

@@ -10,13 +10,44 @@ which.
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import Protocol
 
 import torch
 
 from qmax.envs.base import Transition
 
 Policy = Callable[[torch.Tensor], torch.Tensor]  # (N, d) float64 -> (N,) int64
-Model = Callable[[torch.Tensor, torch.Tensor], Transition]
+Model = Callable[[torch.Tensor, torch.Tensor], Transition]  # one step: (s_t, a_t) -> Transition
+
+
+class RolloutModel(Protocol):
+    """What the loop needs of a rollout model (:class:`qmax.envs.EquationsModel`,
+    :class:`qmax.learned.LearnedModel`): a one-step model that declares what it supports."""
+
+    name: str  # "equations" | "learned"
+    kernels: bool  # whether the compiled kernels can step it (qmax.backends)
+    generator: torch.Generator | None  # its own random stream (saved with the resume state)
+
+    def __call__(self, s_t: torch.Tensor, a_t: torch.Tensor) -> Transition: ...
+
+    @property
+    def mean(self) -> Model:
+        """Its point prediction (one step, no draws)."""
+        ...
+
+    def rollout_values(
+        self, policy: Policy, s_0: torch.Tensor, horizon: int, gamma: float
+    ) -> torch.Tensor:
+        """``V_MB^pi(s_0)`` on this model: (N, d) -> (N,) float64."""
+        ...
+
+    def quality_metrics(self, data) -> dict[str, float]:
+        """Once-per-run metrics of the model (logged at step 0)."""
+        ...
+
+    def iteration_metrics(self, net, data, policy_value, horizon, gamma, backend) -> dict:
+        """Per-iteration metrics of the model about ``greedy(net)``."""
+        ...
 
 
 def rollout_values(

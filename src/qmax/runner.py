@@ -9,15 +9,13 @@ failure ends it FAILED (KILLED when interrupted) with the error as a tag and the
 
 from __future__ import annotations
 
-import dataclasses
+import ast
 import hashlib
 import json
 import logging
 import signal
 import subprocess
 import threading
-import time
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -26,45 +24,62 @@ from omegaconf import DictConfig
 
 import qmax
 from qmax import envs, learned, tracking, user_data
+from qmax.choices import CHECKPOINT, PROBE, PROBE_GRID, PROJECT_ROOT, RESUME_ARTIFACT
 from qmax.config import QmaxConfig, as_plain, flatten, is_identity_key, typed
 from qmax.data import Transitions, load_or_collect
-from qmax.experiment import IterationResult, LoopState, run_loop
-from qmax.fit import FitResult
+from qmax.loop import IterationResult, LoopState, Settings, run_loop
+from qmax.tracking import JobInfo, claim
 
 log = logging.getLogger(__name__)
 
-PROJECT_ROOT = Path(__file__).resolve().parents[2]
 
-
-@dataclass(frozen=True)
-class JobInfo:
-    """What the launcher knows about this job (filled by the entry point)."""
-
-    name: str = "defaults"  # run name, from the overrides
-    sweep_dir: str = ""  # the Hydra sweep (or run) output folder
-    job_num: int = 0
-    hydra_dir: Path | None = None  # the job's .hydra folder, logged as an artifact
-    log_file: Path | None = None  # the job's log file, logged as the artifact logs/ at the end
-
-
-# The modules (and packages) whose code determines a run's numbers; editing one of them gives a
-# new code version, so old runs are neither skipped nor resumed. (Tracking, config and analysis
+# The modules (and packages) whose code determines a run's numbers; a change of their code gives
+# a new code version, so old runs are neither skipped nor resumed. (Tracking, config and analysis
 # code can change without invalidating finished runs.)
 NUMERICS_MODULES = (
-    "envs", "data", "networks", "fit", "kernels", "rollout", "targets", "evaluate",
-    "experiment", "learned",
+    "envs", "data", "networks", "fit", "kernels", "rollout", "targets", "evaluate", "loop",
+    "backends", "learned",
 )  # fmt: skip
 
 
-def code_version() -> str:
-    """SHA-256 (12 hex) of the numerics modules' source (every ``.py`` of a package)."""
-    h = hashlib.sha256()
-    pkg = Path(qmax.__file__).parent
+def _without_docstrings(tree: ast.AST) -> ast.AST:
+    """``tree`` without the docstrings of its module, classes and functions (in place)."""
+    for node in ast.walk(tree):
+        body = getattr(node, "body", None)
+        if (
+            isinstance(node, ast.Module | ast.ClassDef | ast.FunctionDef | ast.AsyncFunctionDef)
+            and body
+            and isinstance(body[0], ast.Expr)
+            and isinstance(body[0].value, ast.Constant)
+            and isinstance(body[0].value.value, str)
+        ):
+            node.body = body[1:] or [ast.Pass()]
+    return tree
+
+
+def code_fingerprints(source: str) -> list[str]:
+    """The top-level statements of a module's code, each as its syntax tree without docstrings,
+    comments, formatting or positions (``ast.dump``), imports left out (they name where code
+    lives, not what it computes)."""
+    tree = _without_docstrings(ast.parse(source))
+    return [
+        ast.dump(node) for node in tree.body if not isinstance(node, ast.Import | ast.ImportFrom)
+    ]
+
+
+def code_version(package: Path | None = None) -> str:
+    """SHA-256 (12 hex) of the numerics modules' code (every ``.py`` of a package), as syntax:
+    editing a comment or a docstring, reformatting, reordering definitions or moving one between
+    these modules keeps the version (finished runs stay skippable); changing what any statement
+    computes gives a new one."""
+    pkg = Path(qmax.__file__).parent if package is None else package
+    prints = []
     for name in NUMERICS_MODULES:
         paths = sorted((pkg / name).glob("*.py")) if (pkg / name).is_dir() else [pkg / f"{name}.py"]
         for path in paths:
             if path.exists():
-                h.update(str(path.relative_to(pkg)).encode() + path.read_bytes())
+                prints += code_fingerprints(path.read_text())
+    h = hashlib.sha256("\n".join(sorted(prints)).encode())
     return h.hexdigest()[:12]
 
 
@@ -151,23 +166,6 @@ def probe_grid(env: envs.Env) -> dict[str, np.ndarray]:
     }
 
 
-def _state_to_dict(state: LoopState) -> dict:
-    """The resume state as plain tensors and numbers (``torch.load(weights_only=True)`` reads it)."""
-    d = {f.name: getattr(state, f.name) for f in dataclasses.fields(LoopState)}
-    d["fit"] = dataclasses.asdict(state.fit)
-    return d
-
-
-def _state_from_dict(d: dict) -> LoopState:
-    """The inverse of :func:`_state_to_dict`; fields an older state lacks take their defaults."""
-    known = {f.name for f in dataclasses.fields(LoopState)}
-    kwargs = {k: v for k, v in d.items() if k in known}
-    kwargs["fit"] = FitResult(**kwargs["fit"])
-    kwargs["next_iteration"] = int(kwargs["next_iteration"])
-    kwargs["fit_seconds"] = float(kwargs["fit_seconds"])
-    return LoopState(**kwargs)
-
-
 class _Terminated(KeyboardInterrupt):
     """SIGTERM (e.g. from a cluster scheduler), handled like Ctrl-C: the run ends as KILLED."""
 
@@ -176,7 +174,7 @@ def _raise_terminated(signum, frame):
     raise _Terminated(f"terminated by {signal.Signals(signum).name}")
 
 
-def run(cfg: DictConfig, job: JobInfo = JobInfo()) -> str | None:
+def run(cfg: DictConfig, job: JobInfo = JobInfo()) -> str | None:  # noqa: B008 (frozen)
     """Run (or skip, or continue) the experiment of ``cfg``; returns the MLflow run id."""
     c = typed(cfg)  # validated: every range checked before any work
     plain = as_plain(cfg)
@@ -220,12 +218,10 @@ def run(cfg: DictConfig, job: JobInfo = JobInfo()) -> str | None:
             if data is None:
                 data = load_or_collect(env, ds.cache_dir, ds.size, ds.seed)
             model = make_model(c, env, data, ds.cache_dir)
-            is_learned = isinstance(model, learned.LearnedModel)
-            model_metrics = learned.quality_metrics(model, data, model.seed) if is_learned else {}
             resume_state = None
             if found_status is not None:
-                saved = run_log.load_tensors(tracking.RESUME_ARTIFACT)
-                resume_state = None if saved is None else _state_from_dict(saved)
+                saved = run_log.load_tensors(RESUME_ARTIFACT)
+                resume_state = None if saved is None else LoopState.from_dict(saved)
                 log.info(
                     "resume %s: run %s (%s), continuing at iteration %d",
                     job.name, run_log.run_id, found_status,
@@ -233,7 +229,7 @@ def run(cfg: DictConfig, job: JobInfo = JobInfo()) -> str | None:
                 )  # fmt: skip
             else:
                 log.info("run %s: MLflow run %s in %s", job.name, run_log.run_id, uri)
-            _train(c, env, data, model, model_metrics, run_log, job, resume_state)
+            _train(c, env, data, model, run_log, job, resume_state)
         except BaseException as err:
             _end_failed(run_log, job, err)
             raise
@@ -244,69 +240,6 @@ def run(cfg: DictConfig, job: JobInfo = JobInfo()) -> str | None:
         run_log.end(tracking.FINISHED)
     log.info("finished %s: MLflow run %s", job.name, run_log.run_id)
     return run_log.run_id
-
-
-@dataclass(frozen=True)
-class Claim:
-    """What :func:`claim` decided: a FINISHED run to skip, or the run this launch now holds
-    (``resumed_from``: the status it continues from, None for a new run)."""
-
-    run_log: tracking.RunLog
-    skipped: bool = False
-    resumed_from: str | None = None
-
-
-def claim(
-    client, experiment_id: str, uri: str, key: str, resume: str, job: JobInfo, tags: dict,
-    params: dict, poll_s: float = 5.0,
-) -> Claim:  # fmt: skip
-    """Find the config's run and claim it (under the SQLite store's file lock, so that two
-    launches cannot both claim one config):
-
-    * FINISHED (``resume=auto|wait``): skip it; it joins this sweep (tag :func:`also_sweep_tag`);
-    * RUNNING under a fresh lease (another launch is working on it): :class:`LiveRunError`
-      naming the run and the holder, or with ``resume=wait`` wait until the lease ends;
-    * RUNNING with a stale lease, KILLED or FAILED: continue it (:meth:`RunLog.reopen`);
-    * none (or ``resume=never``): a new run. Either way the lease is this process's.
-    """
-    while True:
-        with tracking.store_lock(uri):
-            run = tracking.find_run(client, experiment_id, key) if resume != "never" else None
-            if run is None:
-                run_log = tracking.RunLog.create(
-                    client, experiment_id, job.name,
-                    {**tags, tracking.LEASE_TAG: tracking.lease_value()}, params,
-                )  # fmt: skip
-                return Claim(run_log)
-            rid, status = run.info.run_id, run.info.status
-            if status == tracking.FINISHED:
-                log.info(
-                    "skip %s: run %s with the same config and code already FINISHED "
-                    "(resume=never reruns)", job.name, rid,
-                )  # fmt: skip
-                if job.sweep_dir and run.data.tags.get("sweep") != job.sweep_dir:
-                    tracking.RunLog(client, rid).set_tags(
-                        {tracking.also_sweep_tag(job.sweep_dir): job.sweep_dir}
-                    )
-                return Claim(tracking.RunLog(client, rid), skipped=True)
-            lease = run.data.tags.get(tracking.LEASE_TAG)
-            now = time.time()
-            if status != tracking.RUNNING or not tracking.lease_is_fresh(lease, now):
-                run_log = tracking.RunLog.reopen(
-                    client, rid,
-                    {"sweep": job.sweep_dir, "job": str(job.job_num),
-                     tracking.LEASE_TAG: tracking.lease_value()},
-                )  # fmt: skip
-                return Claim(run_log, resumed_from=status)
-            holder = tracking.describe_lease(lease, now)
-        if resume != "wait":
-            raise tracking.LiveRunError(
-                f"{job.name}: run {rid} of this config is RUNNING, held by {holder}: not "
-                "touched (relaunch with resume=wait to wait for it, or resume=never for a "
-                "separate run)"
-            )
-        log.info("wait %s: run %s is RUNNING, held by %s", job.name, rid, holder)
-        time.sleep(poll_s)
 
 
 def _attach_log(run_log: tracking.RunLog, job: JobInfo) -> None:
@@ -335,31 +268,25 @@ def _end_failed(run_log: tracking.RunLog, job: JobInfo, err: BaseException) -> N
         run_log.end(status)
 
 
-def _train(c, env, data, model, model_metrics, run_log, job, resume_state) -> None:
+def _train(c, env, data, model, run_log, job, resume_state) -> None:
     """The loop of one claimed run, logging every iteration to ``run_log``."""
-    is_learned = isinstance(model, learned.LearnedModel)
+    quality = model.quality_metrics(data)  # a learned model's errors, logged at step 0
 
     def on_iteration(result: IterationResult, state: LoopState | None) -> None:
         i = result.iteration
-        metrics = result.metrics
-        if is_learned:  # model quality: once (at step 0), and the policy-value gap per iteration
-            extra = learned.iteration_metrics(
-                model, result.q_state, c.network, data, metrics["policy_value"], c.rollout,
-                c.backend,
-            )  # fmt: skip
-            metrics = {**metrics, **extra, **(model_metrics if i == 0 else {})}
+        metrics = {**result.metrics, **(quality if i == 0 else {})}
         run_log.log_iteration(i, metrics)
-        run_log.log_tensors(result.q_state, f"checkpoints/q_iter_{i:03d}.pt")
+        run_log.log_tensors(result.q_state, CHECKPOINT.format(i))
         if result.probe_targets is not None:
-            run_log.log_arrays(
-                {"targets": result.probe_targets.float().numpy()}, f"probe/probe_iter_{i:03d}.npz"
-            )
+            run_log.log_arrays({"targets": result.probe_targets.float().numpy()}, PROBE.format(i))
         if state is not None:
-            run_log.log_tensors(_state_to_dict(state), tracking.RESUME_ARTIFACT)
+            run_log.log_tensors(state.to_dict(), RESUME_ARTIFACT)
 
     if job.hydra_dir is not None and job.hydra_dir.is_dir():
         run_log.log_dir(job.hydra_dir, "hydra")
     if resume_state is None:
         values = env.probe.states(c.eval.probe_points)[:, env.probe.variable]
-        run_log.log_arrays({"values": values.numpy(), **probe_grid(env)}, "probe/grid.npz")
-    run_loop(data, c, env=env, model=model, on_iteration=on_iteration, resume=resume_state)
+        run_log.log_arrays({"values": values.numpy(), **probe_grid(env)}, PROBE_GRID)
+    run_loop(
+        data, Settings.of(c), env=env, model=model, on_iteration=on_iteration, resume=resume_state
+    )

@@ -30,11 +30,11 @@ import threading
 import time
 import urllib.parse
 from collections.abc import Callable, Iterator
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TypeVar
 
 import numpy as np
-import torch
 from mlflow.entities import Metric, Param, RunTag
 from mlflow.exceptions import MlflowException
 from mlflow.tracking import MlflowClient
@@ -43,7 +43,6 @@ log = logging.getLogger(__name__)
 
 T = TypeVar("T")
 FINISHED, RUNNING, FAILED, KILLED = "FINISHED", "RUNNING", "FAILED", "KILLED"
-RESUME_ARTIFACT = "resume/state.pt"
 LEASE_TAG = "lease"
 LEASE_RENEW_S = 15.0  # the heartbeat renews a run's lease this often
 LEASE_TTL_S = 120.0  # a lease not renewed for this long is stale (its holder is gone)
@@ -328,6 +327,8 @@ class RunLog:
 
     def log_tensors(self, obj: dict, artifact_path: str) -> None:
         """``torch.save`` a dict of tensors / numbers and log it as ``artifact_path``."""
+        import torch  # only where tensors are written (the analysis imports this module too)
+
         with tempfile.TemporaryDirectory() as tmp:
             local = Path(tmp) / Path(artifact_path).name
             torch.save(obj, local)
@@ -346,6 +347,8 @@ class RunLog:
                 local = _retry(self.client.download_artifacts, self.run_id, artifact_path, tmp)
             except (MlflowException, OSError):
                 return None
+            import torch
+
             try:
                 return torch.load(local, weights_only=True)
             except Exception as err:  # e.g. a copy cut short by SIGKILL: start the run over
@@ -369,3 +372,76 @@ def find_run(client: MlflowClient, experiment_id: str, run_key: str):
         return None
     finished = [r for r in runs if r.info.status == FINISHED]
     return finished[0] if finished else runs[0]
+
+
+# -- one live run per config ------------------------------------------------------------------
+@dataclass(frozen=True)
+class JobInfo:
+    """What the launcher knows about this job (filled by the entry point)."""
+
+    name: str = "defaults"  # run name, from the overrides
+    sweep_dir: str = ""  # the Hydra sweep (or run) output folder
+    job_num: int = 0
+    hydra_dir: Path | None = None  # the job's .hydra folder, logged as an artifact
+    log_file: Path | None = None  # the job's log file, logged as the artifact logs/ at the end
+
+
+@dataclass(frozen=True)
+class Claim:
+    """What :func:`claim` decided: a FINISHED run to skip, or the run this launch now holds
+    (``resumed_from``: the status it continues from, None for a new run)."""
+
+    run_log: RunLog
+    skipped: bool = False
+    resumed_from: str | None = None
+
+
+def claim(
+    client, experiment_id: str, uri: str, key: str, resume: str, job: JobInfo, tags: dict,
+    params: dict, poll_s: float = 5.0,
+) -> Claim:  # fmt: skip
+    """Find the config's run and claim it (under the SQLite store's file lock, so that two
+    launches cannot both claim one config):
+
+    * FINISHED (``resume=auto|wait``): skip it; it joins this sweep (tag :func:`also_sweep_tag`);
+    * RUNNING under a fresh lease (another launch is working on it): :class:`LiveRunError`
+      naming the run and the holder, or with ``resume=wait`` wait until the lease ends;
+    * RUNNING with a stale lease, KILLED or FAILED: continue it (:meth:`RunLog.reopen`);
+    * none (or ``resume=never``): a new run. Either way the lease is this process's.
+    """
+    while True:
+        with store_lock(uri):
+            run = find_run(client, experiment_id, key) if resume != "never" else None
+            if run is None:
+                run_log = RunLog.create(
+                    client, experiment_id, job.name,
+                    {**tags, LEASE_TAG: lease_value()}, params,
+                )  # fmt: skip
+                return Claim(run_log)
+            rid, status = run.info.run_id, run.info.status
+            if status == FINISHED:
+                log.info(
+                    "skip %s: run %s with the same config and code already FINISHED "
+                    "(resume=never reruns)", job.name, rid,
+                )  # fmt: skip
+                if job.sweep_dir and run.data.tags.get("sweep") != job.sweep_dir:
+                    RunLog(client, rid).set_tags({also_sweep_tag(job.sweep_dir): job.sweep_dir})
+                return Claim(RunLog(client, rid), skipped=True)
+            lease = run.data.tags.get(LEASE_TAG)
+            now = time.time()
+            if status != RUNNING or not lease_is_fresh(lease, now):
+                run_log = RunLog.reopen(
+                    client, rid,
+                    {"sweep": job.sweep_dir, "job": str(job.job_num),
+                     LEASE_TAG: lease_value()},
+                )  # fmt: skip
+                return Claim(run_log, resumed_from=status)
+            holder = describe_lease(lease, now)
+        if resume != "wait":
+            raise LiveRunError(
+                f"{job.name}: run {rid} of this config is RUNNING, held by {holder}: not "
+                "touched (relaunch with resume=wait to wait for it, or resume=never for a "
+                "separate run)"
+            )
+        log.info("wait %s: run %s is RUNNING, held by %s", job.name, rid, holder)
+        time.sleep(poll_s)

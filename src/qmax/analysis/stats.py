@@ -11,8 +11,9 @@ import numpy as np
 import pandas as pd
 
 from qmax.analysis.errors import MissingMetricError
+from qmax.choices import MODES as MODE_ORDER  # rows / series order of the figures
+from qmax.choices import SELECT_BY, probe_iterations  # noqa: F401 (the analysis names them)
 
-MODE_ORDER = ("baseline", "max", "fqi")  # rows / series order of the figures
 SELECTED_WITHIN = 0.01  # a selected policy "is as good as the best" within this success rate
 SETTLE_RTOL = 1e-3  # "the target mean has levelled off": relative change below 0.1 % from then on
 
@@ -137,9 +138,6 @@ def performance_metric(table: pd.DataFrame) -> str:
     a simulator, else (every run ``eval=none``) the offline ``model_survival``."""
     has = lambda m: m in table and table[m].notna().any()  # noqa: E731
     return "success_rate" if has("success_rate") or not has("model_survival") else "model_survival"
-
-
-SELECT_BY = ("policy_value", "model_survival")  # the offline metrics a policy can be selected by
 
 
 def select_policies(
@@ -305,12 +303,3 @@ def convergence(
             }
         )
     return pd.DataFrame(rows)
-
-
-def probe_iterations(available: Sequence[int], count: int = 4) -> list[int]:
-    """``count`` iterations evenly spread over ``available`` (first and last included)."""
-    avail = sorted(set(int(i) for i in available))
-    if len(avail) <= count:
-        return avail
-    picks = np.round(np.linspace(0, len(avail) - 1, count)).astype(int)
-    return [avail[j] for j in sorted(set(picks))]

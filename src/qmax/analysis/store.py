@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from qmax import glossary
 from qmax.analysis.errors import (
     AnalysisError,
     MissingArtifactError,
@@ -29,32 +30,17 @@ from qmax.analysis.stats import (
     _sort_key_value,
     probe_iterations,
 )
+from qmax.choices import PROJECT_ROOT
 from qmax.config import NON_IDENTITY_KEYS
 from qmax.tracking import also_sweep_tag
 
-PROJECT_ROOT = Path(__file__).resolve().parents[3]
 ANALYSIS_TAG = "qmax.analysis"  # tag of the analysis runs: never part of a sweep's data
 # Metrics every analysed run must have: the figures and tables are built from these (a run
 # without a simulator, eval=none, has no success_rate: its column is NaN, see `simulated`).
 REQUIRED_METRICS = ("target_mean", "policy_value", "fit_val_mse", "success_rate")
 SIMULATOR_METRICS = ("success_rate",)
-# Column order of the per-iteration table (other metrics follow alphabetically).
-METRIC_ORDER = (
-    "target_mean",
-    "policy_value",
-    "success_rate",
-    "mean_episode_length",
-    "fit_train_mse",
-    "fit_val_mse",
-    "fit_epochs",
-    "fit_best_epoch",
-    "action_gap_median",
-    "greedy_changed",
-    "time_fit_s",
-    "time_rollout_s",
-    "time_eval_s",
-    "time_iteration_s",
-)
+# Column order of the per-iteration table: the glossary's (other metrics follow alphabetically).
+METRIC_ORDER = glossary.ORDER
 # Params allowed to differ between the runs of one analysis (what a sweep varies, where results go).
 IGNORED_PARAMS = ("seed", "mode", "threads", *NON_IDENTITY_KEYS)
 RUN_COLUMNS = ("run_id", "run_name", "mode", "seed", "dynamics")

@@ -116,16 +116,39 @@ def set_state_of(env, s: np.ndarray) -> None:
 
 
 class EquationsModel:
-    """An environment's true equations as the transition model ``M`` with reward ``R``.
+    """An environment's true equations as the rollout model ``M`` with reward ``R``.
 
-    A transition model is any callable ``model(s_t, a_t) -> Transition``; rollouts and the
-    evaluator only see that interface, so a learned model can stand in for this one.
+    A rollout model (:class:`qmax.rollout.RolloutModel`) is a one-step callable
+    ``model(s_t, a_t) -> Transition`` that declares what it supports; rollouts and the evaluator
+    only see that interface, so a learned model can stand in for this one. The equations have
+    compiled kernels (``kernels``), are their own point prediction (``mean``) and draw nothing.
     """
 
     name = "equations"
+    kernels = True  # the compiled rollout and episode kernels step these equations
+    generator = None  # no random stream of its own
 
     def __init__(self, env: Env):
         self.env = env
+
+    @property
+    def mean(self) -> EquationsModel:
+        """The point prediction: the equations themselves."""
+        return self
+
+    def rollout_values(self, policy, s_0: torch.Tensor, horizon: int, gamma: float) -> torch.Tensor:
+        """``V_MB^pi(s_0)`` on the equations (:func:`qmax.rollout.rollout_values`)."""
+        from qmax.rollout import rollout_values  # rollout imports this module's Transition
+
+        return rollout_values(self, policy, s_0, horizon, gamma)
+
+    def quality_metrics(self, data) -> dict[str, float]:
+        """Once-per-run metrics of the model (a learned one's errors): none for the equations."""
+        return {}
+
+    def iteration_metrics(self, net, data, policy_value, horizon, gamma, backend) -> dict:
+        """Per-iteration checks of the model against the truth: none (it is the truth)."""
+        return {}
 
     def __call__(self, s_t: torch.Tensor, a_t: torch.Tensor) -> Transition:
         s_tp1 = self.env.step(s_t, a_t)

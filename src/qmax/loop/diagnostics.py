@@ -1,0 +1,99 @@
+"""The per-iteration metrics of ``Q_i`` / ``pi_i``: one function that names and computes them all.
+
+Every name is explained in :data:`qmax.glossary.METRICS` (the docs' metric table and the
+analysis's column order come from there; a test checks that every logged name is in it).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+
+from qmax.evaluate import EvalResult
+from qmax.fit import FitResult
+from qmax.networks import action_gap, greedy_actions
+
+
+@dataclass(frozen=True)
+class AllActionTargets:
+    """With ``targets.actions=all``: this iteration's targets of every row, the logged rows,
+    and the targets ``Q_i`` was fitted to (``y_{i-1}``; ``r`` for ``Q_0``)."""
+
+    y: torch.Tensor  # (A N,) action-major
+    logged: torch.Tensor  # (N,)
+    y_prev: torch.Tensor  # (A N,)
+    n_actions: int
+
+
+def iteration_metrics(
+    *,
+    y: torch.Tensor,
+    policy_value: float,
+    fit: FitResult,
+    fit_seconds: float,
+    rollout_seconds: float,
+    q: torch.Tensor,
+    greedy_prev: torch.Tensor | None,
+    evaluation: EvalResult | None,
+    eval_seconds: float,
+    survival: float | None,
+    survival_seconds: float,
+    all_actions: AllActionTargets | None,
+) -> tuple[dict[str, float], torch.Tensor]:
+    """The iteration's metrics (names as logged) and ``pi_i``'s greedy actions on the dataset.
+
+    ``q``: ``Q_i(s_t, .)`` on the dataset's states (N, A); ``greedy_prev``: ``pi_{i-1}``'s actions
+    there (None at iteration 0); ``evaluation``: the simulator's (None without one);
+    ``survival``: ``model_survival`` where it is logged."""
+    greedy = greedy_actions(q)
+    metrics = {
+        "target_mean": float(y.mean()),
+        "policy_value": policy_value,
+        "fit_train_mse": fit.train_mse,
+        "fit_val_mse": fit.val_mse,
+        "fit_epochs": float(fit.epochs),
+        "fit_best_epoch": float(fit.best_epoch),
+        "action_gap_median": float(action_gap(q).median()),
+        "time_fit_s": fit_seconds,
+        "time_rollout_s": rollout_seconds,
+    }
+    if survival is not None:
+        metrics["model_survival"] = survival
+        metrics["time_survival_s"] = survival_seconds
+    if evaluation is not None:
+        metrics["success_rate"] = evaluation.success_rate
+        metrics["mean_episode_length"] = evaluation.mean_episode_length
+        metrics["time_eval_s"] = eval_seconds
+    if all_actions is not None:
+        aa = all_actions
+        metrics["target_mean_logged"] = float(aa.y[aa.logged].mean())
+        # does pi_i = greedy(Q_i) pick the action its own targets y_{i-1} rank first?
+        y_best = greedy_actions(aa.y_prev.view(aa.n_actions, -1).T)  # (N,)
+        metrics["target_greedy_agreement"] = float((greedy == y_best).double().mean())
+    if fit.val_mse > 0:
+        metrics["action_gap_over_rmse"] = metrics["action_gap_median"] / math.sqrt(fit.val_mse)
+    if fit.val_cql_gap is not None:
+        metrics["fit_val_cql_gap"] = fit.val_cql_gap
+    if greedy_prev is not None:
+        metrics["greedy_changed"] = float((greedy != greedy_prev).double().mean())
+    return metrics, greedy
+
+
+def summary_line(i: int, iterations: int, metrics: dict[str, float]) -> str:
+    """The log line of one iteration."""
+    if "success_rate" in metrics:
+        evaluated = (
+            f"success {metrics['success_rate']:.3f}  len {metrics['mean_episode_length']:7.1f}"
+        )
+    elif "model_survival" in metrics:
+        evaluated = f"model_survival {metrics['model_survival']:.3f}"
+    else:
+        evaluated = "no evaluation"
+    return (
+        f"iter {i:3d}/{iterations - 1}  target_mean {metrics['target_mean']:8.3f}  "
+        f"policy_value {metrics['policy_value']:8.3f}  {evaluated}  "
+        f"val_mse {metrics['fit_val_mse']:.4f}  epochs {int(metrics['fit_epochs']):4d}  "
+        f"{metrics['time_iteration_s']:.1f}s"
+    )

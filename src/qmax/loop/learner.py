@@ -1,0 +1,128 @@
+"""The Q-networks of one run and their fits: ``Q_i`` (and ``Q^B`` with ``fqi.double``), the target
+networks ``Q^-`` (``fqi.target_every > 1``), and the last fitted networks whose mean is the policy
+(``network.average``). The loop holds one :class:`Learner`; this is its state."""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+
+import torch
+
+from qmax import targets
+from qmax.fit import FitResult, fit
+from qmax.loop.modes import Bootstrap
+from qmax.loop.rows import FitRows
+from qmax.loop.settings import Settings
+from qmax.loop.state import LoopState
+from qmax.networks import QNetwork, average
+
+
+class Learner:
+    """The networks of a run, created from the run's ``generator`` in a fixed order (Q, then Q^B)."""
+
+    def __init__(self, s: Settings, fr: FitRows, state_dim: int, n_actions: int, generator):
+        self.s, self.fr, self.generator = s, fr, generator
+        self.shape = {
+            "hidden": s.network.hidden, "activation": s.network.activation,
+            "state_dim": state_dim, "n_actions": n_actions, "head": s.network.head,
+        }  # fmt: skip
+        self.double = s.fqi.double
+        self.delayed = s.fqi.target_every > 1
+        self.net = self.new_network()
+        self.net_b = self.new_network() if self.double else None  # Q^B: its own initialisation
+        # Q^-: Q_i itself unless delayed; a delayed copy is overwritten at iteration 0, so its
+        # initialisation draws nothing from the run's generator
+        self.boot_a = self.spare() if self.delayed else None
+        self.boot_b = self.spare() if self.delayed and self.double else None
+        self.clip = targets.clip_bounds(fr.rows.r_t, s.gamma) if s.fqi.clip else None
+        self.history: list[torch.Tensor] = []  # the last `average` fitted networks, oldest first
+
+    def new_network(self) -> QNetwork:
+        q = QNetwork(generator=self.generator, **self.shape)
+        q.normalizer = self.fr.normalizer
+        return q
+
+    def spare(self) -> QNetwork:
+        """A network whose parameters are copied in (its initialisation draws nothing)."""
+        q = QNetwork(generator=torch.Generator(), **self.shape)
+        q.normalizer = self.fr.normalizer
+        return q
+
+    # -- the fit ------------------------------------------------------------------------------
+    def _fit_one(self, q: QNetwork, y32: torch.Tensor) -> FitResult:
+        f, fr = self.s.fit, self.fr
+        return fit(
+            q, fr.x_train, y32[fr.train], fr.x_val, y32[fr.val],
+            lr=f.lr, betas=f.betas, eps=f.eps, batch_size=f.batch_size, patience=f.patience,
+            max_epochs=f.max_epochs, generator=self.generator, backend=self.s.backend,
+            cql_alpha=self.s.fqi.cql_alpha,
+        )  # fmt: skip
+
+    def fit_to(self, y: torch.Tensor) -> tuple[FitResult, float]:
+        """Fit Q (and Q^B) to the targets ``y``; the result (Q's) and its wall seconds."""
+        if not self.s.fit.warm_start:
+            self.net = self.new_network()
+            self.net_b = self.new_network() if self.double else None
+        t0 = time.perf_counter()
+        norm = self.fr.normalizer
+        y32 = (y if norm is None else y / norm.out_scale).to(self.fr.x.dtype)
+        result = self._fit_one(self.net, y32)
+        if self.net_b is not None:
+            self._fit_one(self.net_b, y32)
+        if norm is not None:  # the fit's errors in the targets' own units
+            s2 = norm.out_scale**2
+            result = dataclasses.replace(
+                result, train_mse=result.train_mse * s2, val_mse=result.val_mse * s2
+            )
+        if self.s.network.average > 1:
+            self.history.append(self.net.flat.clone())
+            del self.history[: -self.s.network.average]
+        return result, time.perf_counter() - t0
+
+    # -- the policy and the bootstrap -----------------------------------------------------------
+    def policy(self) -> QNetwork:
+        """pi_i's network: Q_i, or the mean of Q_i .. Q_{i-n+1} (``network.average = n``)."""
+        if self.s.network.average == 1:
+            return self.net
+        members = []
+        for flat in self.history:
+            q = self.spare()
+            q.flat.copy_(flat)
+            members.append(q)
+        return average(members)
+
+    def bootstrap(self, i: int) -> Bootstrap:
+        """Iteration ``i``'s ``Q^-`` (refreshing a target network when it is due)."""
+        if self.delayed and targets.target_network_due(i, self.s.fqi.target_every):
+            self.boot_a.flat.copy_(self.net.flat)  # the target network Q^- <- Q_i
+            if self.double:
+                self.boot_b.flat.copy_(self.net_b.flat)
+        return Bootstrap(
+            a=self.boot_a if self.delayed else self.net,
+            b=(self.boot_b if self.delayed else self.net_b) if self.double else None,
+            clip=self.clip,
+            running_max=self.s.fqi.running_max,
+        )
+
+    # -- resume -----------------------------------------------------------------------------------
+    def restore(self, state: LoopState) -> None:
+        """The networks of ``state`` (the run's generator is restored by the loop)."""
+        self.net.flat.copy_(state.q_flat)
+        if self.net_b is not None:
+            self.net_b.flat.copy_(state.q_b_flat)
+        if self.delayed:
+            self.boot_a.flat.copy_(state.boot_flat)
+            if self.double:
+                self.boot_b.flat.copy_(state.boot_b_flat)
+        self.history = list(state.history or [])
+
+    def saved(self) -> dict:
+        """The networks' part of a :class:`LoopState`."""
+        return {
+            "q_flat": self.net.flat.clone(),
+            "q_b_flat": None if self.net_b is None else self.net_b.flat.clone(),
+            "boot_flat": self.boot_a.flat.clone() if self.delayed else None,
+            "boot_b_flat": self.boot_b.flat.clone() if self.delayed and self.double else None,
+            "history": list(self.history) if self.s.network.average > 1 else None,
+        }

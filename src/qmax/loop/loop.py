@@ -1,0 +1,167 @@
+"""The iteration loop of model-based-target Q-learning: the only place that holds state.
+
+``Q_0`` is fitted to the immediate rewards. Then for ``i = 0 .. iterations-1``:
+
+1. ``pi_i = greedy(Q_i)`` (or of the mean of the last networks, ``network.average``);
+2. ``v_i = V_MB^{pi_i}(s_tp1)`` for every non-terminal next state (Eq. 4), and the probe's;
+3. the mode's targets ``y_i`` (:mod:`qmax.loop.modes`) and ``policy_value = mean(r_t + gamma v_i)``;
+4. the success rate of ``pi_i`` on the environment's equations (with a simulator),
+   ``model_survival`` (where logged) and the diagnostics (:mod:`qmax.loop.diagnostics`);
+5. ``Q_{i+1}`` fitted to ``y_i`` (skipped after the last iteration: it would not be evaluated).
+
+Every iteration's numbers go to ``on_iteration`` with the state needed to continue from
+iteration ``i + 1`` (None after the last), so a caller can log and checkpoint without this
+module knowing about MLflow. The loop gets plain settings (:class:`qmax.loop.Settings`), the
+environment and the rollout model; it never names a particular one.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import torch
+
+from qmax import backends, targets
+from qmax.choices import probe_iterations
+from qmax.data import Transitions, episode_starts
+from qmax.envs import Env
+from qmax.loop import diagnostics, modes
+from qmax.loop.learner import Learner
+from qmax.loop.rows import fit_rows, probe_transitions
+from qmax.loop.settings import Settings
+from qmax.loop.state import LoopState
+from qmax.rollout import RolloutModel
+
+log = logging.getLogger("qmax.loop")
+
+
+@dataclass(frozen=True)
+class IterationResult:
+    """Everything measured about ``Q_i`` / ``pi_i`` in iteration ``i``."""
+
+    iteration: int
+    metrics: dict[str, float]  # the per-iteration metrics (names as logged)
+    q_state: dict[str, torch.Tensor]  # state_dict of Q_i
+    probe_targets: torch.Tensor | None  # (A, P) float64: y_i of (probe state, action a); None
+    # where the probe was not computed (baseline mode outside probe_iterations, eval.probe_all=false)
+
+
+def run_loop(
+    data: Transitions,
+    s: Settings,
+    *,
+    env: Env,
+    model: RolloutModel,
+    on_iteration: Callable[[IterationResult, LoopState | None], None] | None = None,
+    resume: LoopState | None = None,
+) -> list[IterationResult]:
+    """Run (or continue, from ``resume``) ``s.iterations`` iterations on ``data``, with rollouts
+    on ``model`` and evaluation on ``env``'s equations; returns their results in order."""
+    mode = modes.get(s.mode)
+    generator = torch.Generator().manual_seed(s.seed)  # split, initialisations, mini-batches
+    fr = fit_rows(
+        data, model, env.n_actions, all_actions=s.all_actions, val_fraction=s.fit.val_fraction,
+        generator=generator, normalize=s.network.normalize, gamma=s.gamma, head=s.network.head,
+    )  # fmt: skip
+    rows, logged, n_a = fr.rows, fr.logged, env.n_actions
+    learner = Learner(s, fr, env.state_dim, n_a, generator)
+    ev = s.eval
+    starts = (
+        env.reset_states(ev.episodes, torch.Generator().manual_seed(ev.seed)) if ev.simulator else None
+    )  # fmt: skip
+    probe_tr = probe_transitions(model, env.probe.states(ev.probe_points), n_a)
+    probed = (
+        set(range(s.iterations)) if ev.probe_all else set(probe_iterations(range(s.iterations)))
+    )
+    survival_starts = data.s_t[episode_starts(data)]  # (E_data, d): the logged resets
+    values = lambda tr, net, floor=None: backends.next_state_values(  # noqa: E731
+        model, net, tr, s.horizon, s.gamma, s.backend, floor
+    )
+
+    if resume is None:
+        fit_result, fit_seconds = learner.fit_to(rows.r_t)  # Q_0: the immediate rewards
+        m_data = m_probe = greedy_prev = None  # the mode's running state (max: m_i)
+        y_prev = rows.r_t if s.all_actions else None  # what Q_i was fitted to (agreement)
+        first = 0
+    else:
+        learner.restore(resume)
+        generator.set_state(resume.generator_state)
+        if model.generator is not None and resume.model_generator_state is not None:
+            model.generator.set_state(resume.model_generator_state)
+        fit_result, fit_seconds = resume.fit, resume.fit_seconds
+        m_data, m_probe, greedy_prev = resume.m_data, resume.m_probe, resume.greedy_prev
+        y_prev, first = resume.y_prev, resume.next_iteration
+
+    results = []
+    for i in range(first, s.iterations):
+        t_start = t0 = time.perf_counter()
+        pnet = learner.policy()  # pi_i = greedy(pnet)
+        # the mode's floor: rows that cannot matter may stop early (never the logged rows
+        # behind policy_value; with data targets every row is one of them)
+        v_rows = values(rows, pnet, mode.floor(m_data, logged) if logged is not None else None)
+        v = v_rows if logged is None else v_rows[logged]  # the logged transitions' v_i
+        probe_now = mode.probe_every_iteration or i in probed
+        v_probe = (
+            values(probe_tr, pnet, mode.floor(m_probe))
+            if probe_now and mode.probe_rollouts
+            else None
+        )
+        t_rollout = time.perf_counter() - t0
+
+        policy_value = float(targets.bootstrap(data.r_t, v, data.terminal_t, s.gamma).mean())
+        boot = learner.bootstrap(i)
+        y, m_data = mode.targets(rows, v_rows, m_data, boot, s.gamma)
+        y_probe, m_probe = (
+            mode.targets(probe_tr, v_probe, m_probe, boot, s.gamma) if probe_now else (None, None)
+        )
+
+        t0 = time.perf_counter()
+        evaluation = (
+            backends.evaluate(env, pnet, starts, ev.steps, s.backend) if ev.simulator else None
+        )
+        t_eval = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        survival = (
+            backends.survival(env, model, pnet, survival_starts, ev.steps, s.backend)
+            if ev.survival
+            else None
+        )
+        t_survival = time.perf_counter() - t0
+        metrics, greedy_prev = diagnostics.iteration_metrics(
+            y=y, policy_value=policy_value, fit=fit_result, fit_seconds=fit_seconds,
+            rollout_seconds=t_rollout, q=pnet.q_values(data.s_t), greedy_prev=greedy_prev,
+            evaluation=evaluation, eval_seconds=t_eval, survival=survival,
+            survival_seconds=t_survival,
+            all_actions=diagnostics.AllActionTargets(y, logged, y_prev, n_a) if s.all_actions else None,
+        )  # fmt: skip
+        # the model's own checks of pi_i (a learned model against the true equations)
+        checks = model.iteration_metrics(pnet, data, policy_value, s.horizon, s.gamma, s.backend)
+        result = IterationResult(
+            iteration=i,
+            metrics=metrics,
+            q_state=pnet.state_dict(),
+            probe_targets=None if y_probe is None else y_probe.view(n_a, -1).clone(),
+        )
+        last = i + 1 == s.iterations
+        if not last:
+            fit_result, fit_seconds = learner.fit_to(y)  # Q_{i+1}
+            y_prev = y if s.all_actions else None
+        metrics["time_iteration_s"] = time.perf_counter() - t_start
+        metrics.update(checks)
+        log.info("%s", diagnostics.summary_line(i, s.iterations, metrics))
+        state = None  # after the last iteration: nothing to continue (Q_{i+1} is not fitted)
+        if not last:
+            state = LoopState(
+                next_iteration=i + 1, fit=fit_result, fit_seconds=fit_seconds,
+                m_data=m_data, m_probe=m_probe, greedy_prev=greedy_prev,
+                generator_state=generator.get_state(),
+                model_generator_state=None if model.generator is None else model.generator.get_state(),
+                y_prev=y_prev, **learner.saved(),
+            )  # fmt: skip
+        if on_iteration is not None:
+            on_iteration(result, state)
+        results.append(result)
+    return results
