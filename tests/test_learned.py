@@ -330,3 +330,27 @@ def test_learned_run_end_to_end(tmp_path):
         )  # smoke: 200 steps
         assert ev.success_rate == success[i]
         assert ev.mean_episode_length == pytest.approx(length[i], abs=1e-9)
+
+
+@pytest.mark.parametrize("average", [1, 2])
+def test_the_loop_on_a_learned_model_logs_its_checks_also_for_an_averaged_policy(
+    small_data, fitted, compose_cfg, average
+):
+    """``network.average > 1`` makes pi_i greedy on a wider network (the members' hidden units
+    side by side): the learned model's checks of pi_i take that network as it is."""
+    from qmax import glossary, loop
+
+    cfg = typed(
+        compose_cfg(
+            ["experiment=smoke", "dynamics=learned", f"network.average={average}", "iterations=3"]
+        )
+    )
+    results = loop.run_loop(
+        small_data, loop.Settings.of(cfg), env=cartpole.ENV, model=model_of(fitted)
+    )
+    for r in results:
+        m = r.metrics
+        assert m["policy_value_gap"] == pytest.approx(m["policy_value"] - m["policy_value_true"])
+        assert 0.0 <= m["model_survival"] <= 1.0  # by default with a learned model
+        assert all(glossary.known(name) for name in m), sorted(set(m) - set(glossary.METRICS))
+    assert results[-1].q_state["0.weight"].shape[0] == 64 * average  # the averaged policy

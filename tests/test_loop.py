@@ -254,3 +254,20 @@ def test_baseline_computes_the_probe_only_where_figure_1_draws_it(small_data):
         if a.probe_targets is not None:
             assert torch.equal(a.probe_targets, b.probe_targets)
     assert all(r.probe_targets is not None for r in run(small_data, f"iterations={n}"))  # max
+
+
+@pytest.mark.parametrize(
+    "overrides",
+    [
+        ("mode=max", "targets.actions=all", "eval.survival=true"),
+        ("mode=fqi", "fqi.cql_alpha=0.5", "fqi.double=true"),
+        ("mode=baseline", "eval=none"),
+    ],
+)
+def test_every_logged_metric_is_in_the_glossary(small_data, overrides):
+    """The docs' metric table and the analysis's column order come from qmax.glossary."""
+    from qmax import glossary
+
+    for r in run(small_data, *overrides, "iterations=2"):
+        unknown = [name for name in r.metrics if not glossary.known(name)]
+        assert not unknown, unknown
