@@ -31,3 +31,7 @@ fqi:  # remedies of the bootstrapped targets (mode=fqi only; these values are pl
   running_max: false  # point-wise max of the bootstrapped targets over the iterations: y_i = max(y_{i-1}, y)
 variant: null  # a study's name for this run's settings (param and tag `variant`; analyse with --group-by variant)
 threads: 1  # torch intra-op threads per job (1: the tiny network gains nothing from more; run jobs in parallel instead)
+hydra:
+  callbacks:
+    sweep_summary:  # a sweep ends with a table of its runs, the MLflow UI's address and the analysis command
+      _target_: qmax.analysis.sweep_table.SweepSummary

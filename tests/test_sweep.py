@@ -355,6 +355,15 @@ def test_relaunching_a_finished_sweep_skips_every_job(sweeps):
     assert out.count("skip experiment=smoke,mode=") == 4, out[-3000:]
     assert "iter " not in out  # no work
     assert {r.info.run_id for r in store.runs()} == before
+    # the sweep ends with its runs (the skipped ones belong to it), the UI's page and what next
+    relaunch = str((sweeps.store / "relaunch").resolve())
+    assert f"sweep {relaunch}: 4 runs (4 FINISHED)" in out, out[-3000:]
+    for m in ("baseline", "max"):
+        for seed in (0, 1):
+            assert f"experiment=smoke,mode={m},seed={seed} FINISHED" in out, out[-3000:]
+    exp_id = store.client.get_experiment_by_name("qmax-basic").experiment_id
+    assert f"#/experiments/{exp_id}?workflowType=machine_learning" in out
+    assert f"next: python src/analyze.py --experiment qmax-basic --sweep '{relaunch}'" in out
 
 
 # -- kill and resume ------------------------------------------------------------------------------

@@ -207,6 +207,7 @@ def run(cfg: DictConfig, job: JobInfo = JobInfo()) -> str | None:  # noqa: B008 
     }
     claimed = claim(client, experiment_id, uri, key, c.resume, job, tags, flatten(plain))
     if claimed.skipped:
+        log.info("%s: %s", job.name, tracking.ui_url(uri, experiment_id, claimed.run_log.run_id))
         return claimed.run_log.run_id
     run_log, found_status = claimed.run_log, claimed.resumed_from
 
@@ -238,7 +239,10 @@ def run(cfg: DictConfig, job: JobInfo = JobInfo()) -> str | None:  # noqa: B008 
                 signal.signal(signal.SIGTERM, previous)
         _attach_log(run_log, job)
         run_log.end(tracking.FINISHED)
-    log.info("finished %s: MLflow run %s", job.name, run_log.run_id)
+    log.info(
+        "finished %s: MLflow run %s, %s",
+        job.name, run_log.run_id, tracking.ui_url(uri, experiment_id, run_log.run_id),
+    )  # fmt: skip
     return run_log.run_id
 
 
