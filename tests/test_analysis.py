@@ -115,9 +115,24 @@ def test_report_files_are_valid(store):
     conv = pd.read_csv(out / "convergence.csv")
     assert len(conv) == 4
     summary = (out / "summary.md").read_text()
-    assert store["sweep"] in summary
+    # the sweep and the store outside the project are named without their absolute paths
+    assert f"Analysis of sweep `…/{Path(store['sweep']).name}`" in summary
+    assert "Store: `sqlite:///…/mlflow.db`" in summary
+    meta = (out / "selection.json").read_text()
+    for text in (summary, meta):
+        assert str(store["tmp"]) not in text
     for phrase in ("Policy selection", "selected policy succeeds", "Correlations", "Pearson"):
         assert phrase in summary
+
+
+def test_report_paths_are_relative_to_the_project():
+    from qmax.analysis.report import display_path, display_uri
+
+    assert display_path(f"{ROOT}/multirun/a + {ROOT}/multirun/b") == "multirun/a + multirun/b"
+    assert display_path("/elsewhere/multirun/c") == "…/c"
+    assert display_uri(f"sqlite:///{ROOT}/mlflow.db") == "sqlite:///mlflow.db"
+    assert display_uri("sqlite:////elsewhere/mlflow.db") == "sqlite:///…/mlflow.db"
+    assert display_uri("http://host:5000") == "http://host:5000"
 
 
 def test_correlations_equal_direct_computation(store):

@@ -1,6 +1,6 @@
 # Load the registered controller by its alias in a fresh process and play CartPole-v1 with it.
 import mlflow, numpy as np, gymnasium as gym
-mlflow.set_tracking_uri("sqlite:////work/main/mlflow.db")
+mlflow.set_tracking_uri("sqlite:///mlflow.db")
 policy = mlflow.pyfunc.load_model("models:/qmax-userdata-controller@selected")
 env = gym.make("CartPole-v1")
 lengths = []

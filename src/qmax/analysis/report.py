@@ -28,6 +28,7 @@ from qmax.analysis.stats import (
     selection_summary,
 )
 from qmax.analysis.store import ProbeRow, Selection, iteration_table, probe_rows
+from qmax.choices import PROJECT_ROOT
 
 # Settings quoted in the summary (if present).
 QUOTED_PARAMS = (
@@ -57,6 +58,34 @@ class Report:
     convergence: pd.DataFrame
     probe_seed: int | str
     probe_rows: list[ProbeRow]
+
+
+def display_path(path: str, root: Path = PROJECT_ROOT) -> str:
+    """A folder or file as a report names it: relative to the project root when it is inside
+    it, else ``…/<name>`` (a report never carries an absolute local path); relative paths and
+    ``A + B`` lists (several sweeps) are handled part by part."""
+    parts = []
+    for part in str(path).split(" + "):
+        p = Path(part)
+        if p.is_absolute():
+            try:
+                part = p.resolve().relative_to(root.resolve()).as_posix() or "."
+            except ValueError:
+                part = f"…/{p.name}"
+        parts.append(part)
+    return " + ".join(parts)
+
+
+def display_uri(uri: str, root: Path = PROJECT_ROOT) -> str:
+    """A tracking URI as a report names it: a local store (``sqlite:///``, ``file:``, a plain
+    folder) by its path relative to the project root (see :func:`display_path`); a server's
+    address as it is."""
+    for scheme in ("sqlite:///", "file://", "file:"):
+        if uri.startswith(scheme):
+            return scheme + display_path(uri.removeprefix(scheme), root)
+    if "://" not in uri:
+        return display_path(uri, root)
+    return uri
 
 
 def _pm(mean: float, std: float, digits: int = 3) -> str:
@@ -100,7 +129,7 @@ def summary_markdown(report_data: dict, selection: Selection) -> str:
     summ: pd.DataFrame = report_data["summary"]
     conv: pd.DataFrame = report_data["convergence"]
     gb = list(selection.group_by)
-    lines = [f"# Analysis of sweep `{selection.sweep}`", ""]
+    lines = [f"# Analysis of sweep `{display_path(selection.sweep)}`", ""]
     per_series = [
         f"{label}: seeds {_seed_list(sub['seed'])}, iterations "
         f"{int(sub['iteration'].min())}..{int(sub['iteration'].max())}"
@@ -108,7 +137,7 @@ def summary_markdown(report_data: dict, selection: Selection) -> str:
     ]
     status = "all statuses" if selection.include_unfinished else "FINISHED"
     lines += [
-        f"- Store: `{selection.uri}`, experiment `{selection.experiment}`.",
+        f"- Store: `{display_uri(selection.uri)}`, experiment `{selection.experiment}`.",
         f"- Runs: {table['run_id'].nunique()} ({status}); " + "; ".join(per_series) + ".",
     ]
     if selection.filters:
@@ -305,9 +334,9 @@ def write_report(
         df.to_csv(out_dir / name, index=False)
         files.append(out_dir / name)
     meta = {
-        "tracking_uri": selection.uri,
+        "tracking_uri": display_uri(selection.uri),
         "experiment": selection.experiment,
-        "sweep": selection.sweep,
+        "sweep": display_path(selection.sweep),
         "filters": selection.filters,
         "group_by": gb,
         "select_by": select_by,
