@@ -1,12 +1,14 @@
 # Two entry points: `make run` (the main job on the embedded defaults) and `make test`.
 # Each creates the project's .venv on first use (and again when pyproject.toml changes).
+# Also: `make test-fast` (the tests not marked slow, for the edit-test loop), `make docs` (the
+# documentation site, built --strict into site/), `make ui` (the MLflow UI on the project's store).
 PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
 # the suite on every core, a test file per worker (its module fixtures run once); PYTEST_ARGS= for one process
 PYTEST_ARGS ?= -n auto --dist loadfile
 
-.PHONY: run test lint ui bench clean-venv
+.PHONY: run test test-fast lint docs ui bench clean-venv
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -19,12 +21,23 @@ run: $(VENV)/.installed
 test: $(VENV)/.installed
 	$(PY) -m pytest $(PYTEST_ARGS) $(ARGS)
 
+# the tests not marked slow (no multirun subprocesses, clusters or servers): about a minute
+test-fast: $(VENV)/.installed
+	$(PY) -m pytest $(PYTEST_ARGS) -m "not slow" $(ARGS)
+
 lint: $(VENV)/.installed
 	$(VENV)/bin/ruff check src tests
 	$(VENV)/bin/ruff format --check src tests
 
+docs: $(VENV)/.installed
+	NO_MKDOCS_2_WARNING=1 $(VENV)/bin/mkdocs build --strict --site-dir site
+
+# prints the address that opens on the runs of UI_EXPERIMENT (MLflow 3 opens on its GenAI page)
+UI_EXPERIMENT ?= qmax-cartpole
+UI_PORT ?= 5000
 ui: $(VENV)/.installed
-	$(VENV)/bin/mlflow ui --backend-store-uri sqlite:///$(CURDIR)/mlflow.db --port 5000
+	@$(PY) scripts/ui_url.py --db $(CURDIR)/mlflow.db --experiment $(UI_EXPERIMENT) --port $(UI_PORT)
+	$(VENV)/bin/mlflow ui --backend-store-uri sqlite:///$(CURDIR)/mlflow.db --port $(UI_PORT)
 
 bench: $(VENV)/.installed
 	$(PY) src/bench.py $(ARGS)

@@ -1,4 +1,4 @@
-"""The README table of the stability study from the analysis reports' iterations.csv files.
+"""The stability study's table (docs/studies/stability2.md) from the analysis reports' iterations.csv files.
 
     python docs/results/stability2/table.py
 
