@@ -4,9 +4,9 @@ Not a project dependency: run it from its own virtual environment with Playwrigh
 Chromium, against an MLflow UI serving a store with one sweep and its analysis run, e.g.
 
     python src/main.py -m experiment=smoke mode=baseline,max seed=0,1 \
-      tracking.uri=sqlite:////tmp/docs-ui/mlflow.db hydra.sweep.dir=/tmp/docs-ui/sweep
-    python src/analyze.py --tracking-uri sqlite:////tmp/docs-ui/mlflow.db --out /tmp/docs-ui/report
-    mlflow ui --backend-store-uri sqlite:////tmp/docs-ui/mlflow.db --port 5077 &
+      tracking.uri=sqlite:///multirun/docs-ui/mlflow.db hydra.sweep.dir=multirun/docs-ui/sweep
+    python src/analyze.py --tracking-uri sqlite:///multirun/docs-ui/mlflow.db --out multirun/docs-ui/report
+    mlflow ui --backend-store-uri sqlite:///multirun/docs-ui/mlflow.db --port 5077 &
     python3 -m venv /tmp/pw && /tmp/pw/bin/pip install playwright
     /tmp/pw/bin/python scripts/ui_screenshots.py --url http://127.0.0.1:5077 --out /tmp/shots
 
