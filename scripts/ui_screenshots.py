@@ -17,6 +17,7 @@ The run overview is cropped to its metrics and the analysis artifact's local pat
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import urllib.request
 
@@ -35,7 +36,9 @@ def api(base: str, path: str, body: dict | None = None) -> dict:
         return json.load(r)
 
 
-def first_run(base: str, experiment: str, order: str = "attributes.start_time ASC") -> tuple[str, str]:
+def first_run(
+    base: str, experiment: str, order: str = "attributes.start_time ASC"
+) -> tuple[str, str]:
     exp = api(base, f"experiments/get-by-name?experiment_name={experiment}")["experiment"]
     runs = api(base, "runs/search", {"experiment_ids": [exp["experiment_id"]], "order_by": [order]})
     return exp["experiment_id"], runs["runs"][0]["info"]["run_id"]
@@ -43,10 +46,8 @@ def first_run(base: str, experiment: str, order: str = "attributes.start_time AS
 
 def close_assistant(pg) -> None:
     for el in pg.query_selector_all("button[aria-label=Close]"):
-        try:
+        with contextlib.suppress(Exception):  # not every Close button is visible
             el.click(timeout=2000)
-        except Exception:  # noqa: BLE001 - not every Close button is visible
-            pass
     pg.wait_for_timeout(800)
 
 

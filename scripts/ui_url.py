@@ -52,7 +52,11 @@ def main() -> None:
     args = parser.parse_args()
     url = ui_url(args.db, args.experiment, args.host, args.port)
     found = experiment_id(args.db, args.experiment) is not None
-    what = f"the runs of {args.experiment}" if found else "the experiments (no runs of " + args.experiment + " yet)"
+    what = (
+        f"the runs of {args.experiment}"
+        if found
+        else "the experiments (no runs of " + args.experiment + " yet)"
+    )
     print(f"MLflow UI: open {url}  ({what}; Ctrl-C stops the server)", flush=True)
 
 

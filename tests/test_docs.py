@@ -83,7 +83,9 @@ def test_ui_url_opens_the_experiments_runs(tmp_path):
     db = tmp_path / "mlflow.db"
     con = sqlite3.connect(db)
     con.execute("CREATE TABLE experiments (experiment_id INTEGER, name TEXT, lifecycle_stage TEXT)")
-    con.execute("INSERT INTO experiments VALUES (0, 'Default', 'active'), (3, 'qmax-cartpole', 'active')")
+    con.execute(
+        "INSERT INTO experiments VALUES (0, 'Default', 'active'), (3, 'qmax-cartpole', 'active')"
+    )
     con.commit()
     con.close()
     view = "?workflowType=machine_learning"

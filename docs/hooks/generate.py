@@ -65,7 +65,10 @@ def metrics_table() -> str:
     """Every metric of :data:`qmax.glossary.METRICS`, in its order."""
     from qmax.glossary import METRICS
 
-    rows = [[md_code(name), md_text(when), md_text(meaning)] for name, (when, meaning) in METRICS.items()]
+    rows = [
+        [md_code(name), md_text(when), md_text(meaning)]
+        for name, (when, meaning) in METRICS.items()
+    ]
     return md_table(["metric", "logged", "meaning"], rows)
 
 
@@ -138,8 +141,12 @@ class Option:
     defaults: list[tuple[str, str, str]]  # (group, option, comment) of a defaults list
 
 
-_LINE = re.compile(r"^(?P<indent> *)(?P<key>[A-Za-z_][\w]*):(?:\s+(?P<value>[^#]*?))?\s*(?:#\s?(?P<comment>.*))?$")
-_DEFAULT = re.compile(r"^\s*-\s+(?:override\s+)?(?P<group>[\w/]+)(?::\s*(?P<option>[^#]*?))?\s*(?:#\s?(?P<comment>.*))?$")
+_LINE = re.compile(
+    r"^(?P<indent> *)(?P<key>[A-Za-z_][\w]*):(?:\s+(?P<value>[^#]*?))?\s*(?:#\s?(?P<comment>.*))?$"
+)
+_DEFAULT = re.compile(
+    r"^\s*-\s+(?:override\s+)?(?P<group>[\w/]+)(?::\s*(?P<option>[^#]*?))?\s*(?:#\s?(?P<comment>.*))?$"
+)
 
 
 def read_option(path: Path) -> Option:
@@ -223,7 +230,11 @@ def config_reference() -> str:
     for opt in [top, *(o for g in order for o in groups[g])]:
         for s in opt.settings:
             if s.key not in schema and s.key not in containers:
-                log.warning("%s sets %s, which the schema (qmax.config.QmaxConfig) does not have", opt.path, s.key)
+                log.warning(
+                    "%s sets %s, which the schema (qmax.config.QmaxConfig) does not have",
+                    opt.path,
+                    s.key,
+                )
 
     out = ["## Groups", ""]
     rows = []
@@ -261,7 +272,9 @@ def config_reference() -> str:
                 v = next((s.value for s in o.settings if s.key == key), "")
                 values.append(md_code(v))
             typ = schema[key].type if key in schema else ""
-            own = [(o.name, s.comment) for o in opts for s in o.settings if s.key == key and s.comment]
+            own = [
+                (o.name, s.comment) for o in opts for s in o.settings if s.key == key and s.comment
+            ]
             if len({c for _, c in own}) > 1:  # each option says what its value means
                 what = "; ".join(f"`{name}`: {md_text(c)}" for name, c in own)
             else:
@@ -275,14 +288,24 @@ def config_reference() -> str:
         if s.value == "" and s.key not in schema:
             continue
         typ = schema[s.key].type if s.key in schema else ""
-        rows.append([md_code(s.key), md_text(typ), md_code(s.value), md_text(comments.get(s.key, ""))])
+        rows.append(
+            [md_code(s.key), md_text(typ), md_code(s.value), md_text(comments.get(s.key, ""))]
+        )
     out += [md_table(["key", "type", "value", "what it is"], rows), ""]
 
-    set_anywhere = {s.key for o in [top, *(o for g in order for o in groups[g])] for s in o.settings}
+    set_anywhere = {
+        s.key for o in [top, *(o for g in order for o in groups[g])] for s in o.settings
+    }
     unset = [k for k in schema.values() if k.key not in set_anywhere]
     if unset:
         out += ["## Keys no YAML file sets (the schema's default holds)", ""]
-        out += [md_table(["key", "type", "default"], [[md_code(k.key), md_text(k.type), md_code(k.default)] for k in unset]), ""]
+        out += [
+            md_table(
+                ["key", "type", "default"],
+                [[md_code(k.key), md_text(k.type), md_code(k.default)] for k in unset],
+            ),
+            "",
+        ]
     for k in schema.values():
         if k.key not in comments:
             log.warning("configuration key %s has no `#` comment in any conf/ file", k.key)
@@ -305,7 +328,12 @@ def on_page_markdown(markdown: str, page, config, files) -> str:
     def generated(m: re.Match) -> str:
         name = m.group(1)
         if name not in GENERATORS:
-            log.warning("%s: unknown generated part %r (known: %s)", page.file.src_path, name, ", ".join(GENERATORS))
+            log.warning(
+                "%s: unknown generated part %r (known: %s)",
+                page.file.src_path,
+                name,
+                ", ".join(GENERATORS),
+            )
             return m.group(0)
         return GENERATORS[name]()
 
