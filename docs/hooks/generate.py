@@ -177,6 +177,13 @@ def read_option(path: Path) -> Option:
             if m:
                 defaults.append((m["group"], (m["option"] or "").strip(), m["comment"] or ""))
             continue
+        if stripped.startswith("- ") and settings:  # a block-style list item of the last key
+            last = settings[-1]
+            item = stripped[2:].split(" #")[0].strip()
+            last.value = f"{last.value[:-1]}, {item}]" if last.value else f"[{item}]"
+            if stack and stack[-1][1] == last.key.rsplit(".", 1)[-1]:
+                stack.pop()  # it was a list, not a mapping
+            continue
         m = _LINE.match(line)
         if not m:
             log.warning("conf/%s: cannot read the line %r", rel, line)
@@ -229,7 +236,7 @@ def config_reference() -> str:
     containers = {k.rsplit(".", 1)[0] for k in schema if "." in k}
     for opt in [top, *(o for g in order for o in groups[g])]:
         for s in opt.settings:
-            if s.key not in schema and s.key not in containers:
+            if s.key not in schema and s.key not in containers and not s.key.startswith("hydra"):
                 log.warning(
                     "%s sets %s, which the schema (qmax.config.QmaxConfig) does not have",
                     opt.path,
