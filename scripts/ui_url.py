@@ -2,8 +2,7 @@
 
 MLflow 3 opens on its GenAI onboarding page; the machine-learning view of an experiment, with its
 runs table and charts, is ``#/experiments/<id>?workflowType=machine_learning``. This script reads
-the experiment's id straight from the SQLite store (no MLflow import, so it answers at once) and
-prints that address; without the store or the experiment it prints the experiments list in the
+the experiment's id straight from the SQLite store and prints that address (qmax.tracking.ui_url); without the store or the experiment it prints the experiments list in the
 same view.
 
 python scripts/ui_url.py [--db mlflow.db] [--experiment qmax-cartpole] [--port 5000]
@@ -16,7 +15,6 @@ import sqlite3
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-VIEW = "workflowType=machine_learning"
 
 
 def experiment_id(db: Path, name: str) -> str | None:
@@ -38,9 +36,9 @@ def experiment_id(db: Path, name: str) -> str | None:
 
 
 def ui_url(db: Path, name: str, host: str = "127.0.0.1", port: int = 5000) -> str:
-    base = f"http://{host}:{port}/#/experiments"
-    exp = experiment_id(db, name)
-    return f"{base}/{exp}?{VIEW}" if exp is not None else f"{base}?{VIEW}"
+    from qmax.tracking import ui_url as page  # the one definition of the address
+
+    return page(f"http://{host}:{port}", experiment_id(db, name))
 
 
 def main() -> None:

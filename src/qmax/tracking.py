@@ -141,14 +141,17 @@ def resolve_uri(uri: str | None, project_root: Path) -> str:
 UI_ADDRESS = "http://127.0.0.1:5000"  # where `make ui` serves the embedded store
 
 
-def ui_url(uri: str, experiment_id: str, run_id: str | None = None) -> str:
-    """The MLflow UI page of an experiment's runs (or of one run): the server's own address for
-    an ``http(s)`` store, else :data:`UI_ADDRESS` (``make ui``). MLflow 3 opens on its GenAI
-    onboarding unless the page asks for the machine-learning view (``workflowType``)."""
+def ui_url(uri: str, experiment_id: str | None, run_id: str | None = None) -> str:
+    """The MLflow UI page of an experiment's runs (of one run; of the experiments list without an
+    experiment): the server's own address for an ``http(s)`` store, else :data:`UI_ADDRESS`
+    (``make ui``). MLflow 3 opens on its GenAI onboarding unless the page asks for the
+    machine-learning view (``workflowType``)."""
     base = uri.rstrip("/") if uri.startswith(("http://", "https://")) else UI_ADDRESS
-    page = f"{base}/#/experiments/{experiment_id}"
-    if run_id is not None:
-        page += f"/runs/{run_id}"
+    page = f"{base}/#/experiments"
+    if experiment_id is not None:
+        page += f"/{experiment_id}"
+        if run_id is not None:
+            page += f"/runs/{run_id}"
     return page + "?workflowType=machine_learning"
 
 
