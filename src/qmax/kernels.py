@@ -51,7 +51,8 @@ from types import ModuleType
 import numba
 import numpy as np
 import torch
-from numba import njit
+from numba import njit, types
+from numba.extending import intrinsic
 
 from qmax.envs import Env, EquationsModel
 from qmax.networks import QNetwork
@@ -140,6 +141,26 @@ from numba import njit
 
 
 # -- fitting ------------------------------------------------------------------------------------
+@intrinsic
+def fma32(typingctx, a, b, c):
+    """``a * b + c`` in float32 rounded once (``llvm.fma``), in every kernel and on every CPU.
+
+    Fast-math's ``contract`` only allows the compiler to fuse ``g + a * b``; whether it does
+    depends on the code around it and on the CPU: relu's ``dq * (z if z > 0 else 0)`` becomes
+    ``z > 0 ? dq * z : 0``, a select between the product and its add, that the x86 back end fuses
+    (a masked FMA) with AVX-512 and not with AVX2 only, so the row-by-row fit rounded its ``w2``
+    gradient once on one machine and twice on another. The fit's gradient sums call this
+    instead (on a CPU without FMA instructions it is a library call: slower, the same numbers)."""
+    if not all(t == types.float32 for t in (a, b, c)):
+        return None
+    sig = types.float32(types.float32, types.float32, types.float32)
+
+    def codegen(context, builder, signature, args):
+        return builder.fma(*args)
+
+    return sig, codegen
+
+
 @njit(cache=True, nogil=True, fastmath=True, error_model="numpy")
 def _fit_epoch(
     flat, grad, m, v, t, x, y, perm, batch_size, lr, beta1, beta2, eps, n_h, act, cql_alpha, n_a
@@ -352,20 +373,28 @@ def fit_epoch_kernel(
             f"    zj = {share()}",
             "    z[j] = zj",
         ]
-        lines += [f"    q += ({h}) * {w2}", "dq = (q - y[r]) * scale", f"grad[o_b2 + {a}] += dq"]
+        lines += [f"    q += ({h}) * {w2}", "dq = (q - y[r]) * scale"]
+        lines += [f"grad[o_b2 + {a}] = add_row(grad[o_b2 + {a}], dq)"]
         lines += ["for j in range(n_h):", "    zj = z[j]"]
         lines += [f"    hj = {h}", f"    dz = {dz('dq', w2, 'hj')}"]
-        lines += [f"    {g2} += dq * hj", "    grad[o_b1 + j] += dz"]
-        lines += [f"    grad[{k} * n_h + j] += {xk} * dz" for k, xk in enumerate(xs)]
+        lines += [
+            f"    {g2} = fma32(dq, hj, {g2})",
+            "    grad[o_b1 + j] = add_row(grad[o_b1 + j], dz)",
+        ]
+        lines += [
+            f"    grad[{k} * n_h + j] = fma32({xk}, dz, grad[{k} * n_h + j])"
+            for k, xk in enumerate(xs)
+        ]
         return lines
 
     def fused(rows_n: int) -> list[str]:
         """``rows_n`` rows of the batch at once (the action-input head): each row's forward is
         the single row's loop, then one pass over ``j`` adds every row's gradient to each
-        parameter, row after row, through ``fma_rows`` / ``add_rows`` (only ``contract``
-        fast-math: ``((g + a_0 b_0) + a_1 b_1) + ...``, each product fused into its add, as the
-        single row's ``g += a b``): the same sums in the same order, so the same numbers, with
-        a quarter of the loads and stores of the gradient."""
+        parameter, row after row, through ``fma_rows`` / ``add_rows``
+        (``((g + a_0 b_0) + a_1 b_1) + ...``, each product fused into its add by :func:`fma32`,
+        as the single row's ``fma32(a, b, g)``; the adds unfused, in IEEE order): the same sums in
+        the same order, so the same numbers on any CPU, with a quarter of the loads and stores
+        of the gradient."""
         lines = []
         for t in range(rows_n):
             lines += [f"r_{t} = perm[start + bi + {t}]"]
@@ -451,6 +480,8 @@ def fit_epoch_kernel(
     ]
     source = (
         _HEADER
+        + "from qmax.kernels import fma32\n\n"
+        + _rows_helpers(1)
         + (_rows_helpers(rows) if rows > 1 else "")
         + "\n"
         + _JIT
@@ -468,18 +499,22 @@ FIT_ROWS = 4  # rows of a mini-batch whose gradients one pass adds (2-8 measured
 
 def _rows_helpers(n: int) -> str:
     """``fma_rows(g, a_0, b_0, ..)`` = ``((g + a_0 b_0) + a_1 b_1) + ..`` with each product fused
-    into its add and nothing reordered, and ``add_rows(g, a_0, ..)`` = ``(g + a_0) + a_1 ..`` in
-    IEEE order: the single row's ``g += a b`` / ``g += a``, ``n`` rows in turn."""
-    pairs = ", ".join(f"a{i}, b{i}" for i in range(n))
+    into its add (:func:`fma32`) and nothing reordered, and ``add_rows(g, a_0, ..)`` =
+    ``(g + a_0) + a_1 ..`` in IEEE order (no fast-math: nothing fused into the adds): the single
+    row's ``fma32(a, b, g)`` / ``add_row(g, a)``, ``n`` rows in turn. ``n = 1``: ``add_row`` of
+    the row-by-row code (and no ``fma_rows``: that code calls ``fma32``)."""
     terms = ", ".join(f"a{i}" for i in range(n))
-    fma = "(" * (n - 1) + "g + " + ") + ".join(f"a{i} * b{i}" for i in range(n))
     add = "(" * (n - 1) + "g + " + ") + ".join(f"a{i}" for i in range(n))
-    return (
-        '\n@njit(cache=True, nogil=True, fastmath={"contract"})\n'
-        f"def fma_rows(g, {pairs}):\n    return {fma}\n\n\n"
-        "@njit(cache=True, nogil=True, fastmath=False)\n"
-        f"def add_rows(g, {terms}):\n    return {add}\n\n"
-    )
+    fma = "g"
+    for i in range(n):
+        fma = f"fma32(a{i}, b{i}, {fma})"
+    pairs = ", ".join(f"a{i}, b{i}" for i in range(n))
+    helpers = "\n@njit(cache=True, nogil=True, fastmath=False)\n"
+    helpers += f"def add_row{'' if n == 1 else 's'}(g, {terms}):\n    return {add}\n\n"
+    if n > 1:
+        helpers += "\n@njit(cache=True, nogil=True, fastmath=False)\n"
+        helpers += f"def fma_rows(g, {pairs}):\n    return {fma}\n\n"
+    return helpers
 
 
 def _mse_source(n_s: int, n_h: int, act: int, per_action: bool, n_a: int) -> str:
