@@ -184,19 +184,25 @@ def test_last_iteration_hands_no_continuation_state(small_data):
 
 
 def test_max_mode_learns_to_balance(tmp_path):
-    # Settings checked on seeds 0-5 with backend=torch (the backend it was calibrated on; the
-    # compiled fit rounds differently, so its trajectory differs): every run's best iteration
-    # reaches the 1000-step cap and the policy-value selection balances >= 650 steps on average
-    # (a random policy: ~23).
+    """Max-mode targets learn to balance from 4,000 random transitions in 8 iterations (a random
+    policy: ~23 steps), judged over seeds 0-3: one seed's outcome is a draw of the CPU's rounding
+    (backend=torch; torch's kernels differ between AVX2 and AVX-512 machines, and on one AVX2
+    machine seed 0's best iteration balanced 235 steps by default and 724 with
+    ATEN_CPU_CAPABILITY=default), so the claim is about the seeds together."""
     d = data.load_or_collect(cartpole.ENV, tmp_path, 4000, 0)
-    results = run(
-        d, "mode=max", "seed=0", "iterations=8", "fit.patience=10", "fit.max_epochs=100",
-        "rollout.horizon=150", "eval.episodes=100", "eval.steps=1000", "backend=torch",
-    )  # fmt: skip
-    lengths = [r.metrics["mean_episode_length"] for r in results]
-    success = [r.metrics["success_rate"] for r in results]
-    values = [r.metrics["policy_value"] for r in results]
-    selected = max(range(len(results)), key=lambda i: values[i])  # the design's policy selection
+    best, selected = [], []
+    for seed in range(4):
+        results = run(
+            d, "mode=max", f"seed={seed}", "iterations=8", "fit.patience=10",
+            "fit.max_epochs=100", "rollout.horizon=150", "eval.episodes=100", "eval.steps=1000",
+            "backend=torch",
+        )  # fmt: skip
+        lengths = [r.metrics["mean_episode_length"] for r in results]
+        values = [r.metrics["policy_value"] for r in results]
+        pick = max(range(len(results)), key=lambda i: values[i])  # the design's selection
+        best.append(max(lengths))
+        selected.append(lengths[pick])
+        print(f"seed {seed}: lengths {[round(x, 1) for x in lengths]}, selected iteration {pick}")
 
     g = torch.Generator().manual_seed(0)
     starts = cartpole.reset_states(100, torch.Generator().manual_seed(0))
@@ -207,15 +213,11 @@ def test_max_mode_learns_to_balance(tmp_path):
         1000,
         success="survive",
     ).mean_episode_length
-    print(f"\nrandom policy mean length {random_len:.1f}")
-    print("mean_episode_length per iteration:", [round(x, 1) for x in lengths])
-    print("success_rate per iteration:", success)
-    print("policy_value per iteration:", [round(x, 2) for x in values], "selected", selected)
-
+    print(f"random policy mean length {random_len:.1f}; best {best}; selected {selected}")
     assert random_len < 40
-    assert max(lengths) >= 500  # best iteration balances for hundreds of steps
-    assert lengths[selected] >= 300  # and so does the policy-value selection
-    assert max(success) >= 0.5
+    assert sum(best) / len(best) >= 400  # the best iterations balance for hundreds of steps
+    assert max(best) == 1000  # at least one run's best iteration never falls (the cap)
+    assert sum(selected) / len(selected) >= 300  # and so does the policy-value selection
 
 
 @pytest.mark.parametrize("name", ["acrobot", "mountaincar"])

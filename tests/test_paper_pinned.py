@@ -13,30 +13,57 @@ kernels (commit f2dad6b)".
 Iteration 2 moved once more (in the 4th significant digit of its target mean: 67.39423 before)
 when the rollout kernels began to advance 4 rows together: the compiler vectorises the greedy
 policy's sum over the hidden units of the new loop in another order, so a few rollouts' near-tie
-choices went the other way. Iterations 0 and 1, and every fit, are unchanged."""
+choices went the other way. Iterations 0 and 1, and every fit, are unchanged.
+
+Pins per CPU capability (torch's ``get_cpu_capability()``): the float32 sums of the compiled
+kernels run in the vector's lanes, whose width and fused multiply-adds the compiler picks for the
+CPU, so an AVX2-only machine (AMD EPYC, where these tests ran from December 2026) rounds the
+first fit's validation error and iteration 2's near-tie rollouts differently from the machine the
+numbers were first pinned on (AVX-512, inferred from its fused relu gradients; its CPU was not
+recorded). A CPU of another capability fails with the numbers it got, to be pinned after a look."""
 
 import pytest
+import torch
 
 from conftest import typed_config
 from qmax import data, envs, loop
 
-# iteration -> (target_mean, policy_value, success_rate, fit_val_mse, fit_epochs)
+# CPU capability -> mode -> iteration -> (target_mean, policy_value, success_rate, fit_val_mse, fit_epochs)
 PINNED = {
-    "baseline": [
-        (13.734833677094832, 13.734833677094832, 0.0, 5.009095275454456e-06, 215.0),
-        (58.101110722011605, 58.101110722011605, 0.463, 73.84818267822266, 597.0),
-        (67.39405438143037, 67.39405438143037, 0.019, 133.11074829101562, 572.0),
-    ],
-    "max": [
-        (13.734833677094832, 13.734833677094832, 0.0, 5.009095275454456e-06, 215.0),
-        (58.117618456383326, 58.101110722011605, 0.463, 73.84818267822266, 597.0),
-        (69.81233670330334, 67.65261362352918, 0.088, 132.37747192382812, 572.0),
-    ],
-    "fqi": [  # also: the fqi remedies at their defaults are plain fqi
-        (1.7064305987524497, 13.734833677094832, 0.0, 5.009095275454456e-06, 215.0),
-        (2.490613721810084, 55.10769541433047, 0.0, 0.0013145095435902476, 87.0),
-        (3.2514921441763303, 73.3938245570573, 0.0, 0.0016921987989917397, 241.0),
-    ],
+    "AVX512": {
+        "baseline": [
+            (13.734833677094832, 13.734833677094832, 0.0, 5.009095275454456e-06, 215.0),
+            (58.101110722011605, 58.101110722011605, 0.463, 73.84818267822266, 597.0),
+            (67.39405438143037, 67.39405438143037, 0.019, 133.11074829101562, 572.0),
+        ],
+        "max": [
+            (13.734833677094832, 13.734833677094832, 0.0, 5.009095275454456e-06, 215.0),
+            (58.117618456383326, 58.101110722011605, 0.463, 73.84818267822266, 597.0),
+            (69.81233670330334, 67.65261362352918, 0.088, 132.37747192382812, 572.0),
+        ],
+        "fqi": [  # also: the fqi remedies at their defaults are plain fqi
+            (1.7064305987524497, 13.734833677094832, 0.0, 5.009095275454456e-06, 215.0),
+            (2.490613721810084, 55.10769541433047, 0.0, 0.0013145095435902476, 87.0),
+            (3.2514921441763303, 73.3938245570573, 0.0, 0.0016921987989917397, 241.0),
+        ],
+    },
+    "AVX2": {
+        "baseline": [
+            (13.734833677094832, 13.734833677094832, 0.0, 5.009094365959754e-06, 215.0),
+            (58.101110722011605, 58.101110722011605, 0.463, 73.84818267822266, 597.0),
+            (67.39423443913444, 67.39423443913444, 0.019, 133.1107635498047, 572.0),
+        ],
+        "max": [
+            (13.734833677094832, 13.734833677094832, 0.0, 5.009094365959754e-06, 215.0),
+            (58.117618456383326, 58.101110722011605, 0.463, 73.84818267822266, 597.0),
+            (69.81233670330334, 67.65261362352918, 0.088, 132.37747192382812, 572.0),
+        ],
+        "fqi": [
+            (1.7064305987096686, 13.734833677094832, 0.0, 5.009094365959754e-06, 215.0),
+            (2.4906136737275957, 55.10757681194588, 0.0, 0.0013145094271749258, 87.0),
+            (3.251119099953052, 73.47387473152965, 0.0, 0.001693589729256928, 241.0),
+        ],
+    },
 }
 KEYS = ("target_mean", "policy_value", "success_rate", "fit_val_mse", "fit_epochs")
 
@@ -47,7 +74,7 @@ def paper_data(tmp_path_factory):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("mode", sorted(PINNED))
+@pytest.mark.parametrize("mode", ["baseline", "fqi", "max"])
 def test_paper_settings_reproduce_the_pinned_numbers(paper_data, mode):
     env = envs.get("cartpole")
     cfg = typed_config(f"mode={mode}", "iterations=3")
@@ -55,4 +82,7 @@ def test_paper_settings_reproduce_the_pinned_numbers(paper_data, mode):
         paper_data, loop.Settings.of(cfg), env=env, model=envs.EquationsModel(env)
     )
     got = [tuple(r.metrics[k] for k in KEYS) for r in results]
-    assert got == PINNED[mode]
+    cpu = torch.backends.cpu.get_cpu_capability()
+    if cpu not in PINNED:
+        pytest.fail(f"no numbers pinned for CPU capability {cpu}; this machine gives {got}")
+    assert got == PINNED[cpu][mode]
