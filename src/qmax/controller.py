@@ -39,7 +39,7 @@ from pathlib import Path
 
 import torch
 
-from qmax.networks import ACTIVATIONS, DTYPE
+from qmax.networks import ACTIVATIONS, DTYPE, Normalizer, q_values_of, state_layers
 
 OBSERVATIONS = ("identity", "acrobot")  # the observation -> state conversions of forward()
 ACROBOT_OBS_DIM = 6  # [cos t1, sin t1, cos t2, sin t2, dt1, dt2]
@@ -190,39 +190,24 @@ class _Dense(torch.nn.Module):
 
 
 def layer_tensors(state: Mapping[str, torch.Tensor]) -> list[tuple[torch.Tensor, torch.Tensor]]:
-    """``[(W_l (in, out), b_l (out,))]`` from a checkpoint's ``"{2l}.weight"`` (out, in) and
-    ``"{2l}.bias"``, as contiguous float32 copies (the layout ``QNetwork`` computes with)."""
-    layers, k = [], 0
-    while f"{2 * k}.weight" in state:
-        w, b = state[f"{2 * k}.weight"], state.get(f"{2 * k}.bias")
-        if w.dim() != 2 or b is None or b.shape != (w.shape[0],):
-            raise ControllerError(
-                f"checkpoint layer {2 * k}: weight {tuple(w.shape)} and bias "
-                f"{None if b is None else tuple(b.shape)} are not a Linear layer's"
-            )
-        if layers and layers[-1][0].shape[1] != w.shape[1]:
-            raise ControllerError(
-                f"checkpoint layer {2 * k}: {w.shape[1]} inputs after a layer of "
-                f"{layers[-1][0].shape[1]} outputs"
-            )
-        layers.append((w.T.to(DTYPE).contiguous(), b.to(DTYPE).contiguous()))
-        k += 1
-    if not layers:
-        raise ControllerError(f"checkpoint has no layer '0.weight' (keys: {sorted(state)})")
-    return layers
+    """``[(W_l (in, out), b_l (out,))]`` from a checkpoint: :func:`qmax.networks.state_layers`
+    (the layout ``QNetwork`` computes with), its complaints as :class:`ControllerError`."""
+    try:
+        return state_layers(state)
+    except ValueError as err:
+        raise ControllerError(str(err)) from None
 
 
 class Controller(torch.nn.Module):
     """``forward(obs) = argmax_a Q(states(obs), a)``: (B, obs_dim) -> (B,) int64 (ties: lowest).
 
-    ``q_values(s)`` is ``QNetwork.q_values`` op for op: with ``W_0`` (d + 1, H) and the state
-    part ``W_s = W_0[:d]``, ``base = b_0 + s W_s``; unnormalised, ``h_a = base + a W_0[d]``
-    (``h_0 = base``); normalised, ``base = b_0 + ((s - shift[:d]) * scale[:d]) W_s`` and
-    ``h_a = base + ((a - shift[d]) * scale[d]) W_0[d]``; then per later layer
-    ``h <- b_l + act(h) W_l`` (batched over the actions), ``Q = h`` (``* out_scale`` when
-    normalised). A per-action head (``network.head=per_action``: ``W_0`` (d, H), the last layer
-    A outputs) is an MLP on the (normalised) state whose outputs are the actions' values. Scripted by :func:`script`; the metadata are attributes too (``env``,
-    ``run_id``, ``iteration``, ``action_names``, ...).
+    ``q_values(s)`` is ``QNetwork.q_values``: the same function,
+    :func:`qmax.networks.q_values_of`, on the checkpoint's layers (:func:`layer_tensors`) and
+    normalizer, compiled by TorchScript (the first layer shared by the actions, then
+    ``h <- b_l + act(h) W_l`` batched over them; ``* out_scale`` when normalised). A per-action
+    head (``network.head=per_action``: ``W_0`` (d, H), the last layer A outputs) is an MLP on the
+    (normalised) state whose outputs are the actions' values. Scripted by :func:`script`; the
+    metadata are attributes too (``env``, ``run_id``, ``iteration``, ``action_names``, ...).
     """
 
     observation: str
@@ -269,17 +254,17 @@ class Controller(torch.nn.Module):
         self.register_buffer("w0", w0)
         self.register_buffer("b0", b0)
         self.layers = torch.nn.ModuleList(_Dense(w, b) for w, b in layers[1:])
-        self.normalized = "normalizer.shift" in state
+        norm = Normalizer.from_state(state)
+        self.normalized = norm is not None
         d1 = (info.state_dim + 1,)
-        if self.normalized:
-            shift = state["normalizer.shift"].to(DTYPE).clone()
-            scale = state["normalizer.scale"].to(DTYPE).clone()
+        if norm is not None:
+            shift, scale = norm.shift, norm.scale
             if shift.shape != d1 or scale.shape != d1:
                 raise ControllerError(
                     f"checkpoint normalizer: shift {tuple(shift.shape)}, scale "
                     f"{tuple(scale.shape)}, expected {d1}"
                 )
-            self.out_scale = float(state["normalizer.out_scale"])
+            self.out_scale = norm.out_scale
         else:
             shift, scale = torch.zeros(d1, dtype=DTYPE), torch.ones(d1, dtype=DTYPE)
             self.out_scale = 1.0
@@ -314,42 +299,21 @@ class Controller(torch.nn.Module):
             return acrobot_state(obs).to(torch.float32)
         return obs.to(torch.float32)
 
-    def _act(self, h: torch.Tensor) -> torch.Tensor:
-        if self.activation == "relu":
-            return torch.relu(h)
-        return torch.tanh(h)
-
     @torch.jit.export
     def q_values(self, s: torch.Tensor) -> torch.Tensor:
         """``Q(s, a)`` for every action: internal states (B, d) -> (B, A) float32."""
-        d, n_a = self.state_dim, self.n_actions
-        w0, b0 = self.w0, self.b0
-        s32 = s.to(torch.float32)
-        if self.per_action:  # network.head=per_action: s -> (Q(s, 0), ..., Q(s, A-1))
-            x = (s32 - self.shift[:d]) * self.scale[:d] if self.normalized else s32
-            h = torch.addmm(b0, x, w0)
-            for layer in self.layers:
-                h = torch.addmm(layer.bias, self._act(h), layer.weight)
-            return h * self.out_scale if self.normalized else h
-        if not self.normalized:
-            base = torch.addmm(b0, s32, w0[:d])
-            hs = [base]
-            for a in range(1, n_a):
-                hs.append(base + w0[d] * a)
-            h = torch.stack(hs)
-        else:
-            base = torch.addmm(b0, (s32 - self.shift[:d]) * self.scale[:d], w0[:d])
-            actions = torch.arange(n_a, dtype=torch.float32, device=s.device)
-            a_in = (actions - self.shift[d]) * self.scale[d]
-            hs = [base + a_in[a] * w0[d] for a in range(n_a)]
-            h = torch.stack(hs)
+        weights, biases = [self.w0], [self.b0]
         for layer in self.layers:
-            w = layer.weight
-            h = torch.baddbmm(layer.bias, self._act(h), w.expand(n_a, w.size(0), w.size(1)))
-        q = h.squeeze(-1).t()
+            weights.append(layer.weight)
+            biases.append(layer.bias)
+        shift: torch.Tensor | None = None
+        scale: torch.Tensor | None = None
         if self.normalized:
-            q = q * self.out_scale
-        return q
+            shift, scale = self.shift, self.scale
+        return q_values_of(
+            s.to(torch.float32), weights, biases, self.activation, self.per_action,
+            self.n_actions, shift, scale, self.out_scale,
+        )  # fmt: skip
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         """Greedy actions on observations: (B, obs_dim) -> (B,) int64."""

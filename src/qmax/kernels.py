@@ -53,13 +53,13 @@ import numpy as np
 import torch
 from numba import njit
 
+from qmax import activations, choices
 from qmax.envs import Env, EquationsModel
 from qmax.networks import QNetwork
 
-RELU, TANH = 0, 1
-_ACT = {"relu": RELU, "tanh": TANH}
-ACTION_INPUT, PER_ACTION = 0, 1
-_HEAD = {"action_input": ACTION_INPUT, "per_action": PER_ACTION}
+RELU, TANH = activations.RELU, activations.TANH  # a kernel's ``act``: qmax.activations' codes
+_HEAD = {name: code for code, name in enumerate(choices.HEADS)}  # a kernel's ``head``
+ACTION_INPUT, PER_ACTION = _HEAD[choices.ACTION_INPUT], _HEAD[choices.PER_ACTION]
 
 
 def applies(net: QNetwork, model: object) -> bool:
@@ -67,13 +67,11 @@ def applies(net: QNetwork, model: object) -> bool:
     return len(net.hidden) == 1 and isinstance(model, EquationsModel)
 
 
-def _layout(net: QNetwork) -> tuple[np.ndarray, int, int, int]:
-    return net.flat.numpy(), net.hidden[0], _ACT[net.activation], net.n_actions
-
-
 def _shape(net: QNetwork) -> tuple[int, int, int, int, int]:
-    """What a generated kernel is specialised to: ``(d, n_a, act, n_h, head)``."""
-    return net.state_dim, net.n_actions, _ACT[net.activation], net.hidden[0], _HEAD[net.head]
+    """What a generated kernel is specialised to: ``(d, n_a, act, n_h, head)``, from the network
+    (its activation's and head's codes: :data:`qmax.activations.KERNEL`, :data:`_HEAD`)."""
+    act = activations.KERNEL[net.activation]
+    return net.state_dim, net.n_actions, act, net.hidden[0], _HEAD[net.head]
 
 
 def _input_map(net: QNetwork) -> tuple[np.ndarray, np.ndarray]:
@@ -537,8 +535,8 @@ class EpochRunner:
         batch_size,
         cql_alpha: float = 0.0,
     ):
-        self.flat, self.n_h, self.act, self.n_a = _layout(net)
-        self.head = _HEAD[net.head]
+        _, self.n_a, self.act, self.n_h, self.head = _shape(net)
+        self.flat = net.flat.numpy()
         if self.head == PER_ACTION and cql_alpha > 0:
             raise ValueError("the compiled CQL fit has the action-input head only")
         self.cql_alpha = cql_alpha

@@ -50,7 +50,7 @@ from pathlib import Path
 
 import torch
 
-from qmax import cache, targets
+from qmax import activations, cache, targets
 from qmax.data import Transitions
 from qmax.envs import Env, EquationsModel, Transition
 from qmax.experiment import next_state_values
@@ -62,7 +62,7 @@ log = logging.getLogger(__name__)
 
 CACHE_FORMAT = 1
 DTYPE = torch.float32  # network arithmetic; states and rewards stay float64
-ACTIVATIONS = {"relu": torch.relu, "tanh": torch.tanh, "silu": torch.nn.functional.silu}
+ACTIVATIONS = activations.MODEL  # dynamics.activation: name -> activations.Activation
 REWARDS = ("known", "learned")
 TERMINATIONS = ("known", "learned")
 MEMBERS_USE = ("mean", "random_step", "random_rollout")
@@ -144,8 +144,9 @@ class Ensemble:
         norm: Normaliser,
     ):
         self.weights, self.biases = weights, biases
+        if activation not in ACTIVATIONS:
+            raise ValueError(f"activation must be one of {list(ACTIVATIONS)}, got {activation!r}")
         self.activation = activation
-        self.act = ACTIVATIONS[activation]
         self.norm = norm
         self.members = weights[0].shape[0]
         self.outputs = weights[-1].shape[-1]
@@ -183,7 +184,7 @@ class Ensemble:
         for layer, (w, b) in enumerate(zip(weights, biases, strict=True)):
             h = torch.baddbmm(b, h, w)
             if layer < last:
-                h = self.act(h)
+                h = activations.apply(h, self.activation)
         return h
 
     def standardise_inputs(self, s_t: torch.Tensor, a_t: torch.Tensor) -> torch.Tensor:

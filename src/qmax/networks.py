@@ -12,27 +12,123 @@ checkpoint loads into plain PyTorch with ``torch.load(path, weights_only=True)``
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import torch
 
+from qmax import activations
+from qmax.choices import ACTION_INPUT, HEADS, PER_ACTION
+
 DTYPE = torch.float32  # network arithmetic; dynamics and rollout sums stay float64
 
-ACTIVATIONS = {"relu": torch.nn.ReLU, "tanh": torch.nn.Tanh}
-ACTION_INPUT, PER_ACTION = "action_input", "per_action"
-HEADS = (ACTION_INPUT, PER_ACTION)  # network.head: [s, a] -> Q(s, a), or s -> Q(s, .)
+ACTIVATIONS = activations.Q_NETWORK  # network.activation: name -> activations.Activation
+__all__ = ["ACTION_INPUT", "HEADS", "PER_ACTION"]  # re-exported: the heads' names (qmax.choices)
 
 
-def _act_forward_(h: torch.Tensor, activation: str) -> torch.Tensor:
-    return h.relu_() if activation == "relu" else h.tanh_()
+def layer_sizes(
+    state_dim: int, n_actions: int, hidden: Sequence[int], head: str
+) -> tuple[int, ...]:
+    """The MLP's widths, input to output: ``(d + 1, *hidden, 1)`` for the action-input head,
+    ``(d, *hidden, A)`` for the per-action head."""
+    if head == ACTION_INPUT:
+        return (state_dim + 1, *hidden, 1)
+    return (state_dim, *hidden, n_actions)
 
 
-def _act_backward_(d: torch.Tensor, h: torch.Tensor, activation: str) -> torch.Tensor:
-    """``d <- d * act'(pre)`` given the activation's output ``h``."""
-    if activation == "relu":
-        return torch.ops.aten.threshold_backward(d, h, 0.0)
-    return d.mul_(1.0 - h.square())
+def layer_views(
+    sizes: Sequence[int], flat: torch.Tensor
+) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
+    """Per-layer ``(in, out)`` weight and ``(out,)`` bias views into a flat parameter vector, laid
+    out ``W_0, b_0, W_1, b_1, ...`` (each ``W_l`` row-major): the layout the compiled kernels
+    index (:mod:`qmax.kernels`: ``o_b1 = n_in n_h``, ``o_w2 = o_b1 + n_h``, ...)."""
+    weights, biases, o = [], [], 0
+    for i, j in zip(sizes[:-1], sizes[1:], strict=True):
+        weights.append(flat[o : o + i * j].view(i, j))
+        o += i * j
+        biases.append(flat[o : o + j])
+        o += j
+    return weights, biases
+
+
+def layer_keys(layer: int) -> tuple[str, str]:
+    """Layer ``l``'s ``state_dict`` keys: those of the ``2 l``-th module of the equivalent
+    ``nn.Sequential(Linear, act, ..., Linear)`` (its weight stored ``(out, in)``)."""
+    return f"{2 * layer}.weight", f"{2 * layer}.bias"
+
+
+def state_layers(state: Mapping[str, torch.Tensor]) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """``[(W_l (in, out), b_l (out,))]`` from a ``state_dict``'s layers (:func:`layer_keys`), as
+    contiguous float32 copies (the layout the network computes with); ValueError if the tensors
+    are not the layers of an MLP."""
+    layers, k = [], 0
+    while layer_keys(k)[0] in state:
+        w_key, b_key = layer_keys(k)
+        w, b = state[w_key], state.get(b_key)
+        if w.dim() != 2 or b is None or b.shape != (w.shape[0],):
+            raise ValueError(
+                f"checkpoint layer {2 * k}: weight {tuple(w.shape)} and bias "
+                f"{None if b is None else tuple(b.shape)} are not a Linear layer's"
+            )
+        if layers and layers[-1][0].shape[1] != w.shape[1]:
+            raise ValueError(
+                f"checkpoint layer {2 * k}: {w.shape[1]} inputs after a layer of "
+                f"{layers[-1][0].shape[1]} outputs"
+            )
+        layers.append((w.T.to(DTYPE).contiguous(), b.to(DTYPE).contiguous()))
+        k += 1
+    if not layers:
+        raise ValueError(f"checkpoint has no layer '0.weight' (keys: {sorted(state)})")
+    return layers
+
+
+def q_values_of(
+    s32: torch.Tensor,
+    weights: list[torch.Tensor],
+    biases: list[torch.Tensor],
+    activation: str,
+    per_action: bool,
+    n_actions: int,
+    shift: torch.Tensor | None,
+    scale: torch.Tensor | None,
+    out_scale: float,
+) -> torch.Tensor:
+    """``Q(s, a)`` for every action: float32 states (N, d) -> (N, A), for layers ``W_l`` (in, out),
+    ``b_l`` (out,), and a normaliser's ``shift``, ``scale`` (d + 1,) and ``out_scale`` (``None``:
+    none). :meth:`QNetwork.q_values` and the exported controller
+    (:class:`qmax.controller.Controller`, compiled by TorchScript) both compute with it.
+
+    Action-input head: the first layer is shared, ``base = b_0 + x_s W_0[:d]`` once, then
+    ``h_a = base + x_a W_0[d]`` per action (``x_a = a``; normalised: ``x_s = (s - shift[:d])
+    scale[:d]``, ``x_a = (a - shift[d]) scale[d]``), then ``h <- b_l + act(h) W_l`` for each
+    later layer, batched over the actions. Per-action head: the MLP on ``x_s``, its A outputs
+    the actions' values. Normalised, the output is multiplied by ``out_scale``."""
+    d = s32.size(1)
+    w0, b0 = weights[0], biases[0]
+    if per_action:  # s -> (Q(s, 0), ..., Q(s, A-1))
+        x = s32
+        if shift is not None and scale is not None:
+            x = (s32 - shift[:d]) * scale[:d]
+        h = torch.addmm(b0, x, w0)
+        for layer in range(1, len(weights)):
+            h = torch.addmm(biases[layer], activations.apply(h, activation, True), weights[layer])
+        return h if shift is None else h * out_scale
+    if shift is None or scale is None:
+        base = torch.addmm(b0, s32, w0[:d])  # (N, H)
+        hs = [base]
+        for a in range(1, n_actions):
+            hs.append(base + a * w0[d])
+        h = torch.stack(hs)  # (A, N, H)
+    else:
+        base = torch.addmm(b0, (s32 - shift[:d]) * scale[:d], w0[:d])
+        a_in = (torch.arange(n_actions, dtype=s32.dtype, device=s32.device) - shift[d]) * scale[d]
+        h = torch.stack([base + a_in[a] * w0[d] for a in range(n_actions)])
+    for layer in range(1, len(weights)):
+        w = weights[layer]
+        act = activations.apply(h, activation, True)
+        h = torch.baddbmm(biases[layer], act, w.expand(n_actions, w.size(0), w.size(1)))
+    q = h.squeeze(-1).t()  # (N, A)
+    return q if shift is None else q * out_scale
 
 
 @dataclass(frozen=True)
@@ -48,6 +144,8 @@ class Normalizer:
     shift: torch.Tensor  # (d + 1,) float32
     scale: torch.Tensor  # (d + 1,) float32
     out_scale: float
+
+    KEYS = ("normalizer.shift", "normalizer.scale", "normalizer.out_scale")  # in a state_dict
 
     @classmethod
     def of(
@@ -69,6 +167,21 @@ class Normalizer:
     def inputs(self, x: torch.Tensor) -> torch.Tensor:
         """``(x - shift) * scale``: (N, d + 1) float32."""
         return (x - self.shift) * self.scale
+
+    def state(self) -> dict[str, torch.Tensor]:
+        """Its entries of a network's ``state_dict`` (:data:`KEYS`): copies."""
+        tensors = (self.shift.clone(), self.scale.clone(), torch.tensor(self.out_scale))
+        return dict(zip(self.KEYS, tensors, strict=True))
+
+    @classmethod
+    def from_state(cls, state: Mapping[str, torch.Tensor]) -> Normalizer | None:
+        """The normalizer a ``state_dict`` holds (None: it has none)."""
+        shift, scale, out_scale = cls.KEYS
+        if shift not in state:
+            return None
+        return cls(
+            state[shift].to(DTYPE).clone(), state[scale].to(DTYPE).clone(), float(state[out_scale])
+        )
 
 
 class QNetwork:
@@ -115,10 +228,7 @@ class QNetwork:
         self.state_dim = int(state_dim)
         self.n_actions = int(n_actions)
         self.head = head
-        if head == ACTION_INPUT:
-            self.sizes = (self.state_dim + 1, *self.hidden, 1)
-        else:
-            self.sizes = (self.state_dim, *self.hidden, self.n_actions)
+        self.sizes = layer_sizes(self.state_dim, self.n_actions, self.hidden, head)
         n = sum(i * o + o for i, o in zip(self.sizes[:-1], self.sizes[1:], strict=True))
         self.flat = torch.empty(n, dtype=DTYPE)
         self.weights, self.biases = self.views(self.flat)
@@ -129,14 +239,9 @@ class QNetwork:
             b.copy_((torch.rand(b.shape, generator=generator, dtype=torch.float64) * 2 - 1) * bound)
 
     def views(self, flat: torch.Tensor) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
-        """Per-layer ``(in, out)`` weight and ``(out,)`` bias views into a flat vector."""
-        weights, biases, o = [], [], 0
-        for i, j in zip(self.sizes[:-1], self.sizes[1:], strict=True):
-            weights.append(flat[o : o + i * j].view(i, j))
-            o += i * j
-            biases.append(flat[o : o + j])
-            o += j
-        return weights, biases
+        """Per-layer ``(in, out)`` weight and ``(out,)`` bias views into a flat vector
+        (:func:`layer_views`)."""
+        return layer_views(self.sizes, flat)
 
     # -- evaluation -------------------------------------------------------------------------
     def __call__(self, x: torch.Tensor) -> torch.Tensor:
@@ -144,31 +249,16 @@ class QNetwork:
         return self.forward_train(x)[-1].squeeze(-1)
 
     def q_values(self, s: torch.Tensor) -> torch.Tensor:
-        """``Q(s, a)`` for every action: (N, d) -> (N, A) float32.
+        """``Q(s, a)`` for every action: (N, d) -> (N, A) float32 (:func:`q_values_of`).
 
         The first layer is shared: ``s W_s + b`` once, plus ``a * w_a`` for a = 0 .. A-1.
         """
-        d, n_a, norm = self.state_dim, self.n_actions, self.normalizer
-        w0, b0 = self.weights[0], self.biases[0]
-        s32 = s.to(DTYPE)
-        if self.head == PER_ACTION:  # s -> (Q(s, 0), ..., Q(s, A-1))
-            h = torch.addmm(
-                b0, s32 if norm is None else (s32 - norm.shift[:d]) * norm.scale[:d], w0
-            )
-            for w, b in zip(self.weights[1:], self.biases[1:], strict=True):
-                h = torch.addmm(b, _act_forward_(h, self.activation), w)
-            return h if norm is None else h * norm.out_scale
-        if norm is None:
-            base = torch.addmm(b0, s32, w0[:d])  # (N, H)
-            h = torch.stack([base] + [base + a * w0[d] for a in range(1, n_a)])  # (A, N, H)
-        else:
-            base = torch.addmm(b0, (s32 - norm.shift[:d]) * norm.scale[:d], w0[:d])
-            a_in = (torch.arange(n_a, dtype=DTYPE) - norm.shift[d]) * norm.scale[d]  # (A,)
-            h = torch.stack([base + a_in[a] * w0[d] for a in range(n_a)])
-        for w, b in zip(self.weights[1:], self.biases[1:], strict=True):
-            h = torch.baddbmm(b, _act_forward_(h, self.activation), w.expand(n_a, *w.shape))
-        q = h.squeeze(-1).T  # (N, A)
-        return q if norm is None else q * norm.out_scale
+        norm = self.normalizer
+        return q_values_of(
+            s.to(DTYPE), self.weights, self.biases, self.activation, self.head == PER_ACTION,
+            self.n_actions, None if norm is None else norm.shift,
+            None if norm is None else norm.scale, 1.0 if norm is None else norm.out_scale,
+        )  # fmt: skip
 
     def greedy(self, s: torch.Tensor) -> torch.Tensor:
         """``pi(s) = argmax_a Q(s, a)``, ties to the lowest action: (N, d) -> (N,) int64."""
@@ -192,7 +282,7 @@ class QNetwork:
         for layer, (w, b) in enumerate(zip(weights, biases, strict=True)):
             h = torch.addmm(b, acts[-1], w)
             if layer < last:
-                h = _act_forward_(h, self.activation)
+                h = activations.apply(h, self.activation, inplace=True)
             acts.append(h)
         if self.head == PER_ACTION:
             index = x[:, self.state_dim :].long()
@@ -216,44 +306,40 @@ class QNetwork:
             torch.mm(acts[layer].T, d, out=grad_w[layer])
             torch.sum(d, 0, out=grad_b[layer])
             if layer > 0:
-                d = _act_backward_(torch.mm(d, self.weights[layer].T), acts[layer], self.activation)
+                d = activations.grad_(
+                    torch.mm(d, self.weights[layer].T), acts[layer], self.activation
+                )
 
     # -- persistence ------------------------------------------------------------------------
     def state_dict(self) -> dict[str, torch.Tensor]:
-        """Keys and shapes of ``to_module().state_dict()`` (``"{2l}.weight"`` is (out, in)); with
-        a normalizer also ``normalizer.shift``, ``normalizer.scale`` (d + 1,) and
+        """Keys and shapes of ``to_module().state_dict()`` (:func:`layer_keys`: ``"{2l}.weight"`` is
+        (out, in)); with a normalizer also ``normalizer.shift``, ``normalizer.scale`` (d + 1,) and
         ``normalizer.out_scale`` (), so that a checkpoint is the whole function."""
         out = {}
         for layer, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
-            out[f"{2 * layer}.weight"] = w.T.clone()
-            out[f"{2 * layer}.bias"] = b.clone()
+            w_key, b_key = layer_keys(layer)
+            out[w_key] = w.T.clone()
+            out[b_key] = b.clone()
         if self.normalizer is not None:
-            out["normalizer.shift"] = self.normalizer.shift.clone()
-            out["normalizer.scale"] = self.normalizer.scale.clone()
-            out["normalizer.out_scale"] = torch.tensor(self.normalizer.out_scale)
+            out.update(self.normalizer.state())
         return out
 
-    def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
-        for layer, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
-            w.copy_(state[f"{2 * layer}.weight"].T)
-            b.copy_(state[f"{2 * layer}.bias"])
-        self.normalizer = None
-        if "normalizer.shift" in state:
-            self.normalizer = Normalizer(
-                state["normalizer.shift"].to(DTYPE).clone(),
-                state["normalizer.scale"].to(DTYPE).clone(),
-                float(state["normalizer.out_scale"]),
-            )
+    def load_state_dict(self, state: Mapping[str, torch.Tensor]) -> None:
+        layers = state_layers(state)
+        for w, b, (w_s, b_s) in zip(self.weights, self.biases, layers, strict=True):
+            w.copy_(w_s)
+            b.copy_(b_s)
+        self.normalizer = Normalizer.from_state(state)
 
     def to_module(self) -> torch.nn.Sequential:
         """The MLP as a plain ``nn.Module`` (input (N, d + 1), output (N, 1); per-action head:
         input (N, d), output (N, A); with a normalizer, its normalised input and output)."""
         layers: list[torch.nn.Module] = []
         for i, o in zip(self.sizes[:-1], self.sizes[1:], strict=True):
-            layers += [torch.nn.Linear(i, o), ACTIVATIONS[self.activation]()]
+            layers += [torch.nn.Linear(i, o), ACTIVATIONS[self.activation].module()]
         module = torch.nn.Sequential(*layers[:-1])
         module.load_state_dict(
-            {k: v for k, v in self.state_dict().items() if not k.startswith("normalizer.")}
+            {k: v for k, v in self.state_dict().items() if k not in Normalizer.KEYS}
         )
         return module
 
