@@ -5,7 +5,7 @@ DataLoader (fresh Adam state per call, a new permutation per epoch, the last bat
 smaller), written on the network's flat parameter vector so that one step is a handful of
 tensor ops. Early stopping: after every epoch the validation MSE is measured; training stops
 when it has not improved for ``patience`` epochs, and the best parameters (possibly the starting
-ones, "epoch 0") are restored.
+ones, "epoch 0") are restored. Adam and early stopping are :mod:`qmax.optim`'s.
 """
 
 from __future__ import annotations
@@ -16,9 +16,11 @@ from dataclasses import dataclass
 
 import torch
 
-from qmax.networks import QNetwork
+from qmax import choices
+from qmax.networks import ACTION_INPUT, QNetwork
+from qmax.optim import Adam, early_stopping
 
-BACKENDS = ("torch", "numba")
+BACKENDS = choices.BACKENDS
 
 
 @dataclass(frozen=True)
@@ -65,12 +67,12 @@ def fit(
     """Fit ``net`` in place to ``y`` by Adam on the MSE with early stopping.
 
     x_*: (N, 5) float32 inputs ``[s, a]``; y_*: (N,) float32 targets.
-    Adam (as ``torch.optim.Adam``): ``m <- b1 m + (1-b1) g``, ``v <- b2 v + (1-b2) g^2``,
-    ``p <- p - lr (m / (1-b1^t)) / (sqrt(v / (1-b2^t)) + eps)``.
+    Adam (as ``torch.optim.Adam``, :class:`qmax.optim.Adam`): ``m <- b1 m + (1-b1) g``,
+    ``v <- b2 v + (1-b2) g^2``, ``p <- p - lr (m / (1-b1^t)) / (sqrt(v / (1-b2^t)) + eps)``.
 
     ``backend="numba"`` runs the epochs through :mod:`qmax.kernels` when the network has one
     hidden layer (the same algorithm, compiled); otherwise, and with ``"torch"``, the tensor ops
-    below run them.
+    of :func:`_torch_epochs` run them.
 
     ``cql_alpha > 0`` adds the discrete CQL term (Kumar et al. 2020) to the loss,
     ``L = mean_t (Q(s_t, a_t) - y_t)^2 + alpha mean_t (logsumexp_a Q(s_t, a) - Q(s_t, a_t))``,
@@ -85,14 +87,16 @@ def fit(
     compiled = (
         backend == "numba"
         and len(net.hidden) == 1
-        and (cql_alpha == 0 or net.head == "action_input")  # CQL's kernel: action input only
+        and (cql_alpha == 0 or net.head == ACTION_INPUT)  # CQL's kernel: action input only
     )
-    if cql_alpha > 0 and not compiled:
-        return _fit_cql(
-            net, x_train, y_train, x_val, y_val, lr=lr, betas=betas, eps=eps,
-            batch_size=batch_size, patience=patience, max_epochs=max_epochs,
-            generator=generator, alpha=cql_alpha,
-        )  # fmt: skip
+    objective = None  # the validation MSE, by torch
+    if cql_alpha > 0:
+
+        def objective() -> float:
+            with torch.no_grad():
+                mse_, gap = cql_terms(net, net.flat, x_val, y_val)
+            return float(mse_ + cql_alpha * gap)
+
     if compiled:
         from qmax import kernels
 
@@ -100,15 +104,8 @@ def fit(
             net, x_train, y_train, lr=lr, betas=betas, eps=eps, batch_size=batch_size,
             cql_alpha=cql_alpha,
         )  # fmt: skip
-        objective = None  # the validation MSE, by torch
-        if cql_alpha > 0:
-
-            def objective() -> float:
-                with torch.no_grad():
-                    mse_, gap = cql_terms(net, net.flat, x_val, y_val)
-                return float(mse_ + cql_alpha * gap)
-
-        elif net.activation == "relu":
+        run_epoch, steps_taken = runner.epoch, lambda: runner.t
+        if cql_alpha == 0 and net.activation == "relu":
             # the validation MSE, compiled: torch's took a fifth of an epoch (a compiled tanh is
             # a scalar libm call per unit, slower than torch's vectorised one: tanh stays there)
             x_val_np = x_val.numpy()
@@ -117,55 +114,65 @@ def fit(
             def objective() -> float:
                 return runner.mse(x_val_np, y_val_np)
 
-        result = _early_stopping(
-            net,
-            x_train,
-            y_train,
-            x_val,
-            y_val,
-            runner.epoch,
-            lambda: runner.t,
-            patience,
-            max_epochs,
-            generator,
-            objective,
-        )
-        if cql_alpha > 0:
-            with torch.no_grad():
-                gap = float(cql_terms(net, net.flat, x_val, y_val)[1])
-            result = dataclasses.replace(result, val_cql_gap=gap)
-        return result
+    else:
+        run_epoch, steps_taken = _torch_epochs(
+            net, x_train, y_train, lr=lr, betas=betas, eps=eps, batch_size=batch_size,
+            cql_alpha=cql_alpha,
+        )  # fmt: skip
+    result = _early_stopping(
+        net, x_train, y_train, x_val, y_val, run_epoch, steps_taken, patience, max_epochs,
+        generator, objective,
+    )  # fmt: skip
+    if cql_alpha > 0:
+        with torch.no_grad():
+            gap = float(cql_terms(net, net.flat, x_val, y_val)[1])
+        result = dataclasses.replace(result, val_cql_gap=gap)
+    return result
 
+
+def _torch_epochs(
+    net: QNetwork,
+    x_train: torch.Tensor,
+    y_train: torch.Tensor,
+    *,
+    lr: float,
+    betas: tuple[float, float],
+    eps: float,
+    batch_size: int,
+    cql_alpha: float,
+) -> tuple[Callable[[torch.Tensor], None], Callable[[], int]]:
+    """``(epoch(perm), steps_taken())``: one epoch of mini-batch Adam over the rows ``perm`` on
+    the tensor ops, and the steps taken so far. The gradient of the MSE by the network's
+    hand-written backward; with ``cql_alpha > 0``, that of the MSE plus the CQL term by
+    autograd."""
     flat = net.flat
-    grad = torch.zeros_like(flat)
-    grad_w, grad_b = net.views(grad)
-    m = torch.zeros_like(flat)
-    v = torch.zeros_like(flat)
-    denom = torch.empty_like(flat)
-    beta1, beta2 = betas
+    adam = Adam([flat], lr=lr, betas=betas, eps=eps)
     n = x_train.shape[0]
-    y_train_col = y_train.unsqueeze(1)
-    t = 0
+    if cql_alpha == 0:
+        grad = torch.zeros_like(flat)
+        grad_w, grad_b = net.views(grad)
+        y_rows = y_train.unsqueeze(1)  # (N, 1), as the network's output
 
-    def epoch(perm: torch.Tensor) -> None:
-        nonlocal t
-        xs = x_train[perm]
-        ys = y_train_col[perm]
-        for j in range(0, n, batch_size):
-            xb = xs[j : j + batch_size]
-            yb = ys[j : j + batch_size]
+        def gradient(xb: torch.Tensor, yb: torch.Tensor) -> torch.Tensor:
             acts = net.forward_train(xb)
             d = torch.sub(acts[-1], yb).mul_(2.0 / xb.shape[0])  # dL/dQ for L = mean((Q - y)^2)
             net.backward(acts, d, grad_w, grad_b)
-            t += 1
-            m.lerp_(grad, 1.0 - beta1)
-            v.mul_(beta2).addcmul_(grad, grad, value=1.0 - beta2)
-            torch.sqrt(v, out=denom).div_((1.0 - beta2**t) ** 0.5).add_(eps)
-            flat.addcdiv_(m, denom, value=-lr / (1.0 - beta1**t))
+            return grad
 
-    return _early_stopping(
-        net, x_train, y_train, x_val, y_val, epoch, lambda: t, patience, max_epochs, generator
-    )
+    else:
+        y_rows = y_train
+
+        def gradient(xb: torch.Tensor, yb: torch.Tensor) -> torch.Tensor:
+            p = flat.detach().requires_grad_(True)
+            mse_, gap = cql_terms(net, p, xb, yb)
+            return torch.autograd.grad(mse_ + cql_alpha * gap, p)[0]
+
+    def epoch(perm: torch.Tensor) -> None:
+        xs, ys = x_train[perm], y_rows[perm]
+        for j in range(0, n, batch_size):
+            adam.step([gradient(xs[j : j + batch_size], ys[j : j + batch_size])])
+
+    return epoch, lambda: adam.t
 
 
 def _early_stopping(
@@ -181,34 +188,28 @@ def _early_stopping(
     generator: torch.Generator,
     objective: Callable[[], float] | None = None,
 ) -> FitResult:
-    """Epochs (a fresh permutation each) until the validation MSE (or ``objective()``, the
-    validation value of another loss) has not improved for ``patience`` epochs or
-    ``max_epochs`` ran; then the best parameters are restored."""
-    flat = net.flat
+    """:func:`qmax.optim.early_stopping` of the network (one member): epochs (a fresh
+    permutation each) until the validation MSE (or ``objective()``, the validation value of
+    another loss) has not improved for ``patience`` epochs or ``max_epochs`` ran; then the best
+    parameters are restored."""
     if objective is None:
 
         def objective() -> float:
             return mse(net, x_val, y_val)
 
-    best_flat = flat.clone()
-    best_val = objective()
-    best_epoch = 0
-    epoch = 0
-    while epoch < max_epochs:
-        epoch += 1
-        run_epoch(torch.randperm(x_train.shape[0], generator=generator))
-        val = objective()
-        if val < best_val:
-            best_val, best_epoch = val, epoch
-            best_flat.copy_(flat)
-        elif epoch - best_epoch >= patience:
-            break
-    flat.copy_(best_flat)
+    n = x_train.shape[0]
+    stopped = early_stopping(
+        [net.flat.unsqueeze(0)],
+        lambda: run_epoch(torch.randperm(n, generator=generator)),
+        lambda: torch.tensor([objective()], dtype=torch.float64),  # exactly the float
+        patience=patience,
+        max_epochs=max_epochs,
+    )
     return FitResult(
         train_mse=mse(net, x_train, y_train),
         val_mse=mse(net, x_val, y_val),
-        best_epoch=best_epoch,
-        epochs=epoch,
+        best_epoch=int(stopped.best_epoch[0]),
+        epochs=stopped.epochs,
         steps=steps_taken(),
     )
 
@@ -226,55 +227,3 @@ def cql_terms(
     q_all = q_all.view(len(x), n_a)  # (B, A)
     q = q_all.gather(1, x[:, d:].long()).squeeze(1)  # (B,)
     return (q - y).square().mean(), (torch.logsumexp(q_all, 1) - q).mean()
-
-
-def _fit_cql(
-    net: QNetwork,
-    x_train: torch.Tensor,
-    y_train: torch.Tensor,
-    x_val: torch.Tensor,
-    y_val: torch.Tensor,
-    *,
-    lr: float,
-    betas: tuple[float, float],
-    eps: float,
-    batch_size: int,
-    patience: int,
-    max_epochs: int,
-    generator: torch.Generator,
-    alpha: float,
-) -> FitResult:
-    """:func:`fit` with the CQL term on the torch path: the same mini-batches, Adam and early
-    stopping rule (on the validation value of the whole loss), the gradient by autograd."""
-    flat = net.flat
-    beta1, beta2 = betas
-    m = torch.zeros_like(flat)
-    v = torch.zeros_like(flat)
-    n = x_train.shape[0]
-    t = 0
-
-    def epoch(perm: torch.Tensor) -> None:
-        nonlocal t
-        xs, ys = x_train[perm], y_train[perm]
-        for j in range(0, n, batch_size):
-            p = flat.detach().requires_grad_(True)
-            mse_, gap = cql_terms(net, p, xs[j : j + batch_size], ys[j : j + batch_size])
-            (grad,) = torch.autograd.grad(mse_ + alpha * gap, p)
-            t += 1
-            m.lerp_(grad, 1.0 - beta1)
-            v.mul_(beta2).addcmul_(grad, grad, value=1.0 - beta2)
-            denom = v.sqrt().div_((1.0 - beta2**t) ** 0.5).add_(eps)
-            flat.addcdiv_(m, denom, value=-lr / (1.0 - beta1**t))
-
-    def objective() -> float:
-        with torch.no_grad():
-            mse_, gap = cql_terms(net, flat, x_val, y_val)
-        return float(mse_ + alpha * gap)
-
-    result = _early_stopping(
-        net, x_train, y_train, x_val, y_val, epoch, lambda: t, patience, max_epochs, generator,
-        objective,
-    )  # fmt: skip
-    with torch.no_grad():
-        gap = float(cql_terms(net, flat, x_val, y_val)[1])
-    return dataclasses.replace(result, val_cql_gap=gap)

@@ -56,6 +56,7 @@ from qmax.envs import Env, EquationsModel, Transition
 from qmax.experiment import next_state_values
 from qmax.fit import split_indices
 from qmax.networks import QNetwork
+from qmax.optim import TORCH_BETAS, TORCH_EPS, Adam, early_stopping
 from qmax.rollout import Policy, rollout_values
 
 log = logging.getLogger(__name__)
@@ -262,46 +263,38 @@ def _train(
 ) -> tuple[Ensemble, torch.Tensor, torch.Tensor, int]:
     """Adam on ``sum_e loss_fn(member e)`` over mini-batches, every member in its own order; a
     member stops when its validation loss has not improved for ``patience`` epochs (its best
-    parameters are kept); the fit ends when all have stopped. Returns the best members, their
-    validation losses (E,), best epochs (E,) and the epochs run."""
+    parameters are kept); the fit ends when all have stopped (:func:`qmax.optim.early_stopping`).
+    Adam is :class:`qmax.optim.Adam` with ``torch.optim.Adam``'s default betas and eps. Returns
+    the best members, their validation losses (E,), best epochs (E,) and the epochs run."""
     params = [*ens.weights, *ens.biases]
     for p in params:
         p.requires_grad_(True)
-    opt = torch.optim.Adam(params, lr=fit.lr)
+    adam = Adam(params, lr=fit.lr, betas=TORCH_BETAS, eps=TORCH_EPS)
     e = ens.members
+    n = zx_tr.shape[0]
 
     def val_loss() -> torch.Tensor:
         with torch.no_grad():
             return loss_fn(ens.forward(zx_val), zy_val.expand(e, *zy_val.shape))  # (E,)
 
-    best = [p.detach().clone() for p in params]
-    best_val = val_loss()
-    best_epoch = torch.zeros(e, dtype=torch.int64)
-    stopped = torch.zeros(e, dtype=torch.bool)
-    n = zx_tr.shape[0]
-    epoch = 0
-    while epoch < fit.max_epochs and not bool(stopped.all()):
-        epoch += 1
+    def epoch() -> None:
         perm = torch.rand((e, n), generator=generator).argsort(dim=1)  # (E, n): own order each
         xs, ys = zx_tr[perm], zy_tr[perm]  # (E, n, in), (E, n, out)
         for j in range(0, n, fit.batch_size):
             pred = ens.forward(xs[:, j : j + fit.batch_size])
             # Sum over members of each member's mean loss: the members' gradients are independent.
             loss = loss_fn(pred, ys[:, j : j + fit.batch_size]).sum()
-            opt.zero_grad(set_to_none=True)
+            for p in params:
+                p.grad = None
             loss.backward()
-            opt.step()
-        val = val_loss()
-        improved = (val < best_val) & ~stopped
-        if bool(improved.any()):
-            best_val = torch.where(improved, val, best_val)
-            best_epoch[improved] = epoch
-            for b, p in zip(best, params, strict=True):
-                b[improved] = p.detach()[improved]
-        stopped |= (epoch - best_epoch) >= fit.patience
+            adam.step([p.grad for p in params])
+
+    stopped = early_stopping(
+        params, epoch, val_loss, patience=fit.patience, max_epochs=fit.max_epochs
+    )
     nw = len(ens.weights)
-    fitted = Ensemble(best[:nw], best[nw:], ens.activation, ens.norm)
-    return fitted, best_val, best_epoch, epoch
+    fitted = Ensemble(stopped.best[:nw], stopped.best[nw:], ens.activation, ens.norm)
+    return fitted, stopped.best_val, stopped.best_epoch, stopped.epochs
 
 
 def fit_ensemble(
