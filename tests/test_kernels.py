@@ -327,3 +327,40 @@ def test_a_generated_module_is_named_by_what_it_depends_on():
     b = kernels._generated("probe_test", "X = 2\n")
     assert (a.X, b.X) == (1, 2) and a.__name__ != b.__name__
     assert kernels._generated("probe_test", "X = 1\n") is a
+
+
+def test_the_cql_epoch_compiles_the_generated_epochs_adam_step(monkeypatch):
+    """One Adam rule: ``_fit_epoch`` (compiled as written) has ``ADAM_STEP``'s lines, in order,
+    and so has a generated epoch (``fit_epoch_kernel``'s source, not compiled here)."""
+    import inspect
+    import types
+
+    def stripped(text: str) -> list[str]:
+        return [line.strip() for line in text.splitlines() if line.strip()]
+
+    def contains(lines: list[str], run: list[str]) -> bool:
+        return any(lines[i : i + len(run)] == run for i in range(len(lines)))
+
+    step = [line.strip() for line in kernels.ADAM_STEP]
+    assert contains(stripped(inspect.getsource(kernels._fit_epoch.py_func)), step)
+    sources = {}
+
+    def generated(name, source, depends_on=()):
+        sources[name] = source
+        return types.SimpleNamespace(epoch=None, mse=None)
+
+    monkeypatch.setattr(kernels, "_generated", generated)
+    kernels.fit_epoch_kernel.__wrapped__(5, 16, kernels.RELU, kernels.ACTION_INPUT, 1, 0)
+    (source,) = sources.values()
+    assert contains(stripped(source), step)
+
+
+def test_kernel_codes_come_from_the_network_and_the_activation_table():
+    from qmax import activations, choices
+
+    assert (kernels.RELU, kernels.TANH) == (0, 1)  # the generated sources' branches
+    assert set(activations.KERNEL) == set(choices.ACTIVATIONS)
+    assert (kernels.ACTION_INPUT, kernels.PER_ACTION) == (0, 1)
+    g = torch.Generator().manual_seed(0)
+    net = QNetwork((8,), "tanh", g, state_dim=3, n_actions=4, head="per_action")
+    assert kernels._shape(net) == (3, 4, kernels.TANH, 8, kernels.PER_ACTION)

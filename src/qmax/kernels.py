@@ -44,6 +44,7 @@ import math
 import os
 import sys
 import tempfile
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from types import ModuleType
@@ -138,6 +139,23 @@ from numba import njit
 
 
 # -- fitting ------------------------------------------------------------------------------------
+# One Adam step of every parameter from ``grad`` (step count ``t``; ``n_par`` parameters): the
+# rule of qmax.optim.Adam (torch.optim.Adam's), per element in float32 and fast-math, so equal to
+# it to rounding. The generated epochs take these lines (fit_epoch_kernel); _fit_epoch (the CQL
+# epoch, compiled as written) has the same lines, which tests/test_kernels.py checks.
+ADAM_STEP = (
+    "t += 1",
+    "bc1 = 1.0 - beta1**t",
+    "bc2_sqrt = math.sqrt(1.0 - beta2**t)",
+    "step = lr / bc1",
+    "for p in range(n_par):",
+    "    g = grad[p]",
+    "    m[p] += (g - m[p]) * (1.0 - beta1)",
+    "    v[p] = v[p] * beta2 + (1.0 - beta2) * g * g",
+    "    flat[p] -= step * m[p] / (math.sqrt(v[p]) / bc2_sqrt + eps)",
+)
+
+
 @njit(cache=True, nogil=True, fastmath=True, error_model="numpy")
 def _fit_epoch(
     flat, grad, m, v, t, x, y, perm, batch_size, lr, beta1, beta2, eps, n_h, act, cql_alpha, n_a
@@ -148,6 +166,8 @@ def _fit_epoch(
     ``alpha mean_t (logsumexp_a Q(s_t, a) - Q(s_t, a_t))`` over the ``n_a`` actions: its
     gradient is ``alpha / B (softmax_a Q(s_t, .) - 1[a = a_t])`` on each action's Q-value, and an
     action ``a`` shares the logged input's pre-activation up to ``(a - a_t) W1_action``.
+    ``act`` is the activation's code (:data:`RELU`, :data:`TANH`: :mod:`qmax.activations`,
+    whose ``apply`` and ``grad_`` the branches on it compute).
     """
     n_in = x.shape[1]
     o_b1 = n_in * n_h
@@ -267,7 +287,7 @@ def _fit_epoch(
         if cql:
             for p in range(n_par):
                 grad[p] += extra[p]
-        # Adam, as torch.optim.Adam
+        # Adam, as torch.optim.Adam (qmax.optim.Adam): the lines of ADAM_STEP, compiled here
         t += 1
         bc1 = 1.0 - beta1**t
         bc2_sqrt = math.sqrt(1.0 - beta2**t)
@@ -281,7 +301,10 @@ def _fit_epoch(
 
 
 def _activation(act: int, x: str) -> str:
-    """The source of ``act(x)`` in float32 (relu or tanh), for the generated kernels."""
+    """The source of ``act(x)`` in float32 (relu or tanh), for the generated kernels: the
+    forward of :func:`qmax.activations.apply` for the activation of code ``act``
+    (:data:`qmax.activations.KERNEL`); the fit's ``dz`` is its backward,
+    :func:`qmax.activations.grad_`."""
     return (
         f"{x} if {x} > np.float32(0.0) else np.float32(0.0)"
         if act == RELU
@@ -436,15 +459,7 @@ def fit_epoch_kernel(
         *(f"            {xk} = x[r, {k}]" for k, xk in enumerate(xs)),
         *_indent(row_lines, 12),
         *_indent(untranspose, 8),
-        "        t += 1",
-        "        bc1 = 1.0 - beta1**t",
-        "        bc2_sqrt = math.sqrt(1.0 - beta2**t)",
-        "        step = lr / bc1",
-        "        for p in range(n_par):",
-        "            g = grad[p]",
-        "            m[p] += (g - m[p]) * (1.0 - beta1)",
-        "            v[p] = v[p] * beta2 + (1.0 - beta2) * g * g",
-        "            flat[p] -= step * m[p] / (math.sqrt(v[p]) / bc2_sqrt + eps)",
+        *_indent(ADAM_STEP, 8),
         "    return t",
     ]
     source = (
@@ -682,7 +697,7 @@ def _product(a, b):
 ROLLOUT_FRESH = ("v{l} = 0.0", "g{l} = 1.0")  # a rollout lane's value and discount, per new row
 
 
-def _indent(lines: list[str], n: int) -> list[str]:
+def _indent(lines: Sequence[str], n: int) -> list[str]:
     return [" " * n + line for line in lines]
 
 
