@@ -90,18 +90,20 @@ def workload(env_name: str, quick: bool) -> dict:
     }
 
 
-ADAM = {"lr": 0.01, "betas": (0.9, 0.999), "eps": 1e-8}
+ADAM = {"lr": 0.01, "betas": (0.9, 0.999), "eps": 1e-8}  # conf/optimizer/adam.yaml's values
 BATCH = 100
 
 
 # -- the reference: plain PyTorch, as a user would first write it -------------------------------
 class RefQ(torch.nn.Module):
-    def __init__(self, state_dim: int, n_actions: int):
+    """The reference Q-network: our network's ``to_module()``, the plain ``nn.Sequential`` of the
+    same layers (sizes, activation) and parameters, evaluated the plain way (a forward per
+    action)."""
+
+    def __init__(self, net: torch.nn.Module, n_actions: int):
         super().__init__()
         self.n_actions = n_actions
-        self.net = torch.nn.Sequential(
-            torch.nn.Linear(state_dim + 1, 64), torch.nn.ReLU(), torch.nn.Linear(64, 1)
-        )
+        self.net = net
 
     def forward(self, x):
         return self.net(x).squeeze(-1)
@@ -117,9 +119,7 @@ class RefQ(torch.nn.Module):
 
 
 def ref_from(ours: QNetwork) -> RefQ:
-    ref = RefQ(ours.state_dim, ours.n_actions)
-    ref.net.load_state_dict(ours.state_dict())
-    return ref
+    return RefQ(ours.to_module(), ours.n_actions)
 
 
 def ref_fit(model, x_tr, y_tr, x_va, y_va, patience, max_epochs, seed):
@@ -607,8 +607,7 @@ def speed_child(code_dir: str, shared_file: str) -> dict:
     _, t["eval"] = timed(lambda: x.evaluate_greedy(env, net, shared["start"], 5000, "numba"))
     g = torch.Generator().manual_seed(0)
     xs, ys = shared["x"], shared["y"]
-    fit_args = dict(lr=0.01, betas=(0.9, 0.999), eps=1e-8, batch_size=BATCH, patience=10**6,
-                    generator=g, backend="numba")  # fmt: skip
+    fit_args = dict(**ADAM, batch_size=BATCH, patience=10**6, generator=g, backend="numba")
     f.fit(net, xs[:200], ys[:200], xs[200:300], ys[200:300], max_epochs=1, **fit_args)  # compile
     n_tr = int(0.7 * len(xs))
     _, t_fit = timed(lambda: f.fit(net, xs[:n_tr], ys[:n_tr], xs[n_tr:], ys[n_tr:],
