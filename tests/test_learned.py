@@ -330,3 +330,29 @@ def test_learned_run_end_to_end(tmp_path):
         )  # smoke: 200 steps
         assert ev.success_rate == success[i]
         assert ev.mean_episode_length == pytest.approx(length[i], abs=1e-9)
+
+
+def test_dataset_digest_is_user_datas_digest_of_the_required_arrays_unnamed():
+    """One hash: the cache key's digest is ``sha256`` of the five arrays' bytes in order (no
+    names, no episode starts), the run identity's the same with each array's name before it."""
+    import hashlib
+
+    from qmax import user_data
+    from qmax.data import Transitions
+
+    g = torch.Generator().manual_seed(0)
+    tr = Transitions(
+        s_t=torch.randn(6, 2, generator=g, dtype=torch.float64),
+        a_t=torch.randint(2, (6,), generator=g),
+        r_t=torch.randn(6, generator=g, dtype=torch.float64),
+        s_tp1=torch.randn(6, 2, generator=g, dtype=torch.float64),
+        terminal_t=torch.tensor([False, False, True, False, False, True]),
+        episode_start=torch.tensor([True, False, False, True, False, False]),
+    )
+    names = ("s_t", "a_t", "r_t", "s_tp1", "terminal_t")
+    unnamed = hashlib.sha256(b"".join(getattr(tr, k).numpy().tobytes() for k in names))
+    assert learned.dataset_digest(tr) == unnamed.hexdigest()
+    named = hashlib.sha256(
+        b"".join(k.encode() + getattr(tr, k).numpy().tobytes() for k in (*names, "episode_start"))
+    )
+    assert user_data.digest(tr) == named.hexdigest()

@@ -50,7 +50,7 @@ from pathlib import Path
 
 import torch
 
-from qmax import activations, cache, targets
+from qmax import activations, cache, targets, user_data
 from qmax.data import Transitions
 from qmax.envs import Env, EquationsModel, Transition
 from qmax.experiment import next_state_values
@@ -405,11 +405,10 @@ def fit_termination(
 
 # -- the on-disk cache --------------------------------------------------------------------------
 def dataset_digest(data: Transitions) -> str:
-    """SHA-256 of the dataset's arrays: the cache key depends on the data, not only its name."""
-    h = hashlib.sha256()
-    for f in ("s_t", "a_t", "r_t", "s_tp1", "terminal_t"):
-        h.update(getattr(data, f).contiguous().numpy().tobytes())
-    return h.hexdigest()
+    """SHA-256 of the dataset's arrays: the cache key depends on the data, not only its name.
+    :func:`qmax.user_data.digest` of the required arrays, without their names (the cache key's
+    bytes since caches were first written: a named digest would invalidate them)."""
+    return user_data.digest(data, user_data.REQUIRED, named=False)
 
 
 def cache_metadata(data: Transitions, fit: EnsembleSettings) -> dict:

@@ -125,13 +125,18 @@ def _to_transitions(arrays: dict[str, np.ndarray], limit: int | None) -> Transit
     )
 
 
-def digest(tr: Transitions) -> str:
-    """SHA-256 of the transitions' arrays (part of a run's identity: same path, new data = new run)."""
+def digest(
+    tr: Transitions, fields: tuple[str, ...] = (*REQUIRED, *OPTIONAL), *, named: bool = True
+) -> str:
+    """SHA-256 of the transitions' arrays ``fields``, in that order (an absent optional one is
+    skipped), each array's bytes prefixed by its name when ``named``: part of a run's identity
+    (same path, new data = new run). The learned model's cache key hashes the required arrays
+    without names (:func:`qmax.learned.dataset_digest`, kept so that existing caches stay valid)."""
     h = hashlib.sha256()
-    for k in (*REQUIRED, *OPTIONAL):
+    for k in fields:
         v = getattr(tr, k)
         if v is not None:
-            h.update(k.encode() + v.contiguous().numpy().tobytes())
+            h.update((k.encode() if named else b"") + v.contiguous().numpy().tobytes())
     return h.hexdigest()
 
 
