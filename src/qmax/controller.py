@@ -39,14 +39,15 @@ from pathlib import Path
 
 import torch
 
+from qmax import choices
 from qmax.networks import ACTIVATIONS, DTYPE, Normalizer, q_values_of, state_layers
 
 OBSERVATIONS = ("identity", "acrobot")  # the observation -> state conversions of forward()
 ACROBOT_OBS_DIM = 6  # [cos t1, sin t1, cos t2, sin t2, dt1, dt2]
-NO_ENV = "none"  # env.name of a user's own dataset: observation = state, sizes from run tags
-SELECT_BY = ("policy_value", "model_survival")  # the offline metrics a selection may maximise
+NO_ENV = choices.NO_ENV  # env.name of a user's own dataset: observation = state, sizes from tags
+SELECT_BY = choices.SELECT_BY  # the offline metrics a selection may maximise
 METADATA_FILE = "qmax.json"  # the extra file of a saved controller
-CHECKPOINT = "checkpoints/q_iter_{:03d}.pt"
+CHECKPOINT = choices.CHECKPOINT  # Q_i's state_dict
 CHECKPOINT_RE = re.compile(r"^checkpoints/q_iter_(\d+)\.pt$")
 
 
@@ -198,6 +199,11 @@ def layer_tensors(state: Mapping[str, torch.Tensor]) -> list[tuple[torch.Tensor,
         raise ControllerError(str(err)) from None
 
 
+# the ControllerInfo fields a Controller carries as attributes (besides action_names, a list)
+_INFO_ATTRIBUTES = ("observation", "activation", "state_dim", "obs_dim", "n_actions", "env",
+                    "run_id", "experiment", "iteration", "selection", "run_key", "code_version")  # fmt: skip
+
+
 class Controller(torch.nn.Module):
     """``forward(obs) = argmax_a Q(states(obs), a)``: (B, obs_dim) -> (B,) int64 (ties: lowest).
 
@@ -270,18 +276,8 @@ class Controller(torch.nn.Module):
             self.out_scale = 1.0
         self.register_buffer("shift", shift)
         self.register_buffer("scale", scale)
-        self.observation = info.observation
-        self.activation = info.activation
-        self.state_dim = info.state_dim
-        self.obs_dim = info.obs_dim
-        self.n_actions = info.n_actions
-        self.env = info.env
-        self.run_id = info.run_id
-        self.experiment = info.experiment
-        self.iteration = info.iteration
-        self.selection = info.selection
-        self.run_key = info.run_key
-        self.code_version = info.code_version
+        for name in _INFO_ATTRIBUTES:  # observation, activation, ... env, run_id, ...
+            setattr(self, name, getattr(info, name))
         self.action_names = list(info.action_names)
         self.qmax_json = json.dumps(metadata(info), sort_keys=True)
 

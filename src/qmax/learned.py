@@ -55,7 +55,7 @@ from qmax.data import Transitions
 from qmax.envs import Env, EquationsModel, Transition
 from qmax.experiment import next_state_values
 from qmax.fit import split_indices
-from qmax.networks import QNetwork
+from qmax.networks import QNetwork, linear_init
 from qmax.optim import TORCH_BETAS, TORCH_EPS, Adam, early_stopping
 from qmax.rollout import Policy, rollout_values
 
@@ -156,14 +156,12 @@ class Ensemble:
     def init(
         members: int, sizes: tuple[int, ...], generator: torch.Generator
     ) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
-        """nn.Linear's initialisation, U(-1/sqrt(fan_in), 1/sqrt(fan_in)), for every member."""
+        """nn.Linear's initialisation, U(-1/sqrt(fan_in), 1/sqrt(fan_in)), for every member
+        (:func:`qmax.networks.linear_init`: each layer's weights, then its biases)."""
         weights, biases = [], []
         for i, o in zip(sizes[:-1], sizes[1:], strict=True):
-            bound = 1.0 / math.sqrt(i)
-            u_w = torch.rand((members, i, o), generator=generator, dtype=torch.float64)
-            u_b = torch.rand((members, 1, o), generator=generator, dtype=torch.float64)
-            weights.append(((u_w * 2 - 1) * bound).to(DTYPE))
-            biases.append(((u_b * 2 - 1) * bound).to(DTYPE))
+            weights.append(linear_init((members, i, o), i, generator).to(DTYPE))
+            biases.append(linear_init((members, 1, o), i, generator).to(DTYPE))
         return weights, biases
 
     def forward(

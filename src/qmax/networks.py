@@ -51,6 +51,14 @@ def layer_views(
     return weights, biases
 
 
+def linear_init(shape: Sequence[int], fan_in: int, generator: torch.Generator) -> torch.Tensor:
+    """``nn.Linear``'s default initialisation of a weight or a bias, ``U(-1/sqrt(fan_in),
+    1/sqrt(fan_in))``, drawn from ``generator`` in float64: ``(2 u - 1) / sqrt(fan_in)``,
+    ``u ~ U(0, 1)`` (the learned model's members are initialised by it too)."""
+    bound = 1.0 / math.sqrt(fan_in)
+    return (torch.rand(shape, generator=generator, dtype=torch.float64) * 2 - 1) * bound
+
+
 def layer_keys(layer: int) -> tuple[str, str]:
     """Layer ``l``'s ``state_dict`` keys: those of the ``2 l``-th module of the equivalent
     ``nn.Sequential(Linear, act, ..., Linear)`` (its weight stored ``(out, in)``)."""
@@ -232,11 +240,9 @@ class QNetwork:
         n = sum(i * o + o for i, o in zip(self.sizes[:-1], self.sizes[1:], strict=True))
         self.flat = torch.empty(n, dtype=DTYPE)
         self.weights, self.biases = self.views(self.flat)
-        # nn.Linear's default initialisation: U(-1/sqrt(fan_in), 1/sqrt(fan_in)) for W and b.
         for w, b in zip(self.weights, self.biases, strict=True):
-            bound = 1.0 / math.sqrt(w.shape[0])
-            w.copy_((torch.rand(w.shape, generator=generator, dtype=torch.float64) * 2 - 1) * bound)
-            b.copy_((torch.rand(b.shape, generator=generator, dtype=torch.float64) * 2 - 1) * bound)
+            w.copy_(linear_init(w.shape, w.shape[0], generator))
+            b.copy_(linear_init(b.shape, w.shape[0], generator))
 
     def views(self, flat: torch.Tensor) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
         """Per-layer ``(in, out)`` weight and ``(out,)`` bias views into a flat vector
