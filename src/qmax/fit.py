@@ -201,7 +201,7 @@ def _early_stopping(
     stopped = early_stopping(
         [net.flat.unsqueeze(0)],
         lambda: run_epoch(torch.randperm(n, generator=generator)),
-        lambda: torch.tensor([objective()], dtype=torch.float64),  # exactly the float
+        lambda: [objective()],
         patience=patience,
         max_epochs=max_epochs,
     )

@@ -285,7 +285,8 @@ def _train(
             for p in params:
                 p.grad = None
             loss.backward()
-            adam.step([p.grad for p in params])
+            with torch.no_grad():
+                adam.step([p.grad for p in params])
 
     stopped = early_stopping(
         params, epoch, val_loss, patience=fit.patience, max_epochs=fit.max_epochs

@@ -50,16 +50,18 @@ class Adam:
         self.denom = [torch.empty_like(p) for p in self.params]  # a buffer per step
         self.t = 0  # steps taken
 
-    @torch.no_grad()
     def step(self, grads: Sequence[torch.Tensor]) -> None:
-        """One Adam step of every parameter, ``grads[i]`` the gradient of ``params[i]``."""
+        """One Adam step of every parameter, ``grads[i]`` the gradient of ``params[i]`` (under
+        ``torch.no_grad()`` where the parameters require gradients)."""
         self.t += 1
         beta1, beta2 = self.betas
+        bc2_sqrt = (1.0 - beta2**self.t) ** 0.5
+        step = -self.lr / (1.0 - beta1**self.t)
         for p, g, m, v, denom in zip(self.params, grads, self.m, self.v, self.denom, strict=True):
             m.lerp_(g, 1.0 - beta1)
             v.mul_(beta2).addcmul_(g, g, value=1.0 - beta2)
-            torch.sqrt(v, out=denom).div_((1.0 - beta2**self.t) ** 0.5).add_(self.eps)
-            p.addcdiv_(m, denom, value=-self.lr / (1.0 - beta1**self.t))
+            torch.sqrt(v, out=denom).div_(bc2_sqrt).add_(self.eps)
+            p.addcdiv_(m, denom, value=step)
 
 
 @dataclass(frozen=True)
@@ -67,15 +69,19 @@ class Stopped:
     """How an early-stopped fit ended."""
 
     best: list[torch.Tensor]  # each parameter's best values per member: copies (E, ...)
-    best_val: torch.Tensor  # (E,) each member's best validation loss
+    best_val: torch.Tensor  # (E,) each member's best validation loss (validate()'s dtype)
     best_epoch: torch.Tensor  # (E,) int64: epoch of the restored parameters (0: the start)
     epochs: int  # epochs run
+
+
+def _floats(values: torch.Tensor | Sequence[float]) -> list[float]:
+    return values.tolist() if isinstance(values, torch.Tensor) else [float(v) for v in values]
 
 
 def early_stopping(
     params: Sequence[torch.Tensor],
     run_epoch: Callable[[], None],
-    validate: Callable[[], torch.Tensor],
+    validate: Callable[[], torch.Tensor | Sequence[float]],
     *,
     patience: int,
     max_epochs: int,
@@ -86,29 +92,37 @@ def early_stopping(
     ``params``: the parameters, member ``e``'s values at index ``e`` of the first dimension (a
     single model: views of shape (1, ...)); ``run_epoch()`` trains all members one epoch (a
     stopped member may go on training: its best parameters are what is kept); ``validate()``:
-    the members' validation losses (E,), lower is better (NaN never improves). A member improves
-    when its loss is below its best so far, strictly. The best values are written back into
+    the members' validation losses (E,), a tensor or floats, lower is better (NaN never
+    improves). A member improves when its loss is below its best so far, strictly (compared as
+    the values are: a float32 loss is a double exactly). The best values are written back into
     ``params`` in place, and returned as copies (:attr:`Stopped.best`)."""
     if patience < 1:
         raise ValueError(f"patience must be >= 1, got {patience}")
     best = [p.detach().clone() for p in params]
-    best_val = validate()
-    members = best_val.shape[0]
-    best_epoch = torch.zeros(members, dtype=torch.int64)
-    stopped = torch.zeros(members, dtype=torch.bool)
+    first = validate()
+    dtype = first.dtype if isinstance(first, torch.Tensor) else torch.float64
+    best_val = _floats(first)
+    members = len(best_val)
+    best_epoch = [0] * members
+    stopped = [False] * members
     epoch = 0
-    while epoch < max_epochs and not bool(stopped.all()):
+    while epoch < max_epochs and not all(stopped):
         epoch += 1
         run_epoch()
-        val = validate()
-        improved = (val < best_val) & ~stopped
-        if bool(improved.any()):
-            best_val = torch.where(improved, val, best_val)
-            best_epoch[improved] = epoch
-            for b, p in zip(best, params, strict=True):
-                b[improved] = p.detach()[improved]
-        stopped |= (epoch - best_epoch) >= patience
+        for e, val in enumerate(_floats(validate())):
+            if stopped[e]:
+                continue
+            if val < best_val[e]:
+                best_val[e], best_epoch[e] = val, epoch
+                for b, p in zip(best, params, strict=True):
+                    b[e].copy_(p.detach()[e])
+            stopped[e] = epoch - best_epoch[e] >= patience
     with torch.no_grad():
         for b, p in zip(best, params, strict=True):
             p.copy_(b)
-    return Stopped(best=best, best_val=best_val, best_epoch=best_epoch, epochs=epoch)
+    return Stopped(
+        best=best,
+        best_val=torch.tensor(best_val, dtype=dtype),
+        best_epoch=torch.tensor(best_epoch, dtype=torch.int64),
+        epochs=epoch,
+    )
