@@ -2,9 +2,10 @@
 observations.
 
 ``Controller(obs) = argmax_a Q(state(obs), a)``: (B, obs_dim) float -> (B,) int64, ties to the
-lowest action index, with exactly the arithmetic of :meth:`qmax.networks.QNetwork.q_values`
-(float32, the same ops on the same memory layouts, the normalizer's shift/scale and output scale),
-so that on the same float32 states it returns the actions of ``QNetwork.greedy``. Its parameters
+lowest action index, by the function :meth:`qmax.networks.QNetwork.q_values` computes with
+(:func:`qmax.networks.q_values_of`, compiled here by TorchScript: float32, the normalizer's
+shift/scale and output scale), so that on the same float32 states it returns the actions of
+``QNetwork.greedy``. Its parameters
 come from a checkpoint (``checkpoints/q_iter_NNN.pt``, a ``QNetwork.state_dict()``); the layer
 sizes are read from the tensors' shapes (``network.average`` makes the hidden layer wider than
 ``network.hidden`` says), the activation from the run's param ``network.activation``.

@@ -23,7 +23,7 @@ from qmax.choices import ACTION_INPUT, HEADS, PER_ACTION
 DTYPE = torch.float32  # network arithmetic; dynamics and rollout sums stay float64
 
 ACTIVATIONS = activations.Q_NETWORK  # network.activation: name -> activations.Activation
-__all__ = ["ACTION_INPUT", "HEADS", "PER_ACTION"]  # re-exported: the heads' names (qmax.choices)
+# network.head: ACTION_INPUT, PER_ACTION (qmax.choices, imported above; HEADS lists them)
 
 
 def layer_sizes(
