@@ -2,9 +2,10 @@
 observations.
 
 ``Controller(obs) = argmax_a Q(state(obs), a)``: (B, obs_dim) float -> (B,) int64, ties to the
-lowest action index, with exactly the arithmetic of :meth:`qmax.networks.QNetwork.q_values`
-(float32, the same ops on the same memory layouts, the normalizer's shift/scale and output scale),
-so that on the same float32 states it returns the actions of ``QNetwork.greedy``. Its parameters
+lowest action index, by the function :meth:`qmax.networks.QNetwork.q_values` computes with
+(:func:`qmax.networks.q_values_of`, compiled here by TorchScript: float32, the normalizer's
+shift/scale and output scale), so that on the same float32 states it returns the actions of
+``QNetwork.greedy``. Its parameters
 come from a checkpoint (``checkpoints/q_iter_NNN.pt``, a ``QNetwork.state_dict()``); the layer
 sizes are read from the tensors' shapes (``network.average`` makes the hidden layer wider than
 ``network.hidden`` says), the activation from the run's param ``network.activation``.
@@ -39,14 +40,15 @@ from pathlib import Path
 
 import torch
 
-from qmax.networks import ACTIVATIONS, DTYPE
+from qmax import choices
+from qmax.networks import ACTIVATIONS, DTYPE, Normalizer, q_values_of, state_layers
 
 OBSERVATIONS = ("identity", "acrobot")  # the observation -> state conversions of forward()
 ACROBOT_OBS_DIM = 6  # [cos t1, sin t1, cos t2, sin t2, dt1, dt2]
-NO_ENV = "none"  # env.name of a user's own dataset: observation = state, sizes from run tags
-SELECT_BY = ("policy_value", "model_survival")  # the offline metrics a selection may maximise
+NO_ENV = choices.NO_ENV  # env.name of a user's own dataset: observation = state, sizes from tags
+SELECT_BY = choices.SELECT_BY  # the offline metrics a selection may maximise
 METADATA_FILE = "qmax.json"  # the extra file of a saved controller
-CHECKPOINT = "checkpoints/q_iter_{:03d}.pt"
+CHECKPOINT = choices.CHECKPOINT  # Q_i's state_dict
 CHECKPOINT_RE = re.compile(r"^checkpoints/q_iter_(\d+)\.pt$")
 
 
@@ -190,39 +192,29 @@ class _Dense(torch.nn.Module):
 
 
 def layer_tensors(state: Mapping[str, torch.Tensor]) -> list[tuple[torch.Tensor, torch.Tensor]]:
-    """``[(W_l (in, out), b_l (out,))]`` from a checkpoint's ``"{2l}.weight"`` (out, in) and
-    ``"{2l}.bias"``, as contiguous float32 copies (the layout ``QNetwork`` computes with)."""
-    layers, k = [], 0
-    while f"{2 * k}.weight" in state:
-        w, b = state[f"{2 * k}.weight"], state.get(f"{2 * k}.bias")
-        if w.dim() != 2 or b is None or b.shape != (w.shape[0],):
-            raise ControllerError(
-                f"checkpoint layer {2 * k}: weight {tuple(w.shape)} and bias "
-                f"{None if b is None else tuple(b.shape)} are not a Linear layer's"
-            )
-        if layers and layers[-1][0].shape[1] != w.shape[1]:
-            raise ControllerError(
-                f"checkpoint layer {2 * k}: {w.shape[1]} inputs after a layer of "
-                f"{layers[-1][0].shape[1]} outputs"
-            )
-        layers.append((w.T.to(DTYPE).contiguous(), b.to(DTYPE).contiguous()))
-        k += 1
-    if not layers:
-        raise ControllerError(f"checkpoint has no layer '0.weight' (keys: {sorted(state)})")
-    return layers
+    """``[(W_l (in, out), b_l (out,))]`` from a checkpoint: :func:`qmax.networks.state_layers`
+    (the layout ``QNetwork`` computes with), its complaints as :class:`ControllerError`."""
+    try:
+        return state_layers(state)
+    except ValueError as err:
+        raise ControllerError(str(err)) from None
+
+
+# the ControllerInfo fields a Controller carries as attributes (besides action_names, a list)
+_INFO_ATTRIBUTES = ("observation", "activation", "state_dim", "obs_dim", "n_actions", "env",
+                    "run_id", "experiment", "iteration", "selection", "run_key", "code_version")  # fmt: skip
 
 
 class Controller(torch.nn.Module):
     """``forward(obs) = argmax_a Q(states(obs), a)``: (B, obs_dim) -> (B,) int64 (ties: lowest).
 
-    ``q_values(s)`` is ``QNetwork.q_values`` op for op: with ``W_0`` (d + 1, H) and the state
-    part ``W_s = W_0[:d]``, ``base = b_0 + s W_s``; unnormalised, ``h_a = base + a W_0[d]``
-    (``h_0 = base``); normalised, ``base = b_0 + ((s - shift[:d]) * scale[:d]) W_s`` and
-    ``h_a = base + ((a - shift[d]) * scale[d]) W_0[d]``; then per later layer
-    ``h <- b_l + act(h) W_l`` (batched over the actions), ``Q = h`` (``* out_scale`` when
-    normalised). A per-action head (``network.head=per_action``: ``W_0`` (d, H), the last layer
-    A outputs) is an MLP on the (normalised) state whose outputs are the actions' values. Scripted by :func:`script`; the metadata are attributes too (``env``,
-    ``run_id``, ``iteration``, ``action_names``, ...).
+    ``q_values(s)`` is ``QNetwork.q_values``: the same function,
+    :func:`qmax.networks.q_values_of`, on the checkpoint's layers (:func:`layer_tensors`) and
+    normalizer, compiled by TorchScript (the first layer shared by the actions, then
+    ``h <- b_l + act(h) W_l`` batched over them; ``* out_scale`` when normalised). A per-action
+    head (``network.head=per_action``: ``W_0`` (d, H), the last layer A outputs) is an MLP on the
+    (normalised) state whose outputs are the actions' values. Scripted by :func:`script`; the
+    metadata are attributes too (``env``, ``run_id``, ``iteration``, ``action_names``, ...).
     """
 
     observation: str
@@ -269,34 +261,24 @@ class Controller(torch.nn.Module):
         self.register_buffer("w0", w0)
         self.register_buffer("b0", b0)
         self.layers = torch.nn.ModuleList(_Dense(w, b) for w, b in layers[1:])
-        self.normalized = "normalizer.shift" in state
+        norm = Normalizer.from_state(state)
+        self.normalized = norm is not None
         d1 = (info.state_dim + 1,)
-        if self.normalized:
-            shift = state["normalizer.shift"].to(DTYPE).clone()
-            scale = state["normalizer.scale"].to(DTYPE).clone()
+        if norm is not None:
+            shift, scale = norm.shift, norm.scale
             if shift.shape != d1 or scale.shape != d1:
                 raise ControllerError(
                     f"checkpoint normalizer: shift {tuple(shift.shape)}, scale "
                     f"{tuple(scale.shape)}, expected {d1}"
                 )
-            self.out_scale = float(state["normalizer.out_scale"])
+            self.out_scale = norm.out_scale
         else:
             shift, scale = torch.zeros(d1, dtype=DTYPE), torch.ones(d1, dtype=DTYPE)
             self.out_scale = 1.0
         self.register_buffer("shift", shift)
         self.register_buffer("scale", scale)
-        self.observation = info.observation
-        self.activation = info.activation
-        self.state_dim = info.state_dim
-        self.obs_dim = info.obs_dim
-        self.n_actions = info.n_actions
-        self.env = info.env
-        self.run_id = info.run_id
-        self.experiment = info.experiment
-        self.iteration = info.iteration
-        self.selection = info.selection
-        self.run_key = info.run_key
-        self.code_version = info.code_version
+        for name in _INFO_ATTRIBUTES:  # observation, activation, ... env, run_id, ...
+            setattr(self, name, getattr(info, name))
         self.action_names = list(info.action_names)
         self.qmax_json = json.dumps(metadata(info), sort_keys=True)
 
@@ -314,42 +296,21 @@ class Controller(torch.nn.Module):
             return acrobot_state(obs).to(torch.float32)
         return obs.to(torch.float32)
 
-    def _act(self, h: torch.Tensor) -> torch.Tensor:
-        if self.activation == "relu":
-            return torch.relu(h)
-        return torch.tanh(h)
-
     @torch.jit.export
     def q_values(self, s: torch.Tensor) -> torch.Tensor:
         """``Q(s, a)`` for every action: internal states (B, d) -> (B, A) float32."""
-        d, n_a = self.state_dim, self.n_actions
-        w0, b0 = self.w0, self.b0
-        s32 = s.to(torch.float32)
-        if self.per_action:  # network.head=per_action: s -> (Q(s, 0), ..., Q(s, A-1))
-            x = (s32 - self.shift[:d]) * self.scale[:d] if self.normalized else s32
-            h = torch.addmm(b0, x, w0)
-            for layer in self.layers:
-                h = torch.addmm(layer.bias, self._act(h), layer.weight)
-            return h * self.out_scale if self.normalized else h
-        if not self.normalized:
-            base = torch.addmm(b0, s32, w0[:d])
-            hs = [base]
-            for a in range(1, n_a):
-                hs.append(base + w0[d] * a)
-            h = torch.stack(hs)
-        else:
-            base = torch.addmm(b0, (s32 - self.shift[:d]) * self.scale[:d], w0[:d])
-            actions = torch.arange(n_a, dtype=torch.float32, device=s.device)
-            a_in = (actions - self.shift[d]) * self.scale[d]
-            hs = [base + a_in[a] * w0[d] for a in range(n_a)]
-            h = torch.stack(hs)
+        weights, biases = [self.w0], [self.b0]
         for layer in self.layers:
-            w = layer.weight
-            h = torch.baddbmm(layer.bias, self._act(h), w.expand(n_a, w.size(0), w.size(1)))
-        q = h.squeeze(-1).t()
+            weights.append(layer.weight)
+            biases.append(layer.bias)
+        shift: torch.Tensor | None = None
+        scale: torch.Tensor | None = None
         if self.normalized:
-            q = q * self.out_scale
-        return q
+            shift, scale = self.shift, self.scale
+        return q_values_of(
+            s.to(torch.float32), weights, biases, self.activation, self.per_action,
+            self.n_actions, shift, scale, self.out_scale,
+        )  # fmt: skip
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         """Greedy actions on observations: (B, obs_dim) -> (B,) int64."""

@@ -21,7 +21,7 @@ definition; these kernels compute the same things without per-op overhead:
   - ``actions(flat, shift, scale, s)``: the greedy actions.
 
 They apply to a :class:`~qmax.networks.QNetwork` with exactly one hidden layer (the paper's
-5-64-1, either head) and to an :class:`~qmax.envs.EquationsModel`; :func:`applies` says when.
+5-64-1, either head) and to an :class:`~qmax.envs.EquationsModel`; :mod:`qmax.backends` says when.
 Arithmetic is float32 for the network (as in torch) and float64 for the dynamics.
 
 Speed comes from specialising: the greedy policy and the fit epoch are generated as source for
@@ -44,6 +44,7 @@ import math
 import os
 import sys
 import tempfile
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from types import ModuleType
@@ -54,27 +55,20 @@ import torch
 from numba import njit, types
 from numba.extending import intrinsic
 
-from qmax.envs import Env, EquationsModel
+from qmax import activations, choices
+from qmax.envs import Env
 from qmax.networks import QNetwork
 
-RELU, TANH = 0, 1
-_ACT = {"relu": RELU, "tanh": TANH}
-ACTION_INPUT, PER_ACTION = 0, 1
-_HEAD = {"action_input": ACTION_INPUT, "per_action": PER_ACTION}
-
-
-def applies(net: QNetwork, model: object) -> bool:
-    """Whether the kernels compute this network's rollouts / evaluation on this model."""
-    return len(net.hidden) == 1 and isinstance(model, EquationsModel)
-
-
-def _layout(net: QNetwork) -> tuple[np.ndarray, int, int, int]:
-    return net.flat.numpy(), net.hidden[0], _ACT[net.activation], net.n_actions
+RELU, TANH = activations.RELU, activations.TANH  # a kernel's ``act``: qmax.activations' codes
+_HEAD = {name: code for code, name in enumerate(choices.HEADS)}  # a kernel's ``head``
+ACTION_INPUT, PER_ACTION = _HEAD[choices.ACTION_INPUT], _HEAD[choices.PER_ACTION]
 
 
 def _shape(net: QNetwork) -> tuple[int, int, int, int, int]:
-    """What a generated kernel is specialised to: ``(d, n_a, act, n_h, head)``."""
-    return net.state_dim, net.n_actions, _ACT[net.activation], net.hidden[0], _HEAD[net.head]
+    """What a generated kernel is specialised to: ``(d, n_a, act, n_h, head)``, from the network
+    (its activation's and head's codes: :data:`qmax.activations.KERNEL`, :data:`_HEAD`)."""
+    act = activations.KERNEL[net.activation]
+    return net.state_dim, net.n_actions, act, net.hidden[0], _HEAD[net.head]
 
 
 def _input_map(net: QNetwork) -> tuple[np.ndarray, np.ndarray]:
@@ -161,6 +155,23 @@ def fma32(typingctx, a, b, c):
     return sig, codegen
 
 
+# One Adam step of every parameter from ``grad`` (step count ``t``; ``n_par`` parameters): the
+# rule of qmax.optim.Adam (torch.optim.Adam's), per element in float32 and fast-math, so equal to
+# it to rounding. The generated epochs take these lines (fit_epoch_kernel); _fit_epoch (the CQL
+# epoch, compiled as written) has the same lines, which tests/test_kernels.py checks.
+ADAM_STEP = (
+    "t += 1",
+    "bc1 = 1.0 - beta1**t",
+    "bc2_sqrt = math.sqrt(1.0 - beta2**t)",
+    "step = lr / bc1",
+    "for p in range(n_par):",
+    "    g = grad[p]",
+    "    m[p] += (g - m[p]) * (1.0 - beta1)",
+    "    v[p] = v[p] * beta2 + (1.0 - beta2) * g * g",
+    "    flat[p] -= step * m[p] / (math.sqrt(v[p]) / bc2_sqrt + eps)",
+)
+
+
 @njit(cache=True, nogil=True, fastmath=True, error_model="numpy")
 def _fit_epoch(
     flat, grad, m, v, t, x, y, perm, batch_size, lr, beta1, beta2, eps, n_h, act, cql_alpha, n_a
@@ -171,6 +182,8 @@ def _fit_epoch(
     ``alpha mean_t (logsumexp_a Q(s_t, a) - Q(s_t, a_t))`` over the ``n_a`` actions: its
     gradient is ``alpha / B (softmax_a Q(s_t, .) - 1[a = a_t])`` on each action's Q-value, and an
     action ``a`` shares the logged input's pre-activation up to ``(a - a_t) W1_action``.
+    ``act`` is the activation's code (:data:`RELU`, :data:`TANH`: :mod:`qmax.activations`,
+    whose ``apply`` and ``grad_`` the branches on it compute).
     """
     n_in = x.shape[1]
     o_b1 = n_in * n_h
@@ -290,7 +303,7 @@ def _fit_epoch(
         if cql:
             for p in range(n_par):
                 grad[p] += extra[p]
-        # Adam, as torch.optim.Adam
+        # Adam, as torch.optim.Adam (qmax.optim.Adam): the lines of ADAM_STEP, compiled here
         t += 1
         bc1 = 1.0 - beta1**t
         bc2_sqrt = math.sqrt(1.0 - beta2**t)
@@ -304,7 +317,10 @@ def _fit_epoch(
 
 
 def _activation(act: int, x: str) -> str:
-    """The source of ``act(x)`` in float32 (relu or tanh), for the generated kernels."""
+    """The source of ``act(x)`` in float32 (relu or tanh), for the generated kernels: the
+    forward of :func:`qmax.activations.apply` for the activation of code ``act``
+    (:data:`qmax.activations.KERNEL`); the fit's ``dz`` is its backward,
+    :func:`qmax.activations.grad_`."""
     return (
         f"{x} if {x} > np.float32(0.0) else np.float32(0.0)"
         if act == RELU
@@ -467,15 +483,7 @@ def fit_epoch_kernel(
         *(f"            {xk} = x[r, {k}]" for k, xk in enumerate(xs)),
         *_indent(row_lines, 12),
         *_indent(untranspose, 8),
-        "        t += 1",
-        "        bc1 = 1.0 - beta1**t",
-        "        bc2_sqrt = math.sqrt(1.0 - beta2**t)",
-        "        step = lr / bc1",
-        "        for p in range(n_par):",
-        "            g = grad[p]",
-        "            m[p] += (g - m[p]) * (1.0 - beta1)",
-        "            v[p] = v[p] * beta2 + (1.0 - beta2) * g * g",
-        "            flat[p] -= step * m[p] / (math.sqrt(v[p]) / bc2_sqrt + eps)",
+        *_indent(ADAM_STEP, 8),
         "    return t",
     ]
     source = (
@@ -572,8 +580,8 @@ class EpochRunner:
         batch_size,
         cql_alpha: float = 0.0,
     ):
-        self.flat, self.n_h, self.act, self.n_a = _layout(net)
-        self.head = _HEAD[net.head]
+        _, self.n_a, self.act, self.n_h, self.head = _shape(net)
+        self.flat = net.flat.numpy()
         if self.head == PER_ACTION and cql_alpha > 0:
             raise ValueError("the compiled CQL fit has the action-input head only")
         self.cql_alpha = cql_alpha
@@ -719,7 +727,7 @@ def _product(a, b):
 ROLLOUT_FRESH = ("v{l} = 0.0", "g{l} = 1.0")  # a rollout lane's value and discount, per new row
 
 
-def _indent(lines: list[str], n: int) -> list[str]:
+def _indent(lines: Sequence[str], n: int) -> list[str]:
     return [" " * n + line for line in lines]
 
 

@@ -50,18 +50,19 @@ from pathlib import Path
 
 import torch
 
-from qmax import backends, cache
+from qmax import activations, backends, cache, user_data
 from qmax.data import Transitions
 from qmax.envs import Env, EquationsModel, Transition
 from qmax.fit import split_indices
-from qmax.networks import QNetwork
+from qmax.networks import QNetwork, linear_init
+from qmax.optim import TORCH_BETAS, TORCH_EPS, Adam, early_stopping
 from qmax.rollout import Policy, rollout_values
 
 log = logging.getLogger(__name__)
 
 CACHE_FORMAT = 1
 DTYPE = torch.float32  # network arithmetic; states and rewards stay float64
-ACTIVATIONS = {"relu": torch.relu, "tanh": torch.tanh, "silu": torch.nn.functional.silu}
+ACTIVATIONS = activations.MODEL  # dynamics.activation: name -> activations.Activation
 REWARDS = ("known", "learned")
 TERMINATIONS = ("known", "learned")
 MEMBERS_USE = ("mean", "random_step", "random_rollout")
@@ -143,8 +144,9 @@ class Ensemble:
         norm: Normaliser,
     ):
         self.weights, self.biases = weights, biases
+        if activation not in ACTIVATIONS:
+            raise ValueError(f"activation must be one of {list(ACTIVATIONS)}, got {activation!r}")
         self.activation = activation
-        self.act = ACTIVATIONS[activation]
         self.norm = norm
         self.members = weights[0].shape[0]
         self.outputs = weights[-1].shape[-1]
@@ -153,14 +155,12 @@ class Ensemble:
     def init(
         members: int, sizes: tuple[int, ...], generator: torch.Generator
     ) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
-        """nn.Linear's initialisation, U(-1/sqrt(fan_in), 1/sqrt(fan_in)), for every member."""
+        """nn.Linear's initialisation, U(-1/sqrt(fan_in), 1/sqrt(fan_in)), for every member
+        (:func:`qmax.networks.linear_init`: each layer's weights, then its biases)."""
         weights, biases = [], []
         for i, o in zip(sizes[:-1], sizes[1:], strict=True):
-            bound = 1.0 / math.sqrt(i)
-            u_w = torch.rand((members, i, o), generator=generator, dtype=torch.float64)
-            u_b = torch.rand((members, 1, o), generator=generator, dtype=torch.float64)
-            weights.append(((u_w * 2 - 1) * bound).to(DTYPE))
-            biases.append(((u_b * 2 - 1) * bound).to(DTYPE))
+            weights.append(linear_init((members, i, o), i, generator).to(DTYPE))
+            biases.append(linear_init((members, 1, o), i, generator).to(DTYPE))
         return weights, biases
 
     def forward(
@@ -182,7 +182,7 @@ class Ensemble:
         for layer, (w, b) in enumerate(zip(weights, biases, strict=True)):
             h = torch.baddbmm(b, h, w)
             if layer < last:
-                h = self.act(h)
+                h = activations.apply(h, self.activation)
         return h
 
     def standardise_inputs(self, s_t: torch.Tensor, a_t: torch.Tensor) -> torch.Tensor:
@@ -260,46 +260,39 @@ def _train(
 ) -> tuple[Ensemble, torch.Tensor, torch.Tensor, int]:
     """Adam on ``sum_e loss_fn(member e)`` over mini-batches, every member in its own order; a
     member stops when its validation loss has not improved for ``patience`` epochs (its best
-    parameters are kept); the fit ends when all have stopped. Returns the best members, their
-    validation losses (E,), best epochs (E,) and the epochs run."""
+    parameters are kept); the fit ends when all have stopped (:func:`qmax.optim.early_stopping`).
+    Adam is :class:`qmax.optim.Adam` with ``torch.optim.Adam``'s default betas and eps. Returns
+    the best members, their validation losses (E,), best epochs (E,) and the epochs run."""
     params = [*ens.weights, *ens.biases]
     for p in params:
         p.requires_grad_(True)
-    opt = torch.optim.Adam(params, lr=fit.lr)
+    adam = Adam(params, lr=fit.lr, betas=TORCH_BETAS, eps=TORCH_EPS)
     e = ens.members
+    n = zx_tr.shape[0]
 
     def val_loss() -> torch.Tensor:
         with torch.no_grad():
             return loss_fn(ens.forward(zx_val), zy_val.expand(e, *zy_val.shape))  # (E,)
 
-    best = [p.detach().clone() for p in params]
-    best_val = val_loss()
-    best_epoch = torch.zeros(e, dtype=torch.int64)
-    stopped = torch.zeros(e, dtype=torch.bool)
-    n = zx_tr.shape[0]
-    epoch = 0
-    while epoch < fit.max_epochs and not bool(stopped.all()):
-        epoch += 1
+    def epoch() -> None:
         perm = torch.rand((e, n), generator=generator).argsort(dim=1)  # (E, n): own order each
         xs, ys = zx_tr[perm], zy_tr[perm]  # (E, n, in), (E, n, out)
         for j in range(0, n, fit.batch_size):
             pred = ens.forward(xs[:, j : j + fit.batch_size])
             # Sum over members of each member's mean loss: the members' gradients are independent.
             loss = loss_fn(pred, ys[:, j : j + fit.batch_size]).sum()
-            opt.zero_grad(set_to_none=True)
+            for p in params:
+                p.grad = None
             loss.backward()
-            opt.step()
-        val = val_loss()
-        improved = (val < best_val) & ~stopped
-        if bool(improved.any()):
-            best_val = torch.where(improved, val, best_val)
-            best_epoch[improved] = epoch
-            for b, p in zip(best, params, strict=True):
-                b[improved] = p.detach()[improved]
-        stopped |= (epoch - best_epoch) >= fit.patience
+            with torch.no_grad():
+                adam.step([p.grad for p in params])
+
+    stopped = early_stopping(
+        params, epoch, val_loss, patience=fit.patience, max_epochs=fit.max_epochs
+    )
     nw = len(ens.weights)
-    fitted = Ensemble(best[:nw], best[nw:], ens.activation, ens.norm)
-    return fitted, best_val, best_epoch, epoch
+    fitted = Ensemble(stopped.best[:nw], stopped.best[nw:], ens.activation, ens.norm)
+    return fitted, stopped.best_val, stopped.best_epoch, stopped.epochs
 
 
 def fit_ensemble(
@@ -410,11 +403,10 @@ def fit_termination(
 
 # -- the on-disk cache --------------------------------------------------------------------------
 def dataset_digest(data: Transitions) -> str:
-    """SHA-256 of the dataset's arrays: the cache key depends on the data, not only its name."""
-    h = hashlib.sha256()
-    for f in ("s_t", "a_t", "r_t", "s_tp1", "terminal_t"):
-        h.update(getattr(data, f).contiguous().numpy().tobytes())
-    return h.hexdigest()
+    """SHA-256 of the dataset's arrays: the cache key depends on the data, not only its name.
+    :func:`qmax.user_data.digest` of the required arrays, without their names (the cache key's
+    bytes since caches were first written: a named digest would invalidate them)."""
+    return user_data.digest(data, user_data.REQUIRED, named=False)
 
 
 def cache_metadata(data: Transitions, fit: EnsembleSettings) -> dict:
