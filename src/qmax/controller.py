@@ -234,9 +234,11 @@ class Controller(torch.nn.Module):
     code_version: str
     action_names: list[str]
     qmax_json: str
+    one: float  # 1.0, an attribute (not a constant): see qmax.networks.q_values_of
 
     def __init__(self, state: Mapping[str, torch.Tensor], info: ControllerInfo):
         super().__init__()
+        self.one = 1.0
         layers = layer_tensors(state)
         w0, b0 = layers[0]
         # the head, from the shapes: [s, a] -> 1 (action_input) or s -> A (per_action)
@@ -309,7 +311,7 @@ class Controller(torch.nn.Module):
             shift, scale = self.shift, self.scale
         return q_values_of(
             s.to(torch.float32), weights, biases, self.activation, self.per_action,
-            self.n_actions, shift, scale, self.out_scale,
+            self.n_actions, shift, scale, self.out_scale, self.one,
         )  # fmt: skip
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:

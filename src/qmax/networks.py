@@ -100,6 +100,7 @@ def q_values_of(
     shift: torch.Tensor | None,
     scale: torch.Tensor | None,
     out_scale: float,
+    one: float = 1.0,
 ) -> torch.Tensor:
     """``Q(s, a)`` for every action: float32 states (N, d) -> (N, A), for layers ``W_l`` (in, out),
     ``b_l`` (out,), and a normaliser's ``shift``, ``scale`` (d + 1,) and ``out_scale`` (``None``:
@@ -110,25 +111,37 @@ def q_values_of(
     ``h_a = base + x_a W_0[d]`` per action (``x_a = a``; normalised: ``x_s = (s - shift[:d])
     scale[:d]``, ``x_a = (a - shift[d]) scale[d]``), then ``h <- b_l + act(h) W_l`` for each
     later layer, batched over the actions. Per-action head: the MLP on ``x_s``, its A outputs
-    the actions' values. Normalised, the output is multiplied by ``out_scale``."""
+    the actions' values. Normalised, the output is multiplied by ``out_scale``.
+
+    ``one`` (1) is the ``beta`` and ``alpha`` of every ``addmm``: passed as a value rather than
+    written as a constant, because TorchScript's optimiser decomposes an ``addmm`` with constant
+    ``beta = alpha = 1`` into ``mm`` and ``add``, which BLAS rounds differently for a narrow
+    matrix on some CPUs (AVX2): the exported controller passes a module attribute, so it computes
+    exactly what this function computes eagerly."""
     d = s32.size(1)
     w0, b0 = weights[0], biases[0]
     if per_action:  # s -> (Q(s, 0), ..., Q(s, A-1))
         x = s32
         if shift is not None and scale is not None:
             x = (s32 - shift[:d]) * scale[:d]
-        h = torch.addmm(b0, x, w0)
+        h = torch.addmm(b0, x, w0, beta=one, alpha=one)
         for layer in range(1, len(weights)):
-            h = torch.addmm(biases[layer], activations.apply(h, activation, True), weights[layer])
+            h = torch.addmm(
+                biases[layer],
+                activations.apply(h, activation, True),
+                weights[layer],
+                beta=one,
+                alpha=one,
+            )
         return h if shift is None else h * out_scale
     if shift is None or scale is None:
-        base = torch.addmm(b0, s32, w0[:d])  # (N, H)
+        base = torch.addmm(b0, s32, w0[:d], beta=one, alpha=one)  # (N, H)
         hs = [base]
         for a in range(1, n_actions):
             hs.append(base + a * w0[d])
         h = torch.stack(hs)  # (A, N, H)
     else:
-        base = torch.addmm(b0, (s32 - shift[:d]) * scale[:d], w0[:d])
+        base = torch.addmm(b0, (s32 - shift[:d]) * scale[:d], w0[:d], beta=one, alpha=one)
         a_in = (torch.arange(n_actions, dtype=s32.dtype, device=s32.device) - shift[d]) * scale[d]
         h = torch.stack([base + a_in[a] * w0[d] for a in range(n_actions)])
     for layer in range(1, len(weights)):
