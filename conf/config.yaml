@@ -34,4 +34,4 @@ threads: 1  # torch intra-op threads per job (1: the tiny network gains nothing 
 hydra:
   callbacks:
     sweep_summary:  # a sweep ends with a table of its runs, the MLflow UI's address and the analysis command
-      _target_: qmax.analysis.sweep_table.SweepSummary
+      _target_: qmax.analysis.sweep_table.SweepSummary  # reads the store, never fails a sweep
