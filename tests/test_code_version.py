@@ -68,3 +68,23 @@ def test_config_and_analysis_import_no_torch_numba_or_gymnasium():
         [sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120
     )
     assert out.returncode == 0, out.stdout + out.stderr
+
+
+def test_the_implementing_tables_name_exactly_the_choices():
+    """Each choice the config offers (qmax.choices) is implemented under the same name, and
+    nothing is implemented that the config cannot choose."""
+    from qmax import activations, backends, choices, envs, learned, networks
+    from qmax.loop import modes
+
+    assert tuple(modes.MODES) == choices.MODES
+    assert tuple(envs.ENVS) == choices.ENVS and envs.NAMES == choices.ENV_NAMES
+    assert tuple(networks.ACTIVATIONS) == choices.ACTIVATIONS
+    assert tuple(learned.ACTIVATIONS) == choices.MODEL_ACTIVATIONS
+    assert set(activations.KERNEL) == set(choices.ACTIVATIONS)
+    assert networks.HEADS == choices.HEADS and backends.BACKENDS == choices.BACKENDS
+    for group, names in (
+        ("mode", choices.MODES), ("env", choices.ENV_NAMES), ("dataset", choices.DATASETS),
+        ("dynamics", choices.DYNAMICS),
+    ):  # fmt: skip
+        stems = {p.stem for p in (ROOT / "conf" / group).glob("*.yaml")}
+        assert stems == set(names), group

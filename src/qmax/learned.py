@@ -50,7 +50,7 @@ from pathlib import Path
 
 import torch
 
-from qmax import activations, backends, cache, user_data
+from qmax import activations, backends, cache, choices, user_data
 from qmax.data import Transitions
 from qmax.envs import Env, EquationsModel, Transition
 from qmax.fit import split_indices
@@ -63,10 +63,10 @@ log = logging.getLogger(__name__)
 CACHE_FORMAT = 1
 DTYPE = torch.float32  # network arithmetic; states and rewards stay float64
 ACTIVATIONS = activations.MODEL  # dynamics.activation: name -> activations.Activation
-REWARDS = ("known", "learned")
-TERMINATIONS = ("known", "learned")
-MEMBERS_USE = ("mean", "random_step", "random_rollout")
-PESSIMISM = ("none", "min_members", "penalty")
+REWARDS = choices.MODEL_REWARDS  # the config's choices (qmax.choices), named here as this module's
+TERMINATIONS = choices.MODEL_TERMINATIONS
+MEMBERS_USE = choices.MEMBERS_USE
+PESSIMISM = choices.PESSIMISM
 
 
 # -- settings (filled once from the config) -----------------------------------------------------

@@ -13,9 +13,10 @@ from __future__ import annotations
 
 import torch
 
+from qmax import choices
 from qmax.envs.base import Env, Probe
 
-NAME = "none"
+NAME = choices.NO_ENV  # env=none
 
 
 class NoEquationsError(RuntimeError):
