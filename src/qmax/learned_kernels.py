@@ -1,0 +1,217 @@
+"""The compiled (numba) rollout of a learned ensemble in its default use.
+
+Covered: ``dynamics=learned`` with ``members_use=mean``, ``pessimism=none``, the environment's
+known reward and termination (``reward=known``, ``termination=known``, an env with equations),
+under the greedy policy of a one-hidden-layer Q-network (either head, with or without an input
+normaliser). :attr:`qmax.learned.LearnedModel.kernels` says when; :mod:`qmax.backends` then calls
+:meth:`qmax.learned.LearnedModel.compiled_rollouts`, which calls :func:`rollout_values` here.
+Everything else of the learned model (the random member uses, pessimism, a learned reward or
+termination classifier, the episodes of ``model_survival``) stays on the torch path.
+
+``rollout(flat, shift, scale, w0, b0, .., x_mean, x_std, y_mean, y_std, s_0, horizon, gamma)``
+computes Eq. 4 exactly as :meth:`qmax.learned.LearnedModel.rollout_values` does with
+``select="mean"``, ``penalty=0``:
+
+    ``a_k = argmax_a Q(s_k, a)`` (:func:`qmax.kernels.greedy_lines`, ties to the lowest action),
+    ``z_x = float32(([s_k, a_k] - mu_x) / sigma_x)``,
+    ``z = (1/E) sum_e member_e(z_x)`` (float32; each member ``h <- act(h W_l + b_l)``, no
+    activation on the last layer),
+    ``s_{k+1} = s_k + (float64(z) sigma_y + mu_y)``,
+    ``V += gamma^k R(s_k, a_k, s_{k+1})`` (the env's ``jit_reward``), stop after a
+    ``jit_terminal(s_{k+1})`` (the reward into it counts).
+
+Rows go through in blocks of :data:`BLOCK`: all live rows of a block take one step together, so
+each member layer is one matrix product (``np.dot``: BLAS ``sgemm``) over the block's live rows;
+a row that terminates leaves the block (the live rows are compacted, in order). The float32
+products are BLAS's, so the values agree with torch's to rounding (another summation order),
+not bit for bit. The kernel is generated per shape (Q-network, member layers and activation)
+and cached on disk like :mod:`qmax.kernels`' (:func:`qmax.kernels._generated`).
+
+SiLU is ``z / (1 + exp(-z))`` in float32 (torch's formula; ``math.exp`` is a scalar libm call).
+"""
+
+from __future__ import annotations
+
+import functools
+
+import numpy as np
+import torch
+
+from qmax import kernels
+from qmax.envs import Env
+from qmax.networks import QNetwork
+
+BLOCK = 512  # rows that step together (each member layer: one (BLOCK, in) x (in, out) product)
+LANES = 4  # rows whose greedy actions one pass over the Q-network's hidden units computes
+
+
+def _member_activation(name: str, x: str) -> str:
+    """The source of ``act(x)`` in float32 for a member's hidden layer."""
+    if name == "relu":
+        return f"{x} if {x} > np.float32(0.0) else np.float32(0.0)"
+    if name == "tanh":
+        return f"np.float32(math.tanh({x}))"
+    if name == "silu":
+        return f"{x} / (np.float32(1.0) + np.float32(math.exp(-{x})))"
+    raise ValueError(f"no compiled member activation {name!r}")
+
+
+def learned_source(
+    d: int,
+    n_a: int,
+    q_act: int,
+    q_n_h: int,
+    q_head: int,
+    identity: bool,
+    sizes: tuple[int, ...],
+    m_act: str,
+    block: int = BLOCK,
+    lanes: int = LANES,
+) -> str:
+    """The source of ``rollout`` (module docstring) for a Q-network of shape ``(d, n_a, q_act,
+    q_n_h, q_head)`` (``identity``: no input normaliser; :func:`qmax.kernels.greedy_lines`) and
+    members of layer sizes ``sizes`` = ``(d + 1, h_1, .., out)`` with activation ``m_act``; it
+    calls the names ``reward``, ``terminal`` (the env's twins), ``discounted_sum``, ``product``."""
+    layers = len(sizes) - 1
+    setup, greedy = kernels.greedy_lines(d, n_a, q_act, q_n_h, q_head, lanes, identity)
+    params = ", ".join(f"w{l}, b{l}" for l in range(layers))
+    st = lambda p: ", ".join(f"{p}{k}" for k in range(d))  # noqa: E731
+    lines = [
+        kernels._JIT,
+        f"def rollout(flat, shift, scale, {params}, x_mean, x_std, y_mean, y_std, s_0, horizon, gamma):",
+        "    n = s_0.shape[0]",
+        "    out = np.zeros(n, np.float64)",
+        "    if n == 0 or horizon <= 0:",
+        "        return out",
+        *kernels._indent(setup, 4),
+        "    n_e = w0.shape[0]",
+        "    e_count = np.float32(n_e)",
+        f"    S = np.empty(({block}, {d}), np.float64)",
+        f"    V = np.empty({block}, np.float64)",
+        f"    R = np.empty({block}, np.int64)",
+        f"    A = np.empty({block}, np.int64)",
+        f"    X = np.empty(({block}, {sizes[0]}), np.float32)",
+        *(f"    H{l} = np.empty(({block}, {sizes[l]}), np.float32)" for l in range(1, layers + 1)),
+        f"    Z = np.empty(({block}, {sizes[-1]}), np.float32)",
+        f"    for start in range(0, n, {block}):",
+        f"        m = min({block}, n - start)",
+        "        for i in range(m):",
+        *(f"            S[i, {k}] = s_0[start + i, {k}]" for k in range(d)),
+        "            V[i] = 0.0",
+        "            R[i] = start + i",
+        "        g = 1.0",
+        "        for _k in range(horizon):",
+        # greedy actions, LANES rows per pass (a lane past the end repeats the last row)
+        f"            for i0 in range(0, m, {lanes}):",
+    ]
+    body = []
+    for lane in range(lanes):
+        body += [f"i{lane} = min(i0 + {lane}, m - 1)"]
+        body += [f"s{lane}_{k} = S[i{lane}, {k}]" for k in range(d)]
+    body += greedy
+    for lane in range(lanes):
+        body += [f"A[i{lane}] = a{lane}"]
+    lines += kernels._indent(body, 16)
+    # the members' standardised input, and their mean output
+    lines += [
+        "            for i in range(m):",
+        *(
+            f"                X[i, {k}] = np.float32((S[i, {k}] - x_mean[{k}]) / x_std[{k}])"
+            for k in range(d)
+        ),
+        f"                X[i, {d}] = np.float32((np.float64(A[i]) - x_mean[{d}]) / x_std[{d}])",
+        f"                for j in range({sizes[-1]}):",
+        "                    Z[i, j] = np.float32(0.0)",
+        "            for e in range(n_e):",
+    ]
+    prev = "X"
+    for l in range(layers):
+        cur = f"H{l + 1}"
+        lines += [f"                np.dot({prev}[:m], w{l}[e], {cur}[:m])"]
+        lines += ["                for i in range(m):", f"                    for j in range({sizes[l + 1]}):"]
+        if l < layers - 1:
+            lines += [
+                f"                        v = {cur}[i, j] + b{l}[e, j]",
+                f"                        {cur}[i, j] = {_member_activation(m_act, 'v')}",
+            ]
+        else:
+            lines += [f"                        Z[i, j] += {cur}[i, j] + b{l}[e, j]"]
+        prev = cur
+    # the step: next state, reward, termination; the live rows compacted in order
+    lines += [
+        "            kept = 0",
+        "            for i in range(m):",
+        *(f"                s{k} = S[i, {k}]" for k in range(d)),
+        *(
+            f"                n{k} = s{k} + (np.float64(Z[i, {k}] / e_count) * y_std[{k}] + y_mean[{k}])"
+            for k in range(d)
+        ),
+        f"                v = discounted_sum(V[i], g, reward({st('s')}, A[i], {st('n')}))",
+        f"                if terminal({st('n')}):",
+        "                    out[R[i]] = v",
+        "                else:",
+        *(f"                    S[kept, {k}] = n{k}" for k in range(d)),
+        "                    V[kept] = v",
+        "                    R[kept] = R[i]",
+        "                    kept += 1",
+        "            m = kept",
+        "            g = product(g, gamma)",
+        "            if m == 0:",
+        "                break",
+        "        for i in range(m):",
+        "            out[R[i]] = V[i]",
+        "    return out",
+    ]
+    return "\n".join(lines) + "\n"
+
+
+@functools.cache
+def for_env(
+    env: Env,
+    q_act: int,
+    q_n_h: int,
+    q_head: int,
+    identity: bool,
+    sizes: tuple[int, ...],
+    m_act: str,
+):
+    """The compiled ``rollout`` for ``env``'s known reward and termination (generated once per
+    shape, cached on disk by numba)."""
+    fns = {"reward": env.jit_reward, "terminal": env.jit_terminal}
+    source = (
+        kernels._HEADER
+        + "from qmax.kernels import _discounted_sum as discounted_sum, _product as product\n"
+        + "".join(kernels._import_line(f, alias) for alias, f in fns.items())
+        + "\n\n"
+        + learned_source(env.state_dim, env.n_actions, q_act, q_n_h, q_head, identity, sizes, m_act)
+    )
+    deps = (__name__, *dict.fromkeys(f.py_func.__module__ for f in fns.values()))
+    shape = "_".join(str(x) for x in (q_act, q_n_h, q_head, int(identity), *sizes))
+    return kernels._generated(f"learned_{env.name}_{m_act}_{shape}", source, deps).rollout
+
+
+def _member_arrays(ens) -> list[np.ndarray]:
+    """``w0, b0, w1, b1, ..``: (E, in, out) and (E, out) float32, contiguous."""
+    out = []
+    for w, b in zip(ens.weights, ens.biases, strict=True):
+        out.append(np.ascontiguousarray(w.detach().numpy(), dtype=np.float32))
+        out.append(np.ascontiguousarray(b.detach().numpy()[:, 0, :], dtype=np.float32))
+    return out
+
+
+def rollout_values(
+    ens, env: Env, net: QNetwork, s_0: torch.Tensor, horizon: int, gamma: float
+) -> torch.Tensor:
+    """``V_MB^{greedy(net)}(s_0)`` on the ensemble mean ``ens`` with ``env``'s known reward and
+    termination: (N, d) -> (N,) float64 (the module docstring)."""
+    _, _, q_act, q_n_h, q_head = kernels._shape(net)
+    sizes = (ens.weights[0].shape[1], *(w.shape[2] for w in ens.weights))
+    rollout = for_env(env, q_act, q_n_h, q_head, net.normalizer is None, sizes, ens.activation)
+    norm = ens.norm
+    f64 = lambda t: np.ascontiguousarray(t.numpy(), dtype=np.float64)  # noqa: E731
+    s = np.ascontiguousarray(s_0.numpy(), dtype=np.float64)
+    out = rollout(
+        net.flat.numpy(), *kernels._input_map(net), *_member_arrays(ens),
+        f64(norm.x_mean), f64(norm.x_std), f64(norm.y_mean), f64(norm.y_std), s, horizon, gamma,
+    )  # fmt: skip
+    return torch.from_numpy(out)
