@@ -2,14 +2,16 @@
 episodes, evaluation and model survival.
 
 The rule: ``backend="numba"``, a Q-network with one hidden layer, and a rollout model that
-declares compiled kernels (``model.kernels``: an environment's equations do, a learned ensemble
-does not). Everything else goes through the model's own torch rollouts
-(``model.rollout_values``) and the torch evaluator. The torch path is the definition; the
+declares compiled kernels: ``model.kernels`` for its rollouts (an environment's equations do; a
+learned ensemble does in its default use, :attr:`qmax.learned.LearnedModel.kernels`), which then
+run through the model's own ``model.compiled_rollouts``; ``model.episode_kernels`` for its
+episodes and ``model_survival`` (the equations only). Everything else goes through the model's
+own torch rollouts (``model.rollout_values``) and the torch evaluator. The torch path is the definition; the
 kernels (:mod:`qmax.kernels`) compute the same numbers faster. The fit makes the same choice for
 its epochs (:func:`compiled_fit`).
 
 A rollout model (:class:`qmax.rollout.RolloutModel`) is a one-step ``model(s_t, a_t) ->
-Transition`` that also declares ``kernels`` (bool), ``mean`` (its point prediction, itself for
+Transition`` that also declares ``kernels`` and ``episode_kernels`` (bool), ``mean`` (its point prediction, itself for
 the equations), ``generator`` (its own random stream, or None) and ``rollout_values``.
 """
 
@@ -37,6 +39,13 @@ def compiled_rollouts(net: QNetwork, model: RolloutModel, backend: str) -> bool:
     return backend == "numba" and len(net.hidden) == 1 and model.kernels
 
 
+def compiled_episodes(net: QNetwork, model: RolloutModel, backend: str) -> bool:
+    """Whether ``greedy(net)``'s episodes on ``model`` (the evaluator, ``model_survival``) run in
+    the compiled kernels: the same rule with ``model.episode_kernels``."""
+    _check(backend)
+    return backend == "numba" and len(net.hidden) == 1 and model.episode_kernels
+
+
 def compiled_fit(net: QNetwork, backend: str, cql_alpha: float) -> bool:
     """Whether the fit's epochs run in the compiled kernel (the CQL term: action-input head only)."""
     _check(backend)
@@ -57,9 +66,9 @@ def rollout_values(
     """``V_MB^{greedy(net)}(s_0)`` (Eq. 4): (N, d) -> (N,) float64. With ``floor`` (N,), a row's
     value may come back as ``-inf`` where it cannot exceed its floor (the compiled kernel on an
     env with a reward bound stops such rows early; the running max ``max(floor, v)`` is the same
-    either way)."""
+    either way; the learned model's kernel does not use the floor)."""
     if compiled_rollouts(net, model, backend):
-        return kernels.rollout_values(model.env, net, s_0, horizon, gamma, floor=floor)
+        return model.compiled_rollouts(net, s_0, horizon, gamma, floor)
     return model.rollout_values(net.greedy, s_0, horizon, gamma)
 
 
@@ -94,7 +103,7 @@ def episodes(
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Episode lengths (capped at ``steps``) and termination flags of ``greedy(net)`` on
     ``model`` from ``starts``: (E,) int64, (E,) bool."""
-    if compiled_rollouts(net, model, backend):
+    if compiled_episodes(net, model, backend):
         return kernels.episode_lengths(model.env, net, starts, steps)
     return episode_lengths(net.greedy, model, starts, steps)
 
@@ -111,7 +120,7 @@ def survival(
     which ``greedy(net)`` succeeds on the rollout model by ``env``'s criterion within ``steps``
     steps, an offline stand-in for the success rate. The model's point prediction
     (``model.mean``) steps, so the metric draws nothing from the model's random stream."""
-    if compiled_rollouts(net, model, backend):
+    if compiled_episodes(net, model, backend):
         ends = kernels.episode_lengths(model.env, net, starts, steps)
     else:
         ends = episode_lengths(net.greedy, model.mean, starts, steps)

@@ -519,7 +519,7 @@ class LearnedModel:
     """
 
     name = "learned"
-    kernels = False  # the compiled kernels step an environment's equations only
+    episode_kernels = False  # episodes and model_survival: the torch path
 
     def __init__(
         self,
@@ -549,6 +549,17 @@ class LearnedModel:
         select = "mean" if use.pessimism == "min_members" else one_step[use.members_use]
         self.step = self._step(select, self.penalty)
         self.mean = self._step("mean", 0.0)  # the ensemble's point prediction (error metrics)
+        # The compiled rollout (qmax.learned_kernels) covers the default use only: the ensemble
+        # mean, no pessimism, the env's known reward and termination (an env with equations).
+        self.kernels = (
+            use.members_use == "mean"
+            and use.pessimism == "none"
+            and reward == "known"
+            and classifier is None
+            and env.equations
+            and env.jit_reward is not None
+            and env.jit_terminal is not None
+        )
 
     def _step(self, select: str | int, penalty: float) -> StepModel:
         return StepModel(
@@ -574,6 +585,18 @@ class LearnedModel:
     ) -> dict[str, float]:  # fmt: skip
         """The per-iteration checks against the true equations (:func:`iteration_metrics`)."""
         return iteration_metrics(self, net, data, policy_value, horizon, gamma, backend)
+
+    def compiled_rollouts(
+        self, net: QNetwork, s_0: torch.Tensor, horizon: int, gamma: float, floor=None
+    ) -> torch.Tensor:
+        """``V_MB^{greedy(net)}(s_0)`` in the compiled kernel (:mod:`qmax.learned_kernels`; only
+        where :attr:`kernels`): what :meth:`rollout_values` computes, to rounding. ``floor`` is
+        not used (no early stop)."""
+        if not self.kernels:
+            raise ValueError("this learned model's use has no compiled rollout")
+        from qmax import learned_kernels
+
+        return learned_kernels.rollout_values(self.ens, self.env, net, s_0, horizon, gamma)
 
     def rollout_values(
         self, policy: Policy, s_0: torch.Tensor, horizon: int, gamma: float

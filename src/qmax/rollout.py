@@ -25,7 +25,8 @@ class RolloutModel(Protocol):
     :class:`qmax.learned.LearnedModel`): a one-step model that declares what it supports."""
 
     name: str  # "equations" | "learned"
-    kernels: bool  # whether the compiled kernels can step it (qmax.backends)
+    kernels: bool  # whether its rollouts run compiled (qmax.backends): compiled_rollouts
+    episode_kernels: bool  # whether the compiled episode kernels can step it (qmax.backends)
     generator: torch.Generator | None  # its own random stream (saved with the resume state)
 
     def __call__(self, s_t: torch.Tensor, a_t: torch.Tensor) -> Transition: ...
@@ -39,6 +40,10 @@ class RolloutModel(Protocol):
         self, policy: Policy, s_0: torch.Tensor, horizon: int, gamma: float
     ) -> torch.Tensor:
         """``V_MB^pi(s_0)`` on this model: (N, d) -> (N,) float64."""
+        ...
+
+    def compiled_rollouts(self, net, s_0: torch.Tensor, horizon: int, gamma: float, floor=None):
+        """``V_MB^{greedy(net)}(s_0)`` in its compiled kernel (where ``kernels``): (N,) float64."""
         ...
 
     def quality_metrics(self, data) -> dict[str, float]:

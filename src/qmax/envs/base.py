@@ -125,7 +125,8 @@ class EquationsModel:
     """
 
     name = "equations"
-    kernels = True  # the compiled rollout and episode kernels step these equations
+    kernels = True  # the compiled rollout kernels step these equations (compiled_rollouts)
+    episode_kernels = True  # and the compiled episode kernels (the evaluator, model_survival)
     generator = None  # no random stream of its own
 
     def __init__(self, env: Env):
@@ -141,6 +142,13 @@ class EquationsModel:
         from qmax.rollout import rollout_values  # rollout imports this module's Transition
 
         return rollout_values(self, policy, s_0, horizon, gamma)
+
+    def compiled_rollouts(self, net, s_0: torch.Tensor, horizon: int, gamma: float, floor=None):
+        """``V_MB^{greedy(net)}(s_0)`` in the compiled kernels (:func:`qmax.kernels.rollout_values`;
+        ``floor``: see :func:`qmax.backends.rollout_values`)."""
+        from qmax import kernels  # kernels imports qmax.envs
+
+        return kernels.rollout_values(self.env, net, s_0, horizon, gamma, floor=floor)
 
     def quality_metrics(self, data) -> dict[str, float]:
         """Once-per-run metrics of the model (a learned one's errors): none for the equations."""

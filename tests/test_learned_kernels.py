@@ -1,0 +1,195 @@
+"""qmax.learned_kernels: the compiled rollout of the learned ensemble's mean against the torch
+path (LearnedModel.rollout_values), and the one rule that chooses it (qmax.backends)."""
+
+import tempfile
+
+import pytest
+import torch
+
+from qmax import backends, data, learned
+from qmax.envs import cartpole
+from qmax.networks import QNetwork, action_gap
+
+ENV = cartpole.ENV
+SIZE = 2000
+FIT = learned.EnsembleSettings(
+    members=3, hidden=(64, 64), activation="silu", lr=3e-3, batch_size=128, max_epochs=8,
+    patience=10, val_fraction=0.2, reward="known", termination="known", seed=0,
+)  # fmt: skip
+MEAN = learned.UseSettings(members_use="mean", pessimism="none", penalty=0.0, error_horizon=10)
+HORIZON, GAMMA = 60, 0.99
+TIE = 1e-5  # |Q(s, 1) - Q(s, 0)| below this along a torch trajectory: a near-tie row
+
+
+@pytest.fixture(scope="module")
+def small_data() -> data.Transitions:
+    return data.load_or_collect(ENV, tempfile.mkdtemp(), SIZE, 0)
+
+
+@pytest.fixture(scope="module", params=["silu", "relu"])
+def ensemble(request, small_data):
+    fit = learned.EnsembleSettings(**{**FIT.__dict__, "activation": request.param})
+    return learned.fit_ensemble(small_data, fit)[0]
+
+
+def model_of(ens, use=MEAN, seed=0, reward="known", classifier=None) -> learned.LearnedModel:
+    return learned.LearnedModel(
+        ens, use, ENV, reward=reward, generator=torch.Generator().manual_seed(seed),
+        classifier=classifier,
+    )  # fmt: skip
+
+
+def q_net(head: str, normalize: bool) -> QNetwork:
+    net = QNetwork((64,), "relu", torch.Generator().manual_seed(3), state_dim=4, n_actions=2,
+                   head=head)  # fmt: skip
+    if normalize:
+        from qmax.networks import Normalizer
+
+        shift = torch.tensor([0.1, -0.2, 0.01, 0.05, 0.5], dtype=torch.float32)
+        scale = torch.tensor([1.5, 0.8, 9.0, 2.0, 2.0], dtype=torch.float32)
+        net.normalizer = Normalizer(shift=shift, scale=scale, out_scale=3.0)
+    return net
+
+
+# f(s) = theta + 0.5 theta_dot + 0.05 x_dot: push toward the side the pole falls to
+F = torch.tensor([0.0, 0.05, 1.0, 0.5])
+
+
+def balancing_net(head: str = "action_input", big: float = 10.0) -> QNetwork:
+    """A one-hidden-layer Q-network whose greedy action is ``1[f(s) > 0]``: the action-input
+    head ``Q(s, a) = relu(f + big a) - relu(big a - f)`` (``Q(s, 1) - Q(s, 0) = f`` while
+    ``|f| < big``), the per-action head ``Q(s, 1) = relu(f) - relu(-f) = f``, ``Q(s, 0) = 0``;
+    the other hidden units are 0."""
+    net = QNetwork((64,), "relu", torch.Generator().manual_seed(3), state_dim=4, n_actions=2,
+                   head=head)  # fmt: skip
+    (w1, w2), (b1, b2) = net.weights, net.biases
+    for t in (w1, w2, b1, b2):
+        t.zero_()
+    w1[:4, 0], w1[:4, 1] = F, -F
+    if head == "action_input":
+        w1[4, 0], w1[4, 1] = big, big
+        w2[0, 0], w2[1, 0] = 1.0, -1.0
+    else:
+        w2[0, 1], w2[1, 1] = 1.0, -1.0
+    return net
+
+
+def start_states(d: data.Transitions, n: int = 400) -> torch.Tensor:
+    """Data states (next states that are not terminal) and random states near the upright."""
+    g = torch.Generator().manual_seed(5)
+    rand = (torch.rand((n, 4), generator=g, dtype=torch.float64) * 2 - 1) * torch.tensor(
+        [1.0, 1.0, 0.1, 0.5], dtype=torch.float64
+    )
+    return torch.cat((d.s_tp1[~d.terminal_t][:n], rand))
+
+
+def near_tie_rows(model, net, s_0, horizon) -> torch.Tensor:
+    """Rows whose torch trajectory meets a greedy near-tie (|Q gap| < TIE) in its first
+    ``horizon`` steps (before it terminates): (N,) bool."""
+    n = s_0.shape[0]
+    tie = torch.zeros(n, dtype=torch.bool)
+    alive = torch.arange(n)
+    s = s_0
+    for _ in range(horizon):
+        if alive.numel() == 0:
+            break
+        tie[alive] |= action_gap(net.q_values(s)) < TIE
+        tr = model(s, net.greedy(s))
+        keep = ~tr.terminal_t
+        alive, s = alive[keep], tr.s_tp1[keep]
+    return tie
+
+
+NETS = {
+    "random": lambda: q_net("action_input", False),
+    "random_per_action": lambda: q_net("per_action", False),
+    "random_normalised": lambda: q_net("action_input", True),
+    "balancing": lambda: balancing_net("action_input"),
+    "balancing_per_action": lambda: balancing_net("per_action"),
+}
+
+
+@pytest.mark.parametrize("which", list(NETS))
+def test_compiled_values_equal_torch_where_no_near_tie(ensemble, small_data, which):
+    model = model_of(ensemble)
+    net = NETS[which]()
+    assert backends.compiled_rollouts(net, model, "numba")
+    s_0 = start_states(small_data)
+    torch_v = model.rollout_values(net.greedy, s_0, HORIZON, GAMMA)
+    compiled = backends.rollout_values(model, net, s_0, HORIZON, GAMMA, "numba")
+    assert compiled.dtype == torch.float64 and compiled.shape == torch_v.shape
+    tie = near_tie_rows(model, net, s_0, HORIZON)
+    assert int(tie.sum()) <= 0.05 * len(s_0), int(tie.sum())  # rare
+    clear = ~tie
+    diff = (compiled - torch_v)[clear].abs()
+    print(f"{which} {ensemble.activation}: near-tie rows {int(tie.sum())}/{len(s_0)}, "
+          f"max |diff| {float(diff.max()):.3g}, max |v| {float(torch_v.abs().max()):.3g}, "
+          f"rows differing beyond 1e-4 (all rows) {int(((compiled - torch_v).abs() > 1e-4).sum())}")
+    # float32 network arithmetic in another summation order, over up to 60 steps
+    assert float(diff.max()) < 1e-4 * (1 + float(torch_v.abs().max())), float(diff.max())
+    # a row's value does not depend on the other rows beyond rounding (BLAS's products may
+    # block a 7-row matrix differently from a 512-row one); the tie rows aside
+    alone = backends.rollout_values(model, net, s_0[:7], HORIZON, GAMMA, "numba")
+    assert torch.allclose(alone[clear[:7]], compiled[:7][clear[:7]], rtol=0, atol=1e-4)
+    assert backends.rollout_values(model, net, s_0[:0], HORIZON, GAMMA, "numba").shape == (0,)
+
+
+def test_one_step_and_terminal_reward_counts(ensemble, small_data):
+    """K = 1: exactly the reward of the predicted transition; a start row that steps into a
+    terminal state keeps that reward and nothing after it."""
+    model = model_of(ensemble)
+    net = q_net("action_input", False)
+    s_0 = start_states(small_data, 100)
+    tr = model(s_0, net.greedy(s_0))
+    one = backends.rollout_values(model, net, s_0, 1, GAMMA, "numba")
+    assert torch.allclose(one, tr.r_t, rtol=0, atol=1e-5)
+    far = s_0.clone()
+    far[:, 2] = 0.4  # past the pole's bound: the first predicted state is terminal
+    tr = model(far, net.greedy(far))
+    assert bool(tr.terminal_t.all())
+    v = backends.rollout_values(model, net, far, 50, GAMMA, "numba")
+    assert torch.allclose(v, tr.r_t, rtol=0, atol=1e-5)
+
+
+def test_the_rule_compiles_only_the_default_use(ensemble, small_data):
+    net = q_net("action_input", False)
+    assert model_of(ensemble).kernels
+    assert not model_of(ensemble).episode_kernels  # episodes, model_survival: torch
+    assert not backends.compiled_rollouts(net, model_of(ensemble), "torch")
+    deep = QNetwork((16, 16), "relu", torch.Generator().manual_seed(3), state_dim=4, n_actions=2)
+    assert not backends.compiled_rollouts(deep, model_of(ensemble), "numba")
+    others = [
+        learned.UseSettings("random_step", "none", 0.0, 10),
+        learned.UseSettings("random_rollout", "none", 0.0, 10),
+        learned.UseSettings("mean", "penalty", 1.0, 10),
+        learned.UseSettings("mean", "min_members", 0.0, 10),
+    ]
+    for use in others:
+        assert not model_of(ensemble, use).kernels, use
+        assert not backends.compiled_rollouts(net, model_of(ensemble, use), "numba")
+    assert not model_of(ensemble, reward="learned").kernels
+    assert not model_of(ensemble, classifier=lambda s: s[:, 0] > 10).kernels
+    with pytest.raises(ValueError, match="no compiled rollout"):
+        model_of(ensemble, others[0]).compiled_rollouts(net, start_states(small_data, 5), 5, GAMMA)
+
+
+def test_random_step_stays_torch_with_its_numbers(ensemble, small_data):
+    """``members_use=random_step``: the torch path, the same draws and numbers either backend."""
+    net = q_net("action_input", False)
+    use = learned.UseSettings("random_step", "none", 0.0, 10)
+    s_0 = start_states(small_data, 200)
+    a = backends.rollout_values(model_of(ensemble, use, seed=4), net, s_0, 30, GAMMA, "numba")
+    b = model_of(ensemble, use, seed=4).rollout_values(net.greedy, s_0, 30, GAMMA)
+    assert torch.equal(a, b)
+
+
+def test_survival_on_the_learned_model_stays_torch(ensemble, small_data):
+    """``model_survival`` never runs the equations' episode kernel on a learned model."""
+    from qmax.evaluate import episode_lengths, summarise
+
+    net = q_net("action_input", False)
+    model = model_of(ensemble)
+    starts = start_states(small_data, 50)
+    got = backends.survival(ENV, model, net, starts, 40, "numba")
+    want = summarise(*episode_lengths(net.greedy, model.mean, starts, 40), ENV.success)
+    assert got == want.success_rate
