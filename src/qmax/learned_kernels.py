@@ -27,7 +27,8 @@ products are BLAS's, so the values agree with torch's to rounding (another summa
 not bit for bit. The kernel is generated per shape (Q-network, member layers and activation)
 and cached on disk like :mod:`qmax.kernels`' (:func:`qmax.kernels._generated`).
 
-SiLU is ``z / (1 + exp(-z))`` in float32 (torch's formula; ``math.exp`` is a scalar libm call).
+SiLU is ``z / (1 + exp(-z))`` in float32 (torch's formula) with a vectorisable ``exp``
+(:func:`exp32`; ``math.exp`` is a scalar libm call here: no SVML), about 1 ulp from torch's.
 """
 
 from __future__ import annotations
@@ -36,6 +37,8 @@ import functools
 
 import numpy as np
 import torch
+from numba import njit, types
+from numba.extending import intrinsic
 
 from qmax import kernels
 from qmax.envs import Env
@@ -45,6 +48,51 @@ BLOCK = 512  # rows that step together (each member layer: one (BLOCK, in) x (in
 LANES = 4  # rows whose greedy actions one pass over the Q-network's hidden units computes
 
 
+@intrinsic
+def _f32_of_bits(typingctx, i):
+    """The float32 whose bits are the int32 ``i`` (an LLVM ``bitcast``: it vectorises)."""
+    if i != types.int32:
+        return None
+    sig = types.float32(types.int32)
+
+    def codegen(context, builder, signature, args):
+        return builder.bitcast(args[0], context.get_value_type(types.float32))
+
+    return sig, codegen
+
+
+# Cephes' expf: x = n ln2 + r (|r| <= ln2 / 2; ln2 in two parts), exp(r) by its degree-7
+# polynomial, times 2^n from the exponent bits: pure float32 arithmetic, no libm call, so a loop
+# of it vectorises. About 1 ulp from the correctly rounded exp on [-87, 88] (clamped there).
+_LOG2E = np.float32(1.4426950408889634)
+_C1, _C2 = np.float32(0.693359375), np.float32(-2.12194440e-4)
+_ROUND = np.float32(12582912.0)  # 1.5 * 2^23: (t + _ROUND) - _ROUND rounds t to an integer
+_P = tuple(np.float32(c) for c in (1.9875691500e-4, 1.3981999507e-3, 8.3334519073e-3,
+                                   4.1665795894e-2, 1.6666665459e-1, 5.0000001201e-1))  # fmt: skip
+
+
+@njit(cache=True, nogil=True, fastmath=False)
+def exp32(x):
+    """``exp(x)`` for float32 ``x`` (the comment above), in plain IEEE order."""
+    x = min(max(x, np.float32(-87.0)), np.float32(88.0))
+    n = (x * _LOG2E + _ROUND) - _ROUND
+    r = (x - n * _C1) - n * _C2
+    p = _P[0]
+    p = p * r + _P[1]
+    p = p * r + _P[2]
+    p = p * r + _P[3]
+    p = p * r + _P[4]
+    p = p * r + _P[5]
+    e = p * (r * r) + r + np.float32(1.0)
+    return e * _f32_of_bits(np.int32((np.int32(n) + np.int32(127)) << np.int32(23)))
+
+
+@njit(cache=True, nogil=True, fastmath=False)
+def silu32(x):
+    """``silu(x) = x / (1 + exp(-x))`` in float32 (torch's formula) with :func:`exp32`."""
+    return x / (np.float32(1.0) + exp32(-x))
+
+
 def _member_activation(name: str, x: str) -> str:
     """The source of ``act(x)`` in float32 for a member's hidden layer."""
     if name == "relu":
@@ -52,7 +100,7 @@ def _member_activation(name: str, x: str) -> str:
     if name == "tanh":
         return f"np.float32(math.tanh({x}))"
     if name == "silu":
-        return f"{x} / (np.float32(1.0) + np.float32(math.exp(-{x})))"
+        return f"silu({x})"
     raise ValueError(f"no compiled member activation {name!r}")
 
 
@@ -181,6 +229,7 @@ def for_env(
     source = (
         kernels._HEADER
         + "from qmax.kernels import _discounted_sum as discounted_sum, _product as product\n"
+        + f"from {__name__} import silu32 as silu\n"
         + "".join(kernels._import_line(f, alias) for alias, f in fns.items())
         + "\n\n"
         + learned_source(env.state_dim, env.n_actions, q_act, q_n_h, q_head, identity, sizes, m_act)
