@@ -421,6 +421,11 @@ PATHS = {  # name -> overrides of a small cart-pole (or other env) experiment
     "fqi double + clip + delayed": ("mode=fqi", "fqi.double=true", "fqi.clip=true",
                                     "fqi.target_every=2"),
     "fqi cql_alpha=1": ("mode=fqi", "fqi.cql_alpha=1.0"),
+    # the learned ensemble in its default use (members_use=mean, pessimism=none, known reward
+    # and termination): its rollouts compiled (qmax.learned_kernels); its model_survival, K-step
+    # error checks and policy_value_true stay as they are (torch / the equations' kernels)
+    "learned (5 members, mean)": ("dynamics=learned", "dynamics.members=5",
+                                  "dynamics.max_epochs=15"),
 }  # fmt: skip
 PATH_WORKLOAD = (  # small enough for the torch path, the same for both backends
     "dataset.size=5000", "rollout.horizon=200", "eval.episodes=200", "eval.steps=1000",
@@ -432,11 +437,23 @@ def bench_paths() -> list[dict]:
     """CPU seconds of a 4-iteration run (fixed 20 fit epochs each) per path and backend."""
     print(f"\n===== new paths: torch against compiled =====\nworkload: {' '.join(PATH_WORKLOAD)}")
     print(f"{'path':40s} {'torch s':>9s} {'numba s':>9s} {'torch/numba':>12s}  same targets?")
+    import tempfile
+
+    from qmax import learned
+
     rows = []
+    models_dir = tempfile.mkdtemp()  # a learned model is fitted once, then read from the cache
     for name, overrides in PATHS.items():
         c = compose_typed([*PATH_WORKLOAD, *overrides])
         env = envs.get(c.env.name)
         data = collect(env, c.dataset.size, 0)
+
+        def model_of(cfg, env=env, data=data):
+            if cfg.dynamics.name == "learned":
+                generator = torch.Generator().manual_seed(cfg.seed)
+                return learned.build(data, cfg.dynamics, models_dir, generator, env)
+            return EquationsModel(env)
+
         secs, means = {}, {}
         for backend in ("numba", "torch"):
             cb = compose_typed([*PATH_WORKLOAD, *overrides, f"backend={backend}"])
@@ -445,10 +462,10 @@ def bench_paths() -> list[dict]:
                 warm = f"iterations={max(2, c.network.average + 1)}"
                 tiny = compose_typed([*PATH_WORKLOAD, *overrides, warm, "rollout.horizon=3",
                                       "eval.steps=3", "fit.max_epochs=1"])  # fmt: skip
-                run_loop(data, Settings.of(tiny), env=env, model=EquationsModel(env))
+                run_loop(data, Settings.of(tiny), env=env, model=model_of(tiny))
             results, secs[backend] = timed(
                 lambda cb=cb, data=data, env=env: run_loop(
-                    data, Settings.of(cb), env=env, model=EquationsModel(env)
+                    data, Settings.of(cb), env=env, model=model_of(cb)
                 )
             )
             means[backend] = [r.metrics["target_mean"] for r in results]

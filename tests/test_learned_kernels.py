@@ -125,13 +125,30 @@ def test_compiled_values_equal_torch_where_no_near_tie(ensemble, small_data, whi
     print(f"{which} {ensemble.activation}: near-tie rows {int(tie.sum())}/{len(s_0)}, "
           f"max |diff| {float(diff.max()):.3g}, max |v| {float(torch_v.abs().max()):.3g}, "
           f"rows differing beyond 1e-4 (all rows) {int(((compiled - torch_v).abs() > 1e-4).sum())}")
-    # float32 network arithmetic in another summation order, over up to 60 steps
-    assert float(diff.max()) < 1e-4 * (1 + float(torch_v.abs().max())), float(diff.max())
+    # float32 network arithmetic in another summation order, over up to 60 steps (measured:
+    # ~1e-6 for the random nets, <= 2e-4 of values ~45 for the balancing ones)
+    assert float(diff.max()) < 2e-5 * (1 + float(torch_v.abs().max())), float(diff.max())
     # a row's value does not depend on the other rows beyond rounding (BLAS's products may
     # block a 7-row matrix differently from a 512-row one); the tie rows aside
     alone = backends.rollout_values(model, net, s_0[:7], HORIZON, GAMMA, "numba")
     assert torch.allclose(alone[clear[:7]], compiled[:7][clear[:7]], rtol=0, atol=1e-4)
     assert backends.rollout_values(model, net, s_0[:0], HORIZON, GAMMA, "numba").shape == (0,)
+
+
+def test_one_member_and_five(ensemble, small_data):
+    """Any member count: one member (a slice of the fitted ones) and five (repeated members)."""
+    net = balancing_net()
+    s_0 = start_states(small_data, 200)
+    for idx in ([1], [0, 1, 2, 1, 0]):
+        ens = learned.Ensemble([w[idx] for w in ensemble.weights],
+                               [b[idx] for b in ensemble.biases], ensemble.activation,
+                               ensemble.norm)  # fmt: skip
+        model = model_of(ens)
+        want = model.rollout_values(net.greedy, s_0, HORIZON, GAMMA)
+        got = backends.rollout_values(model, net, s_0, HORIZON, GAMMA, "numba")
+        clear = ~near_tie_rows(model, net, s_0, HORIZON)
+        assert float(clear.double().mean()) > 0.95
+        assert float((got - want)[clear].abs().max()) < 2e-5 * (1 + float(want.abs().max()))
 
 
 def test_one_step_and_terminal_reward_counts(ensemble, small_data):

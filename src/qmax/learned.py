@@ -50,7 +50,7 @@ from pathlib import Path
 
 import torch
 
-from qmax import activations, backends, cache, user_data
+from qmax import activations, backends, cache, learned_kernels, user_data
 from qmax.data import Transitions
 from qmax.envs import Env, EquationsModel, Transition
 from qmax.fit import split_indices
@@ -559,6 +559,7 @@ class LearnedModel:
             and env.equations
             and env.jit_reward is not None
             and env.jit_terminal is not None
+            and learned_kernels.AVAILABLE
         )
 
     def _step(self, select: str | int, penalty: float) -> StepModel:
@@ -594,8 +595,6 @@ class LearnedModel:
         not used (no early stop)."""
         if not self.kernels:
             raise ValueError("this learned model's use has no compiled rollout")
-        from qmax import learned_kernels
-
         return learned_kernels.rollout_values(self.ens, self.env, net, s_0, horizon, gamma)
 
     def rollout_values(

@@ -33,7 +33,9 @@ SiLU is ``z / (1 + exp(-z))`` in float32 (torch's formula) with a vectorisable `
 
 from __future__ import annotations
 
+import contextlib
 import functools
+import importlib.util
 
 import numpy as np
 import torch
@@ -44,6 +46,8 @@ from qmax import kernels
 from qmax.envs import Env
 from qmax.networks import QNetwork
 
+# numba's np.dot calls SciPy's BLAS (scipy.linalg.cython_blas): without SciPy, no kernel here
+AVAILABLE = importlib.util.find_spec("scipy") is not None
 BLOCK = 512  # rows that step together (each member layer: one (BLOCK, in) x (in, out) product)
 LANES = 4  # rows whose greedy actions one pass over the Q-network's hidden units computes
 
@@ -239,6 +243,26 @@ def for_env(
     return kernels._generated(f"learned_{env.name}_{m_act}_{shape}", source, deps).rollout
 
 
+@functools.cache
+def _blas_controller():
+    """threadpoolctl's view of the loaded BLAS libraries (SciPy's among them), or None."""
+    try:
+        import scipy.linalg.cython_blas  # noqa: F401 (loads the BLAS that np.dot calls)
+        import threadpoolctl
+    except ImportError:
+        return None
+    return threadpoolctl.ThreadpoolController()
+
+
+def _blas_threads():
+    """SciPy's OpenBLAS starts one thread per core: the kernel's products run on as many
+    threads as torch's (``threads``, one in the benchmarks), not on every core."""
+    controller = _blas_controller()
+    if controller is None:
+        return contextlib.nullcontext()
+    return controller.limit(limits=torch.get_num_threads(), user_api="blas")
+
+
 def _member_arrays(ens) -> list[np.ndarray]:
     """``w0, b0, w1, b1, ..``: (E, in, out) and (E, out) float32, contiguous."""
     out = []
@@ -259,8 +283,10 @@ def rollout_values(
     norm = ens.norm
     f64 = lambda t: np.ascontiguousarray(t.numpy(), dtype=np.float64)  # noqa: E731
     s = np.ascontiguousarray(s_0.numpy(), dtype=np.float64)
-    out = rollout(
-        net.flat.numpy(), *kernels._input_map(net), *_member_arrays(ens),
-        f64(norm.x_mean), f64(norm.x_std), f64(norm.y_mean), f64(norm.y_std), s, horizon, gamma,
-    )  # fmt: skip
+    with _blas_threads():
+        out = rollout(
+            net.flat.numpy(), *kernels._input_map(net), *_member_arrays(ens),
+            f64(norm.x_mean), f64(norm.x_std), f64(norm.y_mean), f64(norm.y_std), s, horizon,
+            gamma,
+        )  # fmt: skip
     return torch.from_numpy(out)
