@@ -122,9 +122,11 @@ def test_compiled_values_equal_torch_where_no_near_tie(ensemble, small_data, whi
     assert int(tie.sum()) <= 0.05 * len(s_0), int(tie.sum())  # rare
     clear = ~tie
     diff = (compiled - torch_v)[clear].abs()
-    print(f"{which} {ensemble.activation}: near-tie rows {int(tie.sum())}/{len(s_0)}, "
-          f"max |diff| {float(diff.max()):.3g}, max |v| {float(torch_v.abs().max()):.3g}, "
-          f"rows differing beyond 1e-4 (all rows) {int(((compiled - torch_v).abs() > 1e-4).sum())}")
+    print(
+        f"{which} {ensemble.activation}: near-tie rows {int(tie.sum())}/{len(s_0)}, "
+        f"max |diff| {float(diff.max()):.3g}, max |v| {float(torch_v.abs().max()):.3g}, "
+        f"rows differing beyond 1e-4 (all rows) {int(((compiled - torch_v).abs() > 1e-4).sum())}"
+    )
     # float32 network arithmetic in another summation order, over up to 60 steps (measured:
     # ~1e-6 for the random nets, <= 2e-4 of values ~45 for the balancing ones)
     assert float(diff.max()) < 2e-5 * (1 + float(torch_v.abs().max())), float(diff.max())

@@ -126,7 +126,7 @@ def learned_source(
     calls the names ``reward``, ``terminal`` (the env's twins), ``discounted_sum``, ``product``."""
     layers = len(sizes) - 1
     setup, greedy = kernels.greedy_lines(d, n_a, q_act, q_n_h, q_head, lanes, identity)
-    params = ", ".join(f"w{l}, b{l}" for l in range(layers))
+    params = ", ".join(f"w{i}, b{i}" for i in range(layers))
     st = lambda p: ", ".join(f"{p}{k}" for k in range(d))  # noqa: E731
     lines = [
         kernels._JIT,
@@ -143,7 +143,7 @@ def learned_source(
         f"    R = np.empty({block}, np.int64)",
         f"    A = np.empty({block}, np.int64)",
         f"    X = np.empty(({block}, {sizes[0]}), np.float32)",
-        *(f"    H{l} = np.empty(({block}, {sizes[l]}), np.float32)" for l in range(1, layers + 1)),
+        *(f"    H{i} = np.empty(({block}, {sizes[i]}), np.float32)" for i in range(1, layers + 1)),
         f"    Z = np.empty(({block}, {sizes[-1]}), np.float32)",
         f"    for start in range(0, n, {block}):",
         f"        m = min({block}, n - start)",
@@ -177,17 +177,20 @@ def learned_source(
         "            for e in range(n_e):",
     ]
     prev = "X"
-    for l in range(layers):
-        cur = f"H{l + 1}"
-        lines += [f"                np.dot({prev}[:m], w{l}[e], {cur}[:m])"]
-        lines += ["                for i in range(m):", f"                    for j in range({sizes[l + 1]}):"]
-        if l < layers - 1:
+    for layer in range(layers):
+        cur = f"H{layer + 1}"
+        lines += [f"                np.dot({prev}[:m], w{layer}[e], {cur}[:m])"]
+        lines += [
+            "                for i in range(m):",
+            f"                    for j in range({sizes[layer + 1]}):",
+        ]
+        if layer < layers - 1:
             lines += [
-                f"                        v = {cur}[i, j] + b{l}[e, j]",
+                f"                        v = {cur}[i, j] + b{layer}[e, j]",
                 f"                        {cur}[i, j] = {_member_activation(m_act, 'v')}",
             ]
         else:
-            lines += [f"                        Z[i, j] += {cur}[i, j] + b{l}[e, j]"]
+            lines += [f"                        Z[i, j] += {cur}[i, j] + b{layer}[e, j]"]
         prev = cur
     # the step: next state, reward, termination; the live rows compacted in order
     lines += [
