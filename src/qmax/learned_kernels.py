@@ -27,6 +27,11 @@ products are BLAS's, so the values agree with torch's to rounding (another summa
 not bit for bit. The kernel is generated per shape (Q-network, member layers and activation)
 and cached on disk like :mod:`qmax.kernels`' (:func:`qmax.kernels._generated`).
 
+The products run on SciPy's BLAS with torch's thread count (``threads``; :func:`_blas_threads`):
+OpenBLAS rounds differently on another thread count, so the same config gives the same numbers,
+another ``threads`` another rounding. A row's value may also move to rounding with the rows that
+share its block (BLAS blocks a short matrix differently), as torch's batched products do.
+
 SiLU is ``z / (1 + exp(-z))`` in float32 (torch's formula) with a vectorisable ``exp``
 (:func:`exp32`; ``math.exp`` is a scalar libm call here: no SVML), about 1 ulp from torch's.
 """
