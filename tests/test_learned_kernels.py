@@ -26,7 +26,7 @@ def small_data() -> data.Transitions:
     return data.load_or_collect(ENV, tempfile.mkdtemp(), SIZE, 0)
 
 
-@pytest.fixture(scope="module", params=["silu", "relu"])
+@pytest.fixture(scope="module", params=["silu", "relu", "tanh"])
 def ensemble(request, small_data):
     fit = learned.EnsembleSettings(**{**FIT.__dict__, "activation": request.param})
     return learned.fit_ensemble(small_data, fit)[0]
