@@ -6,13 +6,14 @@ declares compiled kernels: ``model.kernels`` for its rollouts (an environment's 
 learned ensemble does in its default use, :attr:`qmax.learned.LearnedModel.kernels`), which then
 run through the model's own ``model.compiled_rollouts``; ``model.episode_kernels`` for its
 episodes and ``model_survival`` (the equations only). Everything else goes through the model's
-own torch rollouts (``model.rollout_values``) and the torch evaluator. The torch path is the definition; the
-kernels (:mod:`qmax.kernels`) compute the same numbers faster. The fit makes the same choice for
-its epochs (:func:`compiled_fit`).
+own torch rollouts (``model.rollout_values``) and the torch evaluator. The torch path is the
+definition; the kernels (:mod:`qmax.kernels`, :mod:`qmax.learned_kernels`) compute the same
+numbers faster. The fit makes the same choice for its epochs (:func:`compiled_fit`).
 
 A rollout model (:class:`qmax.rollout.RolloutModel`) is a one-step ``model(s_t, a_t) ->
-Transition`` that also declares ``kernels`` and ``episode_kernels`` (bool), ``mean`` (its point prediction, itself for
-the equations), ``generator`` (its own random stream, or None) and ``rollout_values``.
+Transition`` that also declares ``kernels`` and ``episode_kernels`` (bool), ``mean`` (its point
+prediction, itself for the equations), ``generator`` (its own random stream, or None),
+``rollout_values`` and ``compiled_rollouts``.
 """
 
 from __future__ import annotations
