@@ -173,7 +173,9 @@ def test_one_step_and_terminal_reward_counts(ensemble, small_data):
 def test_the_rule_compiles_only_the_default_use(ensemble, small_data):
     net = q_net("action_input", False)
     assert model_of(ensemble).kernels
-    assert not model_of(ensemble).episode_kernels  # episodes, model_survival: torch
+    assert model_of(ensemble).episode_kernels  # episodes, model_survival: the same case
+    assert backends.compiled_episodes(net, model_of(ensemble), "numba")
+    assert not backends.compiled_episodes(net, model_of(ensemble), "torch")
     assert not backends.compiled_rollouts(net, model_of(ensemble), "torch")
     deep = QNetwork((16, 16), "relu", torch.Generator().manual_seed(3), state_dim=4, n_actions=2)
     assert not backends.compiled_rollouts(deep, model_of(ensemble), "numba")
@@ -183,13 +185,19 @@ def test_the_rule_compiles_only_the_default_use(ensemble, small_data):
         learned.UseSettings("mean", "penalty", 1.0, 10),
         learned.UseSettings("mean", "min_members", 0.0, 10),
     ]
+    assert not backends.compiled_episodes(deep, model_of(ensemble), "numba")
     for use in others:
         assert not model_of(ensemble, use).kernels, use
+        assert not model_of(ensemble, use).episode_kernels, use
         assert not backends.compiled_rollouts(net, model_of(ensemble, use), "numba")
-    assert not model_of(ensemble, reward="learned").kernels
-    assert not model_of(ensemble, classifier=lambda s: s[:, 0] > 10).kernels
+        assert not backends.compiled_episodes(net, model_of(ensemble, use), "numba")
+    for model in (model_of(ensemble, reward="learned"),
+                  model_of(ensemble, classifier=lambda s: s[:, 0] > 10)):  # fmt: skip
+        assert not model.kernels and not model.episode_kernels
     with pytest.raises(ValueError, match="no compiled rollout"):
         model_of(ensemble, others[0]).compiled_rollouts(net, start_states(small_data, 5), 5, GAMMA)
+    with pytest.raises(ValueError, match="no compiled episodes"):
+        model_of(ensemble, others[0]).compiled_episodes(net, start_states(small_data, 5), 5)
 
 
 def test_random_step_stays_torch_with_its_numbers(ensemble, small_data):
@@ -202,13 +210,142 @@ def test_random_step_stays_torch_with_its_numbers(ensemble, small_data):
     assert torch.equal(a, b)
 
 
-def test_survival_on_the_learned_model_stays_torch(ensemble, small_data):
-    """``model_survival`` never runs the equations' episode kernel on a learned model."""
-    from qmax.evaluate import episode_lengths, summarise
+# -- episodes (the evaluator's definition on the ensemble mean; model_survival) ----------------
+EPISODE_FIT = learned.EnsembleSettings(**{**FIT.__dict__, "max_epochs": 30})  # a better model
 
+
+@pytest.fixture(scope="module")
+def episode_model(small_data) -> learned.LearnedModel:
+    """A SiLU ensemble on which the balancing network keeps the pole up from most starts."""
+    return model_of(learned.fit_ensemble(small_data, EPISODE_FIT)[0])
+
+
+EPISODE_NETS = {"balancing": balancing_net, "failing": lambda: q_net("action_input", False)}
+
+
+def torch_episodes(model, net, starts, steps):
+    from qmax.evaluate import episode_lengths
+
+    return episode_lengths(net.greedy, model.mean, starts, steps)
+
+
+@pytest.mark.parametrize("which", list(EPISODE_NETS))
+def test_compiled_episodes_equal_torch_over_a_short_horizon(episode_model, small_data, which):
+    """20 steps: the same lengths and flags row for row (the ensemble of the rollout tests too)."""
+    net = EPISODE_NETS[which]()
+    starts = start_states(small_data)
+    for model in (episode_model, model_of(episode_model.ens)):
+        assert backends.compiled_episodes(net, model, "numba")
+        lengths, flags = backends.episodes(model, net, starts, 20, "numba")
+        want_lengths, want_flags = torch_episodes(model, net, starts, 20)
+        assert lengths.dtype == torch.int64 and flags.dtype == torch.bool
+        assert torch.equal(lengths, want_lengths) and torch.equal(flags, want_flags)
+    assert 0 < int(flags.sum()) < len(starts) or which == "failing"
+    empty = backends.episodes(episode_model, net, starts[:0], 20, "numba")
+    assert empty[0].shape == (0,) and empty[1].shape == (0,)
+    none = backends.episodes(episode_model, net, starts[:5], 0, "numba")
+    assert torch.equal(none[0], torch.zeros(5, dtype=torch.int64)) and not bool(none[1].any())
+
+
+def test_compiled_episodes_terminal_step_counts(episode_model, small_data):
+    """A start whose first predicted state is terminal has length 1, terminated."""
+    net = balancing_net()
+    far = start_states(small_data, 50).clone()
+    far[:, 2] = 0.4  # past the pole's bound
+    lengths, flags = backends.episodes(episode_model, net, far, 100, "numba")
+    assert torch.equal(lengths, torch.ones(len(far), dtype=torch.int64)) and bool(flags.all())
+
+
+@pytest.mark.parametrize("which", list(EPISODE_NETS))
+def test_compiled_episodes_agree_with_torch_over_thousands_of_steps(
+    episode_model, small_data, which
+):
+    """2,000 steps: the learned mean's long episodes are chaotic in rounding (the compiled
+    products sum in another order than torch's), so a long episode may end a few steps apart
+    or not at all: few rows differ, the success rates agree closely; the failing network's
+    short episodes are the same."""
+    net = EPISODE_NETS[which]()
+    starts = start_states(small_data)
+    steps = 2000
+    lengths, flags = backends.episodes(episode_model, net, starts, steps, "numba")
+    want_lengths, want_flags = torch_episodes(episode_model, net, starts, steps)
+    n = len(starts)
+    rows = int((lengths != want_lengths).sum())
+    flag_rows = int((flags != want_flags).sum())
+    survived = float((~want_flags).double().mean())
+    print(f"{which}: {rows}/{n} lengths and {flag_rows}/{n} flags differ; torch survival "
+          f"{survived:.4f}, compiled {float((~flags).double().mean()):.4f}")  # fmt: skip
+    if which == "failing":
+        assert float(want_lengths.double().mean()) < 20  # short episodes
+        assert rows == 0 and flag_rows == 0
+        return
+    assert 0.2 < survived < 0.9  # a mix of long survivals and failures: a real test
+    # differing rows: an episode's length needs the state's every step; the flag only the
+    # ending before or after `steps` (measured: <= 10% and <= 2%)
+    assert rows <= 0.15 * n and flag_rows <= 0.04 * n, (rows, flag_rows)
+    assert abs(float(flags.double().mean()) - float(want_flags.double().mean())) <= 0.02
+    # a row's episode does not depend on its block's other rows beyond rounding either
+    alone = backends.episodes(episode_model, net, starts[:7], steps, "numba")
+    assert int((alone[0] != lengths[:7]).sum()) <= 2
+
+
+def test_model_survival_compiled_matches_torch(episode_model, small_data, monkeypatch):
+    """``model_survival`` through :func:`qmax.backends.survival`: the compiled episodes of the
+    ensemble mean against ``backend=torch`` (the same definition, the data's episode starts)."""
+    from qmax import kernels
+
+    starts = small_data.s_t[small_data.episode_start]
+    assert len(starts) > 50
+
+    def equations_kernel(*args):
+        raise AssertionError("the equations' episode kernel on a learned model")
+
+    monkeypatch.setattr(kernels, "episode_lengths", equations_kernel)
+    for which, make in EPISODE_NETS.items():
+        net = make()
+        got = backends.survival(ENV, episode_model, net, starts, 2000, "numba")
+        want = backends.survival(ENV, episode_model, net, starts, 2000, "torch")
+        print(
+            f"{which}: model_survival compiled {got:.4f}, torch {want:.4f} ({len(starts)} starts)"
+        )
+        assert abs(got - want) <= 0.03, (which, got, want)
+        short = backends.survival(ENV, episode_model, net, starts, 20, "numba")
+        assert short == backends.survival(ENV, episode_model, net, starts, 20, "torch")
+
+
+def test_random_step_survival_stays_torch(ensemble, small_data):
+    """A use without kernels: ``model_survival`` on the torch path (the mean steps either way)."""
     net = q_net("action_input", False)
-    model = model_of(ensemble)
+    use = learned.UseSettings("random_step", "none", 0.0, 10)
+    model = model_of(ensemble, use)
+    assert not backends.compiled_episodes(net, model, "numba")
     starts = start_states(small_data, 50)
     got = backends.survival(ENV, model, net, starts, 40, "numba")
-    want = summarise(*episode_lengths(net.greedy, model.mean, starts, 40), ENV.success)
-    assert got == want.success_rate
+    want = backends.survival(ENV, model, net, starts, 40, "torch")
+    assert got == want
+
+
+def test_the_loop_logs_model_survival_on_the_compiled_path(small_data, monkeypatch):
+    """A smoke ``dynamics=learned`` run (the default use): ``model_survival`` comes from the
+    learned model's compiled episodes (its kernel called, never the equations' one)."""
+    from conftest import typed_config
+    from qmax import kernels, learned_kernels, loop
+
+    calls = []
+    real = learned_kernels.episode_lengths
+
+    def counted(*args):
+        calls.append(args[-1])
+        return real(*args)
+
+    def equations_kernel(*args):
+        raise AssertionError("the equations' episode kernel on a learned model")
+
+    monkeypatch.setattr(learned_kernels, "episode_lengths", counted)
+    cfg = typed_config("experiment=smoke", "dynamics=learned", "iterations=2", "eval=none")
+    settings = loop.Settings.of(cfg)
+    model = model_of(learned.fit_ensemble(small_data, EPISODE_FIT)[0])
+    monkeypatch.setattr(kernels, "episode_lengths", equations_kernel)
+    results = loop.run_loop(small_data, settings, env=ENV, model=model)
+    assert len(calls) == len(results) and set(calls) == {settings.eval.steps}
+    assert all(0.0 <= r.metrics["model_survival"] <= 1.0 for r in results)

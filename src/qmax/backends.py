@@ -5,7 +5,8 @@ The rule: ``backend="numba"``, a Q-network with one hidden layer, and a rollout 
 declares compiled kernels: ``model.kernels`` for its rollouts (an environment's equations do; a
 learned ensemble does in its default use, :attr:`qmax.learned.LearnedModel.kernels`), which then
 run through the model's own ``model.compiled_rollouts``; ``model.episode_kernels`` for its
-episodes and ``model_survival`` (the equations only). Everything else goes through the model's
+episodes and ``model_survival`` (the equations; a learned ensemble in the same default use),
+which then run through ``model.compiled_episodes``. Everything else goes through the model's
 own torch rollouts (``model.rollout_values``) and the torch evaluator. The torch path is the
 definition; the kernels (:mod:`qmax.kernels`, :mod:`qmax.learned_kernels`) compute the same
 numbers faster. The fit makes the same choice for its epochs (:func:`compiled_fit`).
@@ -13,14 +14,14 @@ numbers faster. The fit makes the same choice for its epochs (:func:`compiled_fi
 A rollout model (:class:`qmax.rollout.RolloutModel`) is a one-step ``model(s_t, a_t) ->
 Transition`` that also declares ``kernels`` and ``episode_kernels`` (bool), ``mean`` (its point
 prediction, itself for the equations), ``generator`` (its own random stream, or None),
-``rollout_values`` and ``compiled_rollouts``.
+``rollout_values``, ``compiled_rollouts`` and ``compiled_episodes``.
 """
 
 from __future__ import annotations
 
 import torch
 
-from qmax import kernels, targets
+from qmax import targets
 from qmax.choices import ACTION_INPUT, BACKENDS
 from qmax.data import Transitions
 from qmax.envs import Env, EquationsModel
@@ -105,7 +106,7 @@ def episodes(
     """Episode lengths (capped at ``steps``) and termination flags of ``greedy(net)`` on
     ``model`` from ``starts``: (E,) int64, (E,) bool."""
     if compiled_episodes(net, model, backend):
-        return kernels.episode_lengths(model.env, net, starts, steps)
+        return model.compiled_episodes(net, starts, steps)
     return episode_lengths(net.greedy, model, starts, steps)
 
 
@@ -120,9 +121,12 @@ def survival(
     """``model_survival``: the fraction of ``starts`` (the dataset's episode-start states) from
     which ``greedy(net)`` succeeds on the rollout model by ``env``'s criterion within ``steps``
     steps, an offline stand-in for the success rate. The model's point prediction
-    (``model.mean``) steps, so the metric draws nothing from the model's random stream."""
+    (``model.mean``) steps, so the metric draws nothing from the model's random stream; the
+    compiled path (``model.compiled_episodes``) steps it too: the equations are their own mean,
+    and a learned model has episode kernels in its default use only, whose kernel computes the
+    ensemble mean."""
     if compiled_episodes(net, model, backend):
-        ends = kernels.episode_lengths(model.env, net, starts, steps)
+        ends = model.compiled_episodes(net, starts, steps)
     else:
         ends = episode_lengths(net.greedy, model.mean, starts, steps)
     return summarise(*ends, env.success).success_rate

@@ -519,7 +519,6 @@ class LearnedModel:
     """
 
     name = "learned"
-    episode_kernels = False  # episodes and model_survival: the torch path
 
     def __init__(
         self,
@@ -561,6 +560,8 @@ class LearnedModel:
             and env.jit_terminal is not None
             and learned_kernels.AVAILABLE
         )
+        # its episodes (model_survival) too: the same kernels' episodes, in the same case
+        self.episode_kernels = self.kernels
 
     def _step(self, select: str | int, penalty: float) -> StepModel:
         return StepModel(
@@ -596,6 +597,17 @@ class LearnedModel:
         if not self.kernels:
             raise ValueError("this learned model's use has no compiled rollout")
         return learned_kernels.rollout_values(self.ens, self.env, net, s_0, horizon, gamma)
+
+    def compiled_episodes(
+        self, net: QNetwork, starts: torch.Tensor, steps: int
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The episodes of ``greedy(net)`` from ``starts`` in the compiled kernel
+        (:func:`qmax.learned_kernels.episode_lengths`; only where :attr:`episode_kernels`): the
+        lengths and termination flags of :func:`qmax.evaluate.episode_lengths` on the ensemble
+        mean (here :attr:`step` is the mean: the default use), to rounding."""
+        if not self.episode_kernels:
+            raise ValueError("this learned model's use has no compiled episodes")
+        return learned_kernels.episode_lengths(self.ens, self.env, net, starts, steps)
 
     def rollout_values(
         self, policy: Policy, s_0: torch.Tensor, horizon: int, gamma: float

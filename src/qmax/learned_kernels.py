@@ -1,12 +1,14 @@
-"""The compiled (numba) rollout of a learned ensemble in its default use.
+"""The compiled (numba) rollouts and episodes of a learned ensemble in its default use.
 
 Covered: ``dynamics=learned`` with ``members_use=mean``, ``pessimism=none``, the environment's
 known reward and termination (``reward=known``, ``termination=known``, an env with equations),
 under the greedy policy of a one-hidden-layer Q-network (either head, with or without an input
-normaliser). :attr:`qmax.learned.LearnedModel.kernels` says when; :mod:`qmax.backends` then calls
-:meth:`qmax.learned.LearnedModel.compiled_rollouts`, which calls :func:`rollout_values` here.
-Everything else of the learned model (the random member uses, pessimism, a learned reward or
-termination classifier, the episodes of ``model_survival``) stays on the torch path.
+normaliser). :attr:`qmax.learned.LearnedModel.kernels` (and ``episode_kernels``, the same)
+says when; :mod:`qmax.backends` then calls :meth:`qmax.learned.LearnedModel.compiled_rollouts`
+and :meth:`~qmax.learned.LearnedModel.compiled_episodes` (the episodes of ``model_survival``),
+which call :func:`rollout_values` and :func:`episode_lengths` here. Everything else of the
+learned model (the random member uses, pessimism, a learned reward or termination classifier)
+stays on the torch path.
 
 ``rollout(flat, shift, scale, w0, b0, .., x_mean, x_std, y_mean, y_std, s_0, horizon, gamma)``
 computes Eq. 4 exactly as :meth:`qmax.learned.LearnedModel.rollout_values` does with
@@ -19,6 +21,13 @@ computes Eq. 4 exactly as :meth:`qmax.learned.LearnedModel.rollout_values` does 
     ``s_{k+1} = s_k + (float64(z) sigma_y + mu_y)``,
     ``V += gamma^k R(s_k, a_k, s_{k+1})`` (the env's ``jit_reward``), stop after a
     ``jit_terminal(s_{k+1})`` (the reward into it counts).
+
+``episodes(flat, shift, scale, w0, b0, .., x_mean, x_std, y_mean, y_std, s_0, steps)`` takes
+the same steps (the same lines: the greedy actions, the mean's next state; no reward) from each
+start state for up to ``steps`` steps and returns ``lengths`` (int64: the step ``t`` at which
+``jit_terminal(s_t)``, the terminal step included; ``steps`` if none) and ``terminated``
+(bool), as :func:`qmax.evaluate.episode_lengths` on the ensemble mean does. Over thousands of
+steps an episode may part from torch's by rounding (a near-tie action, a state at a bound).
 
 Rows go through in blocks of :data:`BLOCK`: all live rows of a block take one step together, so
 each member layer is one matrix product (``np.dot``: BLAS ``sgemm``) over the block's live rows;
@@ -125,42 +134,116 @@ def learned_source(
     block: int = BLOCK,
     lanes: int = LANES,
 ) -> str:
-    """The source of ``rollout`` (module docstring) for a Q-network of shape ``(d, n_a, q_act,
-    q_n_h, q_head)`` (``identity``: no input normaliser; :func:`qmax.kernels.greedy_lines`) and
-    members of layer sizes ``sizes`` = ``(d + 1, h_1, .., out)`` with activation ``m_act``; it
-    calls the names ``reward``, ``terminal`` (the env's twins), ``discounted_sum``, ``product``."""
+    """The source of ``rollout`` and ``episodes`` (module docstring) for a Q-network of shape
+    ``(d, n_a, q_act, q_n_h, q_head)`` (``identity``: no input normaliser;
+    :func:`qmax.kernels.greedy_lines`) and members of layer sizes ``sizes`` = ``(d + 1, h_1, ..,
+    out)`` with activation ``m_act``; it calls the names ``reward``, ``terminal`` (the env's
+    twins), ``discounted_sum``, ``product``. Both kernels take one step of a block's live rows by
+    the same lines (:func:`_step_lines`): the greedy actions and the ensemble mean's output."""
     layers = len(sizes) - 1
     setup, greedy = kernels.greedy_lines(d, n_a, q_act, q_n_h, q_head, lanes, identity)
     params = ", ".join(f"w{i}, b{i}" for i in range(layers))
     st = lambda p: ", ".join(f"{p}{k}" for k in range(d))  # noqa: E731
-    lines = [
-        kernels._JIT,
-        f"def rollout(flat, shift, scale, {params}, x_mean, x_std, y_mean, y_std, s_0, horizon, gamma):",
-        "    n = s_0.shape[0]",
-        "    out = np.zeros(n, np.float64)",
-        "    if n == 0 or horizon <= 0:",
-        "        return out",
-        *kernels._indent(setup, 4),
-        "    n_e = w0.shape[0]",
-        "    e_count = np.float32(n_e)",
-        f"    S = np.empty(({block}, {d}), np.float64)",
-        f"    V = np.empty({block}, np.float64)",
-        f"    R = np.empty({block}, np.int64)",
-        f"    A = np.empty({block}, np.int64)",
-        f"    X = np.empty(({block}, {sizes[0]}), np.float32)",
-        *(f"    H{i} = np.empty(({block}, {sizes[i]}), np.float32)" for i in range(1, layers + 1)),
-        f"    Z = np.empty(({block}, {sizes[-1]}), np.float32)",
-        f"    for start in range(0, n, {block}):",
-        f"        m = min({block}, n - start)",
-        "        for i in range(m):",
-        *(f"            S[i, {k}] = s_0[start + i, {k}]" for k in range(d)),
-        "            V[i] = 0.0",
-        "            R[i] = start + i",
+    step = _step_lines(d, sizes, m_act, lanes, greedy)
+    next_state = [
+        *(f"                s{k} = S[i, {k}]" for k in range(d)),
+        *(
+            f"                n{k} = s{k} + (np.float64(Z[i, {k}] / e_count) * y_std[{k}] + y_mean[{k}])"
+            for k in range(d)
+        ),
+    ]
+
+    def head(name: str, args: str, result: list[str], returns: str, empty: str) -> list[str]:
+        """The kernel's start: its result, the work arrays, a block's live rows ``S``, ``R``
+        (their rows of ``s_0``) and (``rollout``) their values ``V``."""
+        value = name == "rollout"
+        return [
+            kernels._JIT,
+            f"def {name}(flat, shift, scale, {params}, x_mean, x_std, y_mean, y_std, s_0, {args}):",
+            "    n = s_0.shape[0]",
+            *kernels._indent(result, 4),
+            f"    if n == 0 or {empty}:",
+            f"        return {returns}",
+            *kernels._indent(setup, 4),
+            "    n_e = w0.shape[0]",
+            "    e_count = np.float32(n_e)",
+            f"    S = np.empty(({block}, {d}), np.float64)",
+            *([f"    V = np.empty({block}, np.float64)"] if value else []),
+            f"    R = np.empty({block}, np.int64)",
+            f"    A = np.empty({block}, np.int64)",
+            f"    X = np.empty(({block}, {sizes[0]}), np.float32)",
+            *(
+                f"    H{i} = np.empty(({block}, {sizes[i]}), np.float32)"
+                for i in range(1, layers + 1)
+            ),
+            f"    Z = np.empty(({block}, {sizes[-1]}), np.float32)",
+            f"    for start in range(0, n, {block}):",
+            f"        m = min({block}, n - start)",
+            "        for i in range(m):",
+            *(f"            S[i, {k}] = s_0[start + i, {k}]" for k in range(d)),
+            *(["            V[i] = 0.0"] if value else []),
+            "            R[i] = start + i",
+        ]
+
+    # Eq. 4: the step's reward into the value; a terminal row leaves with it
+    rollout = [
+        *head(
+            "rollout", "horizon, gamma", ["out = np.zeros(n, np.float64)"], "out", "horizon <= 0"
+        ),
         "        g = 1.0",
         "        for _k in range(horizon):",
-        # greedy actions, LANES rows per pass (a lane past the end repeats the last row)
-        f"            for i0 in range(0, m, {lanes}):",
+        *step,
+        "            kept = 0",
+        "            for i in range(m):",
+        *next_state,
+        f"                v = discounted_sum(V[i], g, reward({st('s')}, A[i], {st('n')}))",
+        f"                if terminal({st('n')}):",
+        "                    out[R[i]] = v",
+        "                else:",
+        *(f"                    S[kept, {k}] = n{k}" for k in range(d)),
+        "                    V[kept] = v",
+        "                    R[kept] = R[i]",
+        "                    kept += 1",
+        "            m = kept",
+        "            g = product(g, gamma)",
+        "            if m == 0:",
+        "                break",
+        "        for i in range(m):",
+        "            out[R[i]] = V[i]",
+        "    return out",
     ]
+    # the evaluator's episodes: a row that steps into a terminal state at step t has length t
+    result = ["lengths = np.full(n, steps, np.int64)", "terminated = np.zeros(n, np.bool_)"]
+    episodes = [
+        *head("episodes", "steps", result, "lengths, terminated", "steps <= 0"),
+        "        for t in range(1, steps + 1):",
+        *step,
+        "            kept = 0",
+        "            for i in range(m):",
+        *next_state,
+        f"                if terminal({st('n')}):",
+        "                    lengths[R[i]] = t",
+        "                    terminated[R[i]] = True",
+        "                else:",
+        *(f"                    S[kept, {k}] = n{k}" for k in range(d)),
+        "                    R[kept] = R[i]",
+        "                    kept += 1",
+        "            m = kept",
+        "            if m == 0:",
+        "                break",
+        "    return lengths, terminated",
+    ]
+    return "\n".join(rollout) + "\n\n\n" + "\n".join(episodes) + "\n"
+
+
+def _step_lines(
+    d: int, sizes: tuple[int, ...], m_act: str, lanes: int, greedy: list[str]
+) -> list[str]:
+    """One step of the block's ``m`` live rows ``S[:m]`` (inside the step loop): their greedy
+    actions ``A[:m]`` (``lanes`` rows per pass; a lane past the end repeats the last row), the
+    members' standardised input ``X[:m]`` and the sum of the members' outputs ``Z[:m]``."""
+    layers = len(sizes) - 1
+    lines = [f"            for i0 in range(0, m, {lanes}):"]
     body = []
     for lane in range(lanes):
         body += [f"i{lane} = min(i0 + {lane}, m - 1)"]
@@ -169,7 +252,6 @@ def learned_source(
     for lane in range(lanes):
         body += [f"A[i{lane}] = a{lane}"]
     lines += kernels._indent(body, 16)
-    # the members' standardised input, and their mean output
     lines += [
         "            for i in range(m):",
         *(
@@ -197,32 +279,7 @@ def learned_source(
         else:
             lines += [f"                        Z[i, j] += {cur}[i, j] + b{layer}[e, j]"]
         prev = cur
-    # the step: next state, reward, termination; the live rows compacted in order
-    lines += [
-        "            kept = 0",
-        "            for i in range(m):",
-        *(f"                s{k} = S[i, {k}]" for k in range(d)),
-        *(
-            f"                n{k} = s{k} + (np.float64(Z[i, {k}] / e_count) * y_std[{k}] + y_mean[{k}])"
-            for k in range(d)
-        ),
-        f"                v = discounted_sum(V[i], g, reward({st('s')}, A[i], {st('n')}))",
-        f"                if terminal({st('n')}):",
-        "                    out[R[i]] = v",
-        "                else:",
-        *(f"                    S[kept, {k}] = n{k}" for k in range(d)),
-        "                    V[kept] = v",
-        "                    R[kept] = R[i]",
-        "                    kept += 1",
-        "            m = kept",
-        "            g = product(g, gamma)",
-        "            if m == 0:",
-        "                break",
-        "        for i in range(m):",
-        "            out[R[i]] = V[i]",
-        "    return out",
-    ]
-    return "\n".join(lines) + "\n"
+    return lines
 
 
 @functools.cache
@@ -235,8 +292,8 @@ def for_env(
     sizes: tuple[int, ...],
     m_act: str,
 ):
-    """The compiled ``rollout`` for ``env``'s known reward and termination (generated once per
-    shape, cached on disk by numba)."""
+    """The compiled ``rollout`` and ``episodes`` (a module) for ``env``'s known reward and
+    termination (generated once per shape, cached on disk by numba)."""
     fns = {"reward": env.jit_reward, "terminal": env.jit_terminal}
     source = (
         kernels._HEADER
@@ -248,7 +305,7 @@ def for_env(
     )
     deps = (__name__, *dict.fromkeys(f.py_func.__module__ for f in fns.values()))
     shape = "_".join(str(x) for x in (q_act, q_n_h, q_head, int(identity), *sizes))
-    return kernels._generated(f"learned_{env.name}_{m_act}_{shape}", source, deps).rollout
+    return kernels._generated(f"learned_{env.name}_{m_act}_{shape}", source, deps)
 
 
 @functools.cache
@@ -280,21 +337,36 @@ def _member_arrays(ens) -> list[np.ndarray]:
     return out
 
 
+def _call(kernel: str, ens, env: Env, net: QNetwork, s_0: torch.Tensor, *args):
+    """Kernel ``kernel`` of ``for_env`` for ``net`` and ``ens`` on the states ``s_0`` (N, d) and
+    its trailing ``args``, on torch's BLAS thread count."""
+    _, _, q_act, q_n_h, q_head = kernels._shape(net)
+    sizes = (ens.weights[0].shape[1], *(w.shape[2] for w in ens.weights))
+    module = for_env(env, q_act, q_n_h, q_head, net.normalizer is None, sizes, ens.activation)
+    norm = ens.norm
+    f64 = lambda t: np.ascontiguousarray(t.numpy(), dtype=np.float64)  # noqa: E731
+    s = np.ascontiguousarray(s_0.numpy(), dtype=np.float64)
+    with _blas_threads():
+        return getattr(module, kernel)(
+            net.flat.numpy(), *kernels._input_map(net), *_member_arrays(ens),
+            f64(norm.x_mean), f64(norm.x_std), f64(norm.y_mean), f64(norm.y_std), s, *args,
+        )  # fmt: skip
+
+
 def rollout_values(
     ens, env: Env, net: QNetwork, s_0: torch.Tensor, horizon: int, gamma: float
 ) -> torch.Tensor:
     """``V_MB^{greedy(net)}(s_0)`` on the ensemble mean ``ens`` with ``env``'s known reward and
     termination: (N, d) -> (N,) float64 (the module docstring)."""
-    _, _, q_act, q_n_h, q_head = kernels._shape(net)
-    sizes = (ens.weights[0].shape[1], *(w.shape[2] for w in ens.weights))
-    rollout = for_env(env, q_act, q_n_h, q_head, net.normalizer is None, sizes, ens.activation)
-    norm = ens.norm
-    f64 = lambda t: np.ascontiguousarray(t.numpy(), dtype=np.float64)  # noqa: E731
-    s = np.ascontiguousarray(s_0.numpy(), dtype=np.float64)
-    with _blas_threads():
-        out = rollout(
-            net.flat.numpy(), *kernels._input_map(net), *_member_arrays(ens),
-            f64(norm.x_mean), f64(norm.x_std), f64(norm.y_mean), f64(norm.y_std), s, horizon,
-            gamma,
-        )  # fmt: skip
-    return torch.from_numpy(out)
+    return torch.from_numpy(_call("rollout", ens, env, net, s_0, horizon, gamma))
+
+
+def episode_lengths(
+    ens, env: Env, net: QNetwork, starts: torch.Tensor, steps: int
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The episodes of ``greedy(net)`` on the ensemble mean ``ens`` with ``env``'s known
+    termination from ``starts`` (E, d), up to ``steps`` steps: each one's length, the terminal
+    step included (``steps`` if it never terminated), and whether it terminated, (E,) int64 and
+    (E,) bool, as :func:`qmax.evaluate.episode_lengths` on the mean (the module docstring)."""
+    lengths, terminated = _call("episodes", ens, env, net, starts, steps)
+    return torch.from_numpy(lengths), torch.from_numpy(terminated)

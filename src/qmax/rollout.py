@@ -26,7 +26,7 @@ class RolloutModel(Protocol):
 
     name: str  # "equations" | "learned"
     kernels: bool  # whether its rollouts run compiled (qmax.backends): compiled_rollouts
-    episode_kernels: bool  # whether the compiled episode kernels can step it (qmax.backends)
+    episode_kernels: bool  # whether its episodes run compiled (qmax.backends): compiled_episodes
     generator: torch.Generator | None  # its own random stream (saved with the resume state)
 
     def __call__(self, s_t: torch.Tensor, a_t: torch.Tensor) -> Transition: ...
@@ -44,6 +44,12 @@ class RolloutModel(Protocol):
 
     def compiled_rollouts(self, net, s_0: torch.Tensor, horizon: int, gamma: float, floor=None):
         """``V_MB^{greedy(net)}(s_0)`` in its compiled kernel (where ``kernels``): (N,) float64."""
+        ...
+
+    def compiled_episodes(self, net, starts: torch.Tensor, steps: int):
+        """Episode lengths and termination flags of ``greedy(net)`` from ``starts`` in its
+        compiled kernel (where ``episode_kernels``): (E,) int64, (E,) bool; on a model with
+        draws, the episodes of its point prediction (``mean``)."""
         ...
 
     def quality_metrics(self, data) -> dict[str, float]:

@@ -150,6 +150,13 @@ class EquationsModel:
 
         return kernels.rollout_values(self.env, net, s_0, horizon, gamma, floor=floor)
 
+    def compiled_episodes(self, net, starts: torch.Tensor, steps: int):
+        """Episode lengths and termination flags of ``greedy(net)`` from ``starts`` in the
+        compiled kernels (:func:`qmax.kernels.episode_lengths`)."""
+        from qmax import kernels  # kernels imports qmax.envs
+
+        return kernels.episode_lengths(self.env, net, starts, steps)
+
     def quality_metrics(self, data) -> dict[str, float]:
         """Once-per-run metrics of the model (a learned one's errors): none for the equations."""
         return {}
