@@ -261,28 +261,37 @@ def test_compiled_episodes_agree_with_torch_over_thousands_of_steps(
     episode_model, small_data, which
 ):
     """2,000 steps: the learned mean's long episodes are chaotic in rounding (the compiled
-    products sum in another order than torch's), so a long episode may end a few steps apart
-    or not at all: few rows differ, the success rates agree closely; the failing network's
-    short episodes are the same."""
+    products sum in another order than torch's), so a long episode may end some steps apart or
+    not at all. torch itself parts as much from torch with the members summed in reverse order
+    (pure rounding): the compiled episodes differ from torch's in about as many rows, the
+    success rates agree closely; the failing network's short episodes are the same."""
     net = EPISODE_NETS[which]()
     starts = start_states(small_data)
     steps = 2000
     lengths, flags = backends.episodes(episode_model, net, starts, steps, "numba")
     want_lengths, want_flags = torch_episodes(episode_model, net, starts, steps)
+    ens = episode_model.ens
+    rev = list(range(ens.members))[::-1]
+    reversed_ens = learned.Ensemble([w[rev] for w in ens.weights], [b[rev] for b in ens.biases],
+                                    ens.activation, ens.norm)  # fmt: skip
+    ref_lengths, ref_flags = torch_episodes(model_of(reversed_ens), net, starts, steps)
     n = len(starts)
     rows = int((lengths != want_lengths).sum())
     flag_rows = int((flags != want_flags).sum())
+    ref_rows = int((ref_lengths != want_lengths).sum())
+    ref_flag_rows = int((ref_flags != want_flags).sum())
     survived = float((~want_flags).double().mean())
-    print(f"{which}: {rows}/{n} lengths and {flag_rows}/{n} flags differ; torch survival "
+    print(f"{which}: {rows}/{n} lengths and {flag_rows}/{n} flags differ from torch (torch with "
+          f"the members reversed: {ref_rows} and {ref_flag_rows}); torch survival "
           f"{survived:.4f}, compiled {float((~flags).double().mean()):.4f}")  # fmt: skip
     if which == "failing":
         assert float(want_lengths.double().mean()) < 20  # short episodes
         assert rows == 0 and flag_rows == 0
         return
     assert 0.2 < survived < 0.9  # a mix of long survivals and failures: a real test
-    # differing rows: an episode's length needs the state's every step; the flag only the
-    # ending before or after `steps` (measured: <= 10% and <= 2%)
-    assert rows <= 0.15 * n and flag_rows <= 0.04 * n, (rows, flag_rows)
+    # measured: 72 and 4 of 800 rows (torch reversed: 58 and 2)
+    assert rows <= 2 * ref_rows + 0.02 * n and rows <= 0.15 * n, (rows, ref_rows)
+    assert flag_rows <= 2 * ref_flag_rows + 0.01 * n and flag_rows <= 0.04 * n, flag_rows
     assert abs(float(flags.double().mean()) - float(want_flags.double().mean())) <= 0.02
     # a row's episode does not depend on its block's other rows beyond rounding either
     alone = backends.episodes(episode_model, net, starts[:7], steps, "numba")
@@ -294,7 +303,7 @@ def test_model_survival_compiled_matches_torch(episode_model, small_data, monkey
     ensemble mean against ``backend=torch`` (the same definition, the data's episode starts)."""
     from qmax import kernels
 
-    starts = small_data.s_t[small_data.episode_start]
+    starts = small_data.s_t[data.episode_starts(small_data)]
     assert len(starts) > 50
 
     def equations_kernel(*args):
@@ -327,9 +336,10 @@ def test_random_step_survival_stays_torch(ensemble, small_data):
 
 def test_the_loop_logs_model_survival_on_the_compiled_path(small_data, monkeypatch):
     """A smoke ``dynamics=learned`` run (the default use): ``model_survival`` comes from the
-    learned model's compiled episodes (its kernel called, never the equations' one)."""
+    learned model's compiled episodes (its kernel called once an iteration, for ``eval.steps``
+    steps; the equations' episode kernel is the simulator's evaluation's, not asked here)."""
     from conftest import typed_config
-    from qmax import kernels, learned_kernels, loop
+    from qmax import learned_kernels, loop
 
     calls = []
     real = learned_kernels.episode_lengths
@@ -338,14 +348,14 @@ def test_the_loop_logs_model_survival_on_the_compiled_path(small_data, monkeypat
         calls.append(args[-1])
         return real(*args)
 
-    def equations_kernel(*args):
-        raise AssertionError("the equations' episode kernel on a learned model")
-
     monkeypatch.setattr(learned_kernels, "episode_lengths", counted)
     cfg = typed_config("experiment=smoke", "dynamics=learned", "iterations=2", "eval=none")
     settings = loop.Settings.of(cfg)
-    model = model_of(learned.fit_ensemble(small_data, EPISODE_FIT)[0])
-    monkeypatch.setattr(kernels, "episode_lengths", equations_kernel)
+    ens, report, val_idx, _ = learned.fit_ensemble(small_data, EPISODE_FIT)
+    model = learned.LearnedModel(
+        ens, MEAN, ENV, reward="known", generator=torch.Generator().manual_seed(0),
+        report=report, val_idx=val_idx,
+    )  # fmt: skip
     results = loop.run_loop(small_data, settings, env=ENV, model=model)
     assert len(calls) == len(results) and set(calls) == {settings.eval.steps}
     assert all(0.0 <= r.metrics["model_survival"] <= 1.0 for r in results)
