@@ -97,7 +97,7 @@ def policy_value(
 ) -> float:
     """``mean_t (r_t + gamma V_MB^{greedy(net)}(s_tp1))`` (terminal: ``r_t``) on ``model``."""
     v = next_state_values(model, net, data, horizon, gamma, backend)
-    return float(targets.bootstrap(data.r_t, v, data.terminal_t, gamma).mean())
+    return targets.policy_value(data.r_t, v, data.terminal_t, gamma)
 
 
 def episodes(

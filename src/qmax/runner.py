@@ -83,13 +83,15 @@ def code_version(package: Path | None = None) -> str:
     return h.hexdigest()[:12]
 
 
-def run_key(plain_cfg: dict, data_digest: str = "") -> str:
+def run_key(plain_cfg: dict, data_digest: str = "", version: str | None = None) -> str:
     """Identity of a run: the resolved config minus where-it-goes keys, plus the code version
-    (and, for a user's dataset, the SHA-256 of its contents: a new file at the same path is a
-    new run)."""
+    (``version``, else :func:`code_version`) and, for a user's dataset, the SHA-256 of its
+    contents (a new file at the same path is a new run)."""
     flat = flatten(plain_cfg)
     ident = {k: v for k, v in flat.items() if is_identity_key(k)}
-    blob = json.dumps(ident, sort_keys=True, default=str) + code_version() + data_digest
+    blob = (
+        json.dumps(ident, sort_keys=True, default=str) + (version or code_version()) + data_digest
+    )
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
@@ -188,7 +190,8 @@ def run(cfg: DictConfig, job: JobInfo = JobInfo()) -> str | None:  # noqa: B008 
 
     uri = tracking.resolve_uri(c.tracking.uri, PROJECT_ROOT)
     client, experiment_id = tracking.connect(uri, c.tracking.experiment)
-    key = run_key(plain, digest or "")
+    version = code_version()  # parses the numerics modules: once per run
+    key = run_key(plain, digest or "", version)
     tags = {
         "mode": str(c.mode),
         "seed": str(c.seed),
@@ -201,7 +204,7 @@ def run(cfg: DictConfig, job: JobInfo = JobInfo()) -> str | None:  # noqa: B008 
         "sweep": job.sweep_dir,
         "job": str(job.job_num),
         "run_key": key,
-        "code_version": code_version(),
+        "code_version": version,
         "git_commit": git_commit(),
         **({"variant": c.variant} if c.variant else {}),
     }

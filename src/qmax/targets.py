@@ -33,6 +33,14 @@ def bootstrap(
     return torch.where(terminal_t, r_t, r_t + gamma * value_tp1.to(r_t.dtype))
 
 
+def policy_value(
+    r_t: torch.Tensor, v_tp1: torch.Tensor, terminal_t: torch.Tensor, gamma: float
+) -> float:
+    """``policy_value = mean_t (r_t + gamma v_tp1)`` (``r_t`` where terminal): the mean rollout
+    value of the policy whose next-state values are ``v_tp1`` (N,), over the transitions."""
+    return float(bootstrap(r_t, v_tp1, terminal_t, gamma).mean())
+
+
 def baseline_target(
     r_t: torch.Tensor, v_tp1: torch.Tensor, terminal_t: torch.Tensor, gamma: float
 ) -> torch.Tensor:

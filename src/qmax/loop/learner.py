@@ -66,7 +66,7 @@ class Learner:
             self.net_b = self.new_network() if self.double else None
         t0 = time.perf_counter()
         norm = self.fr.normalizer
-        y32 = (y if norm is None else y / norm.out_scale).to(self.fr.x.dtype)
+        y32 = (y if norm is None else y / norm.out_scale).to(self.fr.x_train.dtype)
         result = self._fit_one(self.net, y32)
         if self.net_b is not None:
             self._fit_one(self.net_b, y32)

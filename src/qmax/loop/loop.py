@@ -111,7 +111,7 @@ def run_loop(
         )
         t_rollout = time.perf_counter() - t0
 
-        policy_value = float(targets.bootstrap(data.r_t, v, data.terminal_t, s.gamma).mean())
+        policy_value = targets.policy_value(data.r_t, v, data.terminal_t, s.gamma)
         boot = learner.bootstrap(i)
         y, m_data = mode.targets(rows, v_rows, m_data, boot, s.gamma)
         y_probe, m_probe = (

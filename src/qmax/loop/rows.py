@@ -21,9 +21,8 @@ class FitRows:
     logged: torch.Tensor | None  # all-action rows: the row of each logged transition (N,)
     train: torch.Tensor  # rows of the training part (a state's actions stay in one part)
     val: torch.Tensor  # rows of the validation part
-    x: torch.Tensor  # (rows, d + 1) float32 network inputs [s, a] (normalised with a normaliser)
-    x_train: torch.Tensor  # x[train]
-    x_val: torch.Tensor  # x[val]
+    x_train: torch.Tensor  # (train rows, d + 1) float32 inputs [s, a] (normalised with one)
+    x_val: torch.Tensor  # (validation rows, d + 1)
     normalizer: Normalizer | None
 
 
@@ -52,7 +51,7 @@ def fit_rows(
     x = inputs(rows.s_t, rows.a_t)  # (rows, d + 1) float32
     if norm is not None:  # the MLP regresses normalised targets on normalised inputs
         x = norm.inputs(x)
-    return FitRows(rows, logged, train, val, x, x[train], x[val], norm)
+    return FitRows(rows, logged, train, val, x[train], x[val], norm)
 
 
 def probe_transitions(model: Model, probe: torch.Tensor, n_actions: int) -> Transitions:
