@@ -1,6 +1,10 @@
-"""qmax.learned_kernels: the compiled rollout of the learned ensemble's mean against the torch
-path (LearnedModel.rollout_values), and the one rule that chooses it (qmax.backends)."""
+"""qmax.learned_kernels: the compiled rollouts and episodes of the learned ensemble (every member
+use but a random member per step, both pessimisms, known or learned reward and termination, max
+mode's early stop) against the torch path (LearnedModel.rollout_values), and the one rule that
+chooses them (qmax.backends)."""
 
+import dataclasses
+import math
 import tempfile
 
 import pytest
@@ -170,44 +174,225 @@ def test_one_step_and_terminal_reward_counts(ensemble, small_data):
     assert torch.allclose(v, tr.r_t, rtol=0, atol=1e-5)
 
 
-def test_the_rule_compiles_only_the_default_use(ensemble, small_data):
+def test_the_rule(ensemble, small_data):
+    """Compiled: every member use but a random member per step (its draws are torch's; with
+    ``min_members`` it is not used), with
+    the env's known reward and termination or learned ones; episodes (the mean's) always."""
     net = q_net("action_input", False)
-    assert model_of(ensemble).kernels
-    assert model_of(ensemble).episode_kernels  # episodes, model_survival: the same case
+    assert model_of(ensemble).kernels and model_of(ensemble).episode_kernels
     assert backends.compiled_episodes(net, model_of(ensemble), "numba")
     assert not backends.compiled_episodes(net, model_of(ensemble), "torch")
     assert not backends.compiled_rollouts(net, model_of(ensemble), "torch")
     deep = QNetwork((16, 16), "relu", torch.Generator().manual_seed(3), state_dim=4, n_actions=2)
     assert not backends.compiled_rollouts(deep, model_of(ensemble), "numba")
-    others = [
-        learned.UseSettings("random_step", "none", 0.0, 10),
-        learned.UseSettings("random_rollout", "none", 0.0, 10),
-        learned.UseSettings("mean", "penalty", 1.0, 10),
-        learned.UseSettings("mean", "min_members", 0.0, 10),
-    ]
     assert not backends.compiled_episodes(deep, model_of(ensemble), "numba")
-    for use in others:
-        assert not model_of(ensemble, use).kernels, use
-        assert not model_of(ensemble, use).episode_kernels, use
-        assert not backends.compiled_rollouts(net, model_of(ensemble, use), "numba")
-        assert not backends.compiled_episodes(net, model_of(ensemble, use), "numba")
-    for model in (model_of(ensemble, reward="learned"),
-                  model_of(ensemble, classifier=lambda s: s[:, 0] > 10)):  # fmt: skip
-        assert not model.kernels and not model.episode_kernels
+    for use in USES.values():
+        model = model_of(ensemble, use)
+        # min_members rolls out every member: members_use is not used then
+        compiled = use.members_use != "random_step" or use.pessimism == "min_members"
+        assert model.kernels == compiled, use
+        assert model.episode_kernels, use
+    step = model_of(ensemble, USES["random_step/none"])
     with pytest.raises(ValueError, match="no compiled rollout"):
-        model_of(ensemble, others[0]).compiled_rollouts(net, start_states(small_data, 5), 5, GAMMA)
-    with pytest.raises(ValueError, match="no compiled episodes"):
-        model_of(ensemble, others[0]).compiled_episodes(net, start_states(small_data, 5), 5)
+        step.compiled_rollouts(net, start_states(small_data, 5), 5, GAMMA)
+    # a known reward or termination needs the env's compiled twin
+    blind = dataclasses.replace(ENV, jit_reward=None, jit_terminal=None)
+    assert not learned.LearnedModel(ensemble, MEAN, blind, reward="known",
+                                    generator=torch.Generator()).episode_kernels  # fmt: skip
 
 
 def test_random_step_stays_torch_with_its_numbers(ensemble, small_data):
     """``members_use=random_step``: the torch path, the same draws and numbers either backend."""
     net = q_net("action_input", False)
-    use = learned.UseSettings("random_step", "none", 0.0, 10)
+    use = USES["random_step/none"]
     s_0 = start_states(small_data, 200)
     a = backends.rollout_values(model_of(ensemble, use, seed=4), net, s_0, 30, GAMMA, "numba")
     b = model_of(ensemble, use, seed=4).rollout_values(net.greedy, s_0, 30, GAMMA)
     assert torch.equal(a, b)
+
+
+# -- every use, learned reward and termination, the early stop ---------------------------------
+USES = {
+    f"{m}/{p}": learned.UseSettings(m, p, 0.5 if p == "penalty" else 0.0, 10)
+    for m in ("mean", "random_step", "random_rollout")
+    for p in ("none", "penalty", "min_members")
+}
+LOGIT_TIE = 1e-4  # |f(z_s)| below this: a near-tie of the termination classifier
+
+
+@pytest.fixture(scope="module")
+def silu_ensemble(small_data):
+    """The default activation's ensemble (the member uses' tests; the activations have theirs)."""
+    return learned.fit_ensemble(small_data, FIT)[0]
+
+
+@pytest.fixture(scope="module")
+def learned_rt(small_data):
+    """A SiLU ensemble that also predicts the reward, and the termination classifier."""
+    fit = learned.EnsembleSettings(**{**FIT.__dict__, "reward": "learned",
+                                      "termination": "learned", "max_epochs": 15})  # fmt: skip
+    ens, _, _, classifier = learned.fit_ensemble(small_data, fit)
+    r = small_data.r_t
+    return ens, classifier, (float(r.min()), float(r.max()))
+
+
+def models(kind, ensemble, learned_rt, use, seed=1):
+    if kind == "known":
+        return model_of(ensemble, use, seed)
+    ens, classifier, reward_range = learned_rt
+    return learned.LearnedModel(
+        ens, use, ENV, reward="learned", generator=torch.Generator().manual_seed(seed),
+        classifier=classifier, reward_range=reward_range,
+    )  # fmt: skip
+
+
+def tie_rows(model: learned.LearnedModel, net, s_0, horizon) -> torch.Tensor:
+    """Rows whose torch trajectories (every member's for ``min_members``, the drawn member's
+    for ``random_rollout``: the generator is left as it was) meet a greedy near-tie or a
+    near-tie of the termination classifier: (N,) bool."""
+
+    def on(step, s):
+        tie = torch.zeros(s.shape[0], dtype=torch.bool)
+        alive, x = torch.arange(s.shape[0]), s
+        for _ in range(horizon):
+            if alive.numel() == 0:
+                break
+            tie[alive] |= action_gap(net.q_values(x)) < TIE
+            tr = step(x, net.greedy(x))
+            if model.classifier is not None:
+                tie[alive] |= model.classifier.logits(tr.s_tp1).abs() < LOGIT_TIE
+            keep = ~tr.terminal_t
+            alive, x = alive[keep], tr.s_tp1[keep]
+        return tie
+
+    e_count = model.ens.members
+    if model.use.pessimism == "min_members":
+        return torch.stack([on(model._step(e, 0.0), s_0) for e in range(e_count)]).any(0)
+    if model.use.members_use == "random_rollout":
+        state = model.generator.get_state()
+        member = torch.randint(e_count, (s_0.shape[0],), generator=model.generator)
+        model.generator.set_state(state)
+        tie = torch.zeros(s_0.shape[0], dtype=torch.bool)
+        for e in range(e_count):
+            rows = member == e
+            tie[rows] = on(model._step(e, model.penalty), s_0[rows])
+        return tie
+    return on(model.step, s_0)
+
+
+COMPILED_USES = [k for k, u in USES.items() if u.members_use != "random_step"] + [
+    "random_step/min_members"
+]
+
+
+@pytest.mark.parametrize("kind", ["known", "learned"])
+@pytest.mark.parametrize("which", COMPILED_USES)
+def test_every_compiled_use_equals_torch(silu_ensemble, learned_rt, small_data, kind, which):
+    """Each member use and pessimism, with the env's reward and termination or learned ones:
+    the compiled values equal torch's to float32 rounding on the rows without a near-tie, the
+    same member draws (the generator ends where torch leaves it)."""
+    ensemble = silu_ensemble
+    net = balancing_net()
+    s_0 = start_states(small_data)
+    model = models(kind, ensemble, learned_rt, USES[which])
+    assert backends.compiled_rollouts(net, model, "numba")
+    tie = tie_rows(model, net, s_0, HORIZON)
+    want = model.rollout_values(net.greedy, s_0, HORIZON, GAMMA)
+    after_torch = model.generator.get_state()
+    twin = models(kind, ensemble, learned_rt, USES[which])
+    got = backends.rollout_values(twin, net, s_0, HORIZON, GAMMA, "numba")
+    assert torch.equal(twin.generator.get_state(), after_torch)
+    clear = ~tie
+    diff = (got - want)[clear].abs()
+    print(f"{kind} {which}: near-tie rows {int(tie.sum())}/{len(s_0)}, max |diff| "
+          f"{float(diff.max()):.3g}, beyond 1e-4 (all rows) {int(((got - want).abs() > 1e-4).sum())}")  # fmt: skip
+    assert int(tie.sum()) <= 0.05 * len(s_0), int(tie.sum())
+    assert float(diff.max()) < 2e-5 * (1 + float(want.abs().max())), float(diff.max())
+    assert float(want.std()) > 1.0  # values that vary: a real comparison
+
+
+def test_learned_reward_is_clipped_to_the_data_range(learned_rt, small_data):
+    """``dynamics.reward_clip``: every predicted reward lies in the data's range; unclipped,
+    the same model predicts some beyond it, and the compiled values follow either way."""
+    ens, classifier, (lo, hi) = learned_rt
+    net = q_net("action_input", False)
+    s = start_states(small_data)
+    wide = s * 3  # states far from the data: the regression's reward wanders
+    clipped = models("learned", None, learned_rt, MEAN)
+    free = learned.LearnedModel(ens, MEAN, ENV, reward="learned", generator=torch.Generator(),
+                                classifier=classifier)  # fmt: skip
+    assert clipped.reward_max == hi and free.reward_max is None and free.reward_range is None
+    a = net.greedy(wide)
+    r_clip, r_free = clipped(wide, a).r_t, free(wide, a).r_t
+    assert bool(((r_clip >= lo) & (r_clip <= hi)).all())
+    assert bool(((r_free < lo) | (r_free > hi)).any())
+    assert torch.equal(r_clip, r_free.clamp(lo, hi))
+    for model in (clipped, free):
+        one = backends.rollout_values(model, net, wide, 1, GAMMA, "numba")
+        assert torch.allclose(one, model(wide, a).r_t, rtol=0, atol=1e-5)
+    # the config: on by default for a learned reward, off on request, unused for a known one
+    from conftest import typed_config
+
+    fit, use = learned.settings(typed_config("dynamics=learned").dynamics)
+    assert use.reward_clip is True
+    off = learned.settings(typed_config("dynamics=learned", "dynamics.reward_clip=false").dynamics)
+    assert off[1].reward_clip is False
+    assert model_of(ens, reward="known").reward_range is None
+
+
+@pytest.mark.parametrize("kind", ["known", "learned"])
+def test_the_early_stop_leaves_the_running_max_as_it_is(
+    silu_ensemble, learned_rt, small_data, kind
+):
+    """Max mode's floor on the learned path (the env's reward bound; the data's maximum of a
+    clipped learned reward): a row comes back ``-inf`` only where its value is below its floor,
+    the others as without a floor, so ``max(floor, v)`` is the same; some rows do stop."""
+    net = balancing_net()
+    s_0 = start_states(small_data)
+    model = models(kind, silu_ensemble, learned_rt, MEAN)
+    assert model.reward_max is not None
+    v = backends.rollout_values(model, net, s_0, HORIZON, GAMMA, "numba")
+    noise = torch.randn(len(v), generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    floor = v + noise
+    floor[::7] = -math.inf  # logged rows: never stopped
+    got = backends.rollout_values(model, net, s_0, HORIZON, GAMMA, "numba", floor)
+    stopped = torch.isinf(got)
+    assert 0.2 * len(v) < int(stopped.sum()) < 0.8 * len(v)
+    assert not bool(stopped[::7].any())
+    # rows that leave a block early change its others' products by rounding (BLAS), which a
+    # near-tie turns into another trajectory: those rows aside
+    clear = ~tie_rows(model, net, s_0, HORIZON)
+    assert bool((v[stopped & clear] < floor[stopped & clear] + 1e-4).all())
+    kept = ~stopped & clear
+    print(f"{kind}: {int(stopped.sum())}/{len(v)} stopped, max |diff| of the others "
+          f"{float((got[kept] - v[kept]).abs().max()):.3g}")  # fmt: skip
+    assert torch.allclose(got[kept], v[kept], rtol=0, atol=1e-4)
+    top_got, top_v = torch.maximum(floor, got)[clear], torch.maximum(floor, v)[clear]
+    assert torch.allclose(top_got, top_v, rtol=0, atol=1e-4)
+    # no bound, no early stop: an unclipped learned reward
+    if kind == "learned":
+        ens, classifier, _ = learned_rt
+        free = learned.LearnedModel(ens, MEAN, ENV, reward="learned", generator=torch.Generator(),
+                                    classifier=classifier)  # fmt: skip
+        assert not bool(torch.isinf(backends.rollout_values(free, net, s_0, HORIZON, GAMMA,
+                                                            "numba", floor)).any())  # fmt: skip
+
+
+def test_learned_termination_episodes_equal_torch_over_a_short_horizon(learned_rt, small_data):
+    """The classifier's episodes (model_survival with termination=learned): 20 steps row for
+    row, away from the classifier's near-ties."""
+    net = balancing_net()
+    starts = start_states(small_data)
+    model = models("learned", None, learned_rt, MEAN)
+    assert backends.compiled_episodes(net, model, "numba")
+    lengths, flags = backends.episodes(model, net, starts, 20, "numba")
+    want_lengths, want_flags = torch_episodes(model, net, starts, 20)
+    tie = tie_rows(model, net, starts, 20)
+    assert int(tie.sum()) <= 0.05 * len(starts)
+    assert torch.equal(lengths[~tie], want_lengths[~tie]) and torch.equal(
+        flags[~tie], want_flags[~tie]
+    )
+    assert 0 < int(flags.sum()) < len(starts)
 
 
 # -- episodes (the evaluator's definition on the ensemble mean; model_survival) ----------------
@@ -322,16 +507,17 @@ def test_model_survival_compiled_matches_torch(episode_model, small_data, monkey
         assert short == backends.survival(ENV, episode_model, net, starts, 20, "torch")
 
 
-def test_random_step_survival_stays_torch(ensemble, small_data):
-    """A use without kernels: ``model_survival`` on the torch path (the mean steps either way)."""
+def test_random_step_survival_is_the_means(ensemble, small_data):
+    """A use without compiled rollouts: ``model_survival`` still steps the mean, compiled, and
+    draws nothing from the model's stream."""
     net = q_net("action_input", False)
-    use = learned.UseSettings("random_step", "none", 0.0, 10)
-    model = model_of(ensemble, use)
-    assert not backends.compiled_episodes(net, model, "numba")
+    model = model_of(ensemble, USES["random_step/none"])
+    assert backends.compiled_episodes(net, model, "numba")
     starts = start_states(small_data, 50)
+    state = model.generator.get_state()
     got = backends.survival(ENV, model, net, starts, 40, "numba")
-    want = backends.survival(ENV, model, net, starts, 40, "torch")
-    assert got == want
+    assert got == backends.survival(ENV, model, net, starts, 40, "torch")
+    assert torch.equal(model.generator.get_state(), state)
 
 
 def test_the_loop_logs_model_survival_on_the_compiled_path(small_data, monkeypatch):

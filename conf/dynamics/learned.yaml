@@ -16,6 +16,10 @@ val_fraction: 0.2  # the model's own validation share (held-out states of the er
 # stated function of the state, so only M is learned); learned: the ensemble also predicts r_t
 # (a fifth output).
 reward: known
+# reward=learned: the predicted reward clipped to the range of the data's rewards [min r_t, max r_t]
+# (the usual model-based practice: the model cannot promise rewards the data never showed, and the
+# data's maximum is then a bound of every reward, which max mode's early stop of rollouts needs).
+reward_clip: true
 # known: the named env's termination bounds on the predicted s_tp1; learned: a classifier
 # p(terminal | s_tp1) (an MLP of the members' hidden sizes, fitted on the logged terminal_t).
 termination: known

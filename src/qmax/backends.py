@@ -3,10 +3,11 @@ episodes, evaluation and model survival.
 
 The rule: ``backend="numba"``, a Q-network with one hidden layer, and a rollout model that
 declares compiled kernels: ``model.kernels`` for its rollouts (an environment's equations do; a
-learned ensemble does in its default use, :attr:`qmax.learned.LearnedModel.kernels`), which then
-run through the model's own ``model.compiled_rollouts``; ``model.episode_kernels`` for its
-episodes and ``model_survival`` (the equations; a learned ensemble in the same default use),
-which then run through ``model.compiled_episodes``. Everything else goes through the model's
+learned ensemble does in every use but a random member per step,
+:attr:`qmax.learned.LearnedModel.kernels`), which then run through the model's own
+``model.compiled_rollouts``; ``model.episode_kernels`` for the episodes of its point prediction
+and ``model_survival`` (the equations; a learned ensemble's mean), which then run through
+``model.compiled_episodes``. Everything else goes through the model's
 own torch rollouts (``model.rollout_values``) and the torch evaluator. The torch path is the
 definition; the kernels (:mod:`qmax.kernels`, :mod:`qmax.learned_kernels`) compute the same
 numbers faster. The fit makes the same choice for its epochs (:func:`compiled_fit`).
@@ -68,7 +69,8 @@ def rollout_values(
     """``V_MB^{greedy(net)}(s_0)`` (Eq. 4): (N, d) -> (N,) float64. With ``floor`` (N,), a row's
     value may come back as ``-inf`` where it cannot exceed its floor (the compiled kernel on an
     env with a reward bound stops such rows early; the running max ``max(floor, v)`` is the same
-    either way; the learned model's kernel does not use the floor)."""
+    either way; a learned model's kernels stop early where it bounds its rewards:
+    :attr:`qmax.learned.LearnedModel.reward_max`)."""
     if compiled_rollouts(net, model, backend):
         return model.compiled_rollouts(net, s_0, horizon, gamma, floor)
     return model.rollout_values(net.greedy, s_0, horizon, gamma)
@@ -104,10 +106,11 @@ def episodes(
     model: RolloutModel, net: QNetwork, starts: torch.Tensor, steps: int, backend: str
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Episode lengths (capped at ``steps``) and termination flags of ``greedy(net)`` on
-    ``model`` from ``starts``: (E,) int64, (E,) bool."""
+    ``model``'s point prediction (``model.mean``: the equations are their own; a learned
+    ensemble's mean draws nothing from its random stream) from ``starts``: (E,) int64, (E,) bool."""
     if compiled_episodes(net, model, backend):
         return model.compiled_episodes(net, starts, steps)
-    return episode_lengths(net.greedy, model, starts, steps)
+    return episode_lengths(net.greedy, model.mean, starts, steps)
 
 
 def evaluate(env: Env, net: QNetwork, starts: torch.Tensor, steps: int, backend: str) -> EvalResult:
@@ -120,13 +123,7 @@ def survival(
 ) -> float:
     """``model_survival``: the fraction of ``starts`` (the dataset's episode-start states) from
     which ``greedy(net)`` succeeds on the rollout model by ``env``'s criterion within ``steps``
-    steps, an offline stand-in for the success rate. The model's point prediction
-    (``model.mean``) steps, so the metric draws nothing from the model's random stream; the
-    compiled path (``model.compiled_episodes``) steps it too: the equations are their own mean,
-    and a learned model has episode kernels in its default use only, whose kernel computes the
-    ensemble mean."""
-    if compiled_episodes(net, model, backend):
-        ends = model.compiled_episodes(net, starts, steps)
-    else:
-        ends = episode_lengths(net.greedy, model.mean, starts, steps)
-    return summarise(*ends, env.success).success_rate
+    steps, an offline stand-in for the success rate: the episodes of :func:`episodes` (the
+    model's point prediction steps, so the metric draws nothing from the model's random
+    stream)."""
+    return summarise(*episodes(model, net, starts, steps, backend), env.success).success_rate

@@ -68,6 +68,7 @@ class DynamicsConfig:
     pessimism: Pessimism | None = None
     penalty: float | None = None
     error_horizon: int | None = None
+    reward_clip: bool | None = None
 
 
 @dataclass
@@ -188,6 +189,7 @@ _LEARNED_RULES: list[tuple[str, Any, str]] = [
     ("dynamics.pessimism", lambda v: v is not None, "one of none, min_members, penalty"),
     ("dynamics.penalty", lambda v: v >= 0, "a number >= 0"),
     ("dynamics.error_horizon", lambda v: v >= 1, "an integer >= 1"),
+    ("dynamics.reward_clip", lambda v: v is not None, "true or false"),
 ]
 
 

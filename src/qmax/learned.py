@@ -95,6 +95,7 @@ class UseSettings:
     pessimism: str  # none | min_members | penalty
     penalty: float  # c of pessimism=penalty
     error_horizon: int  # K of the open-loop K-step error metrics
+    reward_clip: bool = True  # a learned reward clipped to the data's reward range
 
 
 def settings(d) -> tuple[EnsembleSettings, UseSettings]:
@@ -118,6 +119,7 @@ def settings(d) -> tuple[EnsembleSettings, UseSettings]:
         pessimism=str(d.pessimism),
         penalty=d.penalty,
         error_horizon=d.error_horizon,
+        reward_clip=bool(d.reward_clip),
     )
     return fit, use
 
@@ -184,6 +186,13 @@ class Ensemble:
             if layer < last:
                 h = activations.apply(h, self.activation)
         return h
+
+    def member(self, e: int) -> Ensemble:
+        """Member ``e`` alone, as a one-member ensemble (the same normaliser)."""
+        sl = slice(e, e + 1)
+        return Ensemble(
+            [w[sl] for w in self.weights], [b[sl] for b in self.biases], self.activation, self.norm
+        )
 
     def standardise_inputs(self, s_t: torch.Tensor, a_t: torch.Tensor) -> torch.Tensor:
         """``z_x = ([s_t, a_t] - mu_x) / sigma_x``: (N, 4), (N,) -> (N, 5) float32."""
@@ -467,8 +476,10 @@ class StepModel:
     """One step of the ensemble as a transition model ``model(s_t, a_t) -> Transition``.
 
     ``select``: ``"mean"`` (ensemble mean), ``"random_step"`` (a random member per row, drawn
-    from ``generator`` at every call) or a member index. ``penalty`` ``c >= 0``: the reward is
-    ``r - c u`` with the members' disagreement ``u = mean_j std_e(z_e,j)`` (needs all members).
+    from ``generator`` at every call) or a member index. A learned reward is clipped to
+    ``reward_range`` (None: not clipped). ``penalty`` ``c >= 0``: the reward is ``r - c u`` with
+    the members' disagreement ``u = mean_j std_e(z_e,j)`` (needs all members; computed only
+    then).
     """
 
     def __init__(
@@ -481,18 +492,19 @@ class StepModel:
         penalty: float = 0.0,
         generator: torch.Generator | None = None,
         terminal: Callable[[torch.Tensor], torch.Tensor] | None = None,
+        reward_range: tuple[float, float] | None = None,
     ):
         if select == "random_step" and generator is None:
             raise ValueError("select='random_step' needs a generator")
         self.ens, self.env, self.select, self.reward = ens, env, select, reward
         self.penalty, self.generator = penalty, generator
         self.terminal = env.terminal if terminal is None else terminal  # known bounds or learned
+        self.reward_range = reward_range
 
     def __call__(self, s_t: torch.Tensor, a_t: torch.Tensor) -> Transition:
         n, d = s_t.shape
         if isinstance(self.select, int) and self.penalty == 0:
             z = self.ens.predict_z(s_t, a_t, self.select)[0]  # (N, out): this member only
-            u = None
         else:
             z_all = self.ens.predict_z(s_t, a_t)  # (E, N, out)
             if self.select == "mean":
@@ -502,11 +514,16 @@ class StepModel:
                 z = z_all[e, torch.arange(n)]
             else:
                 z = z_all[self.select]
-            u = z_all[..., :d].std(0, correction=0).mean(-1).double()  # (N,)
         y = self.ens.unstandardise(z)  # (N, out) float64
         s_tp1 = s_t + y[:, :d]
-        r_t = self.env.reward(s_t, a_t, s_tp1) if self.reward == "known" else y[:, d]
-        if self.penalty > 0:
+        if self.reward == "known":
+            r_t = self.env.reward(s_t, a_t, s_tp1)
+        else:
+            r_t = y[:, d]
+            if self.reward_range is not None:
+                r_t = r_t.clamp(*self.reward_range)
+        if self.penalty > 0:  # the spread only where it is used
+            u = z_all[..., :d].std(0, correction=0).mean(-1).double()  # (N,)
             r_t = r_t - self.penalty * u
         return Transition(s_tp1=s_tp1, r_t=r_t, terminal_t=self.terminal(s_tp1))
 
@@ -516,6 +533,8 @@ class LearnedModel:
 
     ``model(s_t, a_t)`` is one step (the ensemble mean, or a random member per row for the random
     member uses); :meth:`rollout_values` is ``V_MB^pi(s_0)`` with members used as configured.
+    ``reward_range``: the data's ``(min r_t, max r_t)``, to which a learned reward is clipped
+    (``dynamics.reward_clip``; None: not clipped).
     """
 
     name = "learned"
@@ -533,35 +552,46 @@ class LearnedModel:
         val_idx: torch.Tensor | None = None,
         from_cache: bool = False,
         classifier: TerminationClassifier | None = None,
+        reward_range: tuple[float, float] | None = None,
     ):
         if use.members_use not in MEMBERS_USE:
             raise ValueError(f"members_use must be one of {MEMBERS_USE}, got {use.members_use!r}")
         if use.pessimism not in PESSIMISM:
             raise ValueError(f"pessimism must be one of {PESSIMISM}, got {use.pessimism!r}")
+        if reward_range is not None and not reward_range[0] <= reward_range[1]:
+            raise ValueError(
+                f"reward_range must be (low, high) with low <= high, got {reward_range}"
+            )
         self.ens, self.use, self.env = ens, use, env
         self.reward, self.generator = reward, generator
         self.report, self.val_idx, self.from_cache = report, val_idx, from_cache
         self.classifier = classifier  # termination=learned (None: env's bounds)
         self.seed = seed  # the model seed (the random actions of the K-step error metrics)
+        self.reward_range = reward_range if reward == "learned" else None
         self.penalty = use.penalty if use.pessimism == "penalty" else 0.0
         one_step = {"mean": "mean", "random_step": "random_step", "random_rollout": "random_step"}
         select = "mean" if use.pessimism == "min_members" else one_step[use.members_use]
         self.step = self._step(select, self.penalty)
         self.mean = self._step("mean", 0.0)  # the ensemble's point prediction (error metrics)
-        # The compiled rollout (qmax.learned_kernels) covers the default use only: the ensemble
-        # mean, no pessimism, the env's known reward and termination (an env with equations).
-        self.kernels = (
-            use.members_use == "mean"
-            and use.pessimism == "none"
-            and reward == "known"
-            and classifier is None
-            and env.equations
-            and env.jit_reward is not None
-            and env.jit_terminal is not None
-            and learned_kernels.AVAILABLE
+        # The compiled rollouts and episodes (qmax.learned_kernels): every use but a random
+        # member per step (its draws are torch's), with the env's known reward and termination
+        # where the model does not learn them
+        known_ok = (reward == "learned" or env.jit_reward is not None) and (
+            classifier is not None or env.jit_terminal is not None
         )
-        # its episodes (model_survival) too: the same kernels' episodes, in the same case
-        self.episode_kernels = self.kernels
+        self.episode_kernels = learned_kernels.AVAILABLE and known_ok
+        self.kernels = self.episode_kernels and (
+            use.members_use != "random_step" or use.pessimism == "min_members"
+        )
+        self._compiled = learned_kernels.KernelModel(ens, classifier, reward)
+
+    @property
+    def reward_max(self) -> float | None:
+        """An upper bound of every reward of the rollouts, or None: the env's with a known
+        reward; the data's maximum with a clipped learned reward (a penalty only lowers it)."""
+        if self.reward == "known":
+            return self.env.reward_max
+        return None if self.reward_range is None else self.reward_range[1]
 
     def _step(self, select: str | int, penalty: float) -> StepModel:
         return StepModel(
@@ -572,6 +602,7 @@ class LearnedModel:
             penalty=penalty,
             generator=self.generator,
             terminal=self.classifier,
+            reward_range=self.reward_range,
         )
 
     def __call__(self, s_t: torch.Tensor, a_t: torch.Tensor) -> Transition:
@@ -591,23 +622,45 @@ class LearnedModel:
     def compiled_rollouts(
         self, net: QNetwork, s_0: torch.Tensor, horizon: int, gamma: float, floor=None
     ) -> torch.Tensor:
-        """``V_MB^{greedy(net)}(s_0)`` in the compiled kernel (:mod:`qmax.learned_kernels`; only
-        where :attr:`kernels`): what :meth:`rollout_values` computes, to rounding. ``floor`` is
-        not used (no early stop)."""
+        """``V_MB^{greedy(net)}(s_0)`` in the compiled kernels (:mod:`qmax.learned_kernels`;
+        only where :attr:`kernels`): what :meth:`rollout_values` computes, to rounding, with the
+        same member draws. With ``floor`` (N,) and a reward bound (:attr:`reward_max`), a row
+        whose value cannot exceed its floor may come back as ``-inf`` (max mode's early stop)."""
         if not self.kernels:
             raise ValueError("this learned model's use has no compiled rollout")
-        return learned_kernels.rollout_values(self.ens, self.env, net, s_0, horizon, gamma)
+
+        def values(s: torch.Tensor, member: int | None, penalty: float, low) -> torch.Tensor:
+            return learned_kernels.rollout_values(
+                self._compiled, self.env, net, s, horizon, gamma, member=member,
+                penalty=penalty, reward_range=self.reward_range, floor=low,
+                reward_max=self.reward_max,
+            )  # fmt: skip
+
+        e_count = self.ens.members
+        if self.use.pessimism == "min_members":  # a row below its floor on one member is below
+            v = [values(s_0, e, 0.0, floor) for e in range(e_count)]
+            return torch.stack(v).amin(0)
+        if self.use.members_use == "random_rollout":  # the draws of rollout_values
+            member = torch.randint(e_count, (s_0.shape[0],), generator=self.generator)
+            v = torch.zeros(s_0.shape[0], dtype=torch.float64)
+            for e in range(e_count):
+                rows = (member == e).nonzero().squeeze(-1)
+                if rows.numel():
+                    low = None if floor is None else floor[rows]
+                    v[rows] = values(s_0[rows], e, self.penalty, low)
+            return v
+        return values(s_0, None, self.penalty, floor)
 
     def compiled_episodes(
         self, net: QNetwork, starts: torch.Tensor, steps: int
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """The episodes of ``greedy(net)`` from ``starts`` in the compiled kernel
-        (:func:`qmax.learned_kernels.episode_lengths`; only where :attr:`episode_kernels`): the
-        lengths and termination flags of :func:`qmax.evaluate.episode_lengths` on the ensemble
-        mean (here :attr:`step` is the mean: the default use), to rounding."""
+        """The episodes of ``greedy(net)`` on the ensemble mean (:attr:`mean`) from ``starts`` in
+        the compiled kernel (:func:`qmax.learned_kernels.episode_lengths`; only where
+        :attr:`episode_kernels`): the lengths and termination flags of
+        :func:`qmax.evaluate.episode_lengths` on :attr:`mean`, to rounding."""
         if not self.episode_kernels:
             raise ValueError("this learned model's use has no compiled episodes")
-        return learned_kernels.episode_lengths(self.ens, self.env, net, starts, steps)
+        return learned_kernels.episode_lengths(self._compiled, self.env, net, starts, steps)
 
     def rollout_values(
         self, policy: Policy, s_0: torch.Tensor, horizon: int, gamma: float
@@ -648,6 +701,8 @@ def build(
     ``env`` supplies the known reward and termination applied to its predicted states."""
     fit, use = settings(dynamics)
     ens, report, val_idx, classifier, cached = load_or_fit(data, fit, cache_dir)
+    clip = fit.reward == "learned" and use.reward_clip
+    reward_range = (float(data.r_t.min()), float(data.r_t.max())) if clip else None
     return LearnedModel(
         ens,
         use,
@@ -659,6 +714,7 @@ def build(
         val_idx=val_idx,
         from_cache=cached,
         classifier=classifier,
+        reward_range=reward_range,
     )
 
 

@@ -50,6 +50,7 @@ from __future__ import annotations
 import contextlib
 import functools
 import importlib.util
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -122,6 +123,61 @@ def _member_activation(name: str, x: str) -> str:
     raise ValueError(f"no compiled member activation {name!r}")
 
 
+KNOWN, LEARNED = "known", "learned"  # where a kernel's reward and termination come from
+
+
+@dataclass(frozen=True)
+class Spec:
+    """What a generated module is specialised to besides the Q-network's shape: the members'
+    layer sizes ``(d + 1, h_1, .., out)`` and activation ``m_act``; where the reward and the
+    termination come from (``known``: the env's twins; ``learned``: the members' reward output,
+    and the classifier of layer sizes ``t_sizes = (d, h_1, .., 1)`` and activation ``t_act``);
+    and ``spread``: the step keeps every member's output, for a chosen member (``sel``) and the
+    disagreement ``u`` of ``pessimism=penalty``, instead of only their sum."""
+
+    sizes: tuple[int, ...]
+    m_act: str
+    reward: str = KNOWN
+    termination: str = KNOWN
+    t_sizes: tuple[int, ...] = ()
+    t_act: str = ""
+    spread: bool = False
+
+    def tag(self) -> str:
+        """A readable part of the generated module's name."""
+        term = "k" if self.termination == KNOWN else "l" + "x".join(map(str, self.t_sizes))
+        parts = (self.m_act, "x".join(map(str, self.sizes)), self.reward[0], term, self.t_act)
+        return "_".join(p for p in (*parts, "spread" if self.spread else "") if p)
+
+
+def _mlp_lines(
+    x: str, prefix: str, w: str, b: str, sizes: tuple[int, ...], act: str, member: str, last: str
+) -> list[str]:
+    """The ``m`` rows of ``x`` through one member (index ``member``) of the MLP with weights
+    ``{w}0, {w}1, ..`` and biases ``{b}0, ..``: each layer one product (``np.dot``) into
+    ``{prefix}1, {prefix}2, ..``, then the bias and (hidden layers) the activation row by row;
+    ``last`` consumes each output of the last layer (a format of ``h``: the product, ``bias``)."""
+    layers = len(sizes) - 1
+    lines, prev = [], x
+    for layer in range(layers):
+        cur = f"{prefix}{layer + 1}"
+        bias = f"{b}{layer}[{member}, j]"
+        lines += [
+            f"np.dot({prev}[:m], {w}{layer}[{member}], {cur}[:m])",
+            "for i in range(m):",
+            f"    for j in range({sizes[layer + 1]}):",
+        ]
+        if layer < layers - 1:
+            lines += [
+                f"        v = {cur}[i, j] + {bias}",
+                f"        {cur}[i, j] = {_member_activation(act, 'v')}",
+            ]
+        else:
+            lines += ["        " + last.format(h=f"{cur}[i, j]", bias=bias)]
+        prev = cur
+    return lines
+
+
 def learned_source(
     d: int,
     n_a: int,
@@ -129,37 +185,58 @@ def learned_source(
     q_n_h: int,
     q_head: int,
     identity: bool,
-    sizes: tuple[int, ...],
-    m_act: str,
+    spec: Spec,
     block: int = BLOCK,
     lanes: int = LANES,
 ) -> str:
     """The source of ``rollout`` and ``episodes`` (module docstring) for a Q-network of shape
     ``(d, n_a, q_act, q_n_h, q_head)`` (``identity``: no input normaliser;
-    :func:`qmax.kernels.greedy_lines`) and members of layer sizes ``sizes`` = ``(d + 1, h_1, ..,
-    out)`` with activation ``m_act``; it calls the names ``reward``, ``terminal`` (the env's
-    twins), ``discounted_sum``, ``product``. Both kernels take one step of a block's live rows by
-    the same lines (:func:`_step_lines`): the greedy actions and the ensemble mean's output."""
+    :func:`qmax.kernels.greedy_lines`) and the members and sources of ``spec``; it calls the
+    names ``reward`` and ``terminal`` (the env's twins, where known), ``discounted_sum`` and
+    ``product``. Both kernels take one step of a block's live rows by the same lines
+    (:func:`_step_lines`)."""
+    sizes = spec.sizes
     layers = len(sizes) - 1
+    learned_reward, learned_term = spec.reward == LEARNED, spec.termination == LEARNED
     setup, greedy = kernels.greedy_lines(d, n_a, q_act, q_n_h, q_head, lanes, identity)
     params = ", ".join(f"w{i}, b{i}" for i in range(layers))
+    t_layers = len(spec.t_sizes) - 1
+    t_params = (
+        "".join(f"tw{i}, tb{i}, " for i in range(t_layers)) + "t_mean, t_std, " * learned_term
+    )
     st = lambda p: ", ".join(f"{p}{k}" for k in range(d))  # noqa: E731
-    step = _step_lines(d, sizes, m_act, lanes, greedy)
-    next_state = [
+    read = [
         *(f"                s{k} = S[i, {k}]" for k in range(d)),
-        *(
-            f"                n{k} = s{k} + (np.float64(Z[i, {k}] / e_count) * y_std[{k}] + y_mean[{k}])"
-            for k in range(d)
-        ),
+        *(f"                n{k} = NS[i, {k}]" for k in range(d)),
     ]
+    ends = f"T{t_layers}[i, 0] > np.float32(0.0)" if learned_term else f"terminal({st('n')})"
 
     def head(name: str, args: str, result: list[str], returns: str, empty: str) -> list[str]:
         """The kernel's start: its result, the work arrays, a block's live rows ``S``, ``R``
         (their rows of ``s_0``) and (``rollout``) their values ``V``."""
         value = name == "rollout"
+        work = [
+            f"S = np.empty(({block}, {d}), np.float64)",
+            f"NS = np.empty(({block}, {d}), np.float64)",
+            *([f"V = np.empty({block}, np.float64)"] if value else []),
+            *([f"RW = np.empty({block}, np.float64)"] if value and learned_reward else []),
+            *([f"U = np.empty({block}, np.float64)"] if value and spec.spread else []),
+            f"R = np.empty({block}, np.int64)",
+            f"A = np.empty({block}, np.int64)",
+            f"X = np.empty(({block}, {sizes[0]}), np.float32)",
+            *(f"H{i} = np.empty(({block}, {sizes[i]}), np.float32)" for i in range(1, layers + 1)),
+            f"Z = np.empty(({block}, {sizes[-1]}), np.float32)",
+            *([f"ZE = np.empty((n_e, {block}, {sizes[-1]}), np.float32)"] if spec.spread else []),
+            *([f"TX = np.empty(({block}, {d}), np.float32)"] if learned_term else []),
+            *(
+                f"T{i} = np.empty(({block}, {spec.t_sizes[i]}), np.float32)"
+                for i in range(1, t_layers + 1)
+            ),
+        ]
         return [
             kernels._JIT,
-            f"def {name}(flat, shift, scale, {params}, x_mean, x_std, y_mean, y_std, s_0, {args}):",
+            f"def {name}(flat, shift, scale, {params}, x_mean, x_std, y_mean, y_std, {t_params}"
+            f"s_0, {args}):",
             "    n = s_0.shape[0]",
             *kernels._indent(result, 4),
             f"    if n == 0 or {empty}:",
@@ -167,16 +244,9 @@ def learned_source(
             *kernels._indent(setup, 4),
             "    n_e = w0.shape[0]",
             "    e_count = np.float32(n_e)",
-            f"    S = np.empty(({block}, {d}), np.float64)",
-            *([f"    V = np.empty({block}, np.float64)"] if value else []),
-            f"    R = np.empty({block}, np.int64)",
-            f"    A = np.empty({block}, np.int64)",
-            f"    X = np.empty(({block}, {sizes[0]}), np.float32)",
-            *(
-                f"    H{i} = np.empty(({block}, {sizes[i]}), np.float32)"
-                for i in range(1, layers + 1)
-            ),
-            f"    Z = np.empty(({block}, {sizes[-1]}), np.float32)",
+            *([] if value else ["    sel = -1"]),
+            "    div = e_count if sel < 0 else np.float32(1.0)  # the mean of all, or one member",
+            *kernels._indent(work, 4),
             f"    for start in range(0, n, {block}):",
             f"        m = min({block}, n - start)",
             "        for i in range(m):",
@@ -185,20 +255,45 @@ def learned_source(
             "            R[i] = start + i",
         ]
 
-    # Eq. 4: the step's reward into the value; a terminal row leaves with it
+    # Eq. 4: the step's reward into the value; a terminal row leaves with it; with a floor, a row
+    # also leaves (flagged) once even the best rewards from here on (bound gamma^(k+1) + .. +
+    # bound gamma^(K-1) = bound tail[k + 1]) cannot lift its value above its floor (the margin covers
+    # the sums' rounding), as the equations' rollout_above does
+    reward_of = "RW[i]" if learned_reward else f"reward({st('s')}, A[i], {st('n')})"
+    tail = [
+        "tail = np.zeros(max(horizon, 0) + 1, np.float64)",
+        "disc = np.ones(max(horizon, 0), np.float64)",
+        "for k in range(1, horizon):",
+        "    disc[k] = product(disc[k - 1], gamma)",
+        "for k in range(horizon - 1, -1, -1):",
+        "    tail[k] = tail[k + 1] + disc[k]",
+    ]
+    below = "v + bound * tail[k + 1] < floor[R[i]] - 1e-9 * (1.0 + abs(floor[R[i]]))"
     rollout = [
         *head(
-            "rollout", "horizon, gamma", ["out = np.zeros(n, np.float64)"], "out", "horizon <= 0"
+            "rollout",
+            "horizon, gamma, sel, penalty, r_lo, r_hi, floor, bound, use_floor",
+            ["out = np.zeros(n, np.float64)", "stopped = np.zeros(n, np.bool_)", *tail],
+            "out, stopped",
+            "horizon <= 0",
         ),
         "        g = 1.0",
-        "        for _k in range(horizon):",
-        *step,
+        "        for k in range(horizon):",
+        *_step_lines(d, spec, lanes, greedy, value=True),
         "            kept = 0",
         "            for i in range(m):",
-        *next_state,
-        f"                v = discounted_sum(V[i], g, reward({st('s')}, A[i], {st('n')}))",
-        f"                if terminal({st('n')}):",
+        *read,
+        f"                r = {reward_of}",
+        *(
+            ["                if penalty > 0.0:", "                    r = r - penalty * U[i]"]
+            if spec.spread
+            else []
+        ),
+        "                v = discounted_sum(V[i], g, r)",
+        f"                if {ends}:",
         "                    out[R[i]] = v",
+        f"                elif use_floor and {below}:",
+        "                    stopped[R[i]] = True",
         "                else:",
         *(f"                    S[kept, {k}] = n{k}" for k in range(d)),
         "                    V[kept] = v",
@@ -210,18 +305,18 @@ def learned_source(
         "                break",
         "        for i in range(m):",
         "            out[R[i]] = V[i]",
-        "    return out",
+        "    return out, stopped",
     ]
     # the evaluator's episodes: a row that steps into a terminal state at step t has length t
     result = ["lengths = np.full(n, steps, np.int64)", "terminated = np.zeros(n, np.bool_)"]
     episodes = [
         *head("episodes", "steps", result, "lengths, terminated", "steps <= 0"),
         "        for t in range(1, steps + 1):",
-        *step,
+        *_step_lines(d, spec, lanes, greedy, value=False),
         "            kept = 0",
         "            for i in range(m):",
-        *next_state,
-        f"                if terminal({st('n')}):",
+        *(f"                n{k} = NS[i, {k}]" for k in range(d)),
+        f"                if {ends}:",
         "                    lengths[R[i]] = t",
         "                    terminated[R[i]] = True",
         "                else:",
@@ -236,13 +331,14 @@ def learned_source(
     return "\n".join(rollout) + "\n\n\n" + "\n".join(episodes) + "\n"
 
 
-def _step_lines(
-    d: int, sizes: tuple[int, ...], m_act: str, lanes: int, greedy: list[str]
-) -> list[str]:
+def _step_lines(d: int, spec: Spec, lanes: int, greedy: list[str], value: bool) -> list[str]:
     """One step of the block's ``m`` live rows ``S[:m]`` (inside the step loop): their greedy
     actions ``A[:m]`` (``lanes`` rows per pass; a lane past the end repeats the last row), the
-    members' standardised input ``X[:m]`` and the sum of the members' outputs ``Z[:m]``."""
-    layers = len(sizes) - 1
+    members' standardised input ``X[:m]``, the members' outputs combined into ``Z[:m]`` (their
+    sum, or member ``sel``'s output), the next states ``NS[:m]``; with ``value`` (a rollout), a
+    learned reward ``RW[:m]`` (clipped to ``[r_lo, r_hi]``) and, spread, the disagreement
+    ``U[:m]`` where ``penalty > 0``; a learned termination's logits ``T<L>[:m, 0]``."""
+    sizes, out = spec.sizes, spec.sizes[-1]
     lines = [f"            for i0 in range(0, m, {lanes}):"]
     body = []
     for lane in range(lanes):
@@ -259,53 +355,92 @@ def _step_lines(
             for k in range(d)
         ),
         f"                X[i, {d}] = np.float32((np.float64(A[i]) - x_mean[{d}]) / x_std[{d}])",
-        f"                for j in range({sizes[-1]}):",
-        "                    Z[i, j] = np.float32(0.0)",
-        "            for e in range(n_e):",
     ]
-    prev = "X"
-    for layer in range(layers):
-        cur = f"H{layer + 1}"
-        lines += [f"                np.dot({prev}[:m], w{layer}[e], {cur}[:m])"]
+    if not spec.spread:  # the members' outputs summed as they come
         lines += [
-            "                for i in range(m):",
-            f"                    for j in range({sizes[layer + 1]}):",
+            f"                for j in range({out}):",
+            "                    Z[i, j] = np.float32(0.0)",
         ]
-        if layer < layers - 1:
+    consume = "ZE[e, i, j] = {h} + {bias}" if spec.spread else "Z[i, j] += {h} + {bias}"
+    lines += ["            for e in range(n_e):"]
+    lines += kernels._indent(_mlp_lines("X", "H", "w", "b", sizes, spec.m_act, "e", consume), 16)
+    if spec.spread:  # the sum in the same order, or the chosen member; the disagreement
+        lines += [
+            "            for i in range(m):",
+            f"                for j in range({out}):",
+            "                    if sel < 0:",
+            "                        acc = np.float32(0.0)",
+            "                        for e in range(n_e):",
+            "                            acc += ZE[e, i, j]",
+            "                        Z[i, j] = acc",
+            "                    else:",
+            "                        Z[i, j] = ZE[sel, i, j]",
+        ]
+        if value:  # u = mean_j std_e(z_e,j) over the d state outputs, in float32
             lines += [
-                f"                        v = {cur}[i, j] + b{layer}[e, j]",
-                f"                        {cur}[i, j] = {_member_activation(m_act, 'v')}",
+                "            if penalty > 0.0:",
+                "                for i in range(m):",
+                "                    usum = np.float32(0.0)",
+                f"                    for j in range({d}):",
+                "                        mu = np.float32(0.0)",
+                "                        for e in range(n_e):",
+                "                            mu += ZE[e, i, j]",
+                "                        mu = mu / e_count",
+                "                        var = np.float32(0.0)",
+                "                        for e in range(n_e):",
+                "                            dv = ZE[e, i, j] - mu",
+                "                            var += dv * dv",
+                "                        usum += np.float32(math.sqrt(var / e_count))",
+                f"                    U[i] = np.float64(usum / np.float32({d}))",
             ]
-        else:
-            lines += [f"                        Z[i, j] += {cur}[i, j] + b{layer}[e, j]"]
-        prev = cur
+    lines += [
+        "            for i in range(m):",
+        *(
+            f"                NS[i, {k}] = S[i, {k}] + (np.float64(Z[i, {k}] / div) * y_std[{k}] + y_mean[{k}])"
+            for k in range(d)
+        ),
+    ]
+    if value and spec.reward == LEARNED:
+        lines += [
+            f"                r = np.float64(Z[i, {d}] / div) * y_std[{d}] + y_mean[{d}]",
+            "                RW[i] = min(max(r, r_lo), r_hi)",
+        ]
+    if spec.termination == LEARNED:  # the classifier on the standardised next states
+        lines += [
+            *(
+                f"                TX[i, {k}] = np.float32((NS[i, {k}] - t_mean[{k}]) / t_std[{k}])"
+                for k in range(d)
+            )
+        ]
+        t_last = len(spec.t_sizes) - 1
+        keep = f"T{t_last}[i, j] = {{h}} + {{bias}}"
+        lines += kernels._indent(
+            _mlp_lines("TX", "T", "tw", "tb", spec.t_sizes, spec.t_act, "0", keep), 12
+        )
     return lines
 
 
 @functools.cache
-def for_env(
-    env: Env,
-    q_act: int,
-    q_n_h: int,
-    q_head: int,
-    identity: bool,
-    sizes: tuple[int, ...],
-    m_act: str,
-):
-    """The compiled ``rollout`` and ``episodes`` (a module) for ``env``'s known reward and
-    termination (generated once per shape, cached on disk by numba)."""
-    fns = {"reward": env.jit_reward, "terminal": env.jit_terminal}
+def for_env(env: Env, q_act: int, q_n_h: int, q_head: int, identity: bool, spec: Spec):
+    """The compiled ``rollout`` and ``episodes`` (a module) for ``env``'s state and actions, its
+    known reward and termination where ``spec`` uses them (generated once per shape, cached on
+    disk by numba)."""
+    fns = {}
+    if spec.reward == KNOWN:
+        fns["reward"] = env.jit_reward
+    if spec.termination == KNOWN:
+        fns["terminal"] = env.jit_terminal
     source = (
         kernels._HEADER
         + "from qmax.kernels import _discounted_sum as discounted_sum, _product as product\n"
         + f"from {__name__} import silu32 as silu\n"
         + "".join(kernels._import_line(f, alias) for alias, f in fns.items())
         + "\n\n"
-        + learned_source(env.state_dim, env.n_actions, q_act, q_n_h, q_head, identity, sizes, m_act)
+        + learned_source(env.state_dim, env.n_actions, q_act, q_n_h, q_head, identity, spec)
     )
     deps = (__name__, *dict.fromkeys(f.py_func.__module__ for f in fns.values()))
-    shape = "_".join(str(x) for x in (q_act, q_n_h, q_head, int(identity), *sizes))
-    return kernels._generated(f"learned_{env.name}_{m_act}_{shape}", source, deps)
+    shape = "_".join(str(x) for x in (q_act, q_n_h, q_head, int(identity)))
+    return kernels._generated(f"learned_{env.name}_{shape}_{spec.tag()}", source, deps)
 
 
 @functools.cache
@@ -337,36 +472,104 @@ def _member_arrays(ens) -> list[np.ndarray]:
     return out
 
 
-def _call(kernel: str, ens, env: Env, net: QNetwork, s_0: torch.Tensor, *args):
-    """Kernel ``kernel`` of ``for_env`` for ``net`` and ``ens`` on the states ``s_0`` (N, d) and
-    its trailing ``args``, on torch's BLAS thread count."""
+def _f64(t: torch.Tensor) -> np.ndarray:
+    return np.ascontiguousarray(t.numpy(), dtype=np.float64)
+
+
+@dataclass(frozen=True)
+class KernelModel:
+    """What the kernels take of a learned model: its members (a :class:`qmax.learned.Ensemble`,
+    or a slice of it), the termination classifier (``termination=learned``; else None) and
+    where its reward comes from (``known`` / ``learned``)."""
+
+    members: object
+    classifier: object | None = None
+    reward: str = KNOWN
+
+    def spec(self, spread: bool) -> Spec:
+        ens, cls = self.members, self.classifier
+        sizes = (ens.weights[0].shape[1], *(w.shape[2] for w in ens.weights))
+        if cls is None:
+            return Spec(sizes, ens.activation, self.reward, spread=spread)
+        net = cls.net
+        t_sizes = (net.weights[0].shape[1], *(w.shape[2] for w in net.weights))
+        return Spec(sizes, ens.activation, self.reward, LEARNED, t_sizes, net.activation, spread)
+
+    def arrays(self) -> list[np.ndarray]:
+        """The kernel's arguments after the Q-network's: members, normaliser, classifier."""
+        norm = self.members.norm
+        out = [*_member_arrays(self.members), *map(_f64, (norm.x_mean, norm.x_std))]
+        out += [_f64(norm.y_mean), _f64(norm.y_std)]
+        if self.classifier is not None:
+            net = self.classifier.net
+            out += [*_member_arrays(net), _f64(net.norm.x_mean), _f64(net.norm.x_std)]
+        return out
+
+
+def _call(kernel: str, model: KernelModel, spread: bool, env: Env, net: QNetwork, s_0, *args):
+    """Kernel ``kernel`` of ``for_env`` for ``net`` and ``model`` on the states ``s_0`` (N, d)
+    and its trailing ``args``, on torch's BLAS thread count."""
     _, _, q_act, q_n_h, q_head = kernels._shape(net)
-    sizes = (ens.weights[0].shape[1], *(w.shape[2] for w in ens.weights))
-    module = for_env(env, q_act, q_n_h, q_head, net.normalizer is None, sizes, ens.activation)
-    norm = ens.norm
-    f64 = lambda t: np.ascontiguousarray(t.numpy(), dtype=np.float64)  # noqa: E731
+    module = for_env(env, q_act, q_n_h, q_head, net.normalizer is None, model.spec(spread))
     s = np.ascontiguousarray(s_0.numpy(), dtype=np.float64)
     with _blas_threads():
         return getattr(module, kernel)(
-            net.flat.numpy(), *kernels._input_map(net), *_member_arrays(ens),
-            f64(norm.x_mean), f64(norm.x_std), f64(norm.y_mean), f64(norm.y_std), s, *args,
-        )  # fmt: skip
+            net.flat.numpy(), *kernels._input_map(net), *model.arrays(), s, *args
+        )
+
+
+NO_CLIP = 1e300  # r_lo, r_hi without a reward range (fast-math: the kernel's numbers stay finite)
 
 
 def rollout_values(
-    ens, env: Env, net: QNetwork, s_0: torch.Tensor, horizon: int, gamma: float
+    model: KernelModel,
+    env: Env,
+    net: QNetwork,
+    s_0: torch.Tensor,
+    horizon: int,
+    gamma: float,
+    *,
+    member: int | None = None,
+    penalty: float = 0.0,
+    reward_range: tuple[float, float] | None = None,
+    floor: torch.Tensor | None = None,
+    reward_max: float | None = None,
 ) -> torch.Tensor:
-    """``V_MB^{greedy(net)}(s_0)`` on the ensemble mean ``ens`` with ``env``'s known reward and
-    termination: (N, d) -> (N,) float64 (the module docstring)."""
-    return torch.from_numpy(_call("rollout", ens, env, net, s_0, horizon, gamma))
+    """``V_MB^{greedy(net)}(s_0)``: (N, d) -> (N,) float64 (the module docstring), stepping the
+    members' mean, or member ``member``'s output (``penalty > 0`` needs every member: the
+    disagreement ``u``); a learned reward clipped to ``reward_range``; every reward less
+    ``penalty * u``. With ``floor`` (N,) and ``reward_max`` (a bound of every reward), a row
+    whose value cannot exceed its floor gives ``-inf`` as soon as that is certain (max mode's
+    running max ``max(floor, v)`` is the same)."""
+    spread = penalty > 0
+    if member is not None and not spread:  # one member alone: its slice, the mean of one
+        model = KernelModel(model.members.member(member), model.classifier, model.reward)
+        member = None
+    r_lo, r_hi = reward_range if reward_range is not None else (-NO_CLIP, NO_CLIP)
+    use_floor = floor is not None and reward_max is not None
+    low = np.zeros(s_0.shape[0], np.float64)
+    if use_floor:
+        low = np.nan_to_num(floor.numpy().astype(np.float64), nan=-kernels.FLOOR_CAP).clip(
+            -kernels.FLOOR_CAP, kernels.FLOOR_CAP
+        )
+    # the rest of a row's value is at most reward_max per step where that is positive; where it
+    # is not, termination may end the sum at once: at most 0
+    bound = max(reward_max, 0.0) if use_floor else 0.0
+    sel = -1 if member is None else int(member)
+    out, stopped = _call(
+        "rollout", model, spread, env, net, s_0,
+        horizon, gamma, sel, float(penalty), float(r_lo), float(r_hi), low, bound, use_floor,
+    )  # fmt: skip
+    out[stopped] = -np.inf
+    return torch.from_numpy(out)
 
 
 def episode_lengths(
-    ens, env: Env, net: QNetwork, starts: torch.Tensor, steps: int
+    model: KernelModel, env: Env, net: QNetwork, starts: torch.Tensor, steps: int
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """The episodes of ``greedy(net)`` on the ensemble mean ``ens`` with ``env``'s known
-    termination from ``starts`` (E, d), up to ``steps`` steps: each one's length, the terminal
-    step included (``steps`` if it never terminated), and whether it terminated, (E,) int64 and
-    (E,) bool, as :func:`qmax.evaluate.episode_lengths` on the mean (the module docstring)."""
-    lengths, terminated = _call("episodes", ens, env, net, starts, steps)
+    """The episodes of ``greedy(net)`` on the members' mean from ``starts`` (E, d), up to
+    ``steps`` steps: each one's length, the terminal step included (``steps`` if it never
+    terminated), and whether it terminated, (E,) int64 and (E,) bool, as
+    :func:`qmax.evaluate.episode_lengths` on the mean (the module docstring)."""
+    lengths, terminated = _call("episodes", model, False, env, net, starts, steps)
     return torch.from_numpy(lengths), torch.from_numpy(terminated)
