@@ -6,6 +6,7 @@
     python src/bench.py --paths        # each new path (levers, envs, fqi remedies): torch / numba
     python src/bench.py --scaling      # 20k/100k/500k rows x K = 100/500/2,000: s/iteration, memory
     python src/bench.py --against ../prev   # the same iteration on another checkout, side by side
+    python src/bench.py --against ../prev --learned   # ... and a learned-model iteration
 
 Each environment runs with its own protocol (``conf/env/<name>.yaml``: horizon, evaluation
 length, probe size) on 20,000 random-policy transitions (``--quick``: smaller), and gets its own
@@ -604,8 +605,8 @@ def speed_child(code_dir: str, shared_file: str) -> dict:
     try:  # this layout: the compiled-or-torch choice in qmax.backends
         from qmax import backends
 
-        def rollouts(model, net, s, roll, backend):
-            return backends.rollout_values(model, net, s, roll.horizon, roll.gamma, backend)
+        def rollouts(model, net, s, roll, backend, floor=None):
+            return backends.rollout_values(model, net, s, roll.horizon, roll.gamma, backend, floor)
 
         evaluate_greedy = backends.evaluate
     except ImportError:  # older checkouts: qmax.experiment
@@ -634,10 +635,98 @@ def speed_child(code_dir: str, shared_file: str) -> dict:
     _, t_fit = timed(lambda: f.fit(net, xs[:n_tr], ys[:n_tr], xs[n_tr:], ys[n_tr:],
                                    max_epochs=30, **fit_args))  # fmt: skip
     t["fit_epoch"] = t_fit / 30
+    if "learned" in shared:
+        t.update(learned_phases(shared["learned"], env, rollouts, roll))
     return t
 
 
-def bench_against(other: Path, rounds: int = 2) -> dict:
+LEARNED_PHASES = ("l_rollout", "l_rollout_max", "l_probe_max", "l_survival")
+
+
+def learned_phases(ls: dict, env, rollouts, roll) -> dict:
+    """The learned model's phases of a max-mode iteration on the importing checkout's qmax:
+    the fitted ensemble (``dynamics=learned``, ``members_use=mean``) rolled out by the run's
+    policy from the data's and the probe's next states, without and with max mode's floor (the
+    run's running max), and ``model_survival``'s episodes on the ensemble mean. Only what every
+    version has: ``learned.Ensemble.from_state``, ``LearnedModel``, ``UseSettings``, and the
+    rollouts / episodes entry points of its layout."""
+    from qmax import learned
+    from qmax import networks as n
+
+    try:
+        from qmax.backends import survival
+    except ImportError:
+        from qmax.experiment import model_survival as survival
+    ens = learned.Ensemble.from_state(ls["ensemble"])
+    use = learned.UseSettings(members_use="mean", pessimism="none", penalty=0.0, error_horizon=20)
+    model = learned.LearnedModel(ens, use, env, reward="known", generator=torch.Generator())
+    net = n.QNetwork((64,), "relu", torch.Generator(), state_dim=4, n_actions=2)
+    net.flat.copy_(ls["flat"])
+    rollouts(model, net, ls["s_next"][:2], roll, "numba")  # compile
+    t = {}
+    _, t["l_rollout"] = timed(lambda: rollouts(model, net, ls["s_next"], roll, "numba"))
+    _, t["l_rollout_max"] = timed(
+        lambda: rollouts(model, net, ls["s_next"], roll, "numba", ls["floor"])
+    )
+    _, t["l_probe_max"] = timed(
+        lambda: rollouts(model, net, ls["probe_next"], roll, "numba", ls["probe_floor"])
+    )
+    survival(env, model, net, ls["starts"][:2], 2, "numba")  # compile
+    _, t["l_survival"] = timed(
+        lambda: survival(env, model, net, ls["starts"], ls["survival_steps"], "numba")
+    )
+    return t
+
+
+LEARNED_RUN = ("dynamics=learned", "mode=max", "eval.survival=false")
+LEARNED_ITERATIONS = 8  # the learned phases start where a max-mode run's 9th iteration does
+
+
+def learned_state(data) -> dict:
+    """The inputs of the learned phases, from a real run on this checkout: ``dynamics=learned``
+    (5 members, the env's known reward and termination, ``members_use=mean``), ``mode=max``, the
+    paper's workload (``data``: 20k rows, K = 500), :data:`LEARNED_ITERATIONS` iterations; the
+    ensemble, the policy network of the next iteration, its rollouts' start states (the data's
+    and the probe's live next states) and floors (the running max), the data's episode starts.
+    Cached in ``data/cache/bench`` (a few minutes to make)."""
+    import tempfile
+
+    from qmax import learned
+
+    path = ROOT / "data" / "cache" / "bench" / f"learned_max_{len(data)}_{LEARNED_ITERATIONS}.pt"
+    if path.exists():
+        return torch.load(path, weights_only=True)
+    env = envs.get("cartpole")
+    c = compose_typed([*LEARNED_RUN, f"iterations={LEARNED_ITERATIONS + 1}"])
+    model = learned.build(
+        data, c.dynamics, tempfile.mkdtemp(), torch.Generator().manual_seed(0), env
+    )
+    states = []
+    s = Settings.of(c)
+    run_loop(data, s, env=env, model=model, on_iteration=lambda r, st: states.append(st))
+    states = [st for st in states if st is not None]  # None: after the last iteration
+    last = states[-1]  # continues at iteration LEARNED_ITERATIONS
+    # the loop's rows: the fitted transitions and the probe's (as qmax.loop.loop builds them)
+    from qmax.loop.rows import fit_rows
+
+    fr = fit_rows(data, model, env.n_actions, all_actions=s.all_actions,
+                  val_fraction=s.fit.val_fraction, generator=torch.Generator().manual_seed(s.seed),
+                  normalize=s.network.normalize, gamma=s.gamma, head=s.network.head)  # fmt: skip
+    probe = probe_transitions(model, env.probe.states(s.eval.probe_points), env.n_actions)
+    live, p_live = ~fr.rows.terminal_t, ~probe.terminal_t
+    out = {
+        "ensemble": model.ens.state(), "flat": last.q_flat.clone(),
+        "s_next": fr.rows.s_tp1[live].clone(), "floor": last.m_data[live].clone(),
+        "probe_next": probe.s_tp1[p_live].clone(), "probe_floor": last.m_probe[p_live].clone(),
+        "starts": data.s_t[episode_starts(data)].clone(), "survival_steps": s.eval.steps,
+        "fit_epochs": float(sum(st.fit.epochs for st in states) / len(states)),
+    }  # fmt: skip
+    path.parent.mkdir(parents=True, exist_ok=True)
+    torch.save(out, path)
+    return out
+
+
+def bench_against(other: Path, rounds: int = 2, with_learned: bool = False) -> dict:
     """The paper iteration's phases on this checkout and on ``other``, alternating, in fresh
     processes on the same inputs; the ratios other / this."""
     import tempfile
@@ -650,6 +739,10 @@ def bench_against(other: Path, rounds: int = 2) -> dict:
     shared = {"flat": net.flat.clone(), "s_next": data.s_tp1[live].clone(),
               "probe_next": nxt[~term].clone(), "x": inputs(data.s_t, data.a_t), "y": y,
               "start": env.reset_states(w["episodes"], torch.Generator().manual_seed(0))}  # fmt: skip
+    phases = AGAINST_PHASES
+    if with_learned:
+        shared["learned"] = learned_state(data)
+        phases = (*AGAINST_PHASES, *LEARNED_PHASES)
     times = {"this": [], "other": []}
     with tempfile.TemporaryDirectory() as tmp:
         shared_file = str(Path(tmp) / "shared.pt")
@@ -662,7 +755,7 @@ def bench_against(other: Path, rounds: int = 2) -> dict:
                 out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                                      check=True, cwd=code_dir)  # fmt: skip
                 times[label].append(json.loads(out.stdout.strip().splitlines()[-1]))
-    best = {k: {p: min(r[p] for r in v) for p in AGAINST_PHASES} for k, v in times.items()}
+    best = {k: {p: min(r[p] for r in v) for p in phases} for k, v in times.items()}
     rev = subprocess.run(["git", "-C", str(other), "rev-parse", "--short", "HEAD"],
                          capture_output=True, text=True).stdout.strip()  # fmt: skip
     print(f"\n===== this checkout against {other} ({rev or 'not a git checkout'}) =====")
@@ -675,7 +768,35 @@ def bench_against(other: Path, rounds: int = 2) -> dict:
     for p in AGAINST_PHASES:
         o, t = best["other"][p], best["this"][p]
         print(f"{names[p]:34s} {o:9.4f} {t:9.4f} {o / t:10.2f}x")
-    return {"other": str(other), "rev": rev, "times": times, "best": best}
+    result = {"other": str(other), "rev": rev, "times": times, "best": best}
+    if with_learned:
+        result["learned"] = learned_iteration_table(best, shared["learned"])
+    return result
+
+
+def learned_iteration_table(best: dict, ls: dict) -> dict:
+    """The learned phases side by side, and a whole learned max-mode iteration: its rollouts on
+    the model (data and probe, with the floor), ``model_survival``, and what it computes on the
+    equations as the paper's iteration does (``policy_value_true``: the data's rollouts on the
+    equations; the simulator's evaluation; the fit at the run's mean epochs)."""
+    epochs = ls["fit_epochs"]
+    names = {"l_rollout": "learned rollouts, data, no floor", "l_rollout_max":
+             "learned rollouts, data, max floor", "l_probe_max": "learned rollouts, probe, max floor",
+             "l_survival": f"model_survival ({len(ls['starts'])} x {ls['survival_steps']})"}  # fmt: skip
+    print(f"\nthe learned model (cart-pole, {len(ls['s_next'])} + {len(ls['probe_next'])} rows x "
+          f"K = 500, 5 members, members_use=mean, a max-mode run's policy and running max)")  # fmt: skip
+    for p in LEARNED_PHASES:
+        o, t = best["other"][p], best["this"][p]
+        print(f"{names[p]:34s} {o:9.4f} {t:9.4f} {o / t:10.2f}x")
+    iteration = {}
+    for side in ("other", "this"):
+        b = best[side]
+        iteration[side] = (b["l_rollout_max"] + b["l_probe_max"] + b["l_survival"] + b["rollout"]
+                           + b["eval"] + epochs * b["fit_epoch"])  # fmt: skip
+    o, t = iteration["other"], iteration["this"]
+    print(f"{'a learned max-mode iteration':34s} {o:9.4f} {t:9.4f} {o / t:10.2f}x"
+          f"   (with policy_value_true, evaluation, {epochs:.0f} fit epochs)")  # fmt: skip
+    return {"iteration": iteration, "ratio": o / t, "fit_epochs": epochs}
 
 
 def main() -> None:
@@ -702,12 +823,15 @@ def main() -> None:
     parser.add_argument("--against", type=Path, metavar="CHECKOUT",
                         help="only: the paper iteration's phases on this checkout and on CHECKOUT "
                              "(e.g. a worktree of the previous commit), side by side")  # fmt: skip
+    parser.add_argument("--learned", action="store_true",
+                        help="with --against: also a learned-model max-mode iteration's phases "
+                             "(its inputs from an 8-iteration run on this checkout, cached)")  # fmt: skip
     args = parser.parse_args()
     torch.set_num_threads(1)
     if args.paths or args.scaling or args.against:
         results = {}
         if args.against:
-            results["against"] = bench_against(args.against)
+            results["against"] = bench_against(args.against, with_learned=args.learned)
         if args.paths:
             results["paths"] = bench_paths()
         if args.scaling:

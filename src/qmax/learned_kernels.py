@@ -1,40 +1,54 @@
-"""The compiled (numba) rollouts and episodes of a learned ensemble in its default use.
+"""The compiled (numba) rollouts and episodes of a learned ensemble.
 
-Covered: ``dynamics=learned`` with ``members_use=mean``, ``pessimism=none``, the environment's
-known reward and termination (``reward=known``, ``termination=known``, an env with equations),
-under the greedy policy of a one-hidden-layer Q-network (either head, with or without an input
-normaliser). :attr:`qmax.learned.LearnedModel.kernels` (and ``episode_kernels``, the same)
-says when; :mod:`qmax.backends` then calls :meth:`qmax.learned.LearnedModel.compiled_rollouts`
-and :meth:`~qmax.learned.LearnedModel.compiled_episodes` (the episodes of ``model_survival``),
-which call :func:`rollout_values` and :func:`episode_lengths` here. Everything else of the
-learned model (the random member uses, pessimism, a learned reward or termination classifier)
-stays on the torch path.
+Covered: ``dynamics=learned`` in every use but a random member per step (``members_use=mean``
+and ``random_rollout``; ``pessimism=none``, ``penalty`` and ``min_members``, with which
+``members_use`` is not used), with the environment's known reward and termination or learned
+ones (the members' reward output, clipped to the data's range with ``dynamics.reward_clip``; the
+termination classifier), under the greedy policy of a one-hidden-layer Q-network (either head,
+with or without an input normaliser). :attr:`qmax.learned.LearnedModel.kernels` says when for
+rollouts, ``episode_kernels`` for episodes (the ensemble mean's: every use);
+:mod:`qmax.backends` then calls :meth:`qmax.learned.LearnedModel.compiled_rollouts` and
+:meth:`~qmax.learned.LearnedModel.compiled_episodes` (the episodes of ``model_survival``), which
+call :func:`rollout_values` and :func:`episode_lengths` here. ``members_use=random_step`` draws
+a member per row and step from torch's generator: it stays on the torch path.
 
-``rollout(flat, shift, scale, w0, b0, .., x_mean, x_std, y_mean, y_std, s_0, horizon, gamma)``
-computes Eq. 4 exactly as :meth:`qmax.learned.LearnedModel.rollout_values` does with
-``select="mean"``, ``penalty=0``:
+``rollout(flat, shift, scale, w0, b0, .., x_mean, x_std, y_mean, y_std, [tw0, tb0, ..,
+t_mean, t_std,] s_0, horizon, gamma, sel, penalty, r_lo, r_hi, floor, bound, use_floor)``
+computes Eq. 4 as :class:`qmax.learned.StepModel` steps:
 
     ``a_k = argmax_a Q(s_k, a)`` (:func:`qmax.kernels.greedy_lines`, ties to the lowest action),
     ``z_x = float32(([s_k, a_k] - mu_x) / sigma_x)``,
-    ``z = (1/E) sum_e member_e(z_x)`` (float32; each member ``h <- act(h W_l + b_l)``, no
-    activation on the last layer),
-    ``s_{k+1} = s_k + (float64(z) sigma_y + mu_y)``,
-    ``V += gamma^k R(s_k, a_k, s_{k+1})`` (the env's ``jit_reward``), stop after a
-    ``jit_terminal(s_{k+1})`` (the reward into it counts).
+    ``z = (1/E) sum_e member_e(z_x)`` (``sel < 0``), or ``z = member_sel(z_x)`` (float32; each
+    member ``h <- act(h W_l + b_l)``, no activation on the last layer),
+    ``s_{k+1} = s_k + (float64(z) sigma_y + mu_y)`` (the state outputs),
+    ``r_k = R(s_k, a_k, s_{k+1})`` (the env's ``jit_reward``), or the reward output
+    ``clip(float64(z_d) sigma_y,d + mu_y,d, r_lo, r_hi)``; with ``penalty > 0`` less
+    ``penalty u``, ``u = mean_j std_e(z_e,j)`` over the state outputs (float32),
+    ``V += gamma^k r_k``, stop after a terminal ``s_{k+1}`` (the reward into it counts): the
+    env's ``jit_terminal``, or the classifier ``f(float32((s_{k+1} - t_mean) / t_std)) > 0``.
 
-``episodes(flat, shift, scale, w0, b0, .., x_mean, x_std, y_mean, y_std, s_0, steps)`` takes
-the same steps (the same lines: the greedy actions, the mean's next state; no reward) from each
-start state for up to ``steps`` steps and returns ``lengths`` (int64: the step ``t`` at which
-``jit_terminal(s_t)``, the terminal step included; ``steps`` if none) and ``terminated``
-(bool), as :func:`qmax.evaluate.episode_lengths` on the ensemble mean does. Over thousands of
-steps an episode may part from torch's by rounding (a near-tie action, a state at a bound).
+With ``use_floor`` (max mode), a row also stops once its value cannot exceed ``floor[row]`` even
+if every later reward were ``bound`` (the env's :attr:`~qmax.envs.Env.reward_max`, or the data's
+maximum reward ``r_hi``), flagged in ``stopped`` (its value ``-inf`` then): the running max
+``max(floor, V)`` is the same. ``min_members`` and ``random_rollout`` without a penalty call the
+kernel on one member's slice (:meth:`qmax.learned.Ensemble.member`); with a penalty (which needs
+every member's output) on all members with ``sel`` the member. A module with ``spread`` keeps
+every member's output for ``sel`` and ``u``; without, only their sum.
+
+``episodes(flat, shift, scale, w0, b0, .., [tw0, .., t_std,] s_0, steps)`` takes the same steps
+of the ensemble mean (the same lines; no reward) from each start state for up to ``steps``
+steps and returns ``lengths`` (int64: the step ``t`` at which ``s_t`` is terminal, the terminal
+step included; ``steps`` if none) and ``terminated`` (bool), as
+:func:`qmax.evaluate.episode_lengths` on the ensemble mean does. Over thousands of steps an
+episode may part from torch's by rounding (a near-tie action, a state at a bound, a classifier
+logit near 0).
 
 Rows go through in blocks of :data:`BLOCK`: all live rows of a block take one step together, so
 each member layer is one matrix product (``np.dot``: BLAS ``sgemm``) over the block's live rows;
 a row that terminates leaves the block (the live rows are compacted, in order). The float32
 products are BLAS's, so the values agree with torch's to rounding (another summation order),
-not bit for bit. The kernel is generated per shape (Q-network, member layers and activation)
-and cached on disk like :mod:`qmax.kernels`' (:func:`qmax.kernels._generated`).
+not bit for bit. The kernel is generated per shape (Q-network, member layers and activation,
+the reward's and termination's sources, the classifier's layers) and cached on disk like :mod:`qmax.kernels`' (:func:`qmax.kernels._generated`).
 
 The products run on SciPy's BLAS with torch's thread count (``threads``; :func:`_blas_threads`):
 OpenBLAS rounds differently on another thread count, so the same config gives the same numbers,
