@@ -409,6 +409,7 @@ def bench_env(env_name: str, quick: bool) -> dict:
 
 
 # -- the new paths: torch against compiled, whole iterations ---------------------------------------
+LEARNED_PATH = ("dynamics=learned", "dynamics.members=5", "dynamics.max_epochs=15")
 PATHS = {  # name -> overrides of a small cart-pole (or other env) experiment
     "paper settings (action-input head)": (),
     "targets.actions=all": ("targets.actions=all",),
@@ -422,11 +423,14 @@ PATHS = {  # name -> overrides of a small cart-pole (or other env) experiment
     "fqi double + clip + delayed": ("mode=fqi", "fqi.double=true", "fqi.clip=true",
                                     "fqi.target_every=2"),
     "fqi cql_alpha=1": ("mode=fqi", "fqi.cql_alpha=1.0"),
-    # the learned ensemble in its default use (members_use=mean, pessimism=none, known reward
-    # and termination): its rollouts compiled (qmax.learned_kernels); its model_survival, K-step
-    # error checks and policy_value_true stay as they are (torch / the equations' kernels)
-    "learned (5 members, mean)": ("dynamics=learned", "dynamics.members=5",
-                                  "dynamics.max_epochs=15"),
+    # the learned ensemble (qmax.learned_kernels: rollouts and model_survival compiled); its
+    # K-step error checks stay torch, policy_value_true runs on the equations' kernels
+    "learned (5 members, mean)": LEARNED_PATH,
+    "learned, one member per rollout": (*LEARNED_PATH, "dynamics.members_use=random_rollout"),
+    "learned, pessimism=penalty": (*LEARNED_PATH, "dynamics.pessimism=penalty"),
+    "learned, pessimism=min_members": (*LEARNED_PATH, "dynamics.pessimism=min_members"),
+    "learned reward and termination": (*LEARNED_PATH, "dynamics.reward=learned",
+                                       "dynamics.termination=learned"),
 }  # fmt: skip
 PATH_WORKLOAD = (  # small enough for the torch path, the same for both backends
     "dataset.size=5000", "rollout.horizon=200", "eval.episodes=200", "eval.steps=1000",
@@ -478,7 +482,53 @@ def bench_paths() -> list[dict]:
               f"iteration 0's target mean within {agree:.1e} (relative)")  # fmt: skip
         rows.append({"path": name, "overrides": list(overrides), **{f"{k}_s": v for k, v in secs.items()},
                      "ratio": ratio, "target_mean_rel_diff_it0": agree})  # fmt: skip
+    rows.append({"learned_state_step": learned_state_step_costs()})
     return rows
+
+
+GFLOPS_FLOOR = 63.0  # float32 GFLOP/s of one AVX2 core at MKL-like throughput: the cost floor
+
+
+def learned_state_step_costs(rows: int = 19_000, horizon: int = 100) -> list[dict]:
+    """CPU microseconds per state-step of the learned rollouts, compiled and torch, for the
+    mean of 5 members and for one member (cart-pole's 5-64-64-4 SiLU members, 20k rows, a
+    balancing policy, ``rows`` start states x ``horizon`` steps), beside the floor: the
+    members' and the Q-network's multiply-adds at :data:`GFLOPS_FLOOR`."""
+    import tempfile
+
+    from qmax import learned
+    from qmax.backends import rollout_values as values
+    from qmax.evaluate import episode_lengths
+
+    w = workload("cartpole", False)
+    env, data, net = setup(w)
+    c = compose_typed(["dynamics=learned"])
+    model = learned.build(data, c.dynamics, tempfile.mkdtemp(), torch.Generator(), env)
+    s_0 = data.s_tp1[~data.terminal_t][:rows]
+    print(f"\nlearned rollouts per state-step ({len(s_0)} rows x K = {horizon}, a balancing "
+          f"policy, one thread), against the floor (multiply-adds at {GFLOPS_FLOOR:.0f} GFLOP/s)")  # fmt: skip
+    print(
+        f"{'ensemble':22s} {'compiled us':>12s} {'torch us':>9s} {'torch/comp':>11s} {'floor us':>9s}"
+    )
+    out = []
+    for members in (5, 1):
+        ens = model.ens if members == 5 else model.ens.member(0)
+        m = learned.LearnedModel(ens, model.use, env, reward="known", generator=torch.Generator())
+        steps = float(episode_lengths(net.greedy, m.mean, s_0, horizon)[0].sum())
+        values(m, net, s_0[:2], 2, 0.99, "numba")  # compile
+        _, t_c = timed(lambda m=m: values(m, net, s_0, horizon, 0.99, "numba"))
+        _, t_t = timed(lambda m=m: values(m, net, s_0, horizon, 0.99, "torch"))
+        sizes = (ens.weights[0].shape[1], *(x.shape[2] for x in ens.weights))
+        q = env.n_actions * ((env.state_dim + 1) * 64 + 64)  # the greedy pass, every action
+        flop = 2 * (members * sum(a * b for a, b in zip(sizes[:-1], sizes[1:], strict=True)) + q)
+        floor = flop / (GFLOPS_FLOOR * 1e3)  # us
+        c_us, t_us = t_c / steps * 1e6, t_t / steps * 1e6
+        name = f"mean of {members} members" if members > 1 else "one member"
+        print(f"{name:22s} {c_us:12.3f} {t_us:9.3f} {t_us / c_us:10.1f}x {floor:9.3f}"
+              f"   ({flop / 1e3:.1f} kFLOP per state-step)")  # fmt: skip
+        out.append({"members": members, "compiled_us": c_us, "torch_us": t_us, "floor_us": floor,
+                    "kflop": flop / 1e3, "state_steps": steps})  # fmt: skip
+    return out
 
 
 # -- scaling: seconds per iteration and peak memory against data size and horizon ----------------
