@@ -545,3 +545,29 @@ def test_the_loop_logs_model_survival_on_the_compiled_path(small_data, monkeypat
     results = loop.run_loop(small_data, settings, env=ENV, model=model)
     assert len(calls) == len(results) and set(calls) == {settings.eval.steps}
     assert all(0.0 <= r.metrics["model_survival"] <= 1.0 for r in results)
+
+
+def test_threads_share_out_blocks_with_the_same_numbers(learned_rt, small_data):
+    """``threads`` > 1: the rows go in whole blocks to as many threads, each product on one
+    BLAS thread, so the values, early stops and episodes equal one thread's bit for bit."""
+    model = models("learned", None, learned_rt, MEAN)
+    net = balancing_net()
+    s_0 = torch.cat([start_states(small_data)] * 2)  # 1,600 rows: 4 blocks (a part of 64 rows)
+    floor = backends.rollout_values(model, net, s_0, HORIZON, GAMMA, "numba") + 0.5
+    before = torch.get_num_threads()
+    runs = []
+    try:
+        for threads in (1, 2, 3):
+            torch.set_num_threads(threads)
+            runs.append((
+                backends.rollout_values(model, net, s_0, HORIZON, GAMMA, "numba"),
+                backends.rollout_values(model, net, s_0, HORIZON, GAMMA, "numba", floor),
+                backends.episodes(model, net, s_0, 200, "numba"),
+            ))  # fmt: skip
+    finally:
+        torch.set_num_threads(before)
+    one = runs[0]
+    assert 0 < int(torch.isinf(one[1]).sum()) < len(s_0)
+    for other in runs[1:]:
+        assert torch.equal(other[0], one[0]) and torch.equal(other[1], one[1])
+        assert torch.equal(other[2][0], one[2][0]) and torch.equal(other[2][1], one[2][1])

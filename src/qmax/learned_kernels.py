@@ -50,10 +50,12 @@ products are BLAS's, so the values agree with torch's to rounding (another summa
 not bit for bit. The kernel is generated per shape (Q-network, member layers and activation,
 the reward's and termination's sources, the classifier's layers) and cached on disk like :mod:`qmax.kernels`' (:func:`qmax.kernels._generated`).
 
-The products run on SciPy's BLAS with torch's thread count (``threads``; :func:`_blas_threads`):
-OpenBLAS rounds differently on another thread count, so the same config gives the same numbers,
-another ``threads`` another rounding. A row's value may also move to rounding with the rows that
-share its block (BLAS blocks a short matrix differently), as torch's batched products do.
+The products run on SciPy's BLAS on one thread (:func:`_blas_threads`; OpenBLAS rounds
+differently on another thread count). With ``threads`` > 1 (torch's thread count) the rows go in
+ranges of whole blocks to as many threads (:func:`_call`): every block is the one of a single
+call, so the numbers are the same on any thread count. A row's value may move to rounding with
+the rows that share its block (BLAS blocks a short matrix differently), as torch's batched
+products do.
 
 SiLU is ``z / (1 + exp(-z))`` in float32 (torch's formula) with a vectorisable ``exp``
 (:func:`exp32`; ``math.exp`` is a scalar libm call here: no SVML), about 1 ulp from torch's.
@@ -61,6 +63,7 @@ SiLU is ``z / (1 + exp(-z))`` in float32 (torch's formula) with a vectorisable `
 
 from __future__ import annotations
 
+import concurrent.futures
 import contextlib
 import functools
 import importlib.util
@@ -469,12 +472,13 @@ def _blas_controller():
 
 
 def _blas_threads():
-    """SciPy's OpenBLAS starts one thread per core: the kernel's products run on as many
-    threads as torch's (``threads``, one in the benchmarks), not on every core."""
+    """SciPy's OpenBLAS starts one thread per core: the kernel's products run on one (the
+    threads, if any, share out the blocks instead; OpenBLAS rounds differently on another
+    thread count)."""
     controller = _blas_controller()
     if controller is None:
         return contextlib.nullcontext()
-    return controller.limit(limits=torch.get_num_threads(), user_api="blas")
+    return controller.limit(limits=1, user_api="blas")
 
 
 def _member_arrays(ens) -> list[np.ndarray]:
@@ -520,16 +524,32 @@ class KernelModel:
         return out
 
 
-def _call(kernel: str, model: KernelModel, spread: bool, env: Env, net: QNetwork, s_0, *args):
-    """Kernel ``kernel`` of ``for_env`` for ``net`` and ``model`` on the states ``s_0`` (N, d)
-    and its trailing ``args``, on torch's BLAS thread count."""
+def _parts(n: int, threads: int) -> list[slice]:
+    """``n`` rows as at most ``threads`` contiguous ranges cut at multiples of :data:`BLOCK`:
+    every block, and so every row's numbers, is the same as in one call."""
+    blocks = -(-n // BLOCK)
+    k = max(1, min(threads, blocks))
+    per = -(-blocks // k) * BLOCK
+    return [slice(i, min(n, i + per)) for i in range(0, n, per)] if n else [slice(0, 0)]
+
+
+def _call(kernel: str, model: KernelModel, spread: bool, env: Env, net: QNetwork, s_0, args):
+    """Kernel ``kernel`` of ``for_env`` for ``net`` and ``model`` on the states ``s_0`` (N, d);
+    ``args(rows)`` gives its trailing arguments for a range of rows. With torch's ``threads`` > 1
+    the rows go in that many ranges of whole blocks to as many threads (the kernels release the
+    GIL), each product on one BLAS thread: the same numbers on any thread count."""
     _, _, q_act, q_n_h, q_head = kernels._shape(net)
     module = for_env(env, q_act, q_n_h, q_head, net.normalizer is None, model.spec(spread))
+    fn = getattr(module, kernel)
     s = np.ascontiguousarray(s_0.numpy(), dtype=np.float64)
+    lead = (net.flat.numpy(), *kernels._input_map(net), *model.arrays())
+    parts = _parts(s.shape[0], torch.get_num_threads())
     with _blas_threads():
-        return getattr(module, kernel)(
-            net.flat.numpy(), *kernels._input_map(net), *model.arrays(), s, *args
-        )
+        if len(parts) == 1:
+            return fn(*lead, s, *args(parts[0]))
+        with concurrent.futures.ThreadPoolExecutor(len(parts)) as pool:
+            done = list(pool.map(lambda rows: fn(*lead, s[rows], *args(rows)), parts))
+    return tuple(np.concatenate(piece) for piece in zip(*done, strict=True))
 
 
 NO_CLIP = 1e300  # r_lo, r_hi without a reward range (fast-math: the kernel's numbers stay finite)
@@ -570,10 +590,12 @@ def rollout_values(
     # is not, termination may end the sum at once: at most 0
     bound = max(reward_max, 0.0) if use_floor else 0.0
     sel = -1 if member is None else int(member)
-    out, stopped = _call(
-        "rollout", model, spread, env, net, s_0,
-        horizon, gamma, sel, float(penalty), float(r_lo), float(r_hi), low, bound, use_floor,
-    )  # fmt: skip
+
+    def args(rows: slice) -> tuple:
+        return (horizon, gamma, sel, float(penalty), float(r_lo), float(r_hi), low[rows], bound,
+                use_floor)  # fmt: skip
+
+    out, stopped = _call("rollout", model, spread, env, net, s_0, args)
     out[stopped] = -np.inf
     return torch.from_numpy(out)
 
@@ -585,5 +607,5 @@ def episode_lengths(
     ``steps`` steps: each one's length, the terminal step included (``steps`` if it never
     terminated), and whether it terminated, (E,) int64 and (E,) bool, as
     :func:`qmax.evaluate.episode_lengths` on the mean (the module docstring)."""
-    lengths, terminated = _call("episodes", model, False, env, net, starts, steps)
+    lengths, terminated = _call("episodes", model, False, env, net, starts, lambda rows: (steps,))
     return torch.from_numpy(lengths), torch.from_numpy(terminated)
