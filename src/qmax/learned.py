@@ -480,7 +480,8 @@ class StepModel:
     from ``generator`` at every call) or a member index. A learned reward is clipped to
     ``reward_range`` (None: not clipped). ``penalty`` ``c >= 0``: the reward is ``r - c u`` with
     the members' disagreement ``u = mean_j std_e(z_e,j)`` (needs all members; computed only
-    then). Rows go through in chunks of :data:`CHUNK` (the same numbers, less memory traffic).
+    then). Rows go through in chunks of :data:`CHUNK` (less memory traffic; a row in a small
+    chunk may round otherwise, as in a small batch).
     """
 
     def __init__(
@@ -509,8 +510,8 @@ class StepModel:
             draws = torch.randint(self.ens.members, (n,), generator=self.generator)
         if n <= CHUNK:
             return self._rows(s_t, a_t, draws)
-        # rows in chunks that stay in cache (each row's numbers are the same: the products are
-        # row by row, the rest element-wise); measured ~1.9x faster on 19k rows than one pass
+        # rows in chunks that stay in cache: measured ~1.9x faster on 19k rows than one pass; a
+        # row's numbers are one pass's but where BLAS rounds a small chunk's products otherwise
         parts = [
             self._rows(s_t[i : i + CHUNK], a_t[i : i + CHUNK],
                        None if draws is None else draws[i : i + CHUNK])
