@@ -1,14 +1,18 @@
 # Two entry points: `make run` (the main job on the embedded defaults) and `make test`.
 # Each creates the project's .venv on first use (and again when pyproject.toml changes).
+# `make test` leaves out the tests marked long (a Ray head, a Slurm cluster, an MLflow server, the
+# paper-sized pinned run: minutes each); `make test-long` runs just those (.ci/run runs both).
 # Also: `make test-fast` (the tests not marked slow, for the edit-test loop), `make docs` (the
 # documentation site, built --strict into site/), `make ui` (the MLflow UI on the project's store).
 PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
-# the suite on every core, a test file per worker (its module fixtures run once); PYTEST_ARGS= for one process
-PYTEST_ARGS ?= -n auto --dist loadfile
+# the suite on every core, a test file per worker (its module fixtures run once), the files in
+# tests/conftest.py's order (the longest first, so the workers finish together: xdist's own
+# reorder is by the number of tests); PYTEST_ARGS= for one process
+PYTEST_ARGS ?= -n auto --dist loadfile --no-loadscope-reorder
 
-.PHONY: run test test-fast lint docs ui bench clean-venv
+.PHONY: run test test-long test-fast lint docs ui bench clean-venv
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -19,7 +23,11 @@ run: $(VENV)/.installed
 	$(PY) src/main.py $(ARGS)
 
 test: $(VENV)/.installed
-	$(PY) -m pytest $(PYTEST_ARGS) $(ARGS)
+	$(PY) -m pytest $(PYTEST_ARGS) -m "not long" $(ARGS)
+
+# the tests marked long (CI runs them after `make test`)
+test-long: $(VENV)/.installed
+	$(PY) -m pytest $(PYTEST_ARGS) -m long $(ARGS)
 
 # the tests not marked slow (no multirun subprocesses, clusters or servers): about a minute
 test-fast: $(VENV)/.installed

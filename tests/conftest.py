@@ -14,6 +14,24 @@ from qmax.config import QmaxConfig, typed
 ROOT = Path(__file__).resolve().parents[1]
 CONF = ROOT / "conf"
 
+# The test files that take longest, longest first (measured on a fresh clone, cold kernel caches:
+# their subprocesses, stores and compiled kernels). `make test` distributes whole files
+# (--dist loadfile) in collection order (--no-loadscope-reorder), each worker taking the next file
+# when it is done, so these go first and the many short files fill in at the end: the workers
+# finish together. A file not listed keeps its place after them; a wrong order only costs time.
+LONGEST_FIRST = (
+    "test_reliability.py", "test_sweep.py", "test_analysis.py", "test_registry.py",
+    "test_export.py", "test_kernels.py", "test_per_action.py", "test_learned_kernels.py",
+    "test_learned.py", "test_average.py", "test_loop.py", "test_normalize.py",
+)  # fmt: skip
+
+
+def pytest_collection_modifyitems(items):
+    """The files of :data:`LONGEST_FIRST` first, in that order (a stable sort: within a file, and
+    among the other files, the order stays the collection's)."""
+    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))
+
 
 @pytest.fixture(autouse=True, scope="session")
 def _one_torch_thread():

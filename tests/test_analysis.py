@@ -18,6 +18,7 @@ from mlflow.tracking import MlflowClient
 
 from qmax import analysis
 from qmax.analysis.figures import _action_style
+from small_runs import small_run
 
 ROOT = Path(__file__).resolve().parents[1]
 EXPERIMENT = "qmax-cartpole"
@@ -27,16 +28,30 @@ pytestmark = pytest.mark.slow
 
 
 def _sweep(tmp: Path, *overrides: str) -> tuple[str, str]:
-    """A real multirun of src/main.py into ``tmp``; returns (tracking URI, sweep dir)."""
+    """A real multirun of src/main.py into ``tmp``; returns (tracking URI, sweep dir). The basic
+    launcher (its jobs one after another in this one process): the joblib launcher's worker
+    would import torch and MLflow a second time, and the launcher is not what is tested here."""
     uri = f"sqlite:///{tmp}/mlflow.db"
     sweep = tmp / "sweep"
     proc = subprocess.run(
         [sys.executable, str(ROOT / "src" / "main.py"), "-m", "experiment=smoke", *overrides,
-         f"tracking.uri={uri}", f"hydra.sweep.dir={sweep}", f"dataset.cache_dir={tmp}/cache"],
+         "hydra/launcher=basic", f"tracking.uri={uri}", f"hydra.sweep.dir={sweep}",
+         f"dataset.cache_dir={tmp}/cache"],
         cwd=ROOT, capture_output=True, text=True, timeout=180,
     )  # fmt: skip
     assert proc.returncode == 0, proc.stderr[-3000:]
     return uri, str(sweep.resolve())
+
+
+def _runs(tmp: Path, *jobs: tuple[str, ...]) -> tuple[str, str]:
+    """``jobs`` (each its overrides of ``experiment=smoke``) run by ``qmax.runner`` in this process
+    as one sweep's Hydra jobs (``tests/small_runs.py``), into the store and sweep folder of
+    :func:`_sweep`: for the tests of the analysis's rules, without a subprocess's start-up (the
+    store fixture's sweep is the real multirun). Returns (tracking URI, sweep dir)."""
+    uri = f"sqlite:///{tmp}/mlflow.db"
+    for num, job in enumerate(jobs):
+        small_run(uri, tmp, *job, job=num)
+    return uri, str(tmp / "sweep")
 
 
 def _analyze(*args: str) -> subprocess.CompletedProcess:
@@ -238,7 +253,9 @@ def test_missing_metric_names_metric_and_run(store, tmp_path):
 
 
 def test_mixed_settings_refused_unless_grouped(tmp_path):
-    uri, sweep = _sweep(tmp_path, "mode=max", "seed=0", "rollout.horizon=10,30", "iterations=2")
+    uri, sweep = _runs(
+        tmp_path, *[("mode=max", f"rollout.horizon={h}", "iterations=2") for h in (10, 30)]
+    )
     with pytest.raises(analysis.MixedSettingsError) as err:
         analysis.load_runs(uri, EXPERIMENT)
     msg = str(err.value)
@@ -429,9 +446,11 @@ def test_default_experiment_plain_and_interpolated(tmp_path):
 
 
 def test_group_by_variant_allows_the_settings_each_variant_fixes(tmp_path):
-    uri, sweep = _sweep(tmp_path, "mode=max", "seed=0", "variant=short", "rollout.horizon=10",
-                        "iterations=2")  # fmt: skip
-    _sweep(tmp_path, "mode=max", "seed=0", "variant=long", "rollout.horizon=30", "iterations=2")
+    uri, sweep = _runs(
+        tmp_path,
+        ("mode=max", "variant=short", "rollout.horizon=10", "iterations=2"),
+        ("mode=max", "variant=long", "rollout.horizon=30", "iterations=2"),
+    )
     client = analysis.open_store(uri)
     runs = client.search_runs([client.get_experiment_by_name(EXPERIMENT).experiment_id])
     assert sorted(r.data.tags["variant"] for r in runs) == ["long", "short"]
@@ -441,7 +460,7 @@ def test_group_by_variant_allows_the_settings_each_variant_fixes(tmp_path):
     report = analysis.write_report(client, sel, tmp_path / "report")
     assert sorted(report.selection["variant"]) == ["long", "short"]
     # A setting that varies within a variant is still refused, named.
-    _sweep(tmp_path, "mode=max", "seed=0", "variant=short", "rollout.horizon=20", "iterations=2")
+    _runs(tmp_path, ("mode=max", "variant=short", "rollout.horizon=20", "iterations=2"))
     with pytest.raises(analysis.MixedSettingsError, match="rollout.horizon"):
         analysis.select_runs(client, uri, EXPERIMENT, sweep, group_by=["variant"])
 

@@ -74,6 +74,7 @@ def paper_data(tmp_path_factory):
 
 
 @pytest.mark.slow
+@pytest.mark.long
 @pytest.mark.parametrize("mode", ["baseline", "fqi", "max"])
 def test_paper_settings_reproduce_the_pinned_numbers(paper_data, mode):
     env = envs.get("cartpole")

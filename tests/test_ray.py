@@ -27,7 +27,7 @@ import pytest
 
 from test_sweep import SMOKE, Store, finish, start, uri_of, without_time
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.long]  # a Ray cluster: `make test-long`
 
 RAY_CLI = Path(sys.executable).with_name("ray")  # the venv's `ray`: its workers use this Python
 GRID = [*SMOKE, "seed=0,1"]

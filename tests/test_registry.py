@@ -258,6 +258,7 @@ def mlflow_server(tmp: Path):
         log.close()
 
 
+@pytest.mark.long  # an `mlflow server` started for it: `make test-long`
 def test_registry_on_an_mlflow_server(tmp_path):
     with mlflow_server(tmp_path) as uri:
         run_ids = _sweep(uri, tmp_path)

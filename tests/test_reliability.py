@@ -151,7 +151,7 @@ def test_a_relaunched_sweep_analyses_whole(tmp_path):
     """A sweep relaunched into a new folder skips its FINISHED runs; the analysis of the new
     sweep still sees all of them (tag also_sweep_<hash>), and the old sweep keeps them."""
     base = [
-        "-m", *SMOKE, "seed=0,1", f"tracking.uri={uri_of(tmp_path)}",
+        "-m", *SMOKE, "seed=0,1", "hydra/launcher=basic", f"tracking.uri={uri_of(tmp_path)}",
         "tracking.experiment=relaunch", f"dataset.cache_dir={tmp_path / 'cache'}",
     ]  # fmt: skip
     rc, out = main([*base, f"hydra.sweep.dir={tmp_path / 'first'}"])

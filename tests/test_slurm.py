@@ -20,7 +20,7 @@ import pytest
 
 from test_sweep import CORE, ROOT, Store, finish, start, uri_of, without_time
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.long]  # a Slurm cluster: `make test-long`
 
 SCRIPT = ROOT / "scripts" / "slurm_cluster.sh"
 PARTITION = "debug"

@@ -91,9 +91,12 @@ def main(args: list[str], **extra_env: str) -> tuple[int, str]:
 
 
 def sweep_args(folder: Path, experiment: str, *overrides: str) -> list[str]:
-    """A multirun into the store in ``folder``, MLflow experiment ``experiment``."""
+    """A multirun into the store in ``folder``, MLflow experiment ``experiment``; the basic
+    launcher (its jobs one after another in the one process: a joblib worker would import torch
+    and MLflow again; the launchers themselves are the ``sweeps`` fixture's)."""
     return [
-        "-m", *overrides, f"tracking.uri={uri_of(folder)}", f"tracking.experiment={experiment}",
+        "-m", *overrides, "hydra/launcher=basic", f"tracking.uri={uri_of(folder)}",
+        f"tracking.experiment={experiment}",
         f"hydra.sweep.dir={folder / experiment}", f"dataset.cache_dir={folder / 'cache'}",
     ]  # fmt: skip
 
@@ -346,8 +349,8 @@ def test_relaunching_a_finished_sweep_skips_every_job(sweeps):
     before = {r.info.run_id for r in store.runs()}
     rc, out = main(
         [
-            "-m", *SMOKE, "mode=baseline,max", "seed=0,1", f"tracking.uri={uri_of(sweeps.store)}",
-            "tracking.experiment=qmax-basic", f"dataset.cache_dir={sweeps.cache}",
+            "-m", *SMOKE, "mode=baseline,max", "seed=0,1", "hydra/launcher=basic",
+            f"tracking.uri={uri_of(sweeps.store)}", "tracking.experiment=qmax-basic", f"dataset.cache_dir={sweeps.cache}",
             f"hydra.sweep.dir={sweeps.store / 'relaunch'}",
         ]
     )  # fmt: skip
