@@ -19,9 +19,12 @@ CONF = ROOT / "conf"
 # (--dist loadfile) in collection order (--no-loadscope-reorder), each worker taking the next file
 # when it is done, so these go first and the many short files fill in at the end: the workers
 # finish together. A file not listed keeps its place after them; a wrong order only costs time.
+# test_kernels.py is first although shorter: it compiles each env's kernels of the paper's
+# network into the shared disk cache (`qmax.kernels.kernel_dir`), so that test_sweep.py (with two
+# workers, next on the same one) sweeps acrobot and mountain car in subprocesses on warm kernels.
 LONGEST_FIRST = (
-    "test_reliability.py", "test_sweep.py", "test_analysis.py", "test_registry.py",
-    "test_export.py", "test_kernels.py", "test_per_action.py", "test_learned_kernels.py",
+    "test_kernels.py", "test_reliability.py", "test_sweep.py", "test_analysis.py",
+    "test_registry.py", "test_export.py", "test_per_action.py", "test_learned_kernels.py",
     "test_learned.py", "test_average.py", "test_loop.py", "test_normalize.py",
 )  # fmt: skip
 
