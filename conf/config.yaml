@@ -22,6 +22,9 @@ iterations: 100  # Q-iterations; policies pi_0 .. pi_{iterations-1} are evaluate
 resume: auto  # auto: skip a FINISHED run of the same config, continue an interrupted one, refuse one RUNNING under another launch's live lease; wait: as auto, but wait for that launch to end; never: always a new run
 backend: numba  # numba: compiled kernels for the fit, rollouts and evaluation of a 1-hidden-layer network on the environment's equations (torch elsewhere); torch: plain tensor ops throughout
 targets:
+  max: pointwise  # mode=max only: how the iterations' rollout values v_j combine into m_i (y_i = r + gamma m_i). pointwise: m_i = max_{j<=i} v_j (Eq. 6, the paper); best_policy: m_i = v_b of the best policy so far by policy_value (b = argmax_{j<=i}, ties to the earliest); window: m_i = max of v_j over the last targets.window iterations; decayed: m_i = v_i + targets.decay * max(m_{i-1} - v_i, 0)
+  window: 10  # targets.max=window: iterations the point-wise max looks back over (n >= iterations: the paper's max)
+  decay: 0.8  # targets.max=decayed: the share of the running max's excess over v_i kept per iteration (0: baseline targets; the excess halves every log(0.5)/log(decay) iterations)
   actions: data  # data: one target per logged transition (the paper); all: a target for every action of every dataset state, the other actions' next states from the model (DESIGN 6.1; A x the rollouts)
 fqi:  # remedies of the bootstrapped targets (mode=fqi only; these values are plain fqi). Q^- bootstraps.
   double: false  # clipped double Q: two networks Q^A, Q^B (own init, same split, both fitted to y); y = r + gamma min_k Q^-_k(s', argmax_a Q^-_A(s', a)); pi = greedy(Q^A)
@@ -29,6 +32,9 @@ fqi:  # remedies of the bootstrapped targets (mode=fqi only; these values are pl
   target_every: 1  # Q^- (a target network) is refreshed to Q_i every this many iterations (1: Q^- = Q_i, plain fqi)
   cql_alpha: 0.0  # discrete CQL: the fit's loss adds alpha * mean_t (logsumexp_a Q(s_t, a) - Q(s_t, a_t)) (torch path)
   running_max: false  # point-wise max of the bootstrapped targets over the iterations: y_i = max(y_{i-1}, y)
+policy:  # the acting policy pi_i: its rollouts, evaluation and checkpoints
+  distill: false  # false: pi_i = greedy(Q_i) (the paper); true: a classifier of Q's shape (its outputs as logits), fitted by cross-entropy to argmax_a y_{i-1}(s, a) on the fit's split (needs targets.actions=all; rollouts and evaluation through the same kernels: pi_i = argmax of its outputs)
+  patience: 10  # policy.distill=true: the classifier's early stopping on the validation cross-entropy (batch size, Adam and epoch cap: the fit's)
 variant: null  # a study's name for this run's settings (param and tag `variant`; analyse with --group-by variant)
 threads: 1  # torch intra-op threads per job (1: the tiny network gains nothing from more; run jobs in parallel instead)
 hydra:

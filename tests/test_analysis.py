@@ -463,6 +463,7 @@ def test_reliability_counts_working_policies_by_hand():
     rel = analysis.reliability(table, sel)
     (row,) = rel.to_dict("records")
     assert row["runs"] == 2 and row["selected_works"] == 1 and row["best_works"] == 1
+    assert row["final_works"] == 0  # the final iterations: 0.5 and 0.0
     assert row["iterations_working_mean"] == pytest.approx((2 / 4 + 0 / 4) / 2)
     assert row["final_gap_mean"] == pytest.approx(8.0)  # target - value at iteration 3: 5 + 3
     assert row["selected_success_mean"] == pytest.approx(0.5)

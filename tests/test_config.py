@@ -104,7 +104,9 @@ def test_defaults_are_the_papers_experiment_in_max_mode(hydra_conf):
         "hidden": [64], "activation": "relu", "head": "action_input", "normalize": False,
         "average": 1,
     }  # fmt: skip
-    assert c["targets"] == {"actions": "data"} and c["variant"] is None
+    assert c["targets"]["actions"] == "data" and c["targets"]["max"] == "pointwise"
+    assert c["policy"]["distill"] is False and c["eval"]["select_horizon"] is None
+    assert c["variant"] is None
     assert c["optimizer"]["lr"] == 0.01
     assert c["fit"] == {
         "batch_size": 100,

@@ -8,3 +8,4 @@ seed: null  # unused
 probe_points: 10000  # Figure 1: states along the env's probe variable
 probe_all: false  # false: baseline mode computes the probe's targets (2 x probe_points rollouts) only at the 4 iterations Figure 1 draws by default (max mode needs every iteration for its running max; fqi's cost nothing); true: at every iteration
 survival: null  # model_survival (the greedy policy on the rollout model from the data's episode starts, 5000 steps): null: only with dynamics=learned or without a simulator (under the true equations it is this evaluation again from other starts, and costs as much); true / false: always / never
+select_horizon: null  # policy_value_select: the mean rollout value of pi_i from the data's episode starts at this horizon (e.g. eval.steps, so the selection looks as far as success does; analyze.py --select-by policy_value_select); null: not logged (policy_value's rollout horizon is the selection's)

@@ -24,6 +24,9 @@ HEADS = (ACTION_INPUT, PER_ACTION)  # network.head: [s, a] -> Q(s, a), or s -> Q
 BACKENDS = ("torch", "numba")  # plain tensor ops, or compiled kernels where they apply
 RESUME = ("auto", "wait", "never")
 TARGET_ACTIONS = ("data", "all")  # targets for the logged action only, or for every action
+# targets.max: how max mode combines the iterations' rollout values (qmax.targets): the paper's
+# point-wise max, the best policy's values, the max over a window, a decayed max
+MAX_RULES = ("pointwise", "best_policy", "window", "decayed")
 DATASETS = ("random_policy", "file", "minari")
 # dynamics=learned (qmax.learned)
 MODEL_ACTIVATIONS = ("relu", "tanh", "silu")
@@ -33,7 +36,8 @@ MEMBERS_USE = ("mean", "random_step", "random_rollout")
 PESSIMISM = ("none", "min_members", "penalty")
 
 # -- what a run writes and the analysis reads --------------------------------------------------
-SELECT_BY = ("policy_value", "model_survival")  # the offline metrics a selection may maximise
+# the offline metrics a selection may maximise
+SELECT_BY = ("policy_value", "model_survival", "policy_value_select")
 CHECKPOINT = "checkpoints/q_iter_{:03d}.pt"  # Q_i's state_dict, one per iteration
 PROBE = "probe/probe_iter_{:03d}.npz"  # Figure 1's targets of iteration i
 PROBE_GRID = "probe/grid.npz"  # the probed values, variable and actions

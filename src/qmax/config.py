@@ -36,6 +36,7 @@ ModelReward = _choices("ModelReward", choices.MODEL_REWARDS)
 MembersUse = _choices("MembersUse", choices.MEMBERS_USE)
 Pessimism = _choices("Pessimism", choices.PESSIMISM)
 TargetActions = _choices("TargetActions", choices.TARGET_ACTIONS)
+MaxRule = _choices("MaxRule", choices.MAX_RULES)
 ModelTermination = _choices("ModelTermination", choices.MODEL_TERMINATIONS)
 DatasetName = _choices("DatasetName", choices.DATASETS)
 
@@ -112,6 +113,8 @@ class EvalConfig:
     # model_survival: None (auto) only where it is more than the evaluation again
     # (qmax.loop.settings.survival_logged); true / false: always / never
     survival: bool | None = None
+    # policy_value_select: the episode starts' rollout value at this horizon (None: not logged)
+    select_horizon: int | None = None
 
 
 @dataclass
@@ -128,6 +131,15 @@ class DatasetConfig:
 @dataclass
 class TargetsConfig:
     actions: TargetActions = MISSING  # type: ignore[valid-type]
+    max: MaxRule = MISSING  # type: ignore[valid-type]
+    window: int = MISSING  # targets.max=window only
+    decay: float = MISSING  # targets.max=decayed only
+
+
+@dataclass
+class PolicyConfig:
+    distill: bool = MISSING
+    patience: int = MISSING  # policy.distill=true only
 
 
 @dataclass
@@ -159,6 +171,7 @@ class QmaxConfig:
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
     fqi: FqiConfig = field(default_factory=FqiConfig)
     targets: TargetsConfig = field(default_factory=TargetsConfig)
+    policy: PolicyConfig = field(default_factory=PolicyConfig)
     variant: str | None = None
     seed: int = MISSING
     iterations: int = MISSING
@@ -229,6 +242,10 @@ _RULES: list[tuple[str, Any, str]] = [
     ("tracking.experiment", lambda v: bool(v), "a non-empty name"),
     ("fqi.target_every", lambda v: v >= 1, "an integer >= 1"),
     ("fqi.cql_alpha", lambda v: v >= 0, "a number >= 0"),
+    ("targets.window", lambda v: v >= 1, "an integer >= 1"),
+    ("targets.decay", lambda v: 0 <= v < 1, "a number in [0, 1)"),
+    ("policy.patience", lambda v: v >= 1, "an integer >= 1"),
+    ("eval.select_horizon", lambda v: v is None or v >= 1, "an integer >= 1 (or null)"),
 ]
 # The fqi remedies with the values that make them plain fqi: any other value needs mode=fqi.
 FQI_PLAIN = {
@@ -297,6 +314,7 @@ def validate(cfg: DictConfig) -> None:
             "network.average > 1 is invalid with mode=fqi: it averages the policy of the rollout "
             "modes (baseline, max); the fqi remedies are the fqi node's"
         )
+    problems += _policy_problems(cfg)
     problems += _data_problems(cfg)
     if OmegaConf.select(cfg, "dynamics.name") == "learned":
         for key, ok, allowed in _LEARNED_RULES:
@@ -305,6 +323,31 @@ def validate(cfg: DictConfig) -> None:
                 problems.append(f"{key}={value!r} is invalid: dynamics=learned needs {allowed}")
     if problems:
         raise ConfigError("invalid configuration:\n  " + "\n  ".join(problems))
+
+
+def _policy_problems(cfg: DictConfig) -> list[str]:
+    """The max-mode target rules and the distilled policy: where they apply."""
+    sel = lambda key: OmegaConf.select(cfg, key)  # noqa: E731
+    problems = []
+    rule = sel("targets.max")
+    if rule != "pointwise" and sel("mode") != "max":
+        problems.append(
+            f"targets.max={rule} is invalid with mode={sel('mode')}: the rules combine max mode's "
+            "rollout values (plain: pointwise)"
+        )
+    if sel("policy.distill"):
+        if sel("targets.actions") != "all":
+            problems.append(
+                "policy.distill=true is invalid with targets.actions="
+                f"{sel('targets.actions')}: the classifier learns argmax_a y(s, a), which needs "
+                "a target for every action (targets.actions=all)"
+            )
+        if sel("mode") == "fqi":
+            problems.append(
+                "policy.distill=true is invalid with mode=fqi: it is the acting policy of the "
+                "rollout modes (baseline, max); fqi bootstraps from Q itself"
+            )
+    return problems
 
 
 def _data_problems(cfg: DictConfig) -> list[str]:

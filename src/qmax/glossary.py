@@ -71,6 +71,26 @@ METRICS: dict[str, tuple[str, str]] = {
         "with `targets.actions=all`",
         "the mean target of the logged actions (`target_mean` is then over every action's)",
     ),
+    "policy_target_agreement": (
+        "with `policy.distill=true`",
+        "fraction of dataset states where the acting policy `pi_i` (the distilled classifier "
+        "`C_i`) picks `argmax_a y_{i-1}(s_t, a)`, the best action of the targets it was fitted to "
+        "(`target_greedy_agreement` is then `Q_i`'s)",
+    ),
+    "distill_train_loss": (
+        "with `policy.distill=true`",
+        "the classifier `C_i`'s cross-entropy `mean_t (logsumexp_a C_i(s_t, a) - "
+        "C_i(s_t, argmax_a y_{i-1}(s_t, a)))` on the fit's training states (nats)",
+    ),
+    "distill_val_loss": ("the same", "the same on the validation states"),
+    "distill_epochs": ("the same", "epochs the classifier's fit ran"),
+    "distill_best_epoch": ("the same", "the epoch whose parameters it kept (0: the starting ones)"),
+    "policy_value_select": (
+        "with `eval.select_horizon` set",
+        "`mean_s V_MB^{pi_i}(s)` at horizon `eval.select_horizon` over the dataset's episode "
+        "starts (the logged resets): an offline selection metric that can look as far ahead as "
+        "the success criterion (`analyze.py --select-by policy_value_select`)",
+    ),
     "fit_val_cql_gap": (
         "with `fqi.cql_alpha > 0`",
         "`mean_t (logsumexp_a Q_i(s_t, a) - Q_i(s_t, a_t))` on the validation part",
@@ -132,6 +152,8 @@ METRICS: dict[str, tuple[str, str]] = {
     "time_rollout_s": ("always", "wall seconds of iteration `i`'s rollouts (data and probe)"),
     "time_eval_s": ("with a simulator", "wall seconds of the evaluation"),
     "time_survival_s": ("with `model_survival`", "wall seconds of `model_survival`"),
+    "time_distill_s": ("with `policy.distill=true`", "wall seconds of the classifier's fit"),
+    "time_select_s": ("with `policy_value_select`", "wall seconds of `policy_value_select`"),
     "time_iteration_s": ("always", "wall seconds of the whole iteration"),
     "time_model_check_s": ("with `policy_value_true`", "wall seconds of the learned-model checks"),
 }

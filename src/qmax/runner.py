@@ -38,7 +38,7 @@ log = logging.getLogger(__name__)
 # code can change without invalidating finished runs.)
 NUMERICS_MODULES = (
     "envs", "data", "networks", "fit", "kernels", "rollout", "targets", "evaluate", "loop",
-    "backends", "learned", "learned_kernels", "optim", "activations",
+    "backends", "learned", "learned_kernels", "optim", "activations", "distill",
 )  # fmt: skip
 
 

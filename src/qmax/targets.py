@@ -8,6 +8,17 @@ For every transition ``(s_t, a_t, r_t, s_tp1, terminal_t)``, with ``v_i = V_MB^{
 
 and ``y_i = r_t`` for terminal transitions in every mode.
 
+Max mode's rules (``targets.max``) for ``m_i``, all point-wise, ``m_0 = v_0``:
+
+* ``pointwise`` (Eq. 6, the paper): ``m_i = max(m_{i-1}, v_i)`` (:func:`running_max`);
+* ``window``: ``m_i = max(v_{i-n+1}, ..., v_i)``, the last ``n`` iterations only
+  (:func:`window_max`; ``n >= i + 1``: the point-wise max, exactly);
+* ``decayed``: ``m_i = v_i + lambda max(m_{i-1} - v_i, 0)`` (:func:`decayed_max`): the excess of
+  the running max over the current policy's value shrinks by ``lambda`` per iteration unless a
+  policy earns it again (``lambda = 0``: baseline targets; ``lambda -> 1``: the point-wise max);
+* ``best_policy``: ``m_i = v_b`` with ``b`` the iteration of the highest ``policy_value`` so far
+  (ties to the earliest; :func:`best_policy_values`): one policy's own values.
+
 The remedies of bootstrapped targets (``mode=fqi``, the ``fqi`` config node), with ``Q^-`` the
 network that bootstraps (``Q_i``, or a delayed copy: :func:`target_network_due`):
 
@@ -66,6 +77,41 @@ def max_target(
     """
     m = running_max(m_prev, v_tp1)
     return bootstrap(r_t, m, terminal_t, gamma), m
+
+
+def window_max(
+    history: torch.Tensor | None, v_tp1: torch.Tensor, n: int
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``m_i = max(v_{i-n+1}, ..., v_i)`` point-wise. ``history``: the earlier values kept (k, N),
+    oldest first (None before the first iteration). Returns ``(m_i, history')`` with
+    ``history'`` the last ``min(k + 1, n)`` values (the caller keeps it)."""
+    if n < 1:
+        raise ValueError(f"the window must be >= 1 iteration, got {n}")
+    new = v_tp1.unsqueeze(0)  # (1, N)
+    if history is None or n == 1:
+        kept = new.clone()
+    else:
+        kept = torch.cat((history[-(n - 1) :], new))  # (min(k + 1, n), N)
+    return kept.amax(dim=0), kept
+
+
+def decayed_max(m_prev: torch.Tensor | None, v_tp1: torch.Tensor, decay: float) -> torch.Tensor:
+    """``m_i = v_i + decay max(m_{i-1} - v_i, 0)`` point-wise; ``m_0 = v_0`` (``m_prev`` None).
+    ``v_i <= m_i <= max(m_{i-1}, v_i)``: never below the current policy's value, never above the
+    point-wise max."""
+    if not 0 <= decay < 1:
+        raise ValueError(f"decay must be in [0, 1), got {decay}")
+    if m_prev is None:
+        return v_tp1.clone()
+    return v_tp1 + decay * (m_prev - v_tp1).clamp(min=0)
+
+
+def best_policy_values(
+    v_best: torch.Tensor | None, v_tp1: torch.Tensor, improved: bool
+) -> torch.Tensor:
+    """``m_i = v_i`` when ``pi_i``'s ``policy_value`` is the highest so far (``improved``; the
+    first iteration always is), else the best policy's values ``v_best`` unchanged."""
+    return v_tp1.clone() if improved or v_best is None else v_best
 
 
 def fqi_target(

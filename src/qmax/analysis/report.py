@@ -211,7 +211,8 @@ def summary_markdown(report_data: dict, selection: Selection) -> str:
     rel = report_data["reliability"]
     lines += ["", f"## Reliability (a policy that works: success >= {RELIABLE})", ""]
     lines.append(
-        "Per series: runs whose selected policy works and runs that ever had one (of all runs), "
+        "Per series: runs whose selected policy works, runs that ever had one and runs whose "
+        "final iteration's policy works (of all runs), "
         "the share of iterations whose policy works (mean ± std over runs), the final gap "
         "target mean - policy value (mean ± std), the median action gap (the two largest "
         "Q-values' difference on the dataset's states, over all iterations) and the mean "
@@ -227,6 +228,7 @@ def summary_markdown(report_data: dict, selection: Selection) -> str:
                 "selected success": _pm(r["selected_success_mean"], r["selected_success_std"]),
                 "selected works": f"{_count(r['selected_works'])} / {r['runs']}",
                 "ever works": f"{_count(r['best_works'])} / {r['runs']}",
+                "final works": f"{_count(r['final_works'])} / {r['runs']}",
                 "iterations working": _pm(
                     100 * r["iterations_working_mean"], 100 * r["iterations_working_std"], 0
                 ).replace(" ±", " % ±")

@@ -222,7 +222,8 @@ def reliability(
     threshold: float = RELIABLE,
 ) -> pd.DataFrame:
     """Per group and mode, how reliably the method gives a working policy (success >= threshold):
-    runs whose selected policy works, runs that ever had one, the share of iterations whose
+    runs whose selected policy works, runs that ever had one, runs whose final iteration's policy
+    works (what a user gets without a selection), the share of iterations whose
     policy works (mean and std over runs), and at the last iteration the target mean, the
     policy value and their gap (the overestimation of bootstrapped targets, the running max's
     excess in max mode), the median action gap, and the mean seconds per iteration."""
@@ -246,6 +247,8 @@ def reliability(
             int((sub["selected_success"] >= threshold).sum()) if known else np.nan
         )
         row["best_works"] = int((sub["best_success"] >= threshold).sum()) if known else np.nan
+        # the final iteration's policy: what a user gets without any selection
+        row["final_works"] = int((sub["final_success"] >= threshold).sum()) if known else np.nan
         row["iterations_working_mean"], row["iterations_working_std"] = ms(works)
         row["final_target_mean"], _ = ms(last["target_mean"])
         row["final_policy_value"], _ = ms(last["policy_value"])

@@ -11,6 +11,7 @@ from dataclasses import dataclass
 
 import torch
 
+from qmax.distill import DistillResult
 from qmax.evaluate import EvalResult
 from qmax.fit import FitResult
 from qmax.networks import action_gap, greedy_actions
@@ -41,13 +42,21 @@ def iteration_metrics(
     survival: float | None,
     survival_seconds: float,
     all_actions: AllActionTargets | None,
+    acting: torch.Tensor | None = None,
+    distilled: DistillResult | None = None,
+    distill_seconds: float = 0.0,
+    select_value: float | None = None,
+    select_seconds: float = 0.0,
 ) -> tuple[dict[str, float], torch.Tensor]:
-    """The iteration's metrics (names as logged) and ``pi_i``'s greedy actions on the dataset.
+    """The iteration's metrics (names as logged) and ``pi_i``'s actions on the dataset.
 
-    ``q``: ``Q_i(s_t, .)`` on the dataset's states (N, A); ``greedy_prev``: ``pi_{i-1}``'s actions
-    there (None at iteration 0); ``evaluation``: the simulator's (None without one);
-    ``survival``: ``model_survival`` where it is logged."""
+    ``q``: ``Q_i(s_t, .)`` on the dataset's states (N, A); ``acting``: the acting policy's
+    actions there when it is not ``greedy(q)`` (a distilled classifier's, whose fit is
+    ``distilled``); ``greedy_prev``: ``pi_{i-1}``'s actions there (None at iteration 0);
+    ``evaluation``: the simulator's (None without one); ``survival``: ``model_survival`` where it
+    is logged; ``select_value``: ``policy_value_select`` where it is logged."""
     greedy = greedy_actions(q)
+    pi = greedy if acting is None else acting
     metrics = {
         "target_mean": float(y.mean()),
         "policy_value": policy_value,
@@ -72,13 +81,24 @@ def iteration_metrics(
         # does pi_i = greedy(Q_i) pick the action its own targets y_{i-1} rank first?
         y_best = greedy_actions(aa.y_prev.view(aa.n_actions, -1).T)  # (N,)
         metrics["target_greedy_agreement"] = float((greedy == y_best).double().mean())
+        if acting is not None:  # does the acting policy pick that action?
+            metrics["policy_target_agreement"] = float((acting == y_best).double().mean())
+    if distilled is not None:
+        metrics["distill_train_loss"] = distilled.train_loss
+        metrics["distill_val_loss"] = distilled.val_loss
+        metrics["distill_epochs"] = float(distilled.epochs)
+        metrics["distill_best_epoch"] = float(distilled.best_epoch)
+        metrics["time_distill_s"] = distill_seconds
+    if select_value is not None:
+        metrics["policy_value_select"] = select_value
+        metrics["time_select_s"] = select_seconds
     if fit.val_mse > 0:
         metrics["action_gap_over_rmse"] = metrics["action_gap_median"] / math.sqrt(fit.val_mse)
     if fit.val_cql_gap is not None:
         metrics["fit_val_cql_gap"] = fit.val_cql_gap
     if greedy_prev is not None:
-        metrics["greedy_changed"] = float((greedy != greedy_prev).double().mean())
-    return metrics, greedy
+        metrics["greedy_changed"] = float((pi != greedy_prev).double().mean())
+    return metrics, pi
 
 
 def summary_line(i: int, iterations: int, metrics: dict[str, float]) -> str:

@@ -1,6 +1,7 @@
 """The Q-networks of one run and their fits: ``Q_i`` (and ``Q^B`` with ``fqi.double``), the target
-networks ``Q^-`` (``fqi.target_every > 1``), and the last fitted networks whose mean is the policy
-(``network.average``). The loop holds one :class:`Learner`; this is its state."""
+networks ``Q^-`` (``fqi.target_every > 1``), the distilled classifier ``C_i`` (``policy.distill``),
+and the last fitted networks whose mean is the policy (``network.average``: Q's, or the
+classifier's when it is the policy). The loop holds one :class:`Learner`; this is its state."""
 
 from __future__ import annotations
 
@@ -9,7 +10,7 @@ import time
 
 import torch
 
-from qmax import targets
+from qmax import distill, targets
 from qmax.fit import FitResult, fit
 from qmax.loop.modes import Bootstrap
 from qmax.loop.rows import FitRows
@@ -19,7 +20,8 @@ from qmax.networks import QNetwork, average
 
 
 class Learner:
-    """The networks of a run, created from the run's ``generator`` in a fixed order (Q, then Q^B)."""
+    """The networks of a run, created from the run's ``generator`` in a fixed order (Q, then Q^B,
+    then the classifier)."""
 
     def __init__(self, s: Settings, fr: FitRows, state_dim: int, n_actions: int, generator):
         self.s, self.fr, self.generator = s, fr, generator
@@ -31,6 +33,8 @@ class Learner:
         self.delayed = s.fqi.target_every > 1
         self.net = self.new_network()
         self.net_b = self.new_network() if self.double else None  # Q^B: its own initialisation
+        self.distilled = s.policy.distill
+        self.classifier = self.new_network() if self.distilled else None  # C: its own init
         # Q^-: Q_i itself unless delayed; a delayed copy is overwritten at iteration 0, so its
         # initialisation draws nothing from the run's generator
         self.boot_a = self.spare() if self.delayed else None
@@ -75,16 +79,42 @@ class Learner:
             result = dataclasses.replace(
                 result, train_mse=result.train_mse * s2, val_mse=result.val_mse * s2
             )
-        if self.s.network.average > 1:
-            self.history.append(self.net.flat.clone())
-            del self.history[: -self.s.network.average]
+        if not self.distilled:
+            self._remember(self.net)
         return result, time.perf_counter() - t0
+
+    def fit_policy(self, y: torch.Tensor) -> tuple[distill.DistillResult, float]:
+        """``policy.distill``: fit the classifier to the best actions of the all-action targets
+        ``y`` (A N,) on the fit's split; the result and its wall seconds."""
+        if not self.s.fit.warm_start:
+            self.classifier = self.new_network()
+        t0 = time.perf_counter()
+        f, fr, n_a = self.s.fit, self.fr, self.shape["n_actions"]
+        labels = distill.best_actions(y, n_a)  # (N,)
+        x_train = fr.x_train.view(n_a, -1, fr.x_train.shape[1])  # (A, train states, d + 1)
+        x_val = fr.x_val.view(n_a, -1, fr.x_val.shape[1])
+        # the first action's rows of a part are its states' indices (rows.state_rows)
+        train_states, val_states = fr.train[: x_train.shape[1]], fr.val[: x_val.shape[1]]
+        result = distill.fit_classifier(
+            self.classifier, x_train, labels[train_states], x_val, labels[val_states],
+            lr=f.lr, betas=f.betas, eps=f.eps, batch_size=f.batch_size,
+            patience=self.s.policy.patience, max_epochs=f.max_epochs, generator=self.generator,
+        )  # fmt: skip
+        self._remember(self.classifier)
+        return result, time.perf_counter() - t0
+
+    def _remember(self, acting: QNetwork) -> None:
+        """Keep the acting network's parameters for ``network.average``."""
+        if self.s.network.average > 1:
+            self.history.append(acting.flat.clone())
+            del self.history[: -self.s.network.average]
 
     # -- the policy and the bootstrap -----------------------------------------------------------
     def policy(self) -> QNetwork:
-        """pi_i's network: Q_i, or the mean of Q_i .. Q_{i-n+1} (``network.average = n``)."""
+        """pi_i's network: Q_i (or the classifier C_i with ``policy.distill``), or the mean of
+        the last n of them (``network.average = n``)."""
         if self.s.network.average == 1:
-            return self.net
+            return self.classifier if self.distilled else self.net
         members = []
         for flat in self.history:
             q = self.spare()
@@ -115,6 +145,8 @@ class Learner:
             self.boot_a.flat.copy_(state.boot_flat)
             if self.double:
                 self.boot_b.flat.copy_(state.boot_b_flat)
+        if self.classifier is not None:
+            self.classifier.flat.copy_(state.policy_flat)
         self.history = list(state.history or [])
 
     def saved(self) -> dict:
@@ -125,4 +157,5 @@ class Learner:
             "boot_flat": self.boot_a.flat.clone() if self.delayed else None,
             "boot_b_flat": self.boot_b.flat.clone() if self.delayed and self.double else None,
             "history": list(self.history) if self.s.network.average > 1 else None,
+            "policy_flat": None if self.classifier is None else self.classifier.flat.clone(),
         }

@@ -17,6 +17,7 @@ environment and the rollout model; it never names a particular one.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 from collections.abc import Callable
@@ -24,7 +25,7 @@ from dataclasses import dataclass
 
 import torch
 
-from qmax import backends, targets
+from qmax import backends, distill, targets
 from qmax.choices import probe_iterations
 from qmax.data import Transitions, episode_starts
 from qmax.envs import Env
@@ -60,7 +61,7 @@ def run_loop(
 ) -> list[IterationResult]:
     """Run (or continue, from ``resume``) ``s.iterations`` iterations on ``data``, with rollouts
     on ``model`` and evaluation on ``env``'s equations; returns their results in order."""
-    mode = modes.get(s.mode)
+    mode = modes.get(s.mode, s.max_rule)
     generator = torch.Generator().manual_seed(s.seed)  # split, initialisations, mini-batches
     fr = fit_rows(
         data, model, env.n_actions, all_actions=s.all_actions, val_fraction=s.fit.val_fraction,
@@ -83,8 +84,13 @@ def run_loop(
 
     if resume is None:
         fit_result, fit_seconds = learner.fit_to(rows.r_t)  # Q_0: the immediate rewards
+        # C_0 (policy.distill): the immediate rewards' best actions
+        distilled, distill_seconds = (
+            learner.fit_policy(rows.r_t) if s.policy.distill else (None, 0.0)
+        )
         m_data = m_probe = greedy_prev = None  # the mode's running state (max: m_i)
         y_prev = rows.r_t if s.all_actions else None  # what Q_i was fitted to (agreement)
+        best_value = None  # the highest policy_value so far
         first = 0
     else:
         learner.restore(resume)
@@ -94,6 +100,9 @@ def run_loop(
         fit_result, fit_seconds = resume.fit, resume.fit_seconds
         m_data, m_probe, greedy_prev = resume.m_data, resume.m_probe, resume.greedy_prev
         y_prev, first = resume.y_prev, resume.next_iteration
+        best_value = resume.best_value
+        distilled = None if resume.distill is None else distill.DistillResult(**resume.distill)
+        distill_seconds = resume.distill_seconds
 
     results = []
     for i in range(first, s.iterations):
@@ -112,10 +121,15 @@ def run_loop(
         t_rollout = time.perf_counter() - t0
 
         policy_value = targets.policy_value(data.r_t, v, data.terminal_t, s.gamma)
+        improved = best_value is None or policy_value > best_value  # ties: the earliest
+        best_value = policy_value if improved else best_value
+        extra = {"improved": improved} if mode.takes_improved else {}
         boot = learner.bootstrap(i)
-        y, m_data = mode.targets(rows, v_rows, m_data, boot, s.gamma)
+        y, m_data = mode.targets(rows, v_rows, m_data, boot, s.gamma, **extra)
         y_probe, m_probe = (
-            mode.targets(probe_tr, v_probe, m_probe, boot, s.gamma) if probe_now else (None, None)
+            mode.targets(probe_tr, v_probe, m_probe, boot, s.gamma, **extra)
+            if probe_now
+            else (None, None)
         )
 
         t0 = time.perf_counter()
@@ -130,12 +144,28 @@ def run_loop(
             else None
         )
         t_survival = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        select_value = (  # the episode starts' value at the selection's own horizon
+            float(
+                backends.rollout_values(
+                    model, pnet, survival_starts, ev.select_horizon, s.gamma, s.backend
+                ).mean()
+            )
+            if ev.select_horizon is not None
+            else None
+        )
+        t_select = time.perf_counter() - t0
+        # with a distilled policy, Q_i's own values give the gap and the agreement diagnostics
+        q_net = learner.net if s.policy.distill else pnet
         metrics, greedy_prev = diagnostics.iteration_metrics(
             y=y, policy_value=policy_value, fit=fit_result, fit_seconds=fit_seconds,
-            rollout_seconds=t_rollout, q=pnet.q_values(data.s_t), greedy_prev=greedy_prev,
+            rollout_seconds=t_rollout, q=q_net.q_values(data.s_t), greedy_prev=greedy_prev,
             evaluation=evaluation, eval_seconds=t_eval, survival=survival,
             survival_seconds=t_survival,
             all_actions=diagnostics.AllActionTargets(y, logged, y_prev, n_a) if s.all_actions else None,
+            acting=pnet.greedy(data.s_t) if s.policy.distill else None,
+            distilled=distilled, distill_seconds=distill_seconds,
+            select_value=select_value, select_seconds=t_select,
         )  # fmt: skip
         # the model's own checks of pi_i (a learned model against the true equations)
         checks = model.iteration_metrics(pnet, data, policy_value, s.horizon, s.gamma, s.backend)
@@ -148,6 +178,8 @@ def run_loop(
         last = i + 1 == s.iterations
         if not last:
             fit_result, fit_seconds = learner.fit_to(y)  # Q_{i+1}
+            if s.policy.distill:  # C_{i+1}: the best actions of y_i
+                distilled, distill_seconds = learner.fit_policy(y)
             y_prev = y if s.all_actions else None
         metrics["time_iteration_s"] = time.perf_counter() - t_start
         metrics.update(checks)
@@ -159,7 +191,9 @@ def run_loop(
                 m_data=m_data, m_probe=m_probe, greedy_prev=greedy_prev,
                 generator_state=generator.get_state(),
                 model_generator_state=None if model.generator is None else model.generator.get_state(),
-                y_prev=y_prev, **learner.saved(),
+                y_prev=y_prev, best_value=best_value,
+                distill=None if distilled is None else dataclasses.asdict(distilled),
+                distill_seconds=distill_seconds, **learner.saved(),
             )  # fmt: skip
         if on_iteration is not None:
             on_iteration(result, state)

@@ -16,13 +16,20 @@ An entry says how the mode turns rollout values into targets and what it needs:
   running state needs them; otherwise only at the iterations Figure 1 draws);
 * ``probe_rollouts``: whether the probe's targets need rollout values;
 * ``floor(running, keep)``: the value below which a row's rollout value is not needed (rows may
-  then stop early and return ``-inf``), or ``None``; ``keep``: rows whose own value is needed.
+  then stop early and return ``-inf``), or ``None``; ``keep``: rows whose own value is needed;
+* ``takes_improved``: ``targets`` also takes ``improved=`` (whether ``pi_i`` has the highest
+  ``policy_value`` so far; max mode's ``best_policy`` rule).
+
+Max mode's other rules (``targets.max``: window, decayed, best_policy) are its entry with
+:func:`rule_targets` (:func:`get`).
 
 Adding a mode: its name in :data:`qmax.choices.MODES`, an entry here, ``conf/mode/<name>.yaml``.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -30,7 +37,9 @@ from dataclasses import dataclass
 import torch
 
 from qmax import targets
+from qmax.choices import MAX_RULES
 from qmax.data import Transitions
+from qmax.loop.settings import MaxRuleSettings
 from qmax.networks import QNetwork
 
 Tensor = torch.Tensor
@@ -59,6 +68,31 @@ def max_targets(
 ) -> tuple[Tensor, Tensor]:
     """Eq. 6: ``m_i = max(m_{i-1}, v_i)``, ``y_i = r_t + gamma m_i``; the running state is ``m_i``."""
     return targets.max_target(tr.r_t, v, running, tr.terminal_t, gamma)
+
+
+def rule_targets(
+    tr: Transitions,
+    v: Tensor,
+    running: Tensor | None,
+    boot: Bootstrap,
+    gamma: float,
+    *,
+    rule: MaxRuleSettings,
+    improved: bool,
+) -> tuple[Tensor, Tensor]:
+    """Max mode under the rule ``targets.max`` (:mod:`qmax.targets`): ``y_i = r_t + gamma m_i``
+    with ``m_i`` the rule's combination of the rollout values. The running state: ``m_i``
+    (decayed), the best policy's values (best_policy: ``improved`` says whether ``pi_i`` is that
+    policy now), or the last values kept, (k, N) oldest first (window)."""
+    if rule.name == "window":
+        m, kept = targets.window_max(running, v, rule.window)
+    elif rule.name == "decayed":
+        m = kept = targets.decayed_max(running, v, rule.decay)
+    elif rule.name == "best_policy":
+        m = kept = targets.best_policy_values(running, v, improved)
+    else:
+        raise ValueError(f"targets.max must be one of {MAX_RULES}, got {rule.name!r}")
+    return targets.bootstrap(tr.r_t, m, tr.terminal_t, gamma), kept
 
 
 def fqi_targets(
@@ -106,6 +140,8 @@ class Mode:
     probe_every_iteration: bool
     probe_rollouts: bool
     floor: Callable[[Tensor | None, Tensor | None], Tensor | None] = no_floor
+    # whether ``targets`` takes ``improved=`` (pi_i has the highest policy_value so far)
+    takes_improved: bool = False
 
 
 MODES: dict[str, Mode] = {
@@ -116,9 +152,24 @@ MODES: dict[str, Mode] = {
 }
 
 
-def get(name: str) -> Mode:
-    """The mode called ``name``, or a ValueError naming the known ones."""
+def get(name: str, rule: MaxRuleSettings | None = None) -> Mode:
+    """The mode called ``name``, or a ValueError naming the known ones. Max mode with a rule
+    other than ``pointwise`` (``targets.max``): its entry with the rule's targets; the rules need
+    every row's own value (a row's value may become the max when older ones expire, or be kept
+    as the best policy's), so their rollouts never stop at a floor."""
     try:
-        return MODES[name]
+        mode = MODES[name]
     except KeyError:
         raise ValueError(f"mode must be one of {tuple(MODES)}, got {name!r}") from None
+    if rule is None or rule.name == "pointwise":
+        return mode
+    if name != "max":
+        raise ValueError(f"targets.max={rule.name} applies to mode=max only, not {name!r}")
+    if rule.name not in MAX_RULES:
+        raise ValueError(f"targets.max must be one of {MAX_RULES}, got {rule.name!r}")
+    return dataclasses.replace(
+        mode,
+        targets=functools.partial(rule_targets, rule=rule),
+        floor=no_floor,
+        takes_improved=True,
+    )

@@ -52,6 +52,24 @@ class EvalSettings:
     probe_points: int  # Figure 1's probe states
     probe_all: bool  # the probe's targets at every iteration in every mode
     survival: bool  # log model_survival (resolved from eval.survival: see `Settings.of`)
+    select_horizon: int | None  # policy_value_select's horizon (None: not logged)
+
+
+@dataclass(frozen=True)
+class MaxRuleSettings:
+    """How max mode combines the iterations' rollout values (``targets.max``, :mod:`qmax.targets`)."""
+
+    name: str  # a name of qmax.choices.MAX_RULES
+    window: int  # window: the iterations looked back over
+    decay: float  # decayed: the running max's excess kept per iteration
+
+
+@dataclass(frozen=True)
+class PolicySettings:
+    """The acting policy: greedy on Q, or a distilled classifier (``policy.distill``)."""
+
+    distill: bool
+    patience: int  # the classifier's early stopping
 
 
 @dataclass(frozen=True)
@@ -69,6 +87,8 @@ class Settings:
     fit: FitSettings
     fqi: FqiSettings
     eval: EvalSettings
+    max_rule: MaxRuleSettings  # mode=max: targets.max
+    policy: PolicySettings
 
     @classmethod
     def of(cls, cfg: QmaxConfig) -> Settings:
@@ -104,7 +124,10 @@ class Settings:
                 probe_points=e.probe_points,
                 probe_all=e.probe_all,
                 survival=survival_logged(e.survival, str(cfg.dynamics.name), e.simulator),
+                select_horizon=e.select_horizon,
             ),
+            max_rule=MaxRuleSettings(str(cfg.targets.max), cfg.targets.window, cfg.targets.decay),
+            policy=PolicySettings(cfg.policy.distill, cfg.policy.patience),
         )
 
 

@@ -29,6 +29,10 @@ class LoopState:
     y_prev: torch.Tensor | None = None  # targets.actions=all: the targets Q_{next_iteration} fits
     history: list[torch.Tensor] | None = None  # network.average > 1: the last fitted networks
     model_generator_state: torch.Tensor | None = None  # a learned model's member draws
+    policy_flat: torch.Tensor | None = None  # policy.distill: the classifier C_{next_iteration}
+    distill: dict | None = None  # policy.distill: its fit (qmax.distill.DistillResult's fields)
+    distill_seconds: float = 0.0  # ... and its wall seconds
+    best_value: float | None = None  # the highest policy_value so far (targets.max=best_policy)
 
     def to_dict(self) -> dict:
         """The state as plain tensors and numbers."""
