@@ -235,6 +235,13 @@ def test_policy_value_select_is_the_episode_starts_value_at_its_horizon(small_da
         v = backends.rollout_values(MODEL, network_of(r.q_state), starts, 200, 0.99, "numba")
         assert r.metrics["policy_value_select"] == float(v.mean())
     assert "policy_value_select" not in run(small_data, "mode=max", "iterations=1")[0].metrics
+    # undiscounted (eval.select_gamma=1): the reward summed until failure or the horizon
+    (r,) = run(small_data, "mode=max", "iterations=1", "eval.select_horizon=200",
+               "eval.select_gamma=1.0")  # fmt: skip
+    v = backends.rollout_values(MODEL, network_of(r.q_state), starts, 200, 1.0, "numba")
+    assert r.metrics["policy_value_select"] == float(v.mean())
+    lengths, _ = backends.episodes(MODEL, network_of(r.q_state), starts, 200, "numba")
+    assert float(v.max()) <= float(lengths.max())  # rewards are at most 1 per step
 
 
 # -- the config ------------------------------------------------------------------------------------
@@ -269,6 +276,7 @@ def test_each_option_is_off_by_default_and_composes():
         (("policy.distill=true", "targets.actions=all", "mode=fqi"), "invalid with mode=fqi"),
         (("policy.patience=0",), "policy.patience=0 is invalid"),
         (("eval.select_horizon=0",), "eval.select_horizon=0 is invalid"),
+        (("eval.select_gamma=0",), "eval.select_gamma=0.0 is invalid"),
     ],
 )
 def test_invalid_options_are_refused_before_any_work(overrides, message):
@@ -286,8 +294,8 @@ def test_the_options_are_part_of_the_run_identity():
         key(), key("targets.max=window"), key("targets.max=window", "targets.window=3"),
         key("targets.max=decayed"), key("targets.max=best_policy"),
         key("targets.actions=all"), key("targets.actions=all", "policy.distill=true"),
-        key("eval.select_horizon=5000"),
+        key("eval.select_horizon=5000"), key("eval.select_horizon=5000", "eval.select_gamma=1"),
     }  # fmt: skip
-    assert len(keys) == 8
+    assert len(keys) == 9
     assert key("tracking.experiment=elsewhere") == key()  # where results go is not identity
     assert "distill" in runner.NUMERICS_MODULES

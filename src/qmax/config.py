@@ -115,6 +115,7 @@ class EvalConfig:
     survival: bool | None = None
     # policy_value_select: the episode starts' rollout value at this horizon (None: not logged)
     select_horizon: int | None = None
+    select_gamma: float | None = None  # its discount (None: rollout.gamma)
 
 
 @dataclass
@@ -246,6 +247,7 @@ _RULES: list[tuple[str, Any, str]] = [
     ("targets.decay", lambda v: 0 <= v < 1, "a number in [0, 1)"),
     ("policy.patience", lambda v: v >= 1, "an integer >= 1"),
     ("eval.select_horizon", lambda v: v is None or v >= 1, "an integer >= 1 (or null)"),
+    ("eval.select_gamma", lambda v: v is None or 0 < v <= 1, "a number in (0, 1] (or null)"),
 ]
 # The fqi remedies with the values that make them plain fqi: any other value needs mode=fqi.
 FQI_PLAIN = {

@@ -87,7 +87,8 @@ METRICS: dict[str, tuple[str, str]] = {
     "distill_best_epoch": ("the same", "the epoch whose parameters it kept (0: the starting ones)"),
     "policy_value_select": (
         "with `eval.select_horizon` set",
-        "`mean_s V_MB^{pi_i}(s)` at horizon `eval.select_horizon` over the dataset's episode "
+        "`mean_s V_MB^{pi_i}(s)` at horizon `eval.select_horizon` and discount "
+        "`eval.select_gamma` (default `rollout.gamma`) over the dataset's episode "
         "starts (the logged resets): an offline selection metric that can look as far ahead as "
         "the success criterion (`analyze.py --select-by policy_value_select`)",
     ),

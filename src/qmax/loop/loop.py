@@ -148,7 +148,7 @@ def run_loop(
         select_value = (  # the episode starts' value at the selection's own horizon
             float(
                 backends.rollout_values(
-                    model, pnet, survival_starts, ev.select_horizon, s.gamma, s.backend
+                    model, pnet, survival_starts, ev.select_horizon, ev.select_gamma, s.backend
                 ).mean()
             )
             if ev.select_horizon is not None

@@ -53,6 +53,7 @@ class EvalSettings:
     probe_all: bool  # the probe's targets at every iteration in every mode
     survival: bool  # log model_survival (resolved from eval.survival: see `Settings.of`)
     select_horizon: int | None  # policy_value_select's horizon (None: not logged)
+    select_gamma: float  # ... and its discount
 
 
 @dataclass(frozen=True)
@@ -125,6 +126,7 @@ class Settings:
                 probe_all=e.probe_all,
                 survival=survival_logged(e.survival, str(cfg.dynamics.name), e.simulator),
                 select_horizon=e.select_horizon,
+                select_gamma=cfg.rollout.gamma if e.select_gamma is None else e.select_gamma,
             ),
             max_rule=MaxRuleSettings(str(cfg.targets.max), cfg.targets.window, cfg.targets.decay),
             policy=PolicySettings(cfg.policy.distill, cfg.policy.patience),
