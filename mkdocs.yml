@@ -55,6 +55,7 @@ nav:
       - "Remedies of bootstrapped targets": studies/remedies.md
       - "Stable max-mode policies (screen)": studies/stability.md
       - "Stable max-mode policies": studies/stability2.md
+      - "Targets a policy can earn": studies/earned.md
       - Mountain car: studies/mountaincar.md
       - "Your own data, end to end": studies/userdata.md
   - Changelog: changelog.md
