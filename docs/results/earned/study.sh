@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Issue 25's study, the commands as they ran: one job at a time (hydra/launcher=basic), niced,
+# The earned-targets study, the commands as they ran: one job at a time (hydra/launcher=basic), niced,
 # into experiment qmax-earned. Run from a checkout of the study's commit; STORE (default: this
 # checkout) is where mlflow.db, multirun/ and data/ live, so a frozen copy of the code can run
 # while the worktree is edited (the study ran from `git archive` copies of e0c9116 (screen) and
