@@ -1,6 +1,7 @@
 # Two entry points: `make run` (the main job on the embedded defaults) and `make test`.
 # Each creates the project's .venv on first use (and again when pyproject.toml changes).
-# Also: `make test-fast` (the tests not marked slow, for the edit-test loop), `make docs` (the
+# Also: `make test-fast` (the tests not marked slow, for the edit-test loop), `make test-long`
+# (the tests marked long: real MLflow servers, many processes, stress; CI runs them), `make docs` (the
 # documentation site, built --strict into site/), `make ui` (the MLflow UI on the project's store).
 PYTHON ?= python3
 VENV := .venv
@@ -8,7 +9,7 @@ PY := $(VENV)/bin/python
 # the suite on every core, a test file per worker (its module fixtures run once); PYTEST_ARGS= for one process
 PYTEST_ARGS ?= -n auto --dist loadfile
 
-.PHONY: run test test-fast lint docs ui bench clean-venv
+.PHONY: run test test-fast test-long lint docs ui bench clean-venv
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -18,8 +19,13 @@ $(VENV)/.installed: pyproject.toml
 run: $(VENV)/.installed
 	$(PY) src/main.py $(ARGS)
 
+# every test but those marked long (they take minutes each: `make test-long`)
 test: $(VENV)/.installed
-	$(PY) -m pytest $(PYTEST_ARGS) $(ARGS)
+	$(PY) -m pytest $(PYTEST_ARGS) -m "not long" $(ARGS)
+
+# the long tests (servers, races, stress), one file after another: they start many processes each
+test-long: $(VENV)/.installed
+	$(PY) -m pytest -m long $(ARGS)
 
 # the tests not marked slow (no multirun subprocesses, clusters or servers): about a minute
 test-fast: $(VENV)/.installed

@@ -143,6 +143,7 @@ class FqiConfig:
 class TrackingConfig:
     uri: str | None = None
     experiment: str = MISSING
+    claim_settle_s: float = 3.0
 
 
 @dataclass
@@ -227,6 +228,7 @@ _RULES: list[tuple[str, Any, str]] = [
     ("dataset.size", lambda v: v is None or v >= 10, "an integer >= 10 (or null: all rows)"),
     ("dataset.n_actions", lambda v: v is None or v >= 2, "an integer >= 2 (or null)"),
     ("tracking.experiment", lambda v: bool(v), "a non-empty name"),
+    ("tracking.claim_settle_s", lambda v: v >= 0, "a number >= 0"),
     ("fqi.target_every", lambda v: v >= 1, "an integer >= 1"),
     ("fqi.cql_alpha", lambda v: v >= 0, "a number >= 0"),
 ]

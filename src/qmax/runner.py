@@ -208,7 +208,10 @@ def run(cfg: DictConfig, job: JobInfo = JobInfo()) -> str | None:  # noqa: B008 
         "git_commit": git_commit(),
         **({"variant": c.variant} if c.variant else {}),
     }
-    claimed = claim(client, experiment_id, uri, key, c.resume, job, tags, flatten(plain))
+    claimed = claim(
+        client, experiment_id, uri, key, c.resume, job, tags, flatten(plain),
+        settle_s=c.tracking.claim_settle_s,
+    )  # fmt: skip
     if claimed.skipped:
         log.info("%s: %s", job.name, tracking.ui_url(uri, experiment_id, claimed.run_log.run_id))
         return claimed.run_log.run_id
@@ -216,7 +219,8 @@ def run(cfg: DictConfig, job: JobInfo = JobInfo()) -> str | None:  # noqa: B008 
 
     in_main_thread = threading.current_thread() is threading.main_thread()
     previous = signal.signal(signal.SIGTERM, _raise_terminated) if in_main_thread else None
-    with tracking.Heartbeat(uri, run_log.run_id):
+    heartbeat = tracking.Heartbeat(uri, run_log.run_id, run_log.token)
+    with heartbeat:
         try:
             ds = c.dataset
             if data is None:
@@ -235,12 +239,14 @@ def run(cfg: DictConfig, job: JobInfo = JobInfo()) -> str | None:  # noqa: B008 
                 log.info("run %s: MLflow run %s in %s", job.name, run_log.run_id, uri)
             _train(c, env, data, model, run_log, job, resume_state)
         except BaseException as err:
+            heartbeat.stop()  # no beat renews the lease that the end releases
             _end_failed(run_log, job, err)
             raise
         finally:
             if in_main_thread:
                 signal.signal(signal.SIGTERM, previous)
         _attach_log(run_log, job)
+        heartbeat.stop()
         run_log.end(tracking.FINISHED)
     log.info(
         "finished %s: MLflow run %s, %s",

@@ -11,8 +11,12 @@ One live run per config: a run holds a *lease*, the tag ``lease`` = ``{"host", "
 costs a fifth of a metrics batch, and iterations come faster than that). A RUNNING run's lease
 is fresh (:func:`lease_is_fresh`) while it is younger than :data:`LEASE_TTL_S` and, on this
 host, its process is alive; a launch of the same config leaves a run with a fresh lease alone. A stale
-lease (SIGKILL, a lost node) is taken over. With a SQLite store, finding and claiming a run
-happen under the store's file lock, so two launches of one config cannot both claim it.
+lease (SIGKILL, a lost node) is taken over; a run that ends releases its lease. With a SQLite
+store, finding and claiming a run happen under the store's file lock, so two launches of one
+config cannot both claim it. A server has no such lock: there a claim is written first and
+decided after :data:`CLAIM_SETTLE_S` seconds (a tie-break every launch of the key computes
+alike, see :func:`claim`), and the launches that lose withdraw and exit with
+:class:`LiveRunError`.
 """
 
 from __future__ import annotations
@@ -29,6 +33,7 @@ import tempfile
 import threading
 import time
 import urllib.parse
+import uuid
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -46,6 +51,8 @@ FINISHED, RUNNING, FAILED, KILLED = "FINISHED", "RUNNING", "FAILED", "KILLED"
 LEASE_TAG = "lease"
 LEASE_RENEW_S = 15.0  # the heartbeat renews a run's lease this often
 LEASE_TTL_S = 120.0  # a lease not renewed for this long is stale (its holder is gone)
+CLAIM_SETTLE_S = 3.0  # on a server: a claim is decided this long after it was written
+LOST_TAG = "claim_lost_to"  # tag of a run withdrawn by a launch that lost the tie-break
 ALSO_SWEEP_PREFIX = "also_sweep_"  # tag of a run that a later sweep skipped (it is part of it)
 SQLITE_MAGIC = b"SQLite format 3\x00"
 
@@ -59,10 +66,29 @@ class LiveRunError(RuntimeError):
 
 
 # -- leases ----------------------------------------------------------------------------------
-def lease_value(now: float | None = None) -> str:
-    """This process's lease: ``{"host", "pid", "time"}`` as JSON."""
+def new_token() -> str:
+    """The mark of one claim (a lease carries it, so that a claim recognises its own lease)."""
+    return uuid.uuid4().hex[:16]
+
+
+def lease_value(now: float | None = None, token: str = "", released: bool = False) -> str:
+    """This process's lease: ``{"host", "pid", "time"}`` as JSON, with the claim's ``token``
+    and, once the run has ended, ``released``."""
     t = time.time() if now is None else now
-    return json.dumps({"host": socket.gethostname(), "pid": os.getpid(), "time": round(t, 3)})
+    lease = {"host": socket.gethostname(), "pid": os.getpid(), "time": round(t, 3)}
+    if token:
+        lease["token"] = token
+    if released:
+        lease["released"] = True
+    return json.dumps(lease)
+
+
+def lease_token(value: str | None) -> str:
+    """The claim token of a lease tag ('' when it has none or cannot be read)."""
+    try:
+        return str(json.loads(value).get("token", "")) if value else ""
+    except (ValueError, TypeError, AttributeError):
+        return ""
 
 
 def _pid_alive(pid: int) -> bool:
@@ -77,14 +103,14 @@ def _pid_alive(pid: int) -> bool:
 
 def lease_is_fresh(value: str | None, now: float, ttl: float = LEASE_TTL_S) -> bool:
     """Whether a lease tag still holds: renewed less than ``ttl`` seconds ago and, when its holder
-    is on this host, that process is alive. No lease (a run from before leases), or an unreadable
-    one, is stale."""
+    is on this host, that process is alive. No lease (a run from before leases), an unreadable
+    one, or one released when its run ended, is stale."""
     try:
         lease = json.loads(value) if value else None
         host, pid, t = lease["host"], int(lease["pid"]), float(lease["time"])
     except (ValueError, TypeError, KeyError):
         return False
-    if now - t >= ttl:
+    if lease.get("released") or now - t >= ttl:
         return False
     return _pid_alive(pid) if host == socket.gethostname() else True
 
@@ -99,19 +125,21 @@ def describe_lease(value: str | None, now: float) -> str:
 
 
 class Heartbeat:
-    """A daemon thread renewing ``run_id``'s lease every ``interval`` seconds until :meth:`stop`
-    (its own client: MLflow clients are not shared across threads here)."""
+    """A daemon thread renewing ``run_id``'s lease (of claim ``token``) every ``interval``
+    seconds until :meth:`stop` (its own client: MLflow clients are not shared across threads
+    here). Stop it before the run ends, so that no beat renews a released lease."""
 
-    def __init__(self, uri: str, run_id: str, interval: float = LEASE_RENEW_S):
+    def __init__(self, uri: str, run_id: str, token: str = "", interval: float | None = None):
         self.client = MlflowClient(tracking_uri=uri)
-        self.run_id, self.interval = run_id, interval
+        self.run_id, self.token = run_id, token
+        self.interval = LEASE_RENEW_S if interval is None else interval
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._beat, name=f"lease-{run_id[:8]}", daemon=True)
 
     def _beat(self) -> None:
         while not self._stop.wait(self.interval):
             try:
-                _retry(self.client.set_tag, self.run_id, LEASE_TAG, lease_value())
+                _retry(self.client.set_tag, self.run_id, LEASE_TAG, lease_value(token=self.token))
             except Exception as err:  # a missed beat is not fatal: the next one may succeed
                 log.warning("run %s: lease not renewed (%s)", self.run_id, err)
 
@@ -119,9 +147,14 @@ class Heartbeat:
         self._thread.start()
         return self
 
-    def __exit__(self, *exc) -> None:
+    def stop(self) -> None:
+        """No beat after this returns (idempotent)."""
         self._stop.set()
-        self._thread.join(timeout=10)
+        if self._thread.is_alive():
+            self._thread.join(timeout=30)
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
 
 
 def also_sweep_tag(sweep: str) -> str:
@@ -235,9 +268,16 @@ def connect(uri: str, experiment: str) -> tuple[MlflowClient, str]:
                 if uri.startswith("sqlite:///"):
                     db = Path(uri.removeprefix("sqlite:///"))
                     location = (db.parent / "mlartifacts" / experiment).resolve().as_uri()
-                return client, _retry(
-                    client.create_experiment, experiment, artifact_location=location
-                )
+                try:
+                    return client, _retry(
+                        client.create_experiment, experiment, artifact_location=location
+                    )
+                except MlflowException as err:  # a server: another launch created it just now
+                    if err.error_code != "RESOURCE_ALREADY_EXISTS":
+                        raise
+                    exp = _retry(client.get_experiment_by_name, experiment)
+                    if exp is None:
+                        raise
             if exp.lifecycle_stage != "active":
                 raise TrackingError(
                     f"MLflow experiment {experiment!r} in {uri} is deleted; restore it or pick another name"
@@ -287,10 +327,13 @@ def check_sqlite_file(uri: str) -> None:
 class RunLog:
     """Writes one experiment run: params and tags once, metrics and artifacts per iteration."""
 
-    def __init__(self, client: MlflowClient, run_id: str, last_logged_step: int = -1):
+    def __init__(
+        self, client: MlflowClient, run_id: str, last_logged_step: int = -1, token: str = ""
+    ):
         self.client = client
         self.run_id = run_id
         self.last_logged_step = last_logged_step
+        self.token = token  # the claim's token, carried by the run's lease
 
     @classmethod
     def create(
@@ -300,9 +343,10 @@ class RunLog:
         name: str,
         tags: dict[str, str],
         params: dict[str, Any],
+        token: str = "",
     ) -> RunLog:
         run = _retry(client.create_run, experiment_id, run_name=name, tags=tags)
-        rl = cls(client, run.info.run_id)
+        rl = cls(client, run.info.run_id, token=token)
         items = [Param(k, str(v)) for k, v in params.items()]
         try:
             for j in range(0, len(items), 100):  # MLflow takes at most 100 params per batch
@@ -313,12 +357,14 @@ class RunLog:
         return rl
 
     @classmethod
-    def reopen(cls, client: MlflowClient, run_id: str, tags: dict[str, str]) -> RunLog:
+    def reopen(
+        cls, client: MlflowClient, run_id: str, tags: dict[str, str], token: str = ""
+    ) -> RunLog:
         """Continue an interrupted run: status RUNNING again, metrics after the last logged step."""
         _retry(client.update_run, run_id, status=RUNNING)
         _retry(client.log_batch, run_id, tags=[RunTag(k, v) for k, v in tags.items()])
         history = _retry(client.get_metric_history, run_id, "target_mean")
-        return cls(client, run_id, max((m.step for m in history), default=-1))
+        return cls(client, run_id, max((m.step for m in history), default=-1), token)
 
     def log_iteration(self, step: int, metrics: dict[str, float]) -> None:
         """All of one iteration's metrics in one call (skipped if a previous attempt logged them);
@@ -373,18 +419,34 @@ class RunLog:
                 return None
 
     def end(self, status: str) -> None:
+        """End the run with ``status`` and release its lease (the status first: a run that is
+        RUNNING never shows a released lease, which would let another launch take it over)."""
         _retry(self.client.set_terminated, self.run_id, status)
+        try:
+            _retry(
+                self.client.set_tag, self.run_id, LEASE_TAG,
+                lease_value(token=self.token, released=True),
+            )  # fmt: skip
+        except Exception as err:  # the lease then goes stale on its own
+            log.warning("run %s: lease not released (%s)", self.run_id, err)
 
 
-def find_run(client: MlflowClient, experiment_id: str, run_key: str):
-    """The run with this key (an ``mlflow.entities.Run``): a FINISHED one first, else the newest;
-    None if there is none."""
+def key_runs(client: MlflowClient, experiment_id: str, run_key: str) -> list:
+    """The runs with this key (``mlflow.entities.Run``), newest first, without those withdrawn
+    by a launch that lost a claim (tag :data:`LOST_TAG`)."""
     runs = _retry(
         client.search_runs,
         [experiment_id],
         filter_string=f"tags.run_key = '{run_key}'",
         order_by=["attributes.start_time DESC"],
     )
+    return [r for r in runs if LOST_TAG not in r.data.tags]
+
+
+def find_run(client: MlflowClient, experiment_id: str, run_key: str):
+    """The run with this key (an ``mlflow.entities.Run``): a FINISHED one first, else the newest;
+    None if there is none."""
+    runs = key_runs(client, experiment_id, run_key)
     if not runs:
         return None
     finished = [r for r in runs if r.info.status == FINISHED]
@@ -415,50 +477,109 @@ class Claim:
 
 def claim(
     client, experiment_id: str, uri: str, key: str, resume: str, job: JobInfo, tags: dict,
-    params: dict, poll_s: float = 5.0,
+    params: dict, poll_s: float = 5.0, settle_s: float = CLAIM_SETTLE_S,
 ) -> Claim:  # fmt: skip
-    """Find the config's run and claim it (under the SQLite store's file lock, so that two
-    launches cannot both claim one config):
+    """Find the config's run and claim it:
 
     * FINISHED (``resume=auto|wait``): skip it; it joins this sweep (tag :func:`also_sweep_tag`);
-    * RUNNING under a fresh lease (another launch is working on it): :class:`LiveRunError`
-      naming the run and the holder, or with ``resume=wait`` wait until the lease ends;
+    * under a fresh lease (RUNNING under another launch, or being claimed by one):
+      :class:`LiveRunError` naming the run and the holder, or with ``resume=wait`` wait until
+      the lease ends;
     * RUNNING with a stale lease, KILLED or FAILED: continue it (:meth:`RunLog.reopen`);
-    * none (or ``resume=never``): a new run. Either way the lease is this process's.
+    * none (or ``resume=never``): a new run. Either way the lease is this process's, marked with
+      a new claim token.
+
+    With a SQLite store this happens under the store's file lock, so that two launches cannot
+    both claim one config. A server has no such lock: there a claim is written first and decided
+    ``settle_s`` seconds later, when every launch that found the same state has written its own:
+
+    * a new run: of the key's RUNNING runs under fresh leases, the first created (start time,
+      then run id) holds the config; every other launch withdraws its run (tag
+      :data:`LOST_TAG`, ended KILLED, deleted);
+    * a run to continue: the launch writes its lease first (the status as it was); the launch
+      whose token the lease holds after ``settle_s`` (the last writer) continues the run.
+
+    Every launch computes the same winner as long as each writes its claim less than
+    ``settle_s`` after it read the state it acts on (one request's round trip). A launch that
+    loses raises :class:`LiveRunError` naming the winner (``resume=wait``: waits for it).
     """
+    settle = 0.0 if uri.startswith("sqlite:///") else settle_s
     while True:
-        with store_lock(uri):
+        token = new_token()
+        with store_lock(uri):  # a no-op for a server: its claims are decided by the tie-break
             run = find_run(client, experiment_id, key) if resume != "never" else None
             if run is None:
+                lease = lease_value(token=token)
                 run_log = RunLog.create(
-                    client, experiment_id, job.name,
-                    {**tags, LEASE_TAG: lease_value()}, params,
-                )  # fmt: skip
-                return Claim(run_log)
-            rid, status = run.info.run_id, run.info.status
-            if status == FINISHED:
-                log.info(
-                    "skip %s: run %s with the same config and code already FINISHED "
-                    "(resume=never reruns)", job.name, rid,
-                )  # fmt: skip
-                if job.sweep_dir and run.data.tags.get("sweep") != job.sweep_dir:
-                    RunLog(client, rid).set_tags({also_sweep_tag(job.sweep_dir): job.sweep_dir})
-                return Claim(RunLog(client, rid), skipped=True)
-            lease = run.data.tags.get(LEASE_TAG)
-            now = time.time()
-            if status != RUNNING or not lease_is_fresh(lease, now):
-                run_log = RunLog.reopen(
-                    client, rid,
-                    {"sweep": job.sweep_dir, "job": str(job.job_num),
-                     LEASE_TAG: lease_value()},
-                )  # fmt: skip
-                return Claim(run_log, resumed_from=status)
-            holder = describe_lease(lease, now)
+                    client, experiment_id, job.name, {**tags, LEASE_TAG: lease}, params, token
+                )
+                if resume == "never" or settle <= 0:
+                    return Claim(run_log)
+                time.sleep(settle)
+                first = _first_live_run(client, experiment_id, key, run_log.run_id)
+                if first.info.run_id == run_log.run_id:
+                    return Claim(run_log)
+                _withdraw(run_log, first.info.run_id)
+                rid, how = first.info.run_id, "was created by another launch at the same time"
+                holder = describe_lease(first.data.tags.get(LEASE_TAG), time.time())
+            else:
+                rid, status = run.info.run_id, run.info.status
+                if status == FINISHED:
+                    log.info(
+                        "skip %s: run %s with the same config and code already FINISHED "
+                        "(resume=never reruns)", job.name, rid,
+                    )  # fmt: skip
+                    if job.sweep_dir and run.data.tags.get("sweep") != job.sweep_dir:
+                        RunLog(client, rid).set_tags({also_sweep_tag(job.sweep_dir): job.sweep_dir})
+                    return Claim(RunLog(client, rid), skipped=True)
+                lease, now = run.data.tags.get(LEASE_TAG), time.time()
+                how = f"is {status}" if status == RUNNING else f"({status}) is being claimed"
+                if not lease_is_fresh(lease, now):
+                    if settle > 0:  # a server: the last lease written wins
+                        _retry(client.set_tag, rid, LEASE_TAG, lease_value(token=token))
+                        time.sleep(settle)
+                        lease = _retry(client.get_run, rid).data.tags.get(LEASE_TAG)
+                        how = f"({status}) was claimed by another launch at the same time"
+                    if settle <= 0 or lease_token(lease) == token:
+                        run_log = RunLog.reopen(
+                            client, rid,
+                            {"sweep": job.sweep_dir, "job": str(job.job_num),
+                             LEASE_TAG: lease_value(token=token)},
+                            token,
+                        )  # fmt: skip
+                        return Claim(run_log, resumed_from=status)
+                holder = describe_lease(lease, time.time())
         if resume != "wait":
             raise LiveRunError(
-                f"{job.name}: run {rid} of this config is RUNNING, held by {holder}: not "
+                f"{job.name}: run {rid} of this config {how}, held by {holder}: not "
                 "touched (relaunch with resume=wait to wait for it, or resume=never for a "
                 "separate run)"
             )
-        log.info("wait %s: run %s is RUNNING, held by %s", job.name, rid, holder)
+        log.info("wait %s: run %s %s, held by %s", job.name, rid, how, holder)
         time.sleep(poll_s)
+
+
+def _first_live_run(client, experiment_id: str, key: str, mine: str):
+    """Of the key's RUNNING runs under fresh leases (and ``mine``), the first created: the one
+    that holds the config when launches created runs at the same time."""
+    now = time.time()
+    live = [
+        r
+        for r in key_runs(client, experiment_id, key)
+        if r.info.status == RUNNING
+        and (r.info.run_id == mine or lease_is_fresh(r.data.tags.get(LEASE_TAG), now))
+    ]
+    if not any(r.info.run_id == mine for r in live):  # not yet visible: read it by id
+        live.append(_retry(client.get_run, mine))
+    return min(live, key=lambda r: (r.info.start_time, r.info.run_id))
+
+
+def _withdraw(run_log: RunLog, winner: str) -> None:
+    """A run that lost the tie-break to ``winner``: tagged (so no search counts it), ended
+    KILLED and deleted (best effort: the tag alone keeps it out of every later claim)."""
+    run_log.set_tags({LOST_TAG: winner})
+    run_log.end(KILLED)
+    try:
+        _retry(run_log.client.delete_run, run_log.run_id)
+    except Exception as err:  # e.g. a server where this user may edit but not delete
+        log.warning("run %s: withdrawn but not deleted (%s)", run_log.run_id, err)
