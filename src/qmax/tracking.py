@@ -251,6 +251,23 @@ def check_scheme(uri: str) -> None:
         )
 
 
+CREDENTIALS_ENV = ("MLFLOW_TRACKING_USERNAME", "MLFLOW_TRACKING_PASSWORD")
+
+
+def check_no_credentials(uri: str) -> None:
+    """TrackingError for a URI that carries a user name or password (``http://user:pw@host``):
+    the URI is logged with the run (a param, the job's log), so credentials go in MLflow's
+    environment variables :data:`CREDENTIALS_ENV` instead."""
+    parts = urllib.parse.urlparse(uri)
+    if parts.scheme in ("http", "https") and (parts.username or parts.password):
+        bare = parts._replace(netloc=parts.netloc.rsplit("@", 1)[1]).geturl()
+        raise TrackingError(
+            f"cannot use tracking store {bare!r} with a user name or password in its address: "
+            "the address is logged with every run; set MLFLOW_TRACKING_USERNAME and "
+            "MLFLOW_TRACKING_PASSWORD in the environment instead"
+        )
+
+
 def connect(uri: str, experiment: str) -> tuple[MlflowClient, str]:
     """A client on ``uri`` and the id of ``experiment`` (created if missing), or TrackingError.
 
@@ -258,6 +275,7 @@ def connect(uri: str, experiment: str) -> tuple[MlflowClient, str]:
     file; with a server, the server decides.
     """
     check_scheme(uri)
+    check_no_credentials(uri)
     try:
         check_sqlite_file(uri)
         with store_lock(uri), fail_fast_http():
@@ -292,6 +310,17 @@ def connect(uri: str, experiment: str) -> tuple[MlflowClient, str]:
 def _one_line(err: BaseException) -> str:
     """The gist of a store error in one line (MLflow and SQLAlchemy add pages of context)."""
     text = f"{err}"
+    if "error code 401" in text:
+        who = os.environ.get(CREDENTIALS_ENV[0])
+        return (
+            f"the server refused the login of user {who!r} (HTTP 401): check MLFLOW_TRACKING_PASSWORD"
+            if who
+            else "the server requires a login (HTTP 401): set MLFLOW_TRACKING_USERNAME and "
+            "MLFLOW_TRACKING_PASSWORD in the environment"
+        )
+    if "error code 403" in text:
+        who = os.environ.get(CREDENTIALS_ENV[0], "")
+        return f"user {who!r} lacks the permission (HTTP 403): {text.strip().splitlines()[0][:200]}"
     for cause in (err, err.__cause__, err.__context__):
         if isinstance(cause, ConnectionError) or "Connection refused" in str(cause):
             return "no MLflow server answers there (Connection refused)"
