@@ -14,6 +14,7 @@ import hashlib
 import json
 import logging
 import signal
+import socket
 import subprocess
 import threading
 from pathlib import Path
@@ -203,6 +204,7 @@ def run(cfg: DictConfig, job: JobInfo = JobInfo()) -> str | None:  # noqa: B008 
         "dynamics": c.dynamics.name,
         "sweep": job.sweep_dir,
         "job": str(job.job_num),
+        "host": socket.gethostname(),  # the node the run (its latest launch) ran on
         "run_key": key,
         "code_version": version,
         "git_commit": git_commit(),

@@ -573,7 +573,7 @@ def claim(
                         run_log = RunLog.reopen(
                             client, rid,
                             {"sweep": job.sweep_dir, "job": str(job.job_num),
-                             LEASE_TAG: lease_value(token=token)},
+                             "host": socket.gethostname(), LEASE_TAG: lease_value(token=token)},
                             token,
                         )  # fmt: skip
                         return Claim(run_log, resumed_from=status)
