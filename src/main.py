@@ -7,6 +7,7 @@ python src/main.py experiment=smoke                  # a tiny run, seconds
 
 from __future__ import annotations
 
+import faulthandler
 import logging
 import os
 import sys
@@ -52,6 +53,11 @@ def job_info() -> JobInfo:
 # Errors about the user's input or the store: one line and exit status 2 (no traceback unless
 # HYDRA_FULL_ERROR=1); anything else is Hydra's usual report.
 USER_ERRORS = (ConfigError, DatasetError, TrackingError, LiveRunError)
+
+
+# A crash in native code (a segfault) prints every thread's Python stack to stderr (the job's
+# log under Slurm) instead of dying without a trace.
+faulthandler.enable()
 
 
 @hydra.main(version_base="1.3", config_path="../conf", config_name="config")

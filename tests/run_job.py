@@ -9,6 +9,7 @@ python tests/run_job.py [--meet N] [--beat S] BARRIER NAME JOB_NUM SWEEP_DIR OVE
 
 from __future__ import annotations
 
+import faulthandler
 import logging
 import sys
 import time
@@ -69,6 +70,7 @@ def main(argv: list[str]) -> int:
             tracking.LEASE_RENEW_S = float(argv[1])
         argv = argv[2:]
     barrier, name, job_num, sweep_dir, *overrides = argv
+    faulthandler.enable()  # as src/main.py: a native crash prints the Python stacks
     if meet:
         meet_after_the_first_look(barrier, job_num, meet)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")

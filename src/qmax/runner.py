@@ -174,7 +174,16 @@ class _Terminated(KeyboardInterrupt):
 
 
 def _raise_terminated(signum, frame):
-    raise _Terminated(f"terminated by {signal.Signals(signum).name}")
+    # a second signal while the run ends (a scheduler may repeat it) is noted, not raised: the
+    # end (status KILLED, the error tag, the log, the released lease) is not cut short
+    signal.signal(signum, _note_repeated)
+    err = _Terminated(f"terminated by {signal.Signals(signum).name}")
+    if not tracking.defer(err):  # inside a store call: raised when the call returns
+        raise err
+
+
+def _note_repeated(signum, frame):
+    log.warning("%s again: the run is already ending", signal.Signals(signum).name)
 
 
 def run(cfg: DictConfig, job: JobInfo = JobInfo()) -> str | None:  # noqa: B008 (frozen)

@@ -188,11 +188,47 @@ def ui_url(uri: str, experiment_id: str | None, run_id: str | None = None) -> st
     return page + "?workflowType=machine_learning"
 
 
+# -- termination deferred while the main thread is inside a store call --------------------------
+# A signal handler that raises (the runner's SIGTERM) can interrupt MLflow's SQLAlchemy session
+# half-way through its commit or its clean-up; its connection then keeps the SQLite write lock for
+# the life of the process, and every later write, the run's own end included, waits on it. So
+# while the main thread is inside a store call, the handler hands its exception to :func:`defer`,
+# and it is raised as soon as the call returns.
+_store_depth = 0  # the main thread's nesting of store calls
+_deferred: list[BaseException] = []
+
+
+@contextlib.contextmanager
+def _store_call() -> Iterator[None]:
+    global _store_depth
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    _store_depth += 1
+    try:
+        yield
+    finally:
+        _store_depth -= 1
+        if _store_depth == 0 and _deferred:
+            raise _deferred.pop()
+
+
+def defer(err: BaseException) -> bool:
+    """For a signal handler: keep ``err`` to raise when the main thread's store call returns
+    (True), or False when the main thread is not inside one (raise it now)."""
+    if _store_depth > 0:
+        _deferred[:] = [err]
+        return True
+    return False
+
+
 def _retry(fn: Callable[..., T], *args: Any, attempts: int = 30, **kwargs: Any) -> T:
-    """Call ``fn``, retrying while SQLite reports that another process holds the lock."""
+    """Call ``fn`` (a store call: a termination signal waits for it), retrying while SQLite
+    reports that another process holds the lock."""
     for attempt in range(attempts):
         try:
-            return fn(*args, **kwargs)
+            with _store_call():
+                return fn(*args, **kwargs)
         except Exception as err:  # sqlalchemy's OperationalError arrives wrapped in MlflowException
             if "database is locked" not in str(err) or attempt == attempts - 1:
                 raise
