@@ -100,11 +100,14 @@ def test_sigterm_at_random_moments_ends_killed_and_resumes_exactly(tmp_path):
 
     store = Store(tmp_path, "stress")
     runs = {int(r.data.tags["seed"]): r for r in store.runs()}
-    # after its run FINISHED the job has restored the default SIGTERM action: rc 0 or -SIGTERM
-    done = [r for r in results if r["rc"] in (0, -signal.SIGTERM) and "ends KILLED" not in r["out"]]
+    # a signal that came once the run had FINISHED (rc 0; 130 when it came during the end's
+    # store call, which finishes first; -SIGTERM after the job restored the default action)
+    done = [
+        r for r in results if "ends KILLED" not in r["out"] and r["rc"] in (0, 130, -signal.SIGTERM)
+    ]
     for r in done:
         assert runs[r["seed"]].info.status == "FINISHED", r["out"][-3000:]
-    killed = [r for r in results if r["rc"] == 130]
+    killed = [r for r in results if r["rc"] == 130 and r not in done]
     crashed = [r for r in results if r not in done and r not in killed]
     assert not crashed, [(r["seed"], r["rc"], r["out"][-2000:]) for r in crashed]
     for r in killed:

@@ -231,6 +231,21 @@ def run(cfg: DictConfig, job: JobInfo = JobInfo()) -> str | None:  # noqa: B008 
     in_main_thread = threading.current_thread() is threading.main_thread()
     previous = signal.signal(signal.SIGTERM, _raise_terminated) if in_main_thread else None
     heartbeat = tracking.Heartbeat(uri, run_log.run_id, run_log.token)
+    try:
+        _run_claimed(c, env, data, job, run_log, found_status, heartbeat, uri)
+    finally:  # the handler stays until the run has ended (a SIGTERM before that ends it KILLED)
+        if in_main_thread:
+            signal.signal(signal.SIGTERM, previous)
+    log.info(
+        "finished %s: MLflow run %s, %s",
+        job.name, run_log.run_id, tracking.ui_url(uri, experiment_id, run_log.run_id),
+    )  # fmt: skip
+    return run_log.run_id
+
+
+def _run_claimed(c, env, data, job, run_log, found_status, heartbeat, uri) -> None:
+    """The claimed run from its data to its end: FINISHED, or KILLED/FAILED on any exception
+    (the log attached, the lease released)."""
     with heartbeat:
         try:
             ds = c.dataset
@@ -249,21 +264,13 @@ def run(cfg: DictConfig, job: JobInfo = JobInfo()) -> str | None:  # noqa: B008 
             else:
                 log.info("run %s: MLflow run %s in %s", job.name, run_log.run_id, uri)
             _train(c, env, data, model, run_log, job, resume_state)
+            _attach_log(run_log, job)
         except BaseException as err:
             heartbeat.stop()  # no beat renews the lease that the end releases
             _end_failed(run_log, job, err)
             raise
-        finally:
-            if in_main_thread:
-                signal.signal(signal.SIGTERM, previous)
-        _attach_log(run_log, job)
         heartbeat.stop()
         run_log.end(tracking.FINISHED)
-    log.info(
-        "finished %s: MLflow run %s, %s",
-        job.name, run_log.run_id, tracking.ui_url(uri, experiment_id, run_log.run_id),
-    )  # fmt: skip
-    return run_log.run_id
 
 
 def _attach_log(run_log: tracking.RunLog, job: JobInfo) -> None:

@@ -485,15 +485,17 @@ class RunLog:
 
     def end(self, status: str) -> None:
         """End the run with ``status`` and release its lease (the status first: a run that is
-        RUNNING never shows a released lease, which would let another launch take it over)."""
-        _retry(self.client.set_terminated, self.run_id, status)
-        try:
-            _retry(
-                self.client.set_tag, self.run_id, LEASE_TAG,
-                lease_value(token=self.token, released=True),
-            )  # fmt: skip
-        except Exception as err:  # the lease then goes stale on its own
-            log.warning("run %s: lease not released (%s)", self.run_id, err)
+        RUNNING never shows a released lease, which would let another launch take it over). A
+        termination signal waits for both."""
+        with _store_call():
+            _retry(self.client.set_terminated, self.run_id, status)
+            try:
+                _retry(
+                    self.client.set_tag, self.run_id, LEASE_TAG,
+                    lease_value(token=self.token, released=True),
+                )  # fmt: skip
+            except Exception as err:  # the lease then goes stale on its own
+                log.warning("run %s: lease not released (%s)", self.run_id, err)
 
 
 def key_runs(client: MlflowClient, experiment_id: str, run_key: str) -> list:
