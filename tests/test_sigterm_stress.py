@@ -1,6 +1,6 @@
 """SIGTERM at random moments (what Slurm sends on a requeue or pre-emption): 36 short runs (the
 smoke config, seeds 0-35, real processes of ``tests/run_job.py`` with the lease renewed every
-20 ms, so that the heartbeat writes all the time), each sent SIGTERM after a random delay from
+20 ms, so that the heartbeat writes all the time), each sent SIGTERM 0-1.5 s after
 the moment it holds its run. Each must end KILLED in an orderly way (exit status 130, never a
 crash), its run KILLED with a released lease; then one relaunch of the sweep
 continues every run to the history of an uninterrupted run (a reference sweep into another
@@ -90,9 +90,10 @@ def test_sigterm_at_random_moments_ends_killed_and_resumes_exactly(tmp_path):
     reference = start(sweep_args(tmp_path, "reference", *SMOKE, f"seed=range({RUNS})",
                                  "hydra/launcher=basic"))  # fmt: skip
     rng = random.Random(int(os.environ.get("QMAX_STRESS_SEED", "0")))
-    # a smoke run lasts ~2-6 s after it holds its run on the 2-core machine: most signals land
-    # mid-run; one that comes after the end finds a FINISHED run (counted, not a failure)
-    delays = [rng.uniform(0.0, 3.0) for _ in range(RUNS)]
+    # a smoke run lasts ~1.5-6 s after it holds its run on the 2-core machine (with 0-3 s, 9 of
+    # 36 had finished first at a load of ~5): most signals land mid-run; one that comes after
+    # the end finds a FINISHED run (counted, not a failure)
+    delays = [rng.uniform(0.0, 1.5) for _ in range(RUNS)]
     t0 = time.monotonic()
     with ThreadPoolExecutor(PARALLEL) as pool:
         results = list(pool.map(lambda i: terminate_at_random(i, tmp_path, delays[i]), range(RUNS)))
