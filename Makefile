@@ -12,7 +12,7 @@ PY := $(VENV)/bin/python
 # reorder is by the number of tests); PYTEST_ARGS= for one process
 PYTEST_ARGS ?= -n auto --dist loadfile --no-loadscope-reorder
 
-.PHONY: run test test-long test-fast lint docs ui bench clean-venv
+.PHONY: run test test-long test-stress test-fast lint docs ui bench clean-venv
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -22,12 +22,17 @@ $(VENV)/.installed: pyproject.toml
 run: $(VENV)/.installed
 	$(PY) src/main.py $(ARGS)
 
+# every test but those marked long (they take minutes each: `make test-long`)
 test: $(VENV)/.installed
 	$(PY) -m pytest $(PYTEST_ARGS) -m "not long" $(ARGS)
 
-# the tests marked long (CI runs them after `make test`)
+# the long tests (servers, races, stress), one file after another: they start many processes each
 test-long: $(VENV)/.installed
-	$(PY) -m pytest $(PYTEST_ARGS) -m long $(ARGS)
+	$(PY) -m pytest -m "long and not stress" $(ARGS)
+
+# the SIGTERM stress test (signals at random moments of >= 30 short runs, then their resume)
+test-stress: $(VENV)/.installed
+	$(PY) -m pytest -m stress $(ARGS)
 
 # the tests not marked slow (no multirun subprocesses, clusters or servers): about a minute
 test-fast: $(VENV)/.installed

@@ -14,6 +14,7 @@ import hashlib
 import json
 import logging
 import signal
+import socket
 import subprocess
 import threading
 from pathlib import Path
@@ -173,7 +174,16 @@ class _Terminated(KeyboardInterrupt):
 
 
 def _raise_terminated(signum, frame):
-    raise _Terminated(f"terminated by {signal.Signals(signum).name}")
+    # a second signal while the run ends (a scheduler may repeat it) is noted, not raised: the
+    # end (status KILLED, the error tag, the log, the released lease) is not cut short
+    signal.signal(signum, _note_repeated)
+    err = _Terminated(f"terminated by {signal.Signals(signum).name}")
+    if not tracking.defer(err):  # inside a store call: raised when the call returns
+        raise err
+
+
+def _note_repeated(signum, frame):
+    log.warning("%s again: the run is already ending", signal.Signals(signum).name)
 
 
 def run(cfg: DictConfig, job: JobInfo = JobInfo()) -> str | None:  # noqa: B008 (frozen)
@@ -203,12 +213,16 @@ def run(cfg: DictConfig, job: JobInfo = JobInfo()) -> str | None:  # noqa: B008 
         "dynamics": c.dynamics.name,
         "sweep": job.sweep_dir,
         "job": str(job.job_num),
+        "host": socket.gethostname(),  # the node the run (its latest launch) ran on
         "run_key": key,
         "code_version": version,
         "git_commit": git_commit(),
         **({"variant": c.variant} if c.variant else {}),
     }
-    claimed = claim(client, experiment_id, uri, key, c.resume, job, tags, flatten(plain))
+    claimed = claim(
+        client, experiment_id, uri, key, c.resume, job, tags, flatten(plain),
+        settle_s=c.tracking.claim_settle_s,
+    )  # fmt: skip
     if claimed.skipped:
         log.info("%s: %s", job.name, tracking.ui_url(uri, experiment_id, claimed.run_log.run_id))
         return claimed.run_log.run_id
@@ -216,7 +230,23 @@ def run(cfg: DictConfig, job: JobInfo = JobInfo()) -> str | None:  # noqa: B008 
 
     in_main_thread = threading.current_thread() is threading.main_thread()
     previous = signal.signal(signal.SIGTERM, _raise_terminated) if in_main_thread else None
-    with tracking.Heartbeat(uri, run_log.run_id):
+    heartbeat = tracking.Heartbeat(uri, run_log.run_id, run_log.token)
+    try:
+        _run_claimed(c, env, data, job, run_log, found_status, heartbeat, uri)
+    finally:  # the handler stays until the run has ended (a SIGTERM before that ends it KILLED)
+        if in_main_thread:
+            signal.signal(signal.SIGTERM, previous)
+    log.info(
+        "finished %s: MLflow run %s, %s",
+        job.name, run_log.run_id, tracking.ui_url(uri, experiment_id, run_log.run_id),
+    )  # fmt: skip
+    return run_log.run_id
+
+
+def _run_claimed(c, env, data, job, run_log, found_status, heartbeat, uri) -> None:
+    """The claimed run from its data to its end: FINISHED, or KILLED/FAILED on any exception
+    (the log attached, the lease released)."""
+    with heartbeat:
         try:
             ds = c.dataset
             if data is None:
@@ -234,19 +264,13 @@ def run(cfg: DictConfig, job: JobInfo = JobInfo()) -> str | None:  # noqa: B008 
             else:
                 log.info("run %s: MLflow run %s in %s", job.name, run_log.run_id, uri)
             _train(c, env, data, model, run_log, job, resume_state)
+            _attach_log(run_log, job)
         except BaseException as err:
+            heartbeat.stop()  # no beat renews the lease that the end releases
             _end_failed(run_log, job, err)
             raise
-        finally:
-            if in_main_thread:
-                signal.signal(signal.SIGTERM, previous)
-        _attach_log(run_log, job)
+        heartbeat.stop()
         run_log.end(tracking.FINISHED)
-    log.info(
-        "finished %s: MLflow run %s, %s",
-        job.name, run_log.run_id, tracking.ui_url(uri, experiment_id, run_log.run_id),
-    )  # fmt: skip
-    return run_log.run_id
 
 
 def _attach_log(run_log: tracking.RunLog, job: JobInfo) -> None:
