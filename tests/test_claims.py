@@ -221,7 +221,11 @@ def test_simultaneous_relaunches_of_a_killed_run_continue_it_once(
     rid, outcomes = check_one_run(client, experiment, results, LONG_ITERATIONS, reference["long"])
     assert rid == killed.info.run_id  # the same MLflow run, continued once
     (winner,) = [t for rc, t in results if rc == 0]
-    assert re.findall(r"continuing at iteration (\d+)", winner) == [str(logged)], winner[-3000:]
+    # it continues after the last iteration whose resume state was saved: the SIGTERM may land
+    # between an iteration's metrics and its checkpoint (then that iteration runs again; the
+    # history above is still every step once)
+    (at,) = re.findall(r"continuing at iteration (\d+)", winner)
+    assert logged - 1 <= int(at) <= logged, (at, logged, winner[-3000:])
     assert not runs_of(client, experiment, ViewType.DELETED_ONLY)
     assert outcomes == {"ran": 1, "lost the tie-break": n - 1, "found it live": 0}, outcomes
     print(f"{n} relaunches: {outcomes}, run {rid} continued at {logged}, {wall:.1f} s")
