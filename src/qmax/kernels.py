@@ -724,6 +724,24 @@ def _product(a, b):
     return a * b
 
 
+# tail[t] = gamma^t + ... + gamma^(K-1), the discounts by the rollout's own product (the
+# kernels with a floor: the most the rewards from step t on can add, per unit of their bound)
+TAIL_LINES = (
+    "tail = np.zeros(max(horizon, 0) + 1, np.float64)",
+    "disc = np.ones(max(horizon, 0), np.float64)",
+    "for k in range(1, horizon):",
+    "    disc[k] = product(disc[k - 1], gamma)",
+    "for k in range(horizon - 1, -1, -1):",
+    "    tail[k] = tail[k + 1] + disc[k]",
+)
+
+
+def below_floor(value: str, bound: str, tail: str, floor: str) -> str:
+    """The source of "``value`` cannot exceed ``floor`` even if every later reward were
+    ``bound``": ``value + bound tail < floor``, less a margin for the sums' rounding."""
+    return f"{value} + {bound} * {tail} < {floor} - 1e-9 * (1.0 + abs({floor}))"
+
+
 ROLLOUT_FRESH = ("v{l} = 0.0", "g{l} = 1.0")  # a rollout lane's value and discount, per new row
 
 
@@ -815,7 +833,7 @@ def env_kernels_source(
         # its value above its floor (finite: fast-math assumes no inf; the margin covers the
         # sums' rounding)
         fresh = [v.format(l=lane) for v in ROLLOUT_FRESH]
-        below = f"v{lane} + reward_max * tail[t{lane}] < floor[r{lane}] - 1e-9 * (1.0 + abs(floor[r{lane}]))"
+        below = below_floor(f"v{lane}", "reward_max", f"tail[t{lane}]", f"floor[r{lane}]")
         stop = [f"elif {below}:", f"    stopped[r{lane}] = True", *_indent(take(lane, fresh), 4)]
         return [
             step_call(lane),
@@ -848,16 +866,7 @@ def env_kernels_source(
     rollout = kernel(
         "rollout", "horizon, gamma", values, "out", "horizon <= 0", ROLLOUT_FRESH, rollout_step,
     )  # fmt: skip
-    above = [  # tail[t] = gamma^t + ... + gamma^(K-1), the discounts by the rollout's own product
-        *values,
-        "stopped = np.zeros(n, np.bool_)",
-        "tail = np.zeros(max(horizon, 0) + 1, np.float64)",
-        "disc = np.ones(max(horizon, 0), np.float64)",
-        "for k in range(1, horizon):",
-        "    disc[k] = product(disc[k - 1], gamma)",
-        "for k in range(horizon - 1, -1, -1):",
-        "    tail[k] = tail[k + 1] + disc[k]",
-    ]
+    above = [*values, "stopped = np.zeros(n, np.bool_)", *TAIL_LINES]
     rollout_above = kernel(
         "rollout_above", "horizon, gamma, floor, reward_max", above, "out, stopped", "horizon <= 0",
         ROLLOUT_FRESH, functools.partial(rollout_step, floor=True),

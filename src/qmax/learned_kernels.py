@@ -277,20 +277,16 @@ def learned_source(
     # bound gamma^(K-1) = bound tail[k + 1]) cannot lift its value above its floor (the margin covers
     # the sums' rounding), as the equations' rollout_above does
     reward_of = "RW[i]" if learned_reward else f"reward({st('s')}, A[i], {st('n')})"
-    tail = [
-        "tail = np.zeros(max(horizon, 0) + 1, np.float64)",
-        "disc = np.ones(max(horizon, 0), np.float64)",
-        "for k in range(1, horizon):",
-        "    disc[k] = product(disc[k - 1], gamma)",
-        "for k in range(horizon - 1, -1, -1):",
-        "    tail[k] = tail[k + 1] + disc[k]",
-    ]
-    below = "v + bound * tail[k + 1] < floor[R[i]] - 1e-9 * (1.0 + abs(floor[R[i]]))"
+    below = kernels.below_floor("v", "bound", "tail[k + 1]", "floor[R[i]]")
     rollout = [
         *head(
             "rollout",
             "horizon, gamma, sel, penalty, r_lo, r_hi, floor, bound, use_floor",
-            ["out = np.zeros(n, np.float64)", "stopped = np.zeros(n, np.bool_)", *tail],
+            [
+                "out = np.zeros(n, np.float64)",
+                "stopped = np.zeros(n, np.bool_)",
+                *kernels.TAIL_LINES,
+            ],
             "out, stopped",
             "horizon <= 0",
         ),
