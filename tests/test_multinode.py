@@ -87,6 +87,13 @@ def on_head(bed: dict, args: list[str]) -> subprocess.Popen:
     )  # fmt: skip
 
 
+def job_logs(sweep_dir: Path) -> str:
+    """The tails of a sweep's job logs (Slurm jobs' stdout and stderr, Hydra's job logs): a job's
+    one-line error (exit status 2) goes to its log, not to the launcher's output."""
+    logs = sorted(sweep_dir.glob(".submitit/*/*_log.*")) + sorted(sweep_dir.glob("*/*.log"))
+    return "".join(f"\n--- {p.relative_to(sweep_dir)}:\n{p.read_text()[-1500:]}" for p in logs)
+
+
 def test_sweeps_across_nodes_through_slurm_and_ray_give_the_basic_launchers_numbers(bed, tmp_path):
     uri = bed["MLFLOW_TRACKING_URI"]
     tag = uuid.uuid4().hex[:8]  # the server outlives the test: experiments of this test only
@@ -104,7 +111,7 @@ def test_sweeps_across_nodes_through_slurm_and_ray_give_the_basic_launchers_numb
     basic = start(sweep_args(tmp_path, "basic", *SMOKE, SEEDS, "hydra/launcher=basic"))
     outputs = {"slurm": finish(slurm, 900), "ray": finish(ray, 900), "basic": finish(basic, 900)}
     for launch, (rc, out) in outputs.items():
-        assert rc == 0, f"{launch}: {out[-3000:]}"
+        assert rc == 0, f"{launch}: {out[-3000:]}{job_logs(tmp_path / launch)}"
     ref = Store(tmp_path, "basic").by_name()
     assert sorted(ref) == NAMES
     client = MlflowClient(tracking_uri=uri)
