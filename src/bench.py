@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import copy
+import dataclasses
 import json
 import resource
 import subprocess
@@ -491,9 +492,10 @@ GFLOPS_FLOOR = 63.0  # float32 GFLOP/s of one AVX2 core at MKL-like throughput: 
 
 def learned_state_step_costs(rows: int = 19_000, horizon: int = 100) -> list[dict]:
     """CPU microseconds per state-step of the learned rollouts, compiled and torch, for the
-    mean of 5 members and for one member (cart-pole's 5-64-64-4 SiLU members, 20k rows, a
-    balancing policy, ``rows`` start states x ``horizon`` steps), beside the floor: the
-    members' and the Q-network's multiply-adds at :data:`GFLOPS_FLOOR`."""
+    mean of 5 members, one member and a random member per step (cart-pole's 5-64-64-4 SiLU
+    members, 20k rows, a balancing policy, ``rows`` start states x ``horizon`` steps; the
+    state-steps counted on the mean), beside the floor: the members' and the Q-network's
+    multiply-adds at :data:`GFLOPS_FLOOR`."""
     import tempfile
 
     from qmax import learned
@@ -511,9 +513,16 @@ def learned_state_step_costs(rows: int = 19_000, horizon: int = 100) -> list[dic
         f"{'ensemble':22s} {'compiled us':>12s} {'torch us':>9s} {'torch/comp':>11s} {'floor us':>9s}"
     )
     out = []
-    for members in (5, 1):
+    step_use = dataclasses.replace(model.use, members_use="random_step")
+    cases = {  # name: (members, use); a random member per step computes every member's output
+        "mean of 5 members": (5, model.use),
+        "one member": (1, model.use),
+        "random member/step": (5, step_use),
+    }
+    for name, (members, use) in cases.items():
         ens = model.ens if members == 5 else model.ens.member(0)
-        m = learned.LearnedModel(ens, model.use, env, reward="known", generator=torch.Generator())
+        gen = torch.Generator().manual_seed(0)
+        m = learned.LearnedModel(ens, use, env, reward="known", generator=gen)
         steps = float(episode_lengths(net.greedy, m.mean, s_0, horizon)[0].sum())
         values(m, net, s_0[:2], 2, 0.99, "numba")  # compile
         _, t_c = timed(lambda m=m: values(m, net, s_0, horizon, 0.99, "numba"))
@@ -523,10 +532,9 @@ def learned_state_step_costs(rows: int = 19_000, horizon: int = 100) -> list[dic
         flop = 2 * (members * sum(a * b for a, b in zip(sizes[:-1], sizes[1:], strict=True)) + q)
         floor = flop / (GFLOPS_FLOOR * 1e3)  # us
         c_us, t_us = t_c / steps * 1e6, t_t / steps * 1e6
-        name = f"mean of {members} members" if members > 1 else "one member"
         print(f"{name:22s} {c_us:12.3f} {t_us:9.3f} {t_us / c_us:10.1f}x {floor:9.3f}"
               f"   ({flop / 1e3:.1f} kFLOP per state-step)")  # fmt: skip
-        out.append({"members": members, "compiled_us": c_us, "torch_us": t_us, "floor_us": floor,
+        out.append({"ensemble": name, "members": members, "compiled_us": c_us, "torch_us": t_us, "floor_us": floor,
                     "kflop": flop / 1e3, "state_steps": steps})  # fmt: skip
     return out
 

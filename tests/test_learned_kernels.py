@@ -1,5 +1,5 @@
 """qmax.learned_kernels: the compiled rollouts and episodes of the learned ensemble (every member
-use but a random member per step, both pessimisms, known or learned reward and termination, max
+use, both pessimisms, known or learned reward and termination, max
 mode's early stop) against the torch path (LearnedModel.rollout_values), and the one rule that
 chooses them (qmax.backends)."""
 
@@ -188,27 +188,14 @@ def test_the_rule(ensemble, small_data):
     assert not backends.compiled_episodes(deep, model_of(ensemble), "numba")
     for use in USES.values():
         model = model_of(ensemble, use)
-        # min_members rolls out every member: members_use is not used then
-        compiled = use.members_use != "random_step" or use.pessimism == "min_members"
-        assert model.kernels == compiled, use
-        assert model.episode_kernels, use
-    step = model_of(ensemble, USES["random_step/none"])
-    with pytest.raises(ValueError, match="no compiled rollout"):
-        step.compiled_rollouts(net, start_states(small_data, 5), 5, GAMMA)
+        assert model.kernels and model.episode_kernels, use
     # a known reward or termination needs the env's compiled twin
     blind = dataclasses.replace(ENV, jit_reward=None, jit_terminal=None)
-    assert not learned.LearnedModel(ensemble, MEAN, blind, reward="known",
-                                    generator=torch.Generator()).episode_kernels  # fmt: skip
-
-
-def test_random_step_stays_torch_with_its_numbers(ensemble, small_data):
-    """``members_use=random_step``: the torch path, the same draws and numbers either backend."""
-    net = q_net("action_input", False)
-    use = USES["random_step/none"]
-    s_0 = start_states(small_data, 200)
-    a = backends.rollout_values(model_of(ensemble, use, seed=4), net, s_0, 30, GAMMA, "numba")
-    b = model_of(ensemble, use, seed=4).rollout_values(net.greedy, s_0, 30, GAMMA)
-    assert torch.equal(a, b)
+    blind_model = learned.LearnedModel(ensemble, MEAN, blind, reward="known",
+                                       generator=torch.Generator())  # fmt: skip
+    assert not blind_model.episode_kernels and not blind_model.kernels
+    with pytest.raises(ValueError, match="no compiled rollout"):
+        blind_model.compiled_rollouts(net, start_states(small_data, 5), 5, GAMMA)
 
 
 # -- every use, learned reward and termination, the early stop ---------------------------------
@@ -277,12 +264,15 @@ def tie_rows(model: learned.LearnedModel, net, s_0, horizon) -> torch.Tensor:
             rows = member == e
             tie[rows] = on(model._step(e, model.penalty), s_0[rows])
         return tie
+    if model.use.members_use == "random_step":  # the rollout's own draws, then as they were
+        state = model.generator.get_state()
+        tie = on(model.step, s_0)
+        model.generator.set_state(state)
+        return tie
     return on(model.step, s_0)
 
 
-COMPILED_USES = [k for k, u in USES.items() if u.members_use != "random_step"] + [
-    "random_step/min_members"
-]
+COMPILED_USES = list(USES)
 
 
 @pytest.mark.parametrize("kind", ["known", "learned"])

@@ -56,7 +56,7 @@ from qmax.envs import Env, EquationsModel, Transition
 from qmax.fit import split_indices
 from qmax.networks import QNetwork, linear_init
 from qmax.optim import TORCH_BETAS, TORCH_EPS, Adam, early_stopping
-from qmax.rollout import Policy, rollout_values
+from qmax.rollout import Policy, rollout_values, rollout_values_of
 
 log = logging.getLogger(__name__)
 
@@ -594,16 +594,13 @@ class LearnedModel:
         select = "mean" if use.pessimism == "min_members" else one_step[use.members_use]
         self.step = self._step(select, self.penalty)
         self.mean = self._step("mean", 0.0)  # the ensemble's point prediction (error metrics)
-        # The compiled rollouts and episodes (qmax.learned_kernels): every use but a random
-        # member per step (its draws are torch's), with the env's known reward and termination
-        # where the model does not learn them
+        # The compiled rollouts and episodes (qmax.learned_kernels): every use, with the env's
+        # known reward and termination where the model does not learn them
         known_ok = (reward == "learned" or env.jit_reward is not None) and (
             classifier is not None or env.jit_terminal is not None
         )
         self.episode_kernels = learned_kernels.AVAILABLE and known_ok
-        self.kernels = self.episode_kernels and (
-            use.members_use != "random_step" or use.pessimism == "min_members"
-        )
+        self.kernels = self.episode_kernels
         self._compiled = learned_kernels.KernelModel(ens, classifier, reward)
 
     @property
@@ -646,9 +643,22 @@ class LearnedModel:
         """``V_MB^{greedy(net)}(s_0)`` in the compiled kernels (:mod:`qmax.learned_kernels`;
         only where :attr:`kernels`): what :meth:`rollout_values` computes, to rounding, with the
         same member draws. With ``floor`` (N,) and a reward bound (:attr:`reward_max`), a row
-        whose value cannot exceed its floor may come back as ``-inf`` (max mode's early stop)."""
+        whose value cannot exceed its floor may come back as ``-inf`` (max mode's early stop;
+        not with a random member per step, whose draws follow the live rows)."""
         if not self.kernels:
             raise ValueError("this learned model's use has no compiled rollout")
+        if self.use.members_use == "random_step" and self.use.pessimism != "min_members":
+            # torch's loop and draws (StepModel's: a member per live row and step), each step
+            # compiled: the greedy actions and the drawn members' step
+            def step(s: torch.Tensor) -> Transition:
+                draws = torch.randint(self.ens.members, (s.shape[0],), generator=self.generator)
+                s_tp1, r_t, terminal_t = learned_kernels.step(
+                    self._compiled, self.env, net, s, draws, penalty=self.penalty,
+                    reward_range=self.reward_range,
+                )  # fmt: skip
+                return Transition(s_tp1=s_tp1, r_t=r_t, terminal_t=terminal_t)
+
+            return rollout_values_of(step, s_0, horizon, gamma)
 
         def values(s: torch.Tensor, member: int | None, penalty: float, low) -> torch.Tensor:
             return learned_kernels.rollout_values(

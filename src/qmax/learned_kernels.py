@@ -1,8 +1,8 @@
 """The compiled (numba) rollouts and episodes of a learned ensemble.
 
-Covered: ``dynamics=learned`` in every use but a random member per step (``members_use=mean``
-and ``random_rollout``; ``pessimism=none``, ``penalty`` and ``min_members``, with which
-``members_use`` is not used), with the environment's known reward and termination or learned
+Covered: ``dynamics=learned`` in every use (``members_use=mean``, ``random_rollout`` and
+``random_step``; ``pessimism=none``, ``penalty`` and ``min_members``, with which ``members_use``
+is not used), with the environment's known reward and termination or learned
 ones (the members' reward output, clipped to the data's range with ``dynamics.reward_clip``; the
 termination classifier), under the greedy policy of a one-hidden-layer Q-network (either head,
 with or without an input normaliser). :attr:`qmax.learned.LearnedModel.kernels` says when for
@@ -10,7 +10,9 @@ rollouts, ``episode_kernels`` for episodes (the ensemble mean's: every use);
 :mod:`qmax.backends` then calls :meth:`qmax.learned.LearnedModel.compiled_rollouts` and
 :meth:`~qmax.learned.LearnedModel.compiled_episodes` (the episodes of ``model_survival``), which
 call :func:`rollout_values` and :func:`episode_lengths` here. ``members_use=random_step`` draws
-a member per row and step from torch's generator: it stays on the torch path.
+a member per row and step from torch's generator, as many as rows are live at that step: its
+rollout is the torch path's loop (:func:`qmax.rollout.rollout_values_of`, the same draws) over
+the compiled :func:`step` (the greedy action and the drawn member's step of every row).
 
 ``rollout(flat, shift, scale, w0, b0, .., x_mean, x_std, y_mean, y_std, [tw0, tb0, ..,
 t_mean, t_std,] s_0, horizon, gamma, sel, penalty, r_lo, r_hi, floor, bound, use_floor)``
@@ -34,6 +36,10 @@ maximum reward ``r_hi``), flagged in ``stopped`` (its value ``-inf`` then): the 
 kernel on one member's slice (:meth:`qmax.learned.Ensemble.member`); with a penalty (which needs
 every member's output) on all members with ``sel`` the member. A module with ``spread`` keeps
 every member's output for ``sel`` and ``u``; without, only their sum.
+
+``step(flat, shift, scale, w0, b0, .., [tw0, .., t_std,] s_0, draws, penalty, r_lo, r_hi)``
+(in a module with ``spread`` only) takes one such step of every row on its member ``draws[row]``
+and returns the next states, the rewards and the terminations.
 
 ``episodes(flat, shift, scale, w0, b0, .., [tw0, .., t_std,] s_0, steps)`` takes the same steps
 of the ensemble mean (the same lines; no reward) from each start state for up to ``steps``
@@ -230,15 +236,19 @@ def learned_source(
 
     def head(name: str, args: str, result: list[str], returns: str, empty: str) -> list[str]:
         """The kernel's start: its result, the work arrays, a block's live rows ``S``, ``R``
-        (their rows of ``s_0``) and (``rollout``) their values ``V``."""
+        (their rows of ``s_0``), (``rollout``) their values ``V`` and (``step``) their drawn
+        members ``D``."""
         value = name == "rollout"
+        rewards = name != "episodes"  # the kernels that compute rewards
+        drawn = name == "step"
         work = [
             f"S = np.empty(({block}, {d}), np.float64)",
             f"NS = np.empty(({block}, {d}), np.float64)",
             *([f"V = np.empty({block}, np.float64)"] if value else []),
-            *([f"RW = np.empty({block}, np.float64)"] if value and learned_reward else []),
-            *([f"U = np.empty({block}, np.float64)"] if value and spec.spread else []),
+            *([f"RW = np.empty({block}, np.float64)"] if rewards and learned_reward else []),
+            *([f"U = np.empty({block}, np.float64)"] if rewards and spec.spread else []),
             f"R = np.empty({block}, np.int64)",
+            *([f"D = np.empty({block}, np.int64)"] if drawn else []),
             f"A = np.empty({block}, np.int64)",
             f"X = np.empty(({block}, {sizes[0]}), np.float32)",
             *(f"H{i} = np.empty(({block}, {sizes[i]}), np.float32)" for i in range(1, layers + 1)),
@@ -261,7 +271,7 @@ def learned_source(
             *kernels._indent(setup, 4),
             "    n_e = w0.shape[0]",
             "    e_count = np.float32(n_e)",
-            *([] if value else ["    sel = -1"]),
+            *([] if value else [f"    sel = {0 if drawn else -1}"]),
             "    div = e_count if sel < 0 else np.float32(1.0)  # the mean of all, or one member",
             *kernels._indent(work, 4),
             f"    for start in range(0, n, {block}):",
@@ -269,6 +279,7 @@ def learned_source(
             "        for i in range(m):",
             *(f"            S[i, {k}] = s_0[start + i, {k}]" for k in range(d)),
             *(["            V[i] = 0.0"] if value else []),
+            *(["            D[i] = draws[start + i]"] if drawn else []),
             "            R[i] = start + i",
         ]
 
@@ -341,10 +352,34 @@ def learned_source(
         "                break",
         "    return lengths, terminated",
     ]
-    return "\n".join(rollout) + "\n\n\n" + "\n".join(episodes) + "\n"
+    kernels_ = [rollout, episodes]
+    if spec.spread:  # one step of every row on its drawn member (members_use=random_step)
+        result = [
+            f"s_out = np.empty((n, {d}), np.float64)",
+            "r_out = np.empty(n, np.float64)",
+            "t_out = np.zeros(n, np.bool_)",
+        ]
+        step = [
+            *head("step", "draws, penalty, r_lo, r_hi", result, "s_out, r_out, t_out", "False"),
+            "        for _ in range(1):  # the block's one step (the lines of a step loop's body)",
+            *_step_lines(d, spec, lanes, greedy, value=True, pick="ZE[D[i], i, j]"),
+            "            for i in range(m):",
+            *read,
+            f"                r = {reward_of}",
+            "                if penalty > 0.0:",
+            "                    r = r - penalty * U[i]",
+            *(f"                s_out[R[i], {k}] = n{k}" for k in range(d)),
+            "                r_out[R[i]] = r",
+            f"                t_out[R[i]] = {ends}",
+            "    return s_out, r_out, t_out",
+        ]
+        kernels_.append(step)
+    return "\n\n\n".join("\n".join(k) for k in kernels_) + "\n"
 
 
-def _step_lines(d: int, spec: Spec, lanes: int, greedy: list[str], value: bool) -> list[str]:
+def _step_lines(
+    d: int, spec: Spec, lanes: int, greedy: list[str], value: bool, pick: str = "ZE[sel, i, j]"
+) -> list[str]:
     """One step of the block's ``m`` live rows ``S[:m]`` (inside the step loop): their greedy
     actions ``A[:m]`` (``lanes`` rows per pass; a lane past the end repeats the last row), the
     members' standardised input ``X[:m]``, the members' outputs combined into ``Z[:m]`` (their
@@ -387,7 +422,7 @@ def _step_lines(d: int, spec: Spec, lanes: int, greedy: list[str], value: bool) 
             "                            acc += ZE[e, i, j]",
             "                        Z[i, j] = acc",
             "                    else:",
-            "                        Z[i, j] = ZE[sel, i, j]",
+            f"                        Z[i, j] = {pick}",
         ]
         if value:  # u = mean_j std_e(z_e,j) over the d state outputs, in float32
             lines += [
@@ -594,6 +629,30 @@ def rollout_values(
     out, stopped = _call("rollout", model, spread, env, net, s_0, args)
     out[stopped] = -np.inf
     return torch.from_numpy(out)
+
+
+def step(
+    model: KernelModel,
+    env: Env,
+    net: QNetwork,
+    s_t: torch.Tensor,
+    draws: torch.Tensor,
+    *,
+    penalty: float = 0.0,
+    reward_range: tuple[float, float] | None = None,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """One step of ``greedy(net)`` from each row of ``s_t`` (N, d) on its member ``draws[row]``
+    (``members_use=random_step``), as :class:`qmax.learned.StepModel` takes it: the next states
+    (N, d), the rewards (N,) (a learned one clipped to ``reward_range``; less ``penalty * u``)
+    and the terminations (N,) bool."""
+    r_lo, r_hi = reward_range if reward_range is not None else (-NO_CLIP, NO_CLIP)
+    d = np.ascontiguousarray(draws.numpy(), dtype=np.int64)
+
+    def args(rows: slice) -> tuple:
+        return d[rows], float(penalty), float(r_lo), float(r_hi)
+
+    s_tp1, r_t, terminal_t = _call("step", model, True, env, net, s_t, args)
+    return torch.from_numpy(s_tp1), torch.from_numpy(r_t), torch.from_numpy(terminal_t)
 
 
 def episode_lengths(

@@ -68,6 +68,15 @@ def rollout_values(
 
     Rows that reached a terminal state are dropped from the batch, so they cost no more work.
     """
+    return rollout_values_of(lambda s: model(s, policy(s)), s_0, horizon, gamma)
+
+
+def rollout_values_of(
+    step: Callable[[torch.Tensor], Transition], s_0: torch.Tensor, horizon: int, gamma: float
+) -> torch.Tensor:
+    """:func:`rollout_values` with the policy's step ``step(s_k) = M(s_k, pi(s_k))`` given:
+    ``V = sum_k gamma^k r_k`` up to the first terminal ``s_{k+1}`` or ``horizon`` steps; the live
+    rows step together (``step`` sees only them, in order)."""
     value = torch.zeros(s_0.shape[0], dtype=torch.float64)
     alive = torch.arange(s_0.shape[0])  # rows of `value` still running
     s = s_0
@@ -75,7 +84,7 @@ def rollout_values(
     for _ in range(horizon):
         if alive.numel() == 0:
             break
-        tr = model(s, policy(s))
+        tr = step(s)
         value.index_add_(0, alive, tr.r_t, alpha=discount)
         discount *= gamma
         keep = ~tr.terminal_t
