@@ -496,6 +496,46 @@ def test_a_wrong_tracking_uri_fails_fast_before_any_work(compose_cfg, tmp_path, 
     assert not (tmp_path / "cache").exists()  # no dataset collected
 
 
+def test_a_busy_server_is_asked_again_and_a_silent_one_fails_with_the_reason(monkeypatch):
+    """A server that accepts connections but does not answer in time (busy) is asked
+    CHECK_ATTEMPTS times, then the check fails naming the timeout; a refused connection is
+    not retried."""
+    import socket
+
+    monkeypatch.setattr(tracking, "CHECK_TIMEOUT_S", 1)
+    monkeypatch.setattr(tracking, "CHECK_ATTEMPTS", 3)
+    listener = socket.socket()
+    listener.bind(("127.0.0.1", 0))
+    listener.listen(16)
+    accepted = []
+
+    def hold() -> None:  # accept every connection, answer none
+        while True:
+            try:
+                conn, _ = listener.accept()
+            except OSError:
+                return
+            accepted.append(conn)
+
+    threading.Thread(target=hold, daemon=True).start()
+    uri = f"http://127.0.0.1:{listener.getsockname()[1]}"
+    t0 = time.perf_counter()
+    with pytest.raises(tracking.TrackingError, match="timed out"):
+        tracking.connect(uri, "busy")
+    took = time.perf_counter() - t0
+    listener.close()
+    assert len(accepted) == 3, len(accepted)
+    assert 2.5 < took < 30, took
+    refused = socket.socket()
+    refused.bind(("127.0.0.1", 0))
+    port = refused.getsockname()[1]
+    refused.close()  # nothing listens there now
+    t0 = time.perf_counter()
+    with pytest.raises(tracking.TrackingError, match="Connection refused"):
+        tracking.connect(f"http://127.0.0.1:{port}", "refused")
+    assert time.perf_counter() - t0 < 5
+
+
 def test_run_key_is_the_computation_not_where_it_is_logged(compose_cfg):
     def key(*overrides: str) -> str:
         return runner.run_key(as_plain(compose_cfg(*SMOKE, *overrides)))

@@ -253,6 +253,13 @@ def store_lock(uri: str) -> Iterator[None]:
             fcntl.flock(fh, fcntl.LOCK_UN)
 
 
+# Checking a server: each request's limit, and how many times a request that timed out (a
+# server that is up but busy: it accepted the connection) is tried before the check fails. A
+# server that refuses the connection or an unknown host fails at once.
+CHECK_TIMEOUT_S = 10
+CHECK_ATTEMPTS = 6
+
+
 @contextlib.contextmanager
 def fail_fast_http() -> Iterator[None]:
     """While checking a server, fail in seconds instead of MLflow's minutes of retries."""
@@ -261,7 +268,7 @@ def fail_fast_http() -> Iterator[None]:
         for k in ("MLFLOW_HTTP_REQUEST_MAX_RETRIES", "MLFLOW_HTTP_REQUEST_TIMEOUT")
     }
     os.environ["MLFLOW_HTTP_REQUEST_MAX_RETRIES"] = "0"
-    os.environ["MLFLOW_HTTP_REQUEST_TIMEOUT"] = "10"
+    os.environ["MLFLOW_HTTP_REQUEST_TIMEOUT"] = str(CHECK_TIMEOUT_S)
     try:
         yield
     finally:
@@ -304,14 +311,38 @@ def check_no_credentials(uri: str) -> None:
         )
 
 
+def _timed_out(err: BaseException) -> bool:
+    """Whether a store call failed because a server did not answer in time (it is up but busy),
+    not because it refused the connection or could not be found."""
+    return "timed out" in str(err).lower()
+
+
 def connect(uri: str, experiment: str) -> tuple[MlflowClient, str]:
     """A client on ``uri`` and the id of ``experiment`` (created if missing), or TrackingError.
 
-    With a SQLite store, a new experiment's artifacts go to ``mlartifacts/`` beside the database
-    file; with a server, the server decides.
+    A server that refuses the connection (or a host that does not resolve) fails at once; one
+    that accepts it but does not answer in :data:`CHECK_TIMEOUT_S` (busy: many jobs starting at
+    once on a loaded machine) is asked again, :data:`CHECK_ATTEMPTS` times in all. With a SQLite
+    store, a new experiment's artifacts go to ``mlartifacts/`` beside the database file; with a
+    server, the server decides.
     """
     check_scheme(uri)
     check_no_credentials(uri)
+    for attempt in range(1, CHECK_ATTEMPTS + 1):
+        try:
+            return _connect(uri, experiment)
+        except TrackingError as err:
+            if not _timed_out(err) or attempt == CHECK_ATTEMPTS:
+                raise
+            log.warning(
+                "tracking store %s: no answer in %d s (attempt %d of %d), asking again",
+                uri, CHECK_TIMEOUT_S, attempt, CHECK_ATTEMPTS,
+            )  # fmt: skip
+    raise AssertionError("unreachable")
+
+
+def _connect(uri: str, experiment: str) -> tuple[MlflowClient, str]:
+    """One try of :func:`connect`."""
     try:
         check_sqlite_file(uri)
         with store_lock(uri), fail_fast_http():
@@ -358,6 +389,8 @@ def _one_line(err: BaseException) -> str:
         who = os.environ.get(CREDENTIALS_ENV[0], "")
         return f"user {who!r} lacks the permission (HTTP 403): {text.strip().splitlines()[0][:200]}"
     for cause in (err, err.__cause__, err.__context__):
+        if cause is not None and _timed_out(cause):  # up but busy (connect asks again)
+            return "the server accepted the connection but did not answer in time (timed out)"
         if isinstance(cause, ConnectionError) or "Connection refused" in str(cause):
             return "no MLflow server answers there (Connection refused)"
         if cause is not None and "Max retries exceeded" in str(cause):
