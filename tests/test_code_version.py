@@ -73,7 +73,7 @@ def test_config_and_analysis_import_no_torch_numba_or_gymnasium():
 def test_the_implementing_tables_name_exactly_the_choices():
     """Each choice the config offers (qmax.choices) is implemented under the same name, and
     nothing is implemented that the config cannot choose."""
-    from qmax import activations, backends, choices, envs, learned, networks
+    from qmax import activations, backends, behaviour, choices, envs, learned, networks
     from qmax.loop import modes
 
     assert tuple(modes.MODES) == choices.MODES
@@ -83,8 +83,12 @@ def test_the_implementing_tables_name_exactly_the_choices():
     assert set(activations.KERNEL) == set(choices.ACTIVATIONS)
     assert networks.HEADS == choices.HEADS and backends.BACKENDS == choices.BACKENDS
     for group, names in (
-        ("mode", choices.MODES), ("env", choices.ENV_NAMES), ("dataset", choices.DATASETS),
-        ("dynamics", choices.DYNAMICS),
+        ("mode", choices.MODES), ("env", choices.ENV_NAMES),
+        ("dataset", choices.DATASETS + choices.DATA_REGIMES), ("dynamics", choices.DYNAMICS),
     ):  # fmt: skip
         stems = {p.stem for p in (ROOT / "conf" / group).glob("*.yaml")}
         assert stems == set(names), group
+    # every regime but random (the paper's source) for every env with equations
+    regimes = {f"{e}_{r}" for e in choices.ENVS for r in choices.DATA_REGIMES if r != "random"}
+    assert {p.stem for p in (ROOT / "conf" / "dataset" / "regime").glob("*.yaml")} == regimes
+    assert set(behaviour.BUILTIN) == set(choices.ENVS)

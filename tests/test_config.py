@@ -25,6 +25,7 @@ LAUNCHERS = ["basic", "joblib", "submitit_local", "submitit_slurm"]
 COMPANIONS = {
     ("dataset", "file"): ["dataset.path=data.npz"],
     ("dataset", "minari"): ["dataset.id=cartpole/random-v0"],
+    ("dataset", "controller"): ["dataset.controller=builtin:balance"],
     ("env", "none"): ["dataset=file", "dataset.path=data.npz", "dynamics=learned"],
 }
 

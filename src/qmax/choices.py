@@ -27,7 +27,10 @@ TARGET_ACTIONS = ("data", "all")  # targets for the logged action only, or for e
 # targets.max: how max mode combines the iterations' rollout values (qmax.targets): the paper's
 # point-wise max, the best policy's values, the max over a window, a decayed max
 MAX_RULES = ("pointwise", "best_policy", "window", "decayed")
-DATASETS = ("random_policy", "file", "minari")
+DATASETS = ("random_policy", "controller", "file", "minari")  # the dataset sources
+# the data regimes: `dataset` options that name a source's settings per env (random is
+# random_policy itself; the others conf/dataset/regime/<env>_<regime>.yaml, qmax.behaviour)
+DATA_REGIMES = ("random", "medium", "expert", "mixed")
 # dynamics=learned (qmax.learned)
 MODEL_ACTIVATIONS = ("relu", "tanh", "silu")
 MODEL_REWARDS = ("known", "learned")

@@ -43,6 +43,9 @@ DatasetName = _choices("DatasetName", choices.DATASETS)
 # Keys that say where results go, not what is computed: left out of a run's identity (its run
 # key) and of its name. Defined here once; the runner and the entry point both use it.
 NON_IDENTITY_KEYS = ("tracking", "resume", "dataset.cache_dir")
+# Keys added after runs were logged: left out of a run's identity and params while they are
+# unset (None), so that every earlier run keeps its run key.
+ADDED_KEYS = ("dataset.controller", "dataset.epsilon", "dataset.random_part")
 
 
 @dataclass
@@ -122,8 +125,11 @@ class EvalConfig:
 @dataclass
 class DatasetConfig:
     name: DatasetName = MISSING  # type: ignore[valid-type]
-    size: int | None = None  # random_policy: transitions to collect; file, minari: at most
-    seed: int | None = None  # random_policy only
+    size: int | None = None  # random_policy, controller: to collect; file, minari: at most
+    seed: int | None = None  # random_policy, controller only
+    controller: str | None = None  # controller only: builtin:NAME or a TorchScript file
+    epsilon: float | None = None  # controller only: the share of uniformly random actions
+    random_part: float | None = None  # controller only: the first share from the random policy
     path: str | None = None  # file only
     id: str | None = None  # minari only
     n_actions: int | None = None  # file, minari with env=none: A (None: max(a_t) + 1 / Discrete.n)
@@ -243,6 +249,8 @@ _RULES: list[tuple[str, Any, str]] = [
     ("eval.probe_points", lambda v: v >= 2, "an integer >= 2"),
     ("dataset.size", lambda v: v is None or v >= 10, "an integer >= 10 (or null: all rows)"),
     ("dataset.n_actions", lambda v: v is None or v >= 2, "an integer >= 2 (or null)"),
+    ("dataset.epsilon", lambda v: v is None or 0 <= v <= 1, "a number in [0, 1]"),
+    ("dataset.random_part", lambda v: v is None or 0 <= v < 1, "a number in [0, 1)"),
     ("tracking.experiment", lambda v: bool(v), "a non-empty name"),
     ("tracking.claim_settle_s", lambda v: v >= 0, "a number >= 0"),
     ("fqi.target_every", lambda v: v >= 1, "an integer >= 1"),
@@ -356,30 +364,49 @@ def _policy_problems(cfg: DictConfig) -> list[str]:
     return problems
 
 
+COLLECTED = ("random_policy", "controller")  # the dataset sources that collect from the env
+
+
 def _data_problems(cfg: DictConfig) -> list[str]:
     """What a dataset source needs, and what a run without equations (env=none) or without a
     simulator (eval=none) must give up."""
     sel = lambda key: OmegaConf.select(cfg, key)  # noqa: E731
     source = sel("dataset.name")
     problems = []
-    if source == "random_policy":
+    if source in COLLECTED:
         if sel("dataset.size") is None:
-            problems.append("dataset.size=None is invalid: dataset=random_policy collects a number")
+            problems.append(f"dataset.size=None is invalid: dataset={source} collects a number")
         if sel("dataset.seed") is None or sel("dataset.seed") < 0:
             problems.append(
                 f"dataset.seed={sel('dataset.seed')!r} is invalid: must be an integer >= 0"
             )
         if sel("env.name") == NO_ENV:
             problems.append(
-                "env=none is invalid with dataset=random_policy: collecting data needs an "
+                f"env=none is invalid with dataset={source}: collecting data needs an "
                 "environment (use dataset=file or dataset=minari)"
             )
+    if source == "controller":
+        if not sel("dataset.controller"):
+            problems.append(
+                "dataset.controller is missing: dataset=controller needs "
+                "dataset.controller=builtin:NAME or a TorchScript file (src/export.py)"
+            )
+        for key in ("epsilon", "random_part"):
+            if sel(f"dataset.{key}") is None:
+                problems.append(f"dataset.{key}=None is invalid: dataset=controller needs it")
+    else:
+        for key in ("controller", "epsilon", "random_part"):
+            if sel(f"dataset.{key}") is not None:
+                problems.append(
+                    f"dataset.{key}={sel(f'dataset.{key}')!r} is invalid with dataset={source}: "
+                    "only dataset=controller runs a controller"
+                )
     if source == "file" and not sel("dataset.path"):
         problems.append("dataset.path is missing: dataset=file needs dataset.path=FILE.npz")
     if source == "minari" and not sel("dataset.id"):
         problems.append("dataset.id is missing: dataset=minari needs dataset.id=NAMESPACE/NAME")
     if (
-        source != "random_policy"
+        source not in COLLECTED
         and sel("dataset.n_actions") is not None
         and sel("env.name") != NO_ENV
     ):
@@ -405,6 +432,12 @@ def _data_problems(cfg: DictConfig) -> list[str]:
             if sel(f"eval.{key}") is None:
                 problems.append(f"eval.{key}=None is invalid: the simulator evaluation needs it")
     return problems
+
+
+def params(plain_cfg: dict) -> dict[str, Any]:
+    """The flattened config a run logs as params (and hashes into its run key): every key, but
+    the :data:`ADDED_KEYS` that are unset."""
+    return {k: v for k, v in flatten(plain_cfg).items() if not (v is None and k in ADDED_KEYS)}
 
 
 def is_identity_key(key: str) -> bool:

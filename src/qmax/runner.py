@@ -24,9 +24,9 @@ import torch
 from omegaconf import DictConfig
 
 import qmax
-from qmax import envs, learned, tracking, user_data
+from qmax import behaviour, envs, learned, tracking, user_data
 from qmax.choices import CHECKPOINT, PROBE, PROBE_GRID, PROJECT_ROOT, RESUME_ARTIFACT
-from qmax.config import QmaxConfig, as_plain, flatten, is_identity_key, typed
+from qmax.config import QmaxConfig, as_plain, is_identity_key, params, typed
 from qmax.data import Transitions, load_or_collect
 from qmax.loop import IterationResult, LoopState, Settings, run_loop
 from qmax.tracking import JobInfo, claim
@@ -87,13 +87,23 @@ def code_version(package: Path | None = None) -> str:
 def run_key(plain_cfg: dict, data_digest: str = "", version: str | None = None) -> str:
     """Identity of a run: the resolved config minus where-it-goes keys, plus the code version
     (``version``, else :func:`code_version`) and, for a user's dataset, the SHA-256 of its
-    contents (a new file at the same path is a new run)."""
-    flat = flatten(plain_cfg)
+    contents (a new file at the same path is a new run), for a controller's data
+    :func:`behaviour_digest`. Unset :data:`qmax.config.ADDED_KEYS` are left out
+    (:func:`qmax.config.params`), so that runs logged before those keys existed keep their key."""
+    flat = params(plain_cfg)
     ident = {k: v for k, v in flat.items() if is_identity_key(k)}
     blob = (
         json.dumps(ident, sort_keys=True, default=str) + (version or code_version()) + data_digest
     )
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def behaviour_digest(ctrl: behaviour.BehaviourController) -> str:
+    """A controller's data's part of the run identity: the controller (built-in name or file
+    SHA-256) and the code of :mod:`qmax.behaviour` (which is not a numerics module, so that
+    adding it kept every earlier run's key; it enters only the runs whose data it makes)."""
+    source = Path(behaviour.__file__).read_text()
+    return behaviour.digest(ctrl, "\n".join(sorted(code_fingerprints(source))))
 
 
 def git_commit() -> str:
@@ -191,9 +201,13 @@ def run(cfg: DictConfig, job: JobInfo = JobInfo()) -> str | None:  # noqa: B008 
     c = typed(cfg)  # validated: every range checked before any work
     plain = as_plain(cfg)
     torch.set_num_threads(c.threads)
-    data = digest = None
+    data = digest = ctrl = None
     if c.dataset.name == "random_policy":
         env = envs.get(c.env.name)
+    elif c.dataset.name == "controller":  # checked by one call before the store is touched
+        env = envs.get(c.env.name)
+        ctrl = behaviour.load(c.dataset.controller, env)
+        digest = behaviour_digest(ctrl)
     else:  # a user's dataset: read and checked before the store is touched (cheap)
         data, env = load_user_data(c)
         digest = user_data.digest(data)
@@ -209,7 +223,8 @@ def run(cfg: DictConfig, job: JobInfo = JobInfo()) -> str | None:  # noqa: B008 
         "state_dim": str(env.state_dim),
         "n_actions": str(env.n_actions),
         "dataset": str(c.dataset.name),
-        **({"dataset_sha256": digest} if digest else {}),
+        **({"dataset_sha256": digest} if digest and ctrl is None else {}),
+        **(_controller_tags(c.dataset, ctrl) if ctrl is not None else {}),
         "dynamics": c.dynamics.name,
         "sweep": job.sweep_dir,
         "job": str(job.job_num),
@@ -220,7 +235,7 @@ def run(cfg: DictConfig, job: JobInfo = JobInfo()) -> str | None:  # noqa: B008 
         **({"variant": c.variant} if c.variant else {}),
     }
     claimed = claim(
-        client, experiment_id, uri, key, c.resume, job, tags, flatten(plain),
+        client, experiment_id, uri, key, c.resume, job, tags, params(plain),
         settle_s=c.tracking.claim_settle_s,
     )  # fmt: skip
     if claimed.skipped:
@@ -232,7 +247,7 @@ def run(cfg: DictConfig, job: JobInfo = JobInfo()) -> str | None:  # noqa: B008 
     previous = signal.signal(signal.SIGTERM, _raise_terminated) if in_main_thread else None
     heartbeat = tracking.Heartbeat(uri, run_log.run_id, run_log.token)
     try:
-        _run_claimed(c, env, data, job, run_log, found_status, heartbeat, uri)
+        _run_claimed(c, env, data, ctrl, job, run_log, found_status, heartbeat, uri)
     finally:  # the handler stays until the run has ended (a SIGTERM before that ends it KILLED)
         if in_main_thread:
             signal.signal(signal.SIGTERM, previous)
@@ -243,14 +258,47 @@ def run(cfg: DictConfig, job: JobInfo = JobInfo()) -> str | None:  # noqa: B008 
     return run_log.run_id
 
 
-def _run_claimed(c, env, data, job, run_log, found_status, heartbeat, uri) -> None:
+def _controller_tags(ds, ctrl: behaviour.BehaviourController) -> dict[str, str]:
+    """What a controller's data were made with (the measured behaviour follows, :func:`_collect`)."""
+    return {
+        "dataset_controller": ctrl.spec,
+        **({} if ctrl.builtin else {"dataset_controller_sha256": ctrl.ident}),
+        "dataset_epsilon": f"{ds.epsilon:g}",
+        "dataset_random_part": f"{ds.random_part:g}",
+    }
+
+
+def _collect(c, env, ctrl, run_log) -> Transitions:
+    """The collected dataset of ``random_policy`` or ``controller`` (cached), its behaviour
+    logged as the run's tags ``dataset_<statistic>`` (:func:`qmax.behaviour.statistics`)."""
+    ds = c.dataset
+    if ctrl is None:
+        data = load_or_collect(env, ds.cache_dir, ds.size, ds.seed)
+        made = {"dataset_controller": "random", "dataset_epsilon": "1"}
+    else:
+        data = behaviour.load_or_collect(
+            env, ctrl, ds.cache_dir, ds.size, ds.seed, ds.epsilon, ds.random_part
+        )
+        made = {}
+    stats = behaviour.statistics(data, env)
+    run_log.set_tags({**made, **{f"dataset_{k}": f"{v:.6g}" for k, v in stats.items()}})
+    log.info(
+        "dataset: %d complete episodes, mean length %.1f (min %d, max %d), mean return %.2f, "
+        "%d terminal transitions", stats["episodes"], stats["mean_episode_length"],
+        stats["min_episode_length"], stats["max_episode_length"], stats["mean_return"],
+        stats["terminal_transitions"],
+    )  # fmt: skip
+    return data
+
+
+def _run_claimed(c, env, data, ctrl, job, run_log, found_status, heartbeat, uri) -> None:
     """The claimed run from its data to its end: FINISHED, or KILLED/FAILED on any exception
     (the log attached, the lease released)."""
     with heartbeat:
         try:
             ds = c.dataset
             if data is None:
-                data = load_or_collect(env, ds.cache_dir, ds.size, ds.seed)
+                data = _collect(c, env, ctrl, run_log)
             model = make_model(c, env, data, ds.cache_dir)
             resume_state = None
             if found_status is not None:
