@@ -155,8 +155,13 @@ def read_option(path: Path) -> Option:
     rel = path.relative_to(ROOT / "conf")
     group = "" if len(rel.parts) == 1 else "/".join(rel.parts[:-1])
     lines = path.read_text().splitlines()
-    is_global = any(line.strip() == "# @package _global_" for line in lines)
-    prefix = [] if (is_global or not group) else group.split("/")
+    package = next((ln.split()[-1] for ln in lines if ln.startswith("# @package ")), None)
+    # Hydra's package: the file's group (conf/dataset/regime/x.yaml: dataset.regime) unless a
+    # `# @package` line names another (_global_: the root)
+    if package is not None:
+        prefix = [] if package == "_global_" else package.split(".")
+    else:
+        prefix = group.split("/") if group else []
     header: list[str] = []
     pending: list[str] = []
     stack: list[tuple[int, str]] = []  # (indent, key) of the mappings we are in
@@ -169,7 +174,7 @@ def read_option(path: Path) -> Option:
             pending = []
             continue
         if stripped.startswith("#"):
-            if stripped != "# @package _global_":
+            if not stripped.startswith("# @package "):
                 (pending if seen_key else header).append(stripped.lstrip("#").strip())
             continue
         if in_defaults and stripped.startswith("-"):
@@ -218,6 +223,11 @@ def read_conf() -> tuple[Option, dict[str, list[Option]]]:
 
 
 # -- the configuration reference ---------------------------------------------------------------------
+def anchor(group: str) -> str:
+    """A group's heading id: ``dataset/regime`` -> ``dataset-regime``."""
+    return group.replace("/", "-")
+
+
 def config_reference() -> str:
     """The groups (their options and what each sets) and the top-level keys, each key with its
     schema type and its comment; warnings for keys the schema lacks and keys nothing explains."""
@@ -250,7 +260,7 @@ def config_reference() -> str:
         names = ", ".join(
             f"`{o.name}`" + (" (default)" if o.name == option else "") for o in groups[g]
         )
-        rows.append([f"[`{g}`](#group-{g})", names, md_text(comment)])
+        rows.append([f"[`{g}`](#group-{anchor(g)})", names, md_text(comment)])
     out += [md_table(["group", "options", "what it chooses"], rows), ""]
     hydra = [(g, o, c) for g, o, c in top.defaults if g.startswith("hydra/")]
     for g, o, c in hydra:
@@ -258,7 +268,7 @@ def config_reference() -> str:
 
     for g in order:
         opts = groups[g]
-        out += [f"### `{g}` {{#group-{g}}}", ""]
+        out += [f"### `{g}` {{#group-{anchor(g)}}}", ""]
         for o in opts:
             mark = " (default)" if default_of.get(g, ("",))[0] == o.name else ""
             out.append(f"- `{g}={o.name}`{mark} (`{o.path}`): {md_text(o.header) or '—'}")
