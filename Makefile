@@ -12,7 +12,10 @@ PY := $(VENV)/bin/python
 # reorder is by the number of tests); PYTEST_ARGS= for one process
 PYTEST_ARGS ?= -n auto --dist loadfile --no-loadscope-reorder
 
-.PHONY: run test test-long test-stress test-fast lint docs ui bench clean-venv
+PEERS_VENV := .venv-peers
+PEERS_PY := $(PEERS_VENV)/bin/python
+
+.PHONY: run test test-long test-stress test-fast lint docs ui bench clean-venv peers peers-test
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -39,8 +42,23 @@ test-fast: $(VENV)/.installed
 	$(PY) -m pytest $(PYTEST_ARGS) -m "not slow" $(ARGS)
 
 lint: $(VENV)/.installed
-	$(VENV)/bin/ruff check src tests
-	$(VENV)/bin/ruff format --check src tests
+	$(VENV)/bin/ruff check src tests tests_peers
+	$(VENV)/bin/ruff format --check src tests tests_peers
+
+# the peers' environment: torch from the project's pinned spec first (the local CPU build), so
+# that d3rlpy's own torch requirement is already met and pip pulls no CUDA build
+$(PEERS_VENV)/.installed: requirements-peers.txt
+	$(PYTHON) -m venv $(PEERS_VENV)
+	$(PEERS_PY) -m pip install --quiet --disable-pip-version-check 'torch==2.13.*'
+	$(PEERS_PY) -m pip install --quiet --disable-pip-version-check -r requirements-peers.txt
+	touch $@
+
+peers: $(PEERS_VENV)/.installed
+
+# the conversion into d3rlpy's MDPDataset and its training, in .venv-peers (one test exports a
+# real dataset with the project's .venv)
+peers-test: $(PEERS_VENV)/.installed $(VENV)/.installed
+	$(PEERS_PY) -m pytest tests_peers $(ARGS)
 
 docs: $(VENV)/.installed
 	NO_MKDOCS_2_WARNING=1 $(VENV)/bin/mkdocs build --strict --site-dir site
@@ -56,4 +74,4 @@ bench: $(VENV)/.installed
 	$(PY) src/bench.py $(ARGS)
 
 clean-venv:
-	rm -rf $(VENV)
+	rm -rf $(VENV) $(PEERS_VENV)

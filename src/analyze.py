@@ -5,7 +5,10 @@ python src/analyze.py --sweep /abs/multirun/2026-01-01/12-00-00 --mode baseline 
 python src/analyze.py --tracking-uri sqlite:////tmp/x/mlflow.db --group-by rollout.horizon
 
 Writes a report folder (figures as PNG and PDF, CSV tables, summary.md) and logs it back to the
-MLflow experiment <experiment>-analysis as an analysis run (tag qmax.analysis=true), linked both ways by tags. Registers every analysed run's
+MLflow experiment <experiment>-analysis as an analysis run (tag qmax.analysis=true), linked both ways by tags. Lists the
+peers scored on the same data (python src/peers.py) beside the runs: their final and best
+checkpoint (the latter in hindsight, an upper bound) in one table with the runs' selected, final
+and best iterations (comparison.csv, peers.csv, summary.md). Registers every analysed run's
 selected policy in the MLflow Model Registry: one registered model per experiment,
 <experiment>-controller (e.g. qmax-cartpole-controller), one version per run and selected
 iteration (an MLflow pytorch model in the run's artifacts, controller/iter_NNN: observations
@@ -137,6 +140,12 @@ def parser() -> argparse.ArgumentParser:
         "episode starts on the rollout model)",
     )  # fmt: skip
     out.add_argument(
+        "--no-peers", action="store_true",
+        help="do not list the peers (python src/peers.py score: other libraries' algorithms on "
+        "the same transitions, same evaluation) beside the runs; by default every peer run of "
+        "the experiment on the runs' data is listed (peers.csv, comparison.csv, summary.md)",
+    )  # fmt: skip
+    out.add_argument(
         "--no-log", action="store_true",
         help="do not log the report back to MLflow as an analysis run (the selected policies "
         "are still registered: add --no-register for an analysis that writes nothing to MLflow)",
@@ -171,9 +180,14 @@ def main(argv: list[str] | None = None) -> int:
         out_dir = args.out or PROJECT_ROOT / "reports" / Path(selection.sweep.split(" + ")[0]).name
         report = analysis.write_report(
             client, selection, out_dir, seed=args.seed, iterations=args.iterations,
-            select_by=args.select_by,
+            select_by=args.select_by, peers=not args.no_peers,
         )  # fmt: skip
         print(f"report: {report.out_dir.resolve()} ({len(report.files)} files)")
+        if report.peers is not None:
+            print(
+                f"peers: {len(report.peers)} run(s) beside the runs ({', '.join(sorted(set(report.peers['mode'])))}): "
+                "comparison.csv, summary.md"
+            )
         if not args.no_log:
             run_id = analysis.log_report(selection, report)
             target = analysis.analysis_experiment(selection.experiment)

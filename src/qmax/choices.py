@@ -42,6 +42,9 @@ CHECKPOINT = "checkpoints/q_iter_{:03d}.pt"  # Q_i's state_dict, one per iterati
 PROBE = "probe/probe_iter_{:03d}.npz"  # Figure 1's targets of iteration i
 PROBE_GRID = "probe/grid.npz"  # the probed values, variable and actions
 RESUME_ARTIFACT = "resume/state.pt"  # what continuing an interrupted run needs
+# a peer's run (another library's algorithm on a run's transitions, scored by our evaluator:
+# qmax.peers): this tag names the library; its `mode` tag is e.g. d3rlpy-dqn
+PEER_TAG = "qmax.peer"
 
 
 def probe_iterations(available: Sequence[int], count: int = 4) -> list[int]:

@@ -146,6 +146,28 @@ def load_user_data(cfg: QmaxConfig) -> tuple[Transitions, envs.Env]:
     return data, named
 
 
+def dataset_source(c: QmaxConfig) -> tuple[Transitions | None, envs.Env, str | None]:
+    """The environment of a run of ``c`` and, for a user's dataset (cheap to read and check:
+    before the store is touched), its checked transitions and their SHA-256 (the tag
+    ``dataset_sha256``); collected data (``dataset=random_policy``) comes later, from
+    :func:`qmax.data.load_or_collect` (None here)."""
+    if c.dataset.name == "random_policy":
+        return None, envs.get(c.env.name), None
+    data, env = load_user_data(c)
+    return data, env, user_data.digest(data)
+
+
+def load_dataset(c: QmaxConfig) -> tuple[Transitions, envs.Env, str | None]:
+    """The transitions a run of ``c`` trains on, as :func:`run` obtains them
+    (:func:`dataset_source`, then the cache or a collection), its environment and the user data's
+    SHA-256 (None for collected data)."""
+    data, env, digest = dataset_source(c)
+    if data is None:
+        ds = c.dataset
+        data = load_or_collect(env, ds.cache_dir, ds.size, ds.seed)
+    return data, env, digest
+
+
 def make_model(cfg: QmaxConfig, env: envs.Env, data, cache_dir: str):
     """The rollout model ``M``/``R`` of ``cfg.dynamics.name``: ``env``'s equations, or a learned
     model fitted on ``data`` (or read from its cache in ``cache_dir``), whose rollouts draw
@@ -191,12 +213,7 @@ def run(cfg: DictConfig, job: JobInfo = JobInfo()) -> str | None:  # noqa: B008 
     c = typed(cfg)  # validated: every range checked before any work
     plain = as_plain(cfg)
     torch.set_num_threads(c.threads)
-    data = digest = None
-    if c.dataset.name == "random_policy":
-        env = envs.get(c.env.name)
-    else:  # a user's dataset: read and checked before the store is touched (cheap)
-        data, env = load_user_data(c)
-        digest = user_data.digest(data)
+    data, env, digest = dataset_source(c)  # a user's data: read and checked before the store
 
     uri = tracking.resolve_uri(c.tracking.uri, PROJECT_ROOT)
     client, experiment_id = tracking.connect(uri, c.tracking.experiment)

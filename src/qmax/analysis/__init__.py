@@ -9,7 +9,9 @@ artifacts ``probe/grid.npz`` and ``probe/probe_iter_NNN.npz``). The layers, one 
   filters, the settings check), :func:`iteration_table` (one row per run and iteration),
   :func:`load_probe`; :func:`load_runs` does the first three in one call;
 * pure statistics on that table (:mod:`~qmax.analysis.stats`, no MLflow): :func:`correlations`,
-  :func:`select_policies`, :func:`selection_summary`, :func:`convergence`;
+  :func:`select_policies`, :func:`selection_summary`, :func:`convergence`; the peers (other
+  libraries on the same data, :mod:`qmax.peers`: :func:`peer_runs`, :func:`peer_table`) beside
+  the runs: :func:`peer_selection`, :func:`comparison`;
 * one function per figure (:mod:`~qmax.analysis.figures`): :func:`figure_probe` (Figure 1),
   :func:`figure_targets_success` (Figure 2); both return a ``matplotlib.figure.Figure`` drawn on
   the Agg canvas (no pyplot, no global backend change);
@@ -42,13 +44,19 @@ from qmax.analysis.publish import analysis_experiment, log_report
 from qmax.analysis.report import QUOTED_PARAMS, Report, summary_markdown, write_report
 from qmax.analysis.stats import (
     MODE_ORDER,
+    PEER_BEST,
+    PEER_FINAL,
+    QMAX_BEST,
+    QMAX_FINAL,
     RELIABLE,
     SELECT_BY,
     SELECTED_WITHIN,
     SETTLE_RTOL,
+    comparison,
     convergence,
     correlations,
     pearson,
+    peer_selection,
     probe_iterations,
     reliability,
     select_policies,
@@ -67,6 +75,7 @@ from qmax.analysis.store import (
     PROJECT_ROOT,
     REQUIRED_METRICS,
     RUN_COLUMNS,
+    Peers,
     ProbeGrid,
     ProbeRow,
     Selection,
@@ -74,6 +83,7 @@ from qmax.analysis.store import (
     default_uri,
     experiment_id,
     is_analysis,
+    is_peer,
     iteration_table,
     latest_sweep,
     list_sweeps,
@@ -81,6 +91,8 @@ from qmax.analysis.store import (
     load_runs,
     open_store,
     parse_filters,
+    peer_runs,
+    peer_table,
     probe_rows,
     select_runs,
 )
@@ -110,6 +122,10 @@ __all__ = [
     "default_uri",
     "experiment_id",
     "is_analysis",
+    "is_peer",
+    "Peers",
+    "peer_runs",
+    "peer_table",
     "iteration_table",
     "latest_sweep",
     "list_sweeps",
@@ -123,7 +139,13 @@ __all__ = [
     "MODE_ORDER",
     "SELECTED_WITHIN",
     "SETTLE_RTOL",
+    "comparison",
     "convergence",
+    "peer_selection",
+    "PEER_BEST",
+    "PEER_FINAL",
+    "QMAX_BEST",
+    "QMAX_FINAL",
     "correlations",
     "pearson",
     "probe_iterations",

@@ -15,19 +15,31 @@ import pandas as pd
 
 from qmax.analysis.figures import figure_probe, figure_targets_success, save_figure
 from qmax.analysis.stats import (
+    PEER_BEST,
+    QMAX_BEST,
     RELIABLE,
     SELECTED_WITHIN,
     SETTLE_RTOL,
     _iter_series,
     _seed_list,
+    comparison,
     convergence,
     correlations,
+    peer_selection,
     performance_metric,
     reliability,
     select_policies,
     selection_summary,
 )
-from qmax.analysis.store import ProbeRow, Selection, iteration_table, probe_rows
+from qmax.analysis.store import (
+    Peers,
+    ProbeRow,
+    Selection,
+    iteration_table,
+    peer_runs,
+    peer_table,
+    probe_rows,
+)
 from qmax.choices import PROJECT_ROOT
 
 # Settings quoted in the summary (if present).
@@ -58,6 +70,9 @@ class Report:
     convergence: pd.DataFrame
     probe_seed: int | str
     probe_rows: list[ProbeRow]
+    peers: pd.DataFrame | None = None  # per peer run: final and best checkpoint (peers.csv)
+    comparison: pd.DataFrame | None = None  # qmax and the peers in one table (comparison.csv)
+    peers_elsewhere: int = 0  # peers of the experiment on other data or evaluations (not listed)
 
 
 def display_path(path: str, root: Path = PROJECT_ROOT) -> str:
@@ -239,6 +254,7 @@ def summary_markdown(report_data: dict, selection: Selection) -> str:
             }
         )
     lines.append(_md_table(pd.DataFrame(rel_rows)))
+    lines += _peers_section(report_data, gb)
 
     lines += ["", "## Target mean (Figure 2a)", ""]
     lines.append(
@@ -296,6 +312,50 @@ def summary_markdown(report_data: dict, selection: Selection) -> str:
     return "\n".join(lines)
 
 
+def _peers_section(report_data: dict, gb: list[str]) -> list[str]:
+    """summary.md's table of the method beside its peers (none without peer runs)."""
+    comp: pd.DataFrame | None = report_data.get("comparison")
+    peers: pd.DataFrame | None = report_data.get("peers")
+    if comp is None or peers is None or peers.empty:
+        return []
+    lines = ["", "## Beside the peers (other libraries on the same transitions)", ""]
+    lines.append(
+        "The peers (`python src/peers.py`) trained on exactly these runs' transitions and were "
+        "scored by the same evaluator (start states, steps, success criterion). A peer has no "
+        "offline selection metric: its final checkpoint is what a user gets; its best checkpoint "
+        f"and the method's best iteration are chosen by the success rate itself ('{PEER_BEST}', "
+        f"'{QMAX_BEST}'), which no offline user can do. Works: runs whose reported policy "
+        f"succeeds in at least {RELIABLE} of the episodes. Mean ± sample std (ddof=1) over runs "
+        "(seeds)."
+    )
+    lines.append("")
+    rows = []
+    for _, combo, sub in _iter_series(comp, gb):
+        for r in sub.to_dict("records"):
+            rows.append(
+                {
+                    "series": combo["mode"]
+                    if not gb
+                    else ", ".join([combo["mode"], *(f"{k}={combo[k]}" for k in gb)]),
+                    "reported policy": r["reported"],
+                    "success": _pm(r["success_mean"], r["success_std"]),
+                    "works": f"{_count(r['works'])} / {r['runs']}",
+                    "mean length": f"{r['mean_episode_length']:.1f}",
+                    "budget": r["budget"],
+                }
+            )
+    lines.append(_md_table(pd.DataFrame(rows)))
+    lines += ["", "Peers per run:", ""]
+    cols = [*gb, "mode", "seed", "final_step", "final_success", "best_step", "best_success",
+            "final_mean_episode_length", "train_seconds"]  # fmt: skip
+    lines.append(_md_table(peers[cols], floatfmt=".3f"))
+    elsewhere = report_data.get("peers_elsewhere", 0)
+    if elsewhere:
+        lines += ["", f"({_plural(elsewhere, 'peer run')} of the experiment on other data or "
+                  "with another evaluation: not listed.)"]  # fmt: skip
+    return lines
+
+
 def write_report(
     client,
     selection: Selection,
@@ -305,9 +365,12 @@ def write_report(
     iterations: Sequence[int] | None = None,
     table: pd.DataFrame | None = None,
     select_by: str = "policy_value",
+    peers: bool = True,
 ) -> Report:
     """Build every table and figure of ``selection`` and write them to ``out_dir``; the policy of
-    each run is selected by the highest ``select_by`` (``policy_value``: the paper's)."""
+    each run is selected by the highest ``select_by`` (``policy_value``: the paper's). With
+    ``peers``, the peer runs on the same data (:func:`qmax.analysis.store.peer_runs`) are listed
+    beside the runs (``peers.csv``, ``comparison.csv``, a section of ``summary.md``)."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     gb = list(selection.group_by)
@@ -319,6 +382,9 @@ def write_report(
     rel = reliability(table, sel, group_by=gb)
     conv = convergence(table, group_by=gb)
     probe_seed, rows = probe_rows(client, selection, table, seed, iterations)
+    found = peer_runs(client, selection) if peers else Peers(())
+    peer_sel = peer_selection(peer_table(client, found, gb), gb) if found.runs else None
+    comp = comparison(table, sel, peer_sel, gb) if peer_sel is not None else None
 
     files: list[Path] = []
     fig1 = figure_probe(rows, probe_seed)
@@ -332,6 +398,7 @@ def write_report(
         ("reliability.csv", rel),
         ("correlations.csv", corr),
         ("convergence.csv", conv),
+        *((("peers.csv", peer_sel), ("comparison.csv", comp)) if comp is not None else ()),
     ):
         df.to_csv(out_dir / name, index=False)
         files.append(out_dir / name)
@@ -346,11 +413,16 @@ def write_report(
         "runs": [r.info.run_id for r in selection.runs],
         "figure1": {"seed": str(probe_seed), "rows": {r.label: sorted(r.targets) for r in rows}},
         "shared_params": selection.shared_params,
+        "peers": [r.info.run_id for r in found.runs],
     }
     (out_dir / "selection.json").write_text(json.dumps(meta, indent=2, default=str) + "\n")
     files.append(out_dir / "selection.json")
     files.append(out_dir / "summary.md")
     data = {"table": table, "correlations": corr, "selection": sel, "summary": summ,
-            "reliability": rel, "convergence": conv, "files": [p.name for p in files]}  # fmt: skip
+            "reliability": rel, "convergence": conv, "files": [p.name for p in files],
+            "peers": peer_sel, "comparison": comp, "peers_elsewhere": found.others}  # fmt: skip
     (out_dir / "summary.md").write_text(summary_markdown(data, selection))
-    return Report(out_dir, files, table, corr, sel, summ, conv, probe_seed, rows)
+    return Report(
+        out_dir, files, table, corr, sel, summ, conv, probe_seed, rows, peer_sel, comp,
+        found.others,
+    )  # fmt: skip

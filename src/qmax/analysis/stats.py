@@ -306,3 +306,100 @@ def convergence(
             }
         )
     return pd.DataFrame(rows)
+
+
+# -- the peers beside the method ------------------------------------------------------------------
+PEER_FINAL = "final checkpoint"
+PEER_BEST = "best checkpoint in hindsight (upper bound)"
+QMAX_FINAL = "final iteration"
+QMAX_BEST = "best iteration in hindsight (upper bound)"
+
+
+def peer_selection(peers: pd.DataFrame, group_by: Sequence[str] = ()) -> pd.DataFrame:
+    """Per peer run (rows of :func:`qmax.analysis.store.peer_table`): its final checkpoint (the
+    most gradient steps) and its best checkpoint in hindsight (the highest success rate, ties to
+    the earliest: an upper bound, since no offline metric picks it), their success rates and
+    mean episode lengths, the share of checkpoints whose policy works and the training seconds."""
+    rows = []
+    for run_id, run in peers.groupby("run_id", sort=False):
+        run = run.sort_values("step")
+        succ = run.dropna(subset=["success_rate"])
+        final = run.iloc[-1]
+        best = succ.loc[succ["success_rate"].idxmax()] if len(succ) else final
+        first = run.iloc[0]
+        rows.append(
+            {
+                "run_id": run_id,
+                "run_name": first["run_name"],
+                "mode": first["mode"],
+                "seed": first["seed"],
+                "algorithm": first["algorithm"],
+                **{k: first[k] for k in group_by},
+                "checkpoints": len(run),
+                "final_step": int(final["step"]),
+                "final_success": float(final["success_rate"]),
+                "final_mean_episode_length": float(final["mean_episode_length"]),
+                "best_step": int(best["step"]),
+                "best_success": float(best["success_rate"]),
+                "best_mean_episode_length": float(best["mean_episode_length"]),
+                "checkpoints_working": float((succ["success_rate"] >= RELIABLE).mean())
+                if len(succ)
+                else np.nan,
+                "train_seconds": float(final["time_train_s"]),
+            }
+        )
+    return pd.DataFrame(rows)
+
+
+def comparison(
+    table: pd.DataFrame,
+    selection: pd.DataFrame,
+    peers: pd.DataFrame,
+    group_by: Sequence[str] = (),
+    threshold: float = RELIABLE,
+) -> pd.DataFrame:
+    """The method and its peers in one table, one row per series and reported policy: for each
+    qmax series its selected policy (by ``selection``'s metric), its final iteration and its best
+    iteration in hindsight; for each peer (:func:`peer_selection`) its final checkpoint and its
+    best checkpoint in hindsight. Columns: ``<group-by>, mode, reported, runs, success_mean,
+    success_std, works`` (runs whose reported policy succeeds in at least ``threshold`` of the
+    episodes), ``mean_episode_length`` (mean over runs), ``budget``."""
+
+    def ms(v: pd.Series) -> tuple[float, float]:
+        return float(v.mean()), float(v.std(ddof=1)) if len(v) > 1 else float("nan")
+
+    def row(combo, reported, success: pd.Series, length: pd.Series, budget: str) -> dict:
+        mean, std = ms(success)
+        works = int((success >= threshold).sum()) if success.notna().any() else np.nan
+        return {**combo, "reported": reported, "runs": len(success), "success_mean": mean,
+                "success_std": std, "works": works,
+                "mean_episode_length": float(length.mean()), "budget": budget}  # fmt: skip
+
+    length = table.set_index(["run_id", "iteration"])["mean_episode_length"]
+    rows = []
+    for _, combo, sub in _iter_series(selection, group_by):
+        by = sub["selected_by"].iloc[0]
+        iters = sorted({int(i) for i in sub["iterations"]})
+        budget = " / ".join(str(i) for i in iters) + " iterations"
+        for reported, col in ((f"selected by {by}", "selected"), (QMAX_FINAL, "final"),
+                              (QMAX_BEST, "best")):  # fmt: skip
+            lengths = pd.Series(
+                [
+                    length.get((r, int(i)), np.nan)
+                    for r, i in zip(sub["run_id"], sub[f"{col}_iteration"], strict=True)
+                ],
+                dtype=float,
+            )
+            rows.append(row(combo, reported, sub[f"{col}_success"], lengths, budget))
+    if len(peers):
+        for _, combo, sub in _iter_series(peers, group_by):
+            steps = sorted({int(s) for s in sub["final_step"]})
+            budget = " / ".join(str(s) for s in steps) + " gradient steps"
+            for reported, col in ((PEER_FINAL, "final"), (PEER_BEST, "best")):
+                rows.append(
+                    row(combo, reported, sub[f"{col}_success"],
+                        sub[f"{col}_mean_episode_length"], budget)
+                )  # fmt: skip
+    cols = [*group_by, "mode", "reported", "runs", "success_mean", "success_std", "works",
+            "mean_episode_length", "budget"]  # fmt: skip
+    return pd.DataFrame(rows, columns=cols)

@@ -30,7 +30,7 @@ from qmax.analysis.stats import (
     _sort_key_value,
     probe_iterations,
 )
-from qmax.choices import PROJECT_ROOT
+from qmax.choices import PEER_TAG, PROJECT_ROOT
 from qmax.config import NON_IDENTITY_KEYS
 from qmax.tracking import also_sweep_tag
 
@@ -129,6 +129,12 @@ def is_analysis(run) -> bool:
     return run.data.tags.get(ANALYSIS_TAG, "").lower() == "true"
 
 
+def is_peer(run) -> bool:
+    """Whether ``run`` is a peer's (another library's algorithm, :mod:`qmax.peers`): never part
+    of a sweep's data; :func:`peer_runs` lists them beside it."""
+    return bool(run.data.tags.get(PEER_TAG))
+
+
 def list_sweeps(client, exp_id: str) -> pd.DataFrame:
     """The sweeps of an experiment: ``sweep, runs, finished, last_start`` (newest first)."""
     rows = [
@@ -138,7 +144,7 @@ def list_sweeps(client, exp_id: str) -> pd.DataFrame:
             "start": r.info.start_time or 0,
         }
         for r in _all_runs(client, [exp_id])
-        if not is_analysis(r)
+        if not is_analysis(r) and not is_peer(r)
     ]
     if not rows:
         return pd.DataFrame(columns=["sweep", "runs", "finished", "last_start"])
@@ -158,7 +164,7 @@ def latest_sweep(client, exp_id: str) -> str | None:
             [exp_id], "", max_results=200, order_by=["attributes.start_time DESC"], page_token=token
         )
         for r in page:
-            if not is_analysis(r) and r.data.tags.get("sweep"):
+            if not is_analysis(r) and not is_peer(r) and r.data.tags.get("sweep"):
                 return r.data.tags["sweep"]
         token = page.token
         if not token:
@@ -339,7 +345,7 @@ def select_runs(
             tags.get(also_sweep_tag(name)) == name for name in sweeps
         )
 
-    in_sweep = [r for r in candidates if member(r) and not is_analysis(r)]
+    in_sweep = [r for r in candidates if member(r) and not is_analysis(r) and not is_peer(r)]
     matching = [r for r in in_sweep if _matches(r, filters)]
     runs = [r for r in matching if include_unfinished or r.info.status == "FINISHED"]
     if not runs:
@@ -607,3 +613,83 @@ def probe_rows(
         grid, targets = load_probe(client, run_id, wanted)
         rows.append(ProbeRow(label, runs["run_name"].iloc[0], grid, targets))
     return seed, rows
+
+
+# -- the peers ------------------------------------------------------------------------------------
+# The params a peer must share with the analysed runs to be listed beside them: the data (every
+# dataset.* and env.* param) and the evaluation (its start states, steps and simulator).
+PEER_MATCH_PARAMS = ("eval.episodes", "eval.steps", "eval.seed", "eval.simulator")
+PEER_MATCH_TAGS = ("env", "dataset", "dataset_sha256")
+PEER_COLUMNS = ("run_id", "run_name", "mode", "seed", "algorithm", "n_steps")
+
+
+def _peer_key(key: str) -> bool:
+    return (key.startswith(("dataset.", "env.")) and not _ignored(key)) or key in PEER_MATCH_PARAMS
+
+
+@dataclass(frozen=True)
+class Peers:
+    """The peer runs listed beside a selection, and how many peers of the experiment were not
+    (other data or another evaluation)."""
+
+    runs: tuple  # mlflow.entities.Run, sorted by mode and seed
+    others: int = 0
+
+
+def peer_runs(client, selection: Selection) -> Peers:
+    """The peers (tag ``qmax.peer``) in the selection's experiment on the same data and with the
+    same evaluation: each of their ``dataset.*``, ``env.*`` and ``eval.episodes/steps/seed/
+    simulator`` params and their ``env``, ``dataset`` and ``dataset_sha256`` tags has a value
+    that one of the selected runs has (with ``--group-by dataset.seed``, a peer joins the group
+    of its own value). FINISHED only, unless the selection includes unfinished runs."""
+    runs = selection.runs
+    keys = {k for r in runs for k in r.data.params if _peer_key(k)}
+    values = {k: {r.data.params.get(k, "<missing>") for r in runs} for k in keys}
+    tag_values = {t: {r.data.tags.get(t, "<missing>") for r in runs} for t in PEER_MATCH_TAGS}
+    matched, others = [], 0
+    for r in _all_runs(client, [selection.experiment_id], "", ["attributes.start_time ASC"]):
+        if not is_peer(r) or not (selection.include_unfinished or r.info.status == "FINISHED"):
+            continue
+        own = keys | {k for k in r.data.params if _peer_key(k)}
+        same_data = all(r.data.params.get(k, "<missing>") in values.get(k, set()) for k in own)
+        same_tags = all(r.data.tags.get(t, "<missing>") in v for t, v in tag_values.items())
+        if same_data and same_tags:
+            matched.append(r)
+        else:
+            others += 1
+    matched.sort(
+        key=lambda r: (
+            tuple(_sort_key_value(r.data.params.get(k, "")) for k in selection.group_by),
+            r.data.tags.get("mode", ""),
+            _sort_key_value(str(_seed(r))),
+            r.info.start_time or 0,
+        )
+    )
+    return Peers(tuple(matched), others)
+
+
+def peer_table(client, peers: Peers, group_by: Sequence[str] = ()) -> pd.DataFrame:
+    """One row per peer run and checkpoint: ``run_id, run_name, mode, seed, algorithm, n_steps,
+    <group-by params>, step`` (gradient steps) and the metrics ``success_rate``,
+    ``mean_episode_length``, ``time_train_s`` (NaN where missing)."""
+    rows = []
+    metrics = ("success_rate", "mean_episode_length", "time_train_s")
+    for run in peers.runs:
+        base = {
+            "run_id": run.info.run_id,
+            "run_name": run.info.run_name or run.info.run_id,
+            "mode": run.data.tags.get("mode", ""),
+            "seed": _seed(run),
+            "algorithm": run.data.params.get("peer.algorithm", ""),
+            "n_steps": run.data.params.get("peer.n_steps", ""),
+            **{k: run.data.params.get(k, "") for k in group_by},
+        }
+        per_step: dict[int, dict[str, float]] = {}
+        for name in metrics:
+            for m in sorted(
+                client.get_metric_history(run.info.run_id, name),
+                key=lambda m: (m.step, m.timestamp),
+            ):
+                per_step.setdefault(int(m.step), {})[name] = float(m.value)
+        rows.extend({**base, "step": step, **v} for step, v in sorted(per_step.items()))
+    return pd.DataFrame(rows, columns=[*PEER_COLUMNS, *group_by, "step", *metrics])

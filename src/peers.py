@@ -1,0 +1,147 @@
+"""The peers: d3rlpy's discrete algorithms on exactly the transitions of a qmax run, scored by
+our evaluator and logged beside the qmax runs (make peers creates their environment first).
+
+python src/peers.py export --out peers/random0                     # the default run's data
+python src/peers.py export dataset.seed=1 env=acrobot --out peers/acrobot1
+python src/peers.py train peers/random0 --algorithm dqn --seed 0 1 2   # in .venv-peers
+python src/peers.py score peers/random0                            # every policy folder there
+python src/peers.py score peers/random0/policies/dqn_seed0 eval.episodes=100
+
+export: the Hydra overrides compose a qmax config (as src/main.py does); its transitions, obtained
+as a run of that config obtains them (any dataset source), go to OUT/transitions.npz with their
+episode starts, and their identity to OUT/dataset.json.
+train: runs src/d3rlpy_peers.py train in .venv-peers (its options pass through: --algorithm,
+--seed, --n-steps, --checkpoint-every, --param KEY=VALUE, --threads); policy folders go to
+OUT/policies/<algorithm>_seed<k>/.
+score: every checkpoint's greedy policy on our evaluator (the start states, steps and success
+criterion of the config: the export's overrides plus the ones given here, which may change eval.*
+and tracking.*, not the data), one MLflow run per policy folder in the qmax runs' experiment
+(tag mode=d3rlpy-<algorithm>, step = gradient steps). A folder already scored with the same
+evaluation is skipped. Then src/analyze.py lists the peers beside the qmax runs on the same data.
+Exit status 2 with a message when the config, the data, a policy folder or the store is unusable.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # run from a checkout without installing
+
+from qmax.choices import PROJECT_ROOT  # noqa: E402
+
+PEERS_PYTHON = PROJECT_ROOT / ".venv-peers" / "bin" / "python"  # make peers creates it
+PEERS_SCRIPT = PROJECT_ROOT / "src" / "d3rlpy_peers.py"
+
+
+def compose(overrides: list[str]):
+    """``conf/config.yaml`` composed with ``overrides``, the schema and resolver registered as
+    ``src/main.py`` registers them."""
+    from hydra import compose as hydra_compose
+    from hydra import initialize_config_dir
+    from hydra.core.config_store import ConfigStore
+    from omegaconf import OmegaConf
+
+    from qmax.config import QmaxConfig
+
+    ConfigStore.instance().store(name="qmax_schema", node=QmaxConfig)
+    if not OmegaConf.has_resolver("project_root"):
+        OmegaConf.register_new_resolver("project_root", lambda: str(PROJECT_ROOT))
+    with initialize_config_dir(config_dir=str(PROJECT_ROOT / "conf"), version_base="1.3"):
+        return hydra_compose(config_name="config", overrides=list(overrides))
+
+
+def typed_config(overrides: list[str]):
+    """``(typed config, resolved plain dict)`` of ``overrides``, validated."""
+    from qmax.config import as_plain, typed
+
+    cfg = compose(overrides)
+    return typed(cfg), as_plain(cfg)
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python src/peers.py",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    sub = p.add_subparsers(dest="command", required=True)
+    e = sub.add_parser("export", help="write a config's transitions for the peers")
+    e.add_argument("overrides", nargs="*", metavar="KEY=VALUE", help="Hydra overrides")
+    e.add_argument("--out", type=Path, required=True, metavar="DIR", help="the export folder")
+    t = sub.add_parser(
+        "train", help="train peers in .venv-peers (src/d3rlpy_peers.py train; options pass on)"
+    )
+    t.add_argument("export_dir", type=Path, metavar="DIR")
+    s = sub.add_parser("score", help="score policy folders with our evaluator, log to MLflow")
+    s.add_argument("path", type=Path, metavar="PATH", help="an export folder or a policy folder")
+    s.add_argument(
+        "overrides", nargs="*", metavar="KEY=VALUE",
+        help="Hydra overrides on top of the export's (eval.*, tracking.*, threads)",
+    )  # fmt: skip
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    args, rest = parser().parse_known_args(argv)
+    if args.command != "train" and rest:
+        parser().error(f"unrecognized arguments: {' '.join(rest)}")
+    if args.command == "train":
+        if not PEERS_PYTHON.is_file():
+            print(
+                f"peers: error: {PEERS_PYTHON} is missing: run `make peers` (d3rlpy's own "
+                "environment) first",
+                file=sys.stderr,
+            )
+            return 2
+        cmd = [str(PEERS_PYTHON), str(PEERS_SCRIPT), "train", str(args.export_dir), *rest]
+        return subprocess.run(cmd, env={**os.environ, "PYTHONNOUSERSITE": "1"}).returncode
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+
+    from hydra.errors import HydraException
+    from omegaconf.errors import OmegaConfBaseException
+
+    from qmax import peers
+    from qmax.config import ConfigError
+    from qmax.tracking import TrackingError
+    from qmax.user_data import DatasetError
+
+    try:
+        if args.command == "export":
+            c, plain = typed_config(args.overrides)
+            ident = peers.export(c, plain, args.overrides, args.out)
+            print(
+                f"export: {args.out.resolve()} ({ident['transitions']} transitions, "
+                f"{ident['episodes']} episodes, {ident['terminal_transitions']} terminal; "
+                f"env {ident['env']['name']}, dataset {ident['tags']['dataset']})"
+            )
+            return 0
+        for folder in peers.policy_folders(args.path):
+            pf = peers.read_policy_folder(folder)
+            overrides = [*pf.identity.get("overrides", []), *args.overrides]
+            c, plain = typed_config(overrides)
+            done = peers.score(pf, c, plain, args.overrides, say=print)
+            if not done.skipped:
+                best = max(done.results.items(), key=lambda kv: (kv[1].success_rate, -kv[0]))
+                last = max(done.results)
+                print(
+                    f"{pf.manifest['mode']} seed {pf.manifest['seed']}: final checkpoint (step "
+                    f"{last}) success {done.results[last].success_rate:.3f}; best in hindsight "
+                    f"(step {best[0]}, an upper bound) {best[1].success_rate:.3f}"
+                )
+    except (
+        peers.PeerError, ConfigError, DatasetError, TrackingError, HydraException,
+        OmegaConfBaseException,
+    ) as err:  # fmt: skip
+        print(f"peers: error: {str(err).strip()}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
