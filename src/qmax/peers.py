@@ -107,6 +107,7 @@ def _atomic_write(path: Path, write: Callable[[Path], None]) -> None:
         tmp = Path(fh.name)
     try:
         write(tmp)
+        os.chmod(tmp, 0o644)  # a temporary file is private; the export is not
         os.replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)

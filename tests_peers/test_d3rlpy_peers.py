@@ -1,0 +1,227 @@
+"""The peers' side, in .venv-peers (``make peers-test``; the main ``make test`` never collects
+this folder): our transitions become d3rlpy 2.8.1's ``MDPDataset`` with the same episodes and
+exactly the same transitions, training saves a greedy TorchScript policy per checkpoint with a
+manifest, and ``save_policy`` is d3rlpy's own greedy ``predict``."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "src"))
+
+import d3rlpy_peers as dp  # noqa: E402
+
+d3rlpy = pytest.importorskip("d3rlpy", reason="the peers' tests run in .venv-peers (make peers)")
+from d3rlpy.dataset import BasicTransitionPicker  # noqa: E402
+
+# the project's own environment, which writes a real export (make peers-test makes it)
+QMAX_PYTHON = Path(os.environ.get("QMAX_PYTHON", ROOT / ".venv" / "bin" / "python"))
+
+
+def write_export(folder: Path, arrays: dict[str, np.ndarray], n_actions: int = 2) -> Path:
+    """An export as ``python src/peers.py export`` writes it (arrays + identity)."""
+    folder.mkdir(parents=True, exist_ok=True)
+    np.savez(folder / "transitions.npz", **arrays)
+    sha = hashlib.sha256((folder / "transitions.npz").read_bytes()).hexdigest()
+    d = arrays["s_t"].shape[1]
+    identity = {
+        "format": dp.EXPORT_FORMAT, "overrides": [], "npz_sha256": sha,
+        "env": {"name": "cartpole", "state_dim": d, "n_actions": n_actions},
+        "params": {}, "tags": {}, "transitions": len(arrays["a_t"]),
+    }  # fmt: skip
+    (folder / "dataset.json").write_text(json.dumps(identity))
+    return folder
+
+
+def synthetic() -> dict[str, np.ndarray]:
+    """Four episodes of ours, built to exercise every case: one that terminates; one truncated by
+    a time limit (not terminal) whose successor starts elsewhere; one flagged in
+    ``episode_start`` although its first state continues the previous next state (a user's
+    file), which terminates; one whose states jump inside it (not flagged) and which the data's
+    end cuts off (not terminal)."""
+    rng = np.random.default_rng(0)
+    lengths, terminal_end = [3, 4, 2, 5], [True, False, True, False]
+    s_t, s_tp1, term, start = [], [], [], []
+    prev = None
+    for k, (T, ends) in enumerate(zip(lengths, terminal_end, strict=True)):
+        s = rng.normal(size=(T + 1, 4))
+        if k == 2:
+            s[0] = prev  # continues the previous next state, yet flagged as a new episode
+        if k == 3:
+            s[3] += 10.0  # a jump between rows 2 and 3: s_t[3] != s_tp1[2]
+            nxt = s[1:].copy()
+            nxt[2] = rng.normal(size=4)
+        else:
+            nxt = s[1:]
+        s_t.append(s[:-1])
+        s_tp1.append(nxt)
+        term.append(np.array([False] * (T - 1) + [ends]))
+        start.append(np.array([True] + [False] * (T - 1)))
+        prev = s[-1]
+    n = sum(lengths)
+    return {
+        "s_t": np.concatenate(s_t), "s_tp1": np.concatenate(s_tp1),
+        "a_t": rng.integers(0, 2, size=n), "r_t": rng.normal(size=n),
+        "terminal_t": np.concatenate(term), "episode_start": np.concatenate(start),
+    }  # fmt: skip
+
+
+def d3rlpy_transitions(dataset) -> list:
+    """Every transition of an ``MDPDataset`` in order (episode by episode), as the default
+    transition picker gives it to the algorithms."""
+    pick = BasicTransitionPicker()
+    return [pick(ep, k) for ep in dataset.episodes for k in range(ep.transition_count)]
+
+
+def assert_same_transitions(dataset, arrays: dict[str, np.ndarray]) -> None:
+    """d3rlpy's transitions are ours row for row: state, action, reward, next state (zeros
+    after a terminal one: its target is r), terminal flag."""
+    got = d3rlpy_transitions(dataset)
+    assert len(got) == len(arrays["a_t"]) == dataset.transition_count
+    f32 = np.float32
+    for t, tr in enumerate(got):
+        assert np.array_equal(tr.observation, arrays["s_t"][t].astype(f32)), t
+        assert int(tr.action[0]) == int(arrays["a_t"][t]), t
+        assert tr.reward[0] == f32(arrays["r_t"][t]), t
+        assert tr.terminal == float(arrays["terminal_t"][t]), t
+        expected_next = (
+            np.zeros(arrays["s_t"].shape[1], f32)
+            if arrays["terminal_t"][t]
+            else arrays["s_tp1"][t].astype(f32)
+        )
+        assert np.array_equal(tr.next_observation, expected_next), t
+
+
+def test_every_transition_survives_the_conversion():
+    arrays = synthetic()
+    dataset = dp.to_mdp_dataset(arrays, n_actions=2)
+    assert_same_transitions(dataset, arrays)
+    counts = dp.conversion_counts(arrays)
+    # ours: 4 episodes; d3rlpy's: +1 where the states jump inside the last one
+    assert counts["episodes"] == 4 and counts["d3rlpy_episodes"] == 5 == len(dataset.episodes)
+    assert counts["extra_splits"] == 1
+    # terminated: episodes 0 and 2; timed out (an extra row each): 1, and both parts of 3
+    assert counts["terminated_episodes"] == 2 and counts["timeout_episodes"] == 3
+    assert counts["rows"] == 14 + 3
+    assert [ep.terminated for ep in dataset.episodes] == [True, False, True, False, False]
+    # a timed-out episode keeps its last transition through the extra row (T + 1 observations)
+    assert [ep.size() for ep in dataset.episodes] == [3, 5, 2, 4, 3]
+
+
+def test_d3rlpy_drops_a_timed_out_episode_s_last_transition_without_the_extra_row():
+    """The fact the extra row is for: d3rlpy 2.8.1 takes next observations from the next row,
+    so an episode flagged `timeouts` has one transition fewer than rows."""
+    obs = np.arange(8, dtype=np.float32).reshape(4, 2)
+    ds = d3rlpy.dataset.MDPDataset(
+        obs, np.zeros(4, dtype=np.int64), np.ones(4, dtype=np.float32),
+        terminals=np.zeros(4, np.float32), timeouts=np.array([0, 0, 0, 1], np.float32),
+        action_space=d3rlpy.ActionSpace.DISCRETE, action_size=2,
+    )  # fmt: skip
+    assert ds.transition_count == 3
+    terminal = d3rlpy.dataset.MDPDataset(
+        obs, np.zeros(4, dtype=np.int64), np.ones(4, dtype=np.float32),
+        terminals=np.array([0, 0, 0, 1], np.float32),
+        action_space=d3rlpy.ActionSpace.DISCRETE, action_size=2,
+    )  # fmt: skip
+    assert terminal.transition_count == 4
+    last = BasicTransitionPicker()(terminal.episodes[0], 3)
+    assert last.terminal == 1.0 and not last.next_observation.any()
+
+
+@pytest.mark.skipif(not QMAX_PYTHON.is_file(), reason=f"no project environment {QMAX_PYTHON}")
+def test_a_real_export_converts_episode_for_episode(tmp_path):
+    """``python src/peers.py export`` of a real config (collected cart-pole data, in the project's
+    environment): d3rlpy's episodes are ours, each with our states, actions, rewards and
+    terminal flag; every transition is ours."""
+    out = tmp_path / "export"
+    subprocess.run(
+        [str(QMAX_PYTHON), str(ROOT / "src" / "peers.py"), "export", "experiment=smoke",
+         f"dataset.cache_dir={tmp_path / 'cache'}", "--out", str(out)],
+        check=True, cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT / "src")},
+    )  # fmt: skip
+    arrays, identity = dp.read_export(out)
+    dataset = dp.to_mdp_dataset(arrays, int(identity["env"]["n_actions"]))
+    starts = np.flatnonzero(arrays["episode_start"])
+    ends = np.append(starts[1:], len(arrays["a_t"]))
+    assert len(dataset.episodes) == len(starts) == identity["episodes"]
+    for ep, i, j in zip(dataset.episodes, starts, ends, strict=True):
+        T = j - i
+        assert np.array_equal(ep.observations[:T], arrays["s_t"][i:j].astype(np.float32))
+        assert np.array_equal(ep.actions[:T, 0], arrays["a_t"][i:j])
+        assert np.array_equal(ep.rewards[:T, 0], arrays["r_t"][i:j].astype(np.float32))
+        assert ep.terminated == bool(arrays["terminal_t"][j - 1])
+        assert not arrays["terminal_t"][i : j - 1].any()
+        if not ep.terminated:  # the data's end: the last next state as the extra row
+            assert np.array_equal(ep.observations[T], arrays["s_tp1"][j - 1].astype(np.float32))
+    assert_same_transitions(dataset, arrays)
+
+
+def test_training_saves_a_greedy_policy_per_checkpoint(tmp_path):
+    export = write_export(tmp_path / "export", synthetic())
+    folder = dp.train(
+        export,
+        "dqn",
+        3,
+        n_steps=20,
+        checkpoint_every=10,
+        params={"batch_size": 4},
+        log=lambda s: None,
+    )
+    assert folder == export / "policies" / "dqn_seed3"
+    manifest = json.loads((folder / "manifest.json").read_text())
+    assert manifest["finished"] and manifest["mode"] == "d3rlpy-dqn" and manifest["seed"] == 3
+    assert [c["step"] for c in manifest["checkpoints"]] == [10, 20]
+    assert manifest["params"] == {"batch_size": 4}
+    assert manifest["config"]["batch_size"] == 4  # d3rlpy's full config
+    assert manifest["config"]["target_update_interval"] == 8000  # its default
+    assert manifest["conversion"]["transitions"] == 14
+    import torch
+
+    policy = torch.jit.load(str(folder / manifest["checkpoints"][-1]["file"]))
+    out = policy(torch.zeros((5, 4)))
+    assert out.shape == (5,) and out.dtype == torch.int64
+
+
+@pytest.mark.parametrize("algorithm", sorted(dp.ALGORITHMS))
+def test_save_policy_is_the_greedy_predict(tmp_path, algorithm):
+    """``save_policy`` (TorchScript) maps float32 states (B, d) to the actions of d3rlpy's own
+    greedy ``predict``, for every algorithm the peers offer."""
+    import torch
+
+    arrays = synthetic()
+    d3rlpy.seed(0)
+    config = dp.algorithm_config(algorithm, {"batch_size": 4})
+    algo = config.create(device=False)
+    algo.fit(dp.to_mdp_dataset(arrays, 2), n_steps=5, n_steps_per_epoch=5, show_progress=False,
+             logger_adapter=d3rlpy.logging.NoopAdapterFactory())  # fmt: skip
+    algo.save_policy(str(tmp_path / "p.pt"))
+    states = np.random.default_rng(1).normal(size=(64, 4)).astype(np.float32)
+    got = torch.jit.load(str(tmp_path / "p.pt"))(torch.from_numpy(states))
+    assert got.dtype == torch.int64 and got.shape == (64,)
+    assert np.array_equal(got.numpy(), algo.predict(states))
+
+
+def test_a_bad_export_is_a_clear_error(tmp_path):
+    with pytest.raises(dp.PeerDataError, match="missing; export a dataset first"):
+        dp.read_export(tmp_path)
+    export = write_export(tmp_path / "e", synthetic())
+    with np.load(export / "transitions.npz") as f:
+        arrays = dict(f)
+    np.savez(export / "transitions.npz", **{**arrays, "r_t": arrays["r_t"] + 1})
+    with pytest.raises(dp.PeerDataError, match="SHA-256"):
+        dp.read_export(export)
+    with pytest.raises(dp.PeerDataError, match="multiple of --checkpoint-every"):
+        dp.train(
+            write_export(tmp_path / "f", synthetic()), "dqn", 0, n_steps=25, checkpoint_every=10
+        )
+    with pytest.raises(dp.PeerDataError, match="unknown algorithm"):
+        dp.algorithm_config("ppo", {})
