@@ -38,6 +38,7 @@ nav:
       - Running: running.md
       - Analysis and the MLflow UI: analysis.md
       - Your own data: own-data.md
+      - "Peers: d3rlpy": peers.md
       - Environments: environments.md
       - Extending: extending.md
       - Performance: performance.md

@@ -217,12 +217,15 @@ def test_the_analysis_lists_the_peers_beside_the_runs(export_dir, tmp_path):
     final = report.peers.iloc[0]
     assert final["final_step"] == 200 and final["train_seconds"] == 2.0
     text = (tmp_path / "report" / "summary.md").read_text()
-    assert "Beside the peers" in text and "best checkpoint in hindsight (upper bound)" in text
+    assert (
+        "Reliability beside the peers" in text
+        and "best checkpoint in hindsight (upper bound)" in text
+    )
     assert (tmp_path / "report" / "comparison.csv").is_file()
     bare = analysis.write_report(client, sel, tmp_path / "bare", peers=False)
     assert (
         bare.comparison is None
-        and "Beside the peers" not in (tmp_path / "bare" / "summary.md").read_text()
+        and "Reliability beside the peers" not in (tmp_path / "bare" / "summary.md").read_text()
     )
     assert peers.dataset_params(as_plain(compose_config("experiment=smoke"))) == {
         k: v for k, v in qrun.data.params.items() if k.startswith(("dataset.", "env."))

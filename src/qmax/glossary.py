@@ -152,6 +152,11 @@ METRICS: dict[str, tuple[str, str]] = {
     "time_fit_s": ("always", "wall seconds of the fit that produced `Q_i`"),
     "time_rollout_s": ("always", "wall seconds of iteration `i`'s rollouts (data and probe)"),
     "time_eval_s": ("with a simulator", "wall seconds of the evaluation"),
+    "time_train_s": (
+        "a peer's run (`src/peers.py score`)",
+        "a peer's training wall seconds up to this checkpoint (its runs log `step` = gradient "
+        "steps; their `success_rate` and `mean_episode_length` are the same evaluation's)",
+    ),
     "time_survival_s": ("with `model_survival`", "wall seconds of `model_survival`"),
     "time_distill_s": ("with `policy.distill=true`", "wall seconds of the classifier's fit"),
     "time_select_s": ("with `policy_value_select`", "wall seconds of `policy_value_select`"),

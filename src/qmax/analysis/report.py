@@ -318,7 +318,7 @@ def _peers_section(report_data: dict, gb: list[str]) -> list[str]:
     peers: pd.DataFrame | None = report_data.get("peers")
     if comp is None or peers is None or peers.empty:
         return []
-    lines = ["", "## Beside the peers (other libraries on the same transitions)", ""]
+    lines = ["", "## Reliability beside the peers (other libraries on the same transitions)", ""]
     lines.append(
         "The peers (`python src/peers.py`) trained on exactly these runs' transitions and were "
         "scored by the same evaluator (start states, steps, success criterion). A peer has no "

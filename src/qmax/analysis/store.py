@@ -647,7 +647,8 @@ def peer_runs(client, selection: Selection) -> Peers:
     values = {k: {r.data.params.get(k, "<missing>") for r in runs} for k in keys}
     tag_values = {t: {r.data.tags.get(t, "<missing>") for r in runs} for t in PEER_MATCH_TAGS}
     matched, others = [], 0
-    for r in _all_runs(client, [selection.experiment_id], "", ["attributes.start_time ASC"]):
+    tagged = f"tags.`{PEER_TAG}` LIKE '%'"  # the store filters: the peers only
+    for r in _all_runs(client, [selection.experiment_id], tagged, ["attributes.start_time ASC"]):
         if not is_peer(r) or not (selection.include_unfinished or r.info.status == "FINISHED"):
             continue
         own = keys | {k for k in r.data.params if _peer_key(k)}
