@@ -275,7 +275,9 @@ def train(
     config = algorithm_config(algorithm, params)
     out = Path(out) if out is not None else policy_dir(export_dir, algorithm, seed)
     out.mkdir(parents=True, exist_ok=True)
-    for old in out.glob("policy_step_*.pt"):  # a retrain replaces the folder's policies
+    # a retrain replaces the folder: no manifest until its first checkpoint, no old policies
+    (out / MANIFEST).unlink(missing_ok=True)
+    for old in out.glob("policy_step_*.pt"):
         old.unlink()
     torch.set_num_threads(threads)
     d3rlpy.seed(seed)
