@@ -156,6 +156,46 @@ def load_user_data(cfg: QmaxConfig) -> tuple[Transitions, envs.Env]:
     return data, named
 
 
+def dataset_source(
+    c: QmaxConfig,
+) -> tuple[Transitions | None, envs.Env, str | None, behaviour.BehaviourController | None]:
+    """What a run of ``c`` learns from, checked before the store is touched (cheap): the
+    environment; for a user's dataset its checked transitions and their SHA-256 (the tag
+    ``dataset_sha256``); for ``dataset=controller`` the controller, checked by one call, and
+    its digest (part of the run key). Collected data (``random_policy``, ``controller``) comes
+    later, from the cache or a collection (:func:`collect_dataset`): None here. Returns
+    ``(data, env, digest, controller)``."""
+    if c.dataset.name == "random_policy":
+        return None, envs.get(c.env.name), None, None
+    if c.dataset.name == "controller":
+        env = envs.get(c.env.name)
+        ctrl = behaviour.load(c.dataset.controller, env)
+        return None, env, behaviour_digest(ctrl), ctrl
+    data, env = load_user_data(c)
+    return data, env, user_data.digest(data), None
+
+
+def collect_dataset(c: QmaxConfig, env: envs.Env, ctrl) -> Transitions:
+    """The collected dataset of ``random_policy`` (``ctrl`` None) or ``controller``: from the
+    cache when valid, else collected anew."""
+    ds = c.dataset
+    if ctrl is None:
+        return load_or_collect(env, ds.cache_dir, ds.size, ds.seed)
+    return behaviour.load_or_collect(
+        env, ctrl, ds.cache_dir, ds.size, ds.seed, ds.epsilon, ds.random_part
+    )
+
+
+def load_dataset(c: QmaxConfig) -> tuple[Transitions, envs.Env, str | None]:
+    """The transitions a run of ``c`` trains on, as :func:`run` obtains them
+    (:func:`dataset_source`, then the cache or a collection), its environment and the user data's
+    SHA-256 (the run's tag ``dataset_sha256``; None for collected data)."""
+    data, env, digest, ctrl = dataset_source(c)
+    if data is None:
+        data = collect_dataset(c, env, ctrl)
+    return data, env, (digest if ctrl is None else None)
+
+
 def make_model(cfg: QmaxConfig, env: envs.Env, data, cache_dir: str):
     """The rollout model ``M``/``R`` of ``cfg.dynamics.name``: ``env``'s equations, or a learned
     model fitted on ``data`` (or read from its cache in ``cache_dir``), whose rollouts draw
@@ -201,16 +241,7 @@ def run(cfg: DictConfig, job: JobInfo = JobInfo()) -> str | None:  # noqa: B008 
     c = typed(cfg)  # validated: every range checked before any work
     plain = as_plain(cfg)
     torch.set_num_threads(c.threads)
-    data = digest = ctrl = None
-    if c.dataset.name == "random_policy":
-        env = envs.get(c.env.name)
-    elif c.dataset.name == "controller":  # checked by one call before the store is touched
-        env = envs.get(c.env.name)
-        ctrl = behaviour.load(c.dataset.controller, env)
-        digest = behaviour_digest(ctrl)
-    else:  # a user's dataset: read and checked before the store is touched (cheap)
-        data, env = load_user_data(c)
-        digest = user_data.digest(data)
+    data, env, digest, ctrl = dataset_source(c)  # a user's data or a controller: checked
 
     uri = tracking.resolve_uri(c.tracking.uri, PROJECT_ROOT)
     client, experiment_id = tracking.connect(uri, c.tracking.experiment)
@@ -271,15 +302,8 @@ def _controller_tags(ds, ctrl: behaviour.BehaviourController) -> dict[str, str]:
 def _collect(c, env, ctrl, run_log) -> Transitions:
     """The collected dataset of ``random_policy`` or ``controller`` (cached), its behaviour
     logged as the run's tags ``dataset_<statistic>`` (:func:`qmax.behaviour.statistics`)."""
-    ds = c.dataset
-    if ctrl is None:
-        data = load_or_collect(env, ds.cache_dir, ds.size, ds.seed)
-        made = {"dataset_controller": "random", "dataset_epsilon": "1"}
-    else:
-        data = behaviour.load_or_collect(
-            env, ctrl, ds.cache_dir, ds.size, ds.seed, ds.epsilon, ds.random_part
-        )
-        made = {}
+    data = collect_dataset(c, env, ctrl)
+    made = {"dataset_controller": "random", "dataset_epsilon": "1"} if ctrl is None else {}
     stats = behaviour.statistics(data, env)
     run_log.set_tags({**made, **{f"dataset_{k}": f"{v:.6g}" for k, v in stats.items()}})
     log.info(
