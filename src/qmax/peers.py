@@ -45,6 +45,7 @@ import torch
 from qmax import envs, runner, tracking, user_data
 from qmax.choices import PEER_TAG, PROJECT_ROOT
 from qmax.config import QmaxConfig, flatten, is_identity_key, run_name
+from qmax.config import params as run_params_of
 from qmax.data import Transitions, episode_starts
 from qmax.evaluate import EvalResult, evaluate
 
@@ -83,7 +84,7 @@ def dataset_params(plain: Mapping) -> dict[str, str]:
     the run logs them."""
     return {
         k: str(v)
-        for k, v in flatten(dict(plain)).items()
+        for k, v in run_params_of(dict(plain)).items()
         if k.startswith(IDENTITY_PREFIXES) and is_identity_key(k)
     }
 
