@@ -9,11 +9,13 @@
 #   scripts/netns_cluster.sh status   say what runs; exit 0 when every service answers
 #   scripts/netns_cluster.sh env      the variables a client on this machine needs (eval it)
 #   scripts/netns_cluster.sh exec NODE CMD...   run CMD on a node (its namespace and host name)
+#   scripts/netns_cluster.sh lose NODE  SIGKILL everything on a worker node (its daemons and jobs),
+#                                       as a node that loses power; `up` brings it back
 #
 # Nodes (names and addresses are this script's own; the one-node cluster of slurm_cluster.sh and
 # anything else on the machine is not touched, since every daemon here lives in its own network
 # namespace, with its own config, munge socket, MariaDB, state and log folders):
-#   qmxc-head 10.231.7.10  MLflow server (:5000), slurmctld, slurmdbd + MariaDB, Ray head (:6379)
+#   qmxc-head 10.231.7.10  MLflow server (:5000, basic auth), slurmctld, slurmdbd + MariaDB, Ray head (:6379)
 #   qmxc-n1   10.231.7.11  slurmd, Ray worker
 #   qmxc-n2   10.231.7.12  slurmd
 # The bridge qmxc-br0 is 10.231.7.1 on the machine itself, so that a client here reaches them.
@@ -238,14 +240,68 @@ slurm_up() {
   wait_for sacct slurm_cmd timeout 10 sacct -n -X
 }
 
+# The server runs MLflow's basic-auth app. Its secrets live in $DATA/mlflow/secrets (root only;
+# they outlive `down`, as the user database does): the admin's password, read by the server from
+# its environment (MLFLOW_AUTH_ADMIN_*; the auth config file holds none), and the password of the
+# user `qmax` that clients log in as (`env` prints it as MLFLOW_TRACKING_USERNAME/PASSWORD).
+MLFLOW_ADMIN=admin
+MLFLOW_USER=qmax
+
+secret() {  # secret NAME: the secret's value, made on first use
+  local dir=$DATA/mlflow/secrets
+  install -d -m 0700 "$dir"
+  [[ -s $dir/$1 ]] || (umask 077; head -c 24 /dev/urandom | od -An -tx1 | tr -d ' \n' >"$dir/$1")
+  cat "$dir/$1"
+}
+
+mlflow_api() {  # mlflow_api LOGIN PASSWORD PATH [JSON]: a request as LOGIN (no secret in argv)
+  local url="http://${ADDR[$HEAD]}:$MLFLOW_PORT$3"
+  if [[ -n ${4:-} ]]; then
+    curl -sf -K - -X POST -H 'Content-Type: application/json' -d @/dev/fd/3 "$url" \
+      <<<"user = \"$1:$2\"" 3<<<"$4"
+  else
+    curl -sf -K - "$url" <<<"user = \"$1:$2\""
+  fi
+}
+
+mlflow_login_ok() {
+  [[ -s $DATA/mlflow/secrets/user_password ]] || return 1
+  mlflow_api "$MLFLOW_USER" "$(secret user_password)" "/api/2.0/mlflow/users/get?username=$MLFLOW_USER" >/dev/null
+}
+
 mlflow_up() {
   mkdir -p "$DATA/mlflow"
-  start mlflow "$HEAD" env -u MLFLOW_TRACKING_URI "$VENV/bin/mlflow" server \
-    --backend-store-uri "sqlite:///$DATA/mlflow/mlflow.db" \
-    --artifacts-destination "$DATA/mlflow/mlartifacts" --host "${ADDR[$HEAD]}" \
-    --port "$MLFLOW_PORT" --workers 2 --allowed-hosts "${ADDR[$HEAD]}:$MLFLOW_PORT,$HEAD:$MLFLOW_PORT"
+  cat >"$STATE/basic_auth.ini" <<EOF
+[mlflow]
+default_permission = NO_PERMISSIONS
+database_uri = sqlite:///$DATA/mlflow/basic_auth.db
+authorization_function = mlflow.server.auth:authenticate_request_basic_auth
+# a login checked once a minute per worker, not on every request (its password hash costs ~0.1-0.5 s
+# of CPU on a loaded machine; a sweep makes several requests per iteration)
+auth_cache_ttl_seconds = 60
+EOF
+  (  # the secrets reach the server through its environment only (exported in this subshell)
+    MLFLOW_AUTH_ADMIN_PASSWORD=$(secret admin_password)
+    MLFLOW_FLASK_SERVER_SECRET_KEY=$(secret flask_key)
+    export MLFLOW_AUTH_CONFIG_PATH=$STATE/basic_auth.ini MLFLOW_AUTH_ADMIN_USERNAME=$MLFLOW_ADMIN \
+      MLFLOW_AUTH_ADMIN_PASSWORD MLFLOW_FLASK_SERVER_SECRET_KEY
+    start mlflow "$HEAD" env -u MLFLOW_TRACKING_URI "$VENV/bin/mlflow" server --app-name basic-auth \
+      --backend-store-uri "sqlite:///$DATA/mlflow/mlflow.db" \
+      --artifacts-destination "$DATA/mlflow/mlartifacts" --host "${ADDR[$HEAD]}" \
+      --port "$MLFLOW_PORT" --workers 2 --allowed-hosts "${ADDR[$HEAD]}:$MLFLOW_PORT,$HEAD:$MLFLOW_PORT"
+  )
   wait_for "mlflow server" curl -sf "http://${ADDR[$HEAD]}:$MLFLOW_PORT/health"
+  if ! mlflow_login_ok; then  # the first start: the admin makes the clients' user
+    mlflow_api "$MLFLOW_ADMIN" "$(secret admin_password)" /api/2.0/mlflow/users/create \
+      "{\"username\": \"$MLFLOW_USER\", \"password\": \"$(secret user_password)\"}" >/dev/null ||
+      die "mlflow: cannot make user $MLFLOW_USER as $MLFLOW_ADMIN ($STATE/mlflow.log)"
+    wait_for "mlflow login of $MLFLOW_USER" mlflow_login_ok
+  fi
 }
+
+# the clients' login (`env`; also the Ray nodes' environment: Ray's workers run tasks with the
+# environment of their node's `ray start`, not the launching shell's)
+mlflow_env() { echo "MLFLOW_TRACKING_USERNAME=$MLFLOW_USER MLFLOW_TRACKING_PASSWORD=$(secret user_password)"; }
 
 ray_env() {
   [[ -s $STATE/ray_token ]] || { head -c 32 /dev/urandom | od -An -tx1 | tr -d ' \n' >"$STATE/ray_token"; }
@@ -258,6 +314,7 @@ ray_up() {
   # `ray start --block` keeps the node in the foreground: its pid is the node's life
   tmp=$STATE/ray-$HEAD
   mkdir -p "$tmp"
+  export $(mlflow_env)  # Ray's workers run tasks in the environment of their node's `ray start`
   start "ray-$HEAD" "$HEAD" env $(ray_env) "$VENV/bin/ray" start --head --block \
     --node-ip-address="${ADDR[$HEAD]}" --port="$RAY_PORT" --num-cpus=1 --temp-dir="$tmp" \
     --include-dashboard=false --disable-usage-stats
@@ -327,7 +384,18 @@ status() {
   done
   if nodes_ready; then say "sinfo: $(node_states | tr '\n' ' ')"; else say "sinfo: not every node is usable"; rc=1; fi
   curl -sf "http://${ADDR[$HEAD]}:$MLFLOW_PORT/health" >/dev/null && say "mlflow: answers" || { say "mlflow: no answer"; rc=1; }
+  mlflow_login_ok && say "mlflow: user $MLFLOW_USER logs in" || { say "mlflow: no login for $MLFLOW_USER"; rc=1; }
   return $rc
+}
+
+lose() {  # lose NODE: the node goes away as if its power failed (`up` brings it back)
+  local node=${1:-} pids
+  [[ " ${NODES[*]} " == *" $node "* && $node != "$HEAD" ]] || die "lose: not a worker node: '$node'"
+  [[ $(id -u) == 0 ]] || die "needs root"
+  pids=$(ip netns pids "$node" 2>/dev/null | tr '\n' ' ')
+  [[ -n $pids ]] || { say "lose $node: nothing runs there"; return 0; }
+  kill -KILL $pids 2>/dev/null || true
+  say "lost $node: SIGKILL to its $(wc -w <<<"$pids") processes (daemons and jobs)"
 }
 
 case ${1:-} in
@@ -336,8 +404,10 @@ case ${1:-} in
   status) status ;;
   env)
     echo "export SLURM_CONF=$STATE/etc/slurm.conf MLFLOW_TRACKING_URI=http://${ADDR[$HEAD]}:$MLFLOW_PORT"
+    echo "export $(mlflow_env)"
     echo "export $(ray_env) RAY_ADDRESS=${ADDR[$HEAD]}:$RAY_PORT QMAX_NETNS_PARTITION=$PARTITION"
     ;;
   exec) shift; node=$1; shift; on "$node" "$@" ;;
-  *) die "usage: $0 up|down|status|env|exec NODE CMD..." ;;
+  lose) shift; lose "$@" ;;
+  *) die "usage: $0 up|down|status|env|exec NODE CMD...|lose NODE" ;;
 esac

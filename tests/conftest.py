@@ -83,3 +83,26 @@ def small_cartpole_data(tmp_path_factory):
     from qmax.envs import cartpole
 
     return data.load_or_collect(cartpole.ENV, tmp_path_factory.mktemp("data"), 1500, 0)
+
+
+@pytest.fixture(scope="session")
+def bed():
+    """The multi-node test bed's client variables (:func:`testbed.client_env`), or a skip saying
+    why not. Used when it is up; brought up (and down again when the session ends) when this runs
+    as root with network namespaces and the Slurm packages. Session-scoped: the tests that use it
+    share one `up`, and each leaves it as it found it (every node back)."""
+    import testbed
+
+    started = False
+    if testbed.script("status").returncode != 0:
+        why = testbed.why_not()
+        if why:
+            pytest.skip(why)
+        up = testbed.script("up", timeout=600)
+        started = True
+        if up.returncode != 0:
+            testbed.script("down", timeout=180)
+            pytest.skip(f"scripts/netns_cluster.sh up failed: {(up.stderr or up.stdout)[-500:]}")
+    yield testbed.client_env()
+    if started:
+        testbed.script("down", timeout=180)

@@ -3,98 +3,33 @@ network namespaces on a private bridge; an MLflow server, slurmctld and a Ray he
 ``qmxc-head``, slurmd on ``qmxc-n1`` and ``qmxc-n2``, a Ray worker on ``qmxc-n1``). From the head
 node, the smoke sweep seed=0-3 through ``submitit_slurm`` and through Ray into the one server:
 every run FINISHED, tagged with the node it ran on (both Slurm nodes, both Ray nodes used), with
-the basic launcher's histories (run here into a SQLite store).
+the basic launcher's histories (run here into a SQLite store). The server runs MLflow's basic
+auth: the jobs log in with the test bed's client login, from the environment.
 
-The test bed is used when it is up; brought up (and down again afterwards) when this runs as
-root with network namespaces and the Slurm packages; otherwise the test skips with the reason.
+The test bed (the ``bed`` fixture of ``conftest.py``) is used when it is up; brought up (and down
+again when the session ends) when this runs as root with network namespaces and the Slurm
+packages; otherwise the test skips with the reason.
 """
 
 from __future__ import annotations
 
-import os
-import shutil
-import subprocess
-import sys
 import uuid
-from pathlib import Path
 
 import pytest
 from mlflow.tracking import MlflowClient
 
 from test_sweep import SMOKE, Store, finish, start, sweep_args, without_time
+from testbed import job_logs, login, on_head
 
 pytestmark = [pytest.mark.slow, pytest.mark.long]
 
-ROOT = Path(__file__).resolve().parents[1]
-SCRIPT = ROOT / "scripts" / "netns_cluster.sh"
 SEEDS = "seed=0,1,2,3"
 NAMES = [f"experiment=smoke,seed={s}" for s in range(4)]
 
 
-def _script(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:
-    env = {**os.environ, "QMAX_VENV": str(Path(sys.executable).parents[1])}
-    try:
-        return subprocess.run(
-            [str(SCRIPT), *args], capture_output=True, text=True, timeout=timeout, env=env
-        )
-    except subprocess.TimeoutExpired as err:
-        return subprocess.CompletedProcess(args, 124, "", f"no answer in {err.timeout}s")
-
-
-def _why_not() -> str | None:
-    if os.geteuid() != 0:
-        return "the multi-node test bed needs root (network namespaces, a bridge, daemons)"
-    if shutil.which("ip") is None or subprocess.run(["ip", "netns", "list"]).returncode != 0:
-        return "no network namespaces here (`ip netns` fails)"
-    if not Path("/usr/sbin/slurmctld").exists():
-        return "Slurm is not installed (apt-get install slurm-wlm slurmdbd munge mariadb-server)"
-    return None
-
-
-@pytest.fixture(scope="module")
-def bed():
-    """The test bed's client variables (``netns_cluster.sh env``), or a skip saying why not."""
-    started = False
-    if _script("status").returncode != 0:
-        why = _why_not()
-        if why:
-            pytest.skip(why)
-        up = _script("up", timeout=600)
-        started = True
-        if up.returncode != 0:
-            _script("down", timeout=180)
-            pytest.skip(f"scripts/netns_cluster.sh up failed: {(up.stderr or up.stdout)[-500:]}")
-    out = _script("env").stdout
-    env = dict(kv.split("=", 1) for line in out.splitlines() for kv in line.split()[1:])
-    yield env
-    if started:
-        _script("down", timeout=180)
-
-
-def on_head(bed: dict, args: list[str]) -> subprocess.Popen:
-    """``src/main.py ARGS`` on the head node (its namespace), with the test bed's variables."""
-    env = {
-        **os.environ,
-        **bed,
-        "PYTHONUNBUFFERED": "1",
-        "QMAX_VENV": str(Path(sys.executable).parents[1]),
-    }
-    env.pop("MLFLOW_TRACKING_URI", None)
-    env.pop("RAY_ADDRESS", None)
-    return subprocess.Popen(
-        [str(SCRIPT), "exec", "qmxc-head", sys.executable, "src/main.py", *args],
-        cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-    )  # fmt: skip
-
-
-def job_logs(sweep_dir: Path) -> str:
-    """The tails of a sweep's job logs (Slurm jobs' stdout and stderr, Hydra's job logs): a job's
-    one-line error (exit status 2) goes to its log, not to the launcher's output."""
-    logs = sorted(sweep_dir.glob(".submitit/*/*_log.*")) + sorted(sweep_dir.glob("*/*.log"))
-    return "".join(f"\n--- {p.relative_to(sweep_dir)}:\n{p.read_text()[-1500:]}" for p in logs)
-
-
-def test_sweeps_across_nodes_through_slurm_and_ray_give_the_basic_launchers_numbers(bed, tmp_path):
+def test_sweeps_across_nodes_through_slurm_and_ray_give_the_basic_launchers_numbers(
+    bed, tmp_path, monkeypatch
+):
     uri = bed["MLFLOW_TRACKING_URI"]
     tag = uuid.uuid4().hex[:8]  # the server outlives the test: experiments of this test only
     common = [*SMOKE, SEEDS, f"tracking.uri={uri}", f"dataset.cache_dir={tmp_path / 'cache'}"]
@@ -114,6 +49,7 @@ def test_sweeps_across_nodes_through_slurm_and_ray_give_the_basic_launchers_numb
         assert rc == 0, f"{launch}: {out[-3000:]}{job_logs(tmp_path / launch)}"
     ref = Store(tmp_path, "basic").by_name()
     assert sorted(ref) == NAMES
+    login(bed, monkeypatch)  # the server's basic auth: the clients' user (`netns_cluster.sh env`)
     client = MlflowClient(tracking_uri=uri)
     nodes = {}
     for launch in ("slurm", "ray"):
