@@ -58,5 +58,6 @@ nav:
       - "Stable max-mode policies": studies/stability2.md
       - "Targets a policy can earn": studies/earned.md
       - Mountain car: studies/mountaincar.md
+      - "From logged data alone": studies/offline.md
       - "Your own data, end to end": studies/userdata.md
   - Changelog: changelog.md

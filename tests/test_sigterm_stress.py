@@ -1,7 +1,9 @@
 """SIGTERM at random moments (what Slurm sends on a requeue or pre-emption): 36 short runs (the
-smoke config, seeds 0-35, real processes of ``tests/run_job.py`` with the lease renewed every
-20 ms, so that the heartbeat writes all the time), each sent SIGTERM 0-1.5 s after
-the moment it holds its run. Each must end KILLED in an orderly way (exit status 130, never a
+smoke config with 8 iterations, seeds 0-35, real processes of ``tests/run_job.py`` with the
+lease renewed every 20 ms, so that the heartbeat writes all the time), each sent SIGTERM at a
+random moment: a quarter 0-1.5 s after it holds its run (the kernels' loading, the data, the
+first fit), the others 0-0.3 s after a random iteration's log line (a fit, a rollout kernel,
+an evaluation, an MLflow write of the next iteration), so that most resume from a checkpoint. Each must end KILLED in an orderly way (exit status 130, never a
 crash), its run KILLED with a released lease; then one relaunch of the sweep
 continues every run to the history of an uninterrupted run (a reference sweep into another
 experiment), every step once. Where each signal landed (the innermost qmax or library module of
@@ -26,7 +28,6 @@ from qmax import tracking
 from test_sweep import (
     CORE,
     SMOKE,
-    SMOKE_ITERATIONS,
     Store,
     env,
     finish,
@@ -43,12 +44,21 @@ JOB = ROOT / "tests" / "run_job.py"
 RUNS = 36
 PARALLEL = 3
 HELD = "MLflow run "  # the runner's line once the run is claimed (and SIGTERM handled)
+ITERATIONS = 8  # longer than the smoke run's 3: signals land in every phase of the loop
+LONGER = [*SMOKE, f"iterations={ITERATIONS}"]
 
 
-def terminate_at_random(i: int, folder: Path, delay: float) -> dict:
-    """Seed ``i``: start it, send SIGTERM ``delay`` s after it holds its run; what happened."""
+def anchor_line(after: int | None) -> str:
+    """The log line a signal is timed from: the run's claim (``after`` None), or the line that
+    ends iteration ``after`` (qmax.loop.diagnostics)."""
+    return HELD if after is None else f"iter {after:3d}/{ITERATIONS - 1} "
+
+
+def terminate_at_random(i: int, folder: Path, after: int | None, delay: float) -> dict:
+    """Seed ``i``: start it, send SIGTERM ``delay`` s after its log line :func:`anchor_line`
+    (``after``); what happened."""
     barrier = folder / "go"
-    args = [*SMOKE, f"seed={i}", f"tracking.uri={uri_of(folder)}", "tracking.experiment=stress",
+    args = [*LONGER, f"seed={i}", f"tracking.uri={uri_of(folder)}", "tracking.experiment=stress",
             f"dataset.cache_dir={folder / 'cache'}"]  # fmt: skip
     cmd = [
         sys.executable,
@@ -67,7 +77,7 @@ def terminate_at_random(i: int, folder: Path, delay: float) -> dict:
     seen, sent = [], None
     for line in proc.stdout:
         seen.append(line)
-        if HELD in line and sent is None:
+        if anchor_line(after) in line and sent is None:
             time.sleep(delay)
             sent = time.monotonic()
             proc.send_signal(signal.SIGTERM)
@@ -81,22 +91,26 @@ def terminate_at_random(i: int, folder: Path, delay: float) -> dict:
     where = [
         t.split("terminated in ", 1)[1].strip() for t in out.splitlines() if "terminated in " in t
     ]
-    return {"seed": i, "rc": proc.returncode, "out": out, "delay": delay,
+    return {"seed": i, "rc": proc.returncode, "out": out, "delay": delay, "after": after,
             "where": where[0] if where else None, "sent": sent is not None}  # fmt: skip
 
 
 def test_sigterm_at_random_moments_ends_killed_and_resumes_exactly(tmp_path):
     (tmp_path / "go").touch()
-    reference = start(sweep_args(tmp_path, "reference", *SMOKE, f"seed=range({RUNS})",
+    reference = start(sweep_args(tmp_path, "reference", *LONGER, f"seed=range({RUNS})",
                                  "hydra/launcher=basic"))  # fmt: skip
     rng = random.Random(int(os.environ.get("QMAX_STRESS_SEED", "0")))
-    # a smoke run lasts ~1.5-6 s after it holds its run on the 2-core machine (with 0-3 s, 9 of
-    # 36 had finished first at a load of ~5): most signals land mid-run; one that comes after
-    # the end finds a FINISHED run (counted, not a failure)
-    delays = [rng.uniform(0.0, 1.5) for _ in range(RUNS)]
+    # timed from the claim, a signal lands in the kernels' loading on a loaded machine (0-1.5 s:
+    # 33 of 36 there, none after an iteration); timed from an iteration's line (none after the
+    # second to last), in the loop. One that comes after the end finds a FINISHED run (counted,
+    # not a failure)
+    afters = [None if i % 4 == 0 else rng.randrange(ITERATIONS - 2) for i in range(RUNS)]
+    delays = [rng.uniform(0.0, 1.5 if a is None else 0.3) for a in afters]
     t0 = time.monotonic()
     with ThreadPoolExecutor(PARALLEL) as pool:
-        results = list(pool.map(lambda i: terminate_at_random(i, tmp_path, delays[i]), range(RUNS)))
+        results = list(pool.map(
+            lambda i: terminate_at_random(i, tmp_path, afters[i], delays[i]), range(RUNS)
+        ))  # fmt: skip
     kill_wall = time.monotonic() - t0
 
     store = Store(tmp_path, "stress")
@@ -122,7 +136,7 @@ def test_sigterm_at_random_moments_ends_killed_and_resumes_exactly(tmp_path):
               for r in killed}  # fmt: skip
 
     t0 = time.monotonic()
-    rc, out = finish(start(sweep_args(tmp_path, "stress", *SMOKE, f"seed=range({RUNS})",
+    rc, out = finish(start(sweep_args(tmp_path, "stress", *LONGER, f"seed=range({RUNS})",
                                       "hydra/launcher=basic")), timeout=900)  # fmt: skip
     resume_wall = time.monotonic() - t0
     assert rc == 0, out[-3000:]
@@ -139,7 +153,7 @@ def test_sigterm_at_random_moments_ends_killed_and_resumes_exactly(tmp_path):
             assert run.info.run_id == runs[seed].info.run_id  # continued, not a new run
         hist = store.history(run.info.run_id)
         for key in CORE:
-            assert [s for s, _ in hist[key]] == list(range(SMOKE_ITERATIONS)), (seed, key)
+            assert [s for s, _ in hist[key]] == list(range(ITERATIONS)), (seed, key)
             steps += len(hist[key])
         assert without_time(hist) == without_time(ref.history(ref_runs[seed].info.run_id)), seed
 

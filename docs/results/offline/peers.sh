@@ -1,0 +1,24 @@
+#!/usr/bin/env bash
+# The peers of the offline study: d3rlpy's discrete algorithms on exactly the transitions of each
+# data regime's qmax runs, scored by our evaluator into the runs' experiment. Resumable: a policy
+# folder whose manifest says finished is not trained again, and a folder already scored is
+# skipped by `score`. Needs `make peers` (.venv-peers).
+#   docs/results/offline/peers.sh REGIME [SEEDS...]     e.g. peers.sh random 0 1 2 3 4
+set -euo pipefail
+cd "$(dirname "$0")/../../.."
+regime=${1:?usage: peers.sh REGIME [SEEDS...]}
+shift
+seeds=${*:-0 1 2 3 4}
+py=.venv/bin/python
+out=data/peers/cartpole-$regime
+[[ -f $out/dataset.json ]] || $py src/peers.py export dataset="$regime" --out "$out"
+for seed in $seeds; do
+  for algo in dqn double_dqn discrete_cql discrete_bcq discrete_bc; do
+    manifest=$out/policies/${algo}_seed$seed/manifest.json
+    if [[ -f $manifest ]] && $py -c "import json,sys; sys.exit(0 if json.load(open('$manifest')).get('finished') else 1)"; then
+      continue
+    fi
+    $py src/peers.py train "$out" --algorithm "$algo" --seed "$seed"
+  done
+done
+$py src/peers.py score "$out" tracking.experiment=qmax-offline

@@ -1,0 +1,50 @@
+#!/usr/bin/env bash
+# The offline study: qmax on a learned model (no simulator in the loop; the true equations only
+# score the policies) against d3rlpy's algorithms on the same transitions. Every sweep goes into
+# the MLflow experiment qmax-offline, each into its own sweep folder, and resume=auto (the
+# default) carries an interrupted sweep on where it stopped. Run the phases in order; each is
+# a separate command so that a session can run as many as it has time for.
+set -euo pipefail
+cd "$(dirname "$0")/../../.."
+py=.venv/bin/python
+common=(dynamics=learned tracking.experiment=qmax-offline)
+phase=${1:?usage: study.sh headline|variants|learned_rt|regimes|acrobot|sizes|peers}
+case $phase in
+  # 1. the headline: the paper's 20k random cart-pole transitions, the env's known reward and
+  #    termination, baseline and max, seeds 0-9, 50 iterations (max mode's targets level off
+  #    within ~10)
+  headline)
+    $py src/main.py -m 'seed=range(10)' mode=baseline,max iterations=50 "${common[@]}" \
+      hydra.sweep.dir=multirun/offline-random ;;
+  # 2. the most reliable stability variant (docs/studies/stability2.md: network.average=5 with
+  #    the per-action head) and fqi's best remedy (docs/studies/remedies.md: clipped double Q)
+  variants)
+    $py src/main.py -m 'seed=range(10)' mode=max network.average=5 network.head=per_action \
+      variant=average_per_action iterations=50 "${common[@]}" hydra.sweep.dir=multirun/offline-variants
+    $py src/main.py -m 'seed=range(10)' mode=fqi fqi.double=true variant=fqi_double \
+      iterations=50 "${common[@]}" hydra.sweep.dir=multirun/offline-fqi ;;
+  # 3. env=none-style: the reward and the termination learned too
+  learned_rt)
+    $py src/main.py -m 'seed=range(5)' mode=baseline,max dynamics.reward=learned \
+      dynamics.termination=learned variant=learned_rt iterations=30 "${common[@]}" \
+      hydra.sweep.dir=multirun/offline-learned-rt ;;
+  # 4. the other data regimes, 5 seeds, 30 iterations
+  regimes)
+    $py src/main.py -m 'seed=range(5)' mode=baseline,max dataset=medium,expert,mixed \
+      iterations=30 "${common[@]}" hydra.sweep.dir=multirun/offline-regimes ;;
+  # 5. acrobot: random data and the expert's
+  acrobot)
+    $py src/main.py -m 'seed=range(5)' env=acrobot mode=baseline,max dataset=random,expert \
+      iterations=30 dynamics=learned tracking.experiment=qmax-offline-acrobot \
+      hydra.sweep.dir=multirun/offline-acrobot ;;
+  # 6. the data-size curve on random data, 3 seeds
+  sizes)
+    $py src/main.py -m 'seed=range(3)' mode=max dataset.size=2000,5000,100000 \
+      iterations=30 "${common[@]}" hydra.sweep.dir=multirun/offline-sizes ;;
+  # 7. the peers (docs/results/offline/peers.sh: export, train, score), 5 seeds per regime
+  peers)
+    for regime in random medium expert mixed; do
+      docs/results/offline/peers.sh "$regime" 0 1 2 3 4
+    done ;;
+  *) echo "unknown phase $phase" >&2; exit 2 ;;
+esac
