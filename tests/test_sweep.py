@@ -520,7 +520,7 @@ def test_a_busy_server_is_asked_again_and_a_silent_one_fails_with_the_reason(mon
     threading.Thread(target=hold, daemon=True).start()
     uri = f"http://127.0.0.1:{listener.getsockname()[1]}"
     t0 = time.perf_counter()
-    with pytest.raises(tracking.TrackingError, match="timed out"):
+    with pytest.raises(tracking.TrackingError, match="did not answer in time"):
         tracking.connect(uri, "busy")
     took = time.perf_counter() - t0
     listener.close()

@@ -312,9 +312,10 @@ def check_no_credentials(uri: str) -> None:
 
 
 def _timed_out(err: BaseException) -> bool:
-    """Whether a store call failed because a server did not answer in time (it is up but busy),
-    not because it refused the connection or could not be found."""
-    return "timed out" in str(err).lower()
+    """Whether a store call failed because a server accepted the connection but did not answer
+    in time (it is up but busy: urllib3's "Read timed out"), not because it refused the
+    connection, could not be reached in time ("connect timeout") or could not be found."""
+    return "read timed out" in str(err).lower()
 
 
 def connect(uri: str, experiment: str) -> tuple[MlflowClient, str]:
@@ -390,7 +391,9 @@ def _one_line(err: BaseException) -> str:
         return f"user {who!r} lacks the permission (HTTP 403): {text.strip().splitlines()[0][:200]}"
     for cause in (err, err.__cause__, err.__context__):
         if cause is not None and _timed_out(cause):  # up but busy (connect asks again)
-            return "the server accepted the connection but did not answer in time (timed out)"
+            return "the server accepted the connection but did not answer in time (read timed out)"
+        if cause is not None and "timed out" in str(cause).lower():
+            return "no MLflow server answers there (the connection timed out)"
         if isinstance(cause, ConnectionError) or "Connection refused" in str(cause):
             return "no MLflow server answers there (Connection refused)"
         if cause is not None and "Max retries exceeded" in str(cause):
