@@ -3,8 +3,8 @@ episodes, evaluation and model survival.
 
 The rule: ``backend="numba"``, a Q-network with one hidden layer, and a rollout model that
 declares compiled kernels: ``model.kernels`` for its rollouts (an environment's equations do; a
-learned ensemble does in every use but a random member per step,
-:attr:`qmax.learned.LearnedModel.kernels`), which then run through the model's own
+learned ensemble does in every use, a random member per step as torch's loop and draws around a
+compiled step, :attr:`qmax.learned.LearnedModel.kernels`), which then run through the model's own
 ``model.compiled_rollouts``; ``model.episode_kernels`` for the episodes of its point prediction
 and ``model_survival`` (the equations; a learned ensemble's mean), which then run through
 ``model.compiled_episodes``. Everything else goes through the model's
