@@ -42,7 +42,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from qmax import envs, runner, tracking, user_data
+from qmax import cache, envs, runner, tracking, user_data
 from qmax.choices import PEER_TAG, PROJECT_ROOT
 from qmax.config import QmaxConfig, flatten, is_identity_key, run_name
 from qmax.config import params as run_params_of
@@ -92,14 +92,6 @@ def dataset_params(plain: Mapping) -> dict[str, str]:
 def eval_params(plain: Mapping) -> dict[str, str]:
     """The ``eval.*`` params of a run of ``plain``, as strings."""
     return {k: str(v) for k, v in flatten(dict(plain)).items() if k.startswith(EVAL_PREFIX)}
-
-
-def _sha256_file(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def _atomic_write(path: Path, write: Callable[[Path], None]) -> None:
@@ -152,7 +144,7 @@ def export(c: QmaxConfig, plain: Mapping, overrides: Sequence[str], out_dir: Pat
         "episodes": int(arrays["episode_start"].sum()),
         "terminal_transitions": int(arrays["terminal_t"].sum()),
         "transitions_sha256": transitions_sha256(data),
-        "npz_sha256": _sha256_file(npz),
+        "npz_sha256": cache.sha256(npz),
     }
     text = json.dumps(identity, indent=2, sort_keys=True) + "\n"
     _atomic_write(out_dir / DATASET_FILE, lambda tmp: tmp.write_text(text))
@@ -354,7 +346,7 @@ def run_key(pf: PolicyFolder, plain: Mapping, version: str) -> str:
     the same evaluation again finds the FINISHED run and skips."""
     m = pf.manifest
     ident = {
-        "policies": {str(cp.step): _sha256_file(cp.path) for cp in pf.checkpoints},
+        "policies": {str(cp.step): cache.sha256(cp.path) for cp in pf.checkpoints},
         "training": {
             k: m.get(k)
             for k in (
