@@ -232,6 +232,22 @@ def _raise_terminated(signum, frame):
         raise err
 
 
+def interruption(err: BaseException) -> BaseException | None:
+    """The interruption (Ctrl-C, SIGTERM's :class:`_Terminated`, ``SystemExit``) behind ``err``:
+    ``err`` itself, or one in its chain of causes. A signal handler that raises while compiled
+    code returns (numba's dispatcher boxing a result) leaves its exception set under a result,
+    which Python reports as ``SystemError: ... returned a result with an exception set`` with
+    the interruption as its cause; that run was interrupted, not failed."""
+    seen: set[int] = set()
+    current: BaseException | None = err
+    while current is not None and id(current) not in seen:
+        if isinstance(current, KeyboardInterrupt | SystemExit):
+            return current
+        seen.add(id(current))
+        current = current.__cause__ or current.__context__
+    return None
+
+
 def _note_repeated(signum, frame):
     log.warning("%s again: the run is already ending", signal.Signals(signum).name)
 
@@ -339,7 +355,12 @@ def _run_claimed(c, env, data, ctrl, job, run_log, found_status, heartbeat, uri)
             _attach_log(run_log, job)
         except BaseException as err:
             heartbeat.stop()  # no beat renews the lease that the end releases
-            _end_failed(run_log, job, err)
+            cause = interruption(err)
+            _end_failed(run_log, job, err if cause is None else cause)
+            if cause is not None and cause is not err:
+                # an interruption that surfaced as another error still stops the sweep (a
+                # launcher runs on past a plain Exception, not past a KeyboardInterrupt)
+                raise cause from None
             raise
         heartbeat.stop()
         run_log.end(tracking.FINISHED)

@@ -6,6 +6,8 @@
 # 1d8253a (policy) with STORE=the worktree).
 #   bash docs/results/earned/study.sh screen   # the three target rules, data targets, seeds 0-4
 #   bash docs/results/earned/study.sh policy   # the distilled policy, seeds 0-9
+#   bash docs/results/earned/study.sh compare  # baseline + distill; distill + average=5 + per-action head
+#   bash docs/results/earned/study.sh final    # the distilled policy, 100 iterations, seeds 0-9
 #   bash docs/results/earned/study.sh report   # the two analysis reports and the table
 # Every run logs policy_value_select (horizon 5,000, the success criterion's; the screen at
 # rollout.gamma 0.99, the policy sweeps undiscounted, eval.select_gamma=1) and model_survival,
@@ -23,7 +25,7 @@ sweep() {  # sweep folder name, seeds, overrides...
     hydra.sweep.dir=$STORE/multirun/study-earned-$name
   echo "$name (seeds $seeds): $(( $(date +%s) - t0 )) s" >> $STORE/docs/results/earned/wall_times.txt
 }
-DISTILL="targets.actions=all policy.distill=true eval.select_gamma=1.0 variant=distill"
+DISTILL="targets.actions=all policy.distill=true eval.select_gamma=1.0"
 case ${1:-} in
   screen)
     sweep window "range(5)" mode=max variant=window targets.max=window targets.window=10
@@ -31,12 +33,16 @@ case ${1:-} in
     sweep best_policy "range(5)" mode=max variant=best_policy targets.max=best_policy
     ;;
   policy)
-    sweep distill "range(5)" mode=max $DISTILL
-    sweep distill-seeds5-9 "range(5,10)" mode=max $DISTILL
-    # planned, not run (the session's time): the baseline with the same policy lever, and the
-    # combination with the stability levers in both modes
-    #   sweep baseline-distill "range(10)" mode=baseline $DISTILL
-    #   mode=max targets.max=decayed network.average=5 network.head=per_action $DISTILL
+    sweep distill "range(5)" mode=max $DISTILL variant=distill
+    sweep distill-seeds5-9 "range(5,10)" mode=max $DISTILL variant=distill
+    ;;
+  compare)  # the baseline with the same policy lever; the distilled policy with the stability levers
+    sweep baseline-distill "range(10)" mode=baseline $DISTILL variant=baseline_distill
+    sweep distill-levers "range(10)" mode=max $DISTILL network.average=5 network.head=per_action \
+      variant=distill_levers
+    ;;
+  final)  # the final candidate (the distilled policy) at the paper's 100 iterations
+    sweep distill-100 "range(10)" mode=max $DISTILL iterations=100 variant=distill_100
     ;;
   report)
     A="$PY src/analyze.py --experiment qmax-earned --group-by variant --no-log --no-register"
@@ -48,5 +54,5 @@ case ${1:-} in
           echo --sweep $STORE/multirun/study-earned-$v; done)
     $PY docs/results/earned/table.py > docs/results/earned/table.md
     ;;
-  *) echo "usage: $0 screen|policy|report" >&2; exit 2 ;;
+  *) echo "usage: $0 screen|policy|compare|final|report" >&2; exit 2 ;;
 esac
