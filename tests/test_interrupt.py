@@ -15,9 +15,9 @@ import threading
 import numba
 import numpy as np
 import pytest
-from conftest import compose_config
 from mlflow.tracking import MlflowClient
 
+from conftest import compose_config
 from qmax import backends, runner, tracking
 
 
