@@ -511,3 +511,33 @@ def test_select_by_model_survival_without_it_says_how_to_log_it(store):
     table = analysis.load_runs(store["uri"], EXPERIMENT).drop(columns="model_survival")
     with pytest.raises(analysis.MissingMetricError, match="eval.survival=true"):
         analysis.select_policies(table, by="model_survival")
+
+
+def test_model_quality_by_hand():
+    """Two learned runs of 3 iterations: the errors logged once, the selected iteration's
+    K-step error and optimism, the mean absolute optimism; equations runs have none."""
+    rows = []
+    for run, pv, true, kstep in (
+        ("a", [10.0, 30.0, 20.0], [11.0, 27.0, 20.5], [0.1, 0.2, 0.3]),  # selects it. 1
+        ("b", [10.0, 12.0, 14.0], [10.0, 13.0, 13.0], [0.4, 0.5, 0.6]),  # selects it. 2
+    ):
+        for i in range(3):
+            rows.append({"run_id": run, "run_name": run, "mode": "max", "seed": run,
+                         "dynamics": "learned", "iteration": i, "success_rate": 1.0,
+                         "policy_value": pv[i], "policy_value_true": true[i],
+                         "model_kstep_greedy_rmse_x": kstep[i],
+                         "model_val_nmse_x": (1e-6 if run == "a" else 3e-6) if i == 0 else np.nan,
+                         "model_kstep_random_rmse_x": (0.2 if run == "a" else 0.4) if i == 0
+                         else np.nan})  # fmt: skip
+    table = pd.DataFrame(rows)
+    sel = analysis.select_policies(table)
+    (row,) = analysis.model_quality(table, sel).to_dict("records")
+    assert row["runs"] == 2
+    assert row["model_val_nmse_x"] == pytest.approx(2e-6)
+    assert row["model_kstep_random_rmse_x"] == pytest.approx(0.3)
+    assert row["selected_model_kstep_greedy_rmse_x"] == pytest.approx((0.2 + 0.6) / 2)
+    assert row["selected_optimism_mean"] == pytest.approx((3.0 + 1.0) / 2)  # 30 - 27, 14 - 13
+    assert row["selected_optimism_std"] == pytest.approx(np.std([3.0, 1.0], ddof=1))
+    assert row["abs_optimism_mean"] == pytest.approx(((1 + 3 + 0.5) / 3 + (0 + 1 + 1) / 3) / 2)
+    equations = table.drop(columns=[c for c in table if c.startswith("model_")])
+    assert analysis.model_quality(equations, sel).empty

@@ -226,9 +226,29 @@ def test_a_named_env_with_a_learned_reward_accepts_other_rewards(tmp_path, episo
     extra = [
         "dataset=file", f"dataset.path={episodes_npz}", *TINY_MODEL, "dynamics.reward=learned",
     ]  # fmt: skip
-    run_id = run(compose_config(*overrides(tmp_path, *extra)))
+    run_id = run(compose_config(*overrides(tmp_path, *extra)), JobInfo(sweep_dir=str(tmp_path)))
     m = mlflow.MlflowClient(f"sqlite:///{tmp_path}/mlflow.db").get_run(run_id).data.metrics
     assert {"success_rate", "policy_value_true", "model_val_rmse_r"} <= set(m)
+    # the report's learned-model table: the run's own logged errors and optimism
+    uri = f"sqlite:///{tmp_path}/mlflow.db"
+    client = analysis.open_store(uri)
+    experiment = client.get_experiment(client.get_run(run_id).info.experiment_id).name
+    report = analysis.write_report(client, analysis.select_runs(client, uri, experiment),
+                                   tmp_path / "report")  # fmt: skip
+    (q,) = report.model_quality.to_dict("records")
+    it = int(report.selection.iloc[0]["selected_iteration"])
+    history = {k: dict((p.step, p.value) for p in client.get_metric_history(run_id, k))
+               for k in ("policy_value", "policy_value_true", "model_kstep_greedy_rmse_x")}  # fmt: skip
+    assert q["model_val_nmse_x"] == pytest.approx(m["model_val_nmse_x"])
+    assert q["selected_model_kstep_greedy_rmse_x"] == pytest.approx(
+        history["model_kstep_greedy_rmse_x"][it]
+    )
+    assert q["selected_optimism_mean"] == pytest.approx(
+        history["policy_value"][it] - history["policy_value_true"][it]
+    )
+    text = (tmp_path / "report" / "summary.md").read_text()
+    assert "## The learned model: its errors and its optimism" in text
+    assert (tmp_path / "report" / "model_quality.csv").is_file()
 
 
 def test_the_termination_classifier_learns_cartpoles_bounds(episodes_npz):

@@ -15,6 +15,9 @@ import pandas as pd
 
 from qmax.analysis.figures import figure_probe, figure_targets_success, save_figure
 from qmax.analysis.stats import (
+    MODEL_KSTEP_POLICY,
+    MODEL_KSTEP_RANDOM,
+    MODEL_ONE_STEP,
     PEER_BEST,
     QMAX_BEST,
     RELIABLE,
@@ -25,6 +28,7 @@ from qmax.analysis.stats import (
     comparison,
     convergence,
     correlations,
+    model_quality,
     peer_selection,
     performance_metric,
     reliability,
@@ -73,6 +77,7 @@ class Report:
     peers: pd.DataFrame | None = None  # per peer run: final and best checkpoint (peers.csv)
     comparison: pd.DataFrame | None = None  # qmax and the peers in one table (comparison.csv)
     peers_elsewhere: int = 0  # peers of the experiment on other data or evaluations (not listed)
+    model_quality: pd.DataFrame | None = None  # a learned model's errors (model_quality.csv)
 
 
 def display_path(path: str, root: Path = PROJECT_ROOT) -> str:
@@ -255,6 +260,7 @@ def summary_markdown(report_data: dict, selection: Selection) -> str:
         )
     lines.append(_md_table(pd.DataFrame(rel_rows)))
     lines += _peers_section(report_data, gb)
+    lines += _model_section(report_data, selection, gb)
 
     lines += ["", "## Target mean (Figure 2a)", ""]
     lines.append(
@@ -310,6 +316,54 @@ def summary_markdown(report_data: dict, selection: Selection) -> str:
     lines += [f"- `{p}`" for p in report_data["files"]]
     lines.append("")
     return "\n".join(lines)
+
+
+def _per_variable(row: dict, prefix: str) -> str:
+    """``name value`` of every state variable's ``prefix<name>`` entry of ``row``."""
+    cells = [(k.removeprefix(prefix), v) for k, v in row.items() if k.startswith(prefix)]
+    return ", ".join(f"{name} {v:.2g}" for name, v in cells if not np.isnan(v)) or "n/a"
+
+
+def _model_section(report_data: dict, selection: Selection, gb: list[str]) -> list[str]:
+    """summary.md's table of the learned model's errors and optimism (none without a learned
+    model's metrics)."""
+    quality: pd.DataFrame | None = report_data.get("model_quality")
+    if quality is None or quality.empty:
+        return []
+    k = selection.shared_params.get("dynamics.error_horizon", "K")
+    lines = ["", "## The learned model: its errors and its optimism", ""]
+    lines.append(
+        "Per series, the mean over runs of the ensemble mean's errors, per state variable: the "
+        "one-step error over the variance of the state change on held-out transitions (NMSE), "
+        f"and the open-loop {k}-step RMSE against the true equations under random actions and "
+        "under the selected policy's actions. Optimism: `policy_value - policy_value_true`, the "
+        "learned model's value of a policy minus the true equations' over the same states and "
+        "horizon; at the selected iteration (mean ± std over runs) and its absolute value over "
+        "every iteration. The true equations only score here: no selection uses them."
+    )
+    lines.append("")
+    rows = []
+    for _, combo, sub in _iter_series(quality, gb):
+        for r in sub.to_dict("records"):
+            rows.append(
+                {
+                    "series": ", ".join([combo["mode"], *(f"{g}={combo[g]}" for g in gb)]),
+                    "runs": r["runs"],
+                    "one-step NMSE": _per_variable(r, MODEL_ONE_STEP),
+                    f"{k}-step RMSE, random actions": _per_variable(r, MODEL_KSTEP_RANDOM),
+                    f"{k}-step RMSE, selected policy": _per_variable(
+                        r, f"selected_{MODEL_KSTEP_POLICY}"
+                    ),
+                    "optimism, selected": _pm(
+                        r.get("selected_optimism_mean", np.nan),
+                        r.get("selected_optimism_std", np.nan),
+                        2,
+                    ),
+                    "mean abs optimism": f"{r.get('abs_optimism_mean', np.nan):.2f}",
+                }
+            )
+    lines.append(_md_table(pd.DataFrame(rows)))
+    return lines
 
 
 def _peers_section(report_data: dict, gb: list[str]) -> list[str]:
@@ -385,6 +439,7 @@ def write_report(
     found = peer_runs(client, selection) if peers else Peers(())
     peer_sel = peer_selection(peer_table(client, found, gb), gb) if found.runs else None
     comp = comparison(table, sel, peer_sel, gb) if peer_sel is not None else None
+    quality = model_quality(table, sel, gb)
 
     files: list[Path] = []
     fig1 = figure_probe(rows, probe_seed)
@@ -399,6 +454,7 @@ def write_report(
         ("correlations.csv", corr),
         ("convergence.csv", conv),
         *((("peers.csv", peer_sel), ("comparison.csv", comp)) if comp is not None else ()),
+        *((("model_quality.csv", quality),) if not quality.empty else ()),
     ):
         df.to_csv(out_dir / name, index=False)
         files.append(out_dir / name)
@@ -420,9 +476,10 @@ def write_report(
     files.append(out_dir / "summary.md")
     data = {"table": table, "correlations": corr, "selection": sel, "summary": summ,
             "reliability": rel, "convergence": conv, "files": [p.name for p in files],
-            "peers": peer_sel, "comparison": comp, "peers_elsewhere": found.others}  # fmt: skip
+            "peers": peer_sel, "comparison": comp, "peers_elsewhere": found.others,
+            "model_quality": quality}  # fmt: skip
     (out_dir / "summary.md").write_text(summary_markdown(data, selection))
     return Report(
         out_dir, files, table, corr, sel, summ, conv, probe_seed, rows, peer_sel, comp,
-        found.others,
+        found.others, None if quality.empty else quality,
     )  # fmt: skip

@@ -261,6 +261,52 @@ def reliability(
     return pd.DataFrame(rows)
 
 
+MODEL_ONE_STEP = "model_val_nmse_"  # once per run: the one-step error over the change's variance
+MODEL_KSTEP_RANDOM = "model_kstep_random_rmse_"  # once per run: K steps under random actions
+MODEL_KSTEP_POLICY = "model_kstep_greedy_rmse_"  # per iteration: K steps under pi_i's actions
+
+
+def model_quality(
+    table: pd.DataFrame, selection: pd.DataFrame, group_by: Sequence[str] = ()
+) -> pd.DataFrame:
+    """Per group and mode, how good the learned model was (runs with ``dynamics=learned``; an
+    empty frame when no run has the model's metrics): per state variable ``v``, the one-step
+    normalised error ``model_val_nmse_<v>`` and the K-step error under random actions
+    ``model_kstep_random_rmse_<v>`` (both logged once per run, at iteration 0) and under the
+    selected policy's actions ``model_kstep_greedy_rmse_<v>`` (at the selected iteration), each
+    the mean over runs; and the model's optimism about the policies it scores,
+    ``policy_value - policy_value_true``: at the selected iteration (mean and std over runs), and
+    its absolute value over every iteration (mean over runs of each run's mean)."""
+    once = [c for c in table.columns if c.startswith((MODEL_ONE_STEP, MODEL_KSTEP_RANDOM))]
+    if not once:
+        return pd.DataFrame()
+    greedy = [c for c in table.columns if c.startswith(MODEL_KSTEP_POLICY)]
+    true = "policy_value_true" in table
+    rows = []
+    for _, combo, sub in _iter_series(selection, group_by):
+        runs = table[table["run_id"].isin(sub["run_id"])]
+        first = runs.loc[runs.groupby("run_id", sort=False)["iteration"].idxmin()]
+        chosen = runs.merge(
+            sub[["run_id", "selected_iteration"]].rename(
+                columns={"selected_iteration": "iteration"}
+            ),
+            on=["run_id", "iteration"],
+        )  # the selected iteration's row of each run
+        row = {**combo, "runs": len(sub)}
+        row.update({c: float(first[c].mean()) for c in once})
+        row.update({f"selected_{c}": float(chosen[c].mean()) for c in greedy})
+        if true:
+            optimism = chosen["policy_value"] - chosen["policy_value_true"]
+            row["selected_optimism_mean"] = float(optimism.mean())
+            row["selected_optimism_std"] = (
+                float(optimism.std(ddof=1)) if len(optimism) > 1 else float("nan")
+            )
+            each = (runs["policy_value"] - runs["policy_value_true"]).abs()
+            row["abs_optimism_mean"] = float(each.groupby(runs["run_id"]).mean().mean())
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
 def settle_iteration(values: Sequence[float], rtol: float = SETTLE_RTOL) -> int | None:
     """The first iteration ``i`` after which every step changes by under ``rtol`` relative:
     ``|v_j - v_{j-1}| < rtol |v_{j-1}|`` for all ``j > i``. None when even the last step changes
