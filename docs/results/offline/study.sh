@@ -8,7 +8,7 @@ set -euo pipefail
 cd "$(dirname "$0")/../../.."
 py=.venv/bin/python
 common=(dynamics=learned tracking.experiment=qmax-offline)
-phase=${1:?usage: study.sh headline|variants|learned_rt|regimes|acrobot|sizes|peers}
+phase=${1:?usage: study.sh headline|variants|learned_rt|regimes|acrobot|sizes|peers|report}
 case $phase in
   # 1. the headline: the paper's 20k random cart-pole transitions, the env's known reward and
   #    termination, baseline and max, seeds 0-9, 50 iterations (max mode's targets level off
@@ -46,5 +46,15 @@ case $phase in
     for regime in random medium expert mixed; do
       docs/results/offline/peers.sh "$regime" 0 1 2 3 4
     done ;;
+  # 8. the reports: each regime's analysis by policy_value and by model_survival (the peers
+  #    beside the runs), then the headline tables (docs/results/offline/table.py)
+  report)
+    A=($py src/analyze.py --experiment qmax-offline --no-log --no-register)
+    for by in policy_value model_survival; do
+      suffix=$([ $by = policy_value ] || echo -survival)
+      "${A[@]}" --select-by $by --sweep "$PWD/multirun/offline-random" \
+        --out "docs/results/offline/random$suffix"
+    done
+    $py docs/results/offline/table.py ;;
   *) echo "unknown phase $phase" >&2; exit 2 ;;
 esac
