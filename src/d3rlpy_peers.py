@@ -6,12 +6,16 @@ cannot live beside the project's Gymnasium); it imports d3rlpy, numpy and torch,
 .venv-peers/bin/python src/d3rlpy_peers.py train EXPORT_DIR --algorithm dqn --seed 0
 .venv-peers/bin/python src/d3rlpy_peers.py train EXPORT_DIR --algorithm discrete_cql --seed 0 \\
     --n-steps 30000 --checkpoint-every 3000 --param alpha=4.0
+.venv-peers/bin/python src/d3rlpy_peers.py train EXPORT_DIR --algorithm dqn --seed 0 \
+    --param learning_rate=0.001 --param target_update_interval=100 --variant small_lr
 .venv-peers/bin/python src/d3rlpy_peers.py check EXPORT_DIR     # the conversion's counts
 
 EXPORT_DIR is what ``python src/peers.py export`` wrote: ``transitions.npz`` (``s_t (N, d)``,
 ``a_t (N,)``, ``r_t (N,)``, ``s_tp1 (N, d)``, ``terminal_t (N,)``, ``episode_start (N,)``) and
 ``dataset.json`` (the dataset's identity). Training writes, per algorithm and seed, a policy
-folder ``EXPORT_DIR/policies/<algorithm>_seed<k>/``: ``policy_step_NNNNNN.pt`` at every
+folder ``EXPORT_DIR/policies/<algorithm>_seed<k>/`` (``<algorithm>-<variant>_seed<k>/`` with
+``--variant``, whose runs are tagged ``mode`` ``d3rlpy-<algorithm>-<variant>``, a series of
+their own): ``policy_step_NNNNNN.pt`` at every
 checkpoint (d3rlpy's ``save_policy``: a traced TorchScript function of the greedy policy,
 states ``(B, d)`` float32 -> actions ``(B,)`` int64) and ``manifest.json`` (algorithm, d3rlpy's
 full config, seed, budget, the dataset's identity, the conversion's counts, the checkpoints with
@@ -45,6 +49,7 @@ import argparse
 import hashlib
 import json
 import os
+import re
 import sys
 import tempfile
 import time
@@ -242,8 +247,27 @@ def _write_json(path: Path, obj: dict) -> None:
     os.replace(fh.name, path)
 
 
-def policy_dir(export_dir: Path, algorithm: str, seed: int) -> Path:
-    return Path(export_dir) / "policies" / f"{algorithm}_seed{seed}"
+VARIANT_NAME = re.compile(r"[a-z0-9][a-z0-9_]*")  # --variant: a settings' name in folders and tags
+
+
+def check_variant(variant: str | None) -> None:
+    if variant is not None and not VARIANT_NAME.fullmatch(variant):
+        raise PeerDataError(
+            f"--variant {variant!r}: use lowercase letters, digits and _ (e.g. small_lr)"
+        )
+
+
+def policy_dir(export_dir: Path, algorithm: str, seed: int, variant: str | None = None) -> Path:
+    """``policies/<algorithm>_seed<k>``, or ``<algorithm>-<variant>_seed<k>`` for a variant."""
+    name = algorithm if variant is None else f"{algorithm}-{variant}"
+    return Path(export_dir) / "policies" / f"{name}_seed{seed}"
+
+
+def mode_tag(algorithm: str, variant: str | None = None) -> str:
+    """The MLflow ``mode`` tag of the peer's runs: e.g. ``d3rlpy-dqn``, ``d3rlpy-dqn-small_lr``
+    (a variant is its own series in the analysis)."""
+    base = ALGORITHMS[algorithm][1]
+    return base if variant is None else f"{base}-{variant}"
 
 
 def train(
@@ -254,13 +278,15 @@ def train(
     n_steps: int = N_STEPS,
     checkpoint_every: int = CHECKPOINT_EVERY,
     params: dict | None = None,
+    variant: str | None = None,
     out: Path | None = None,
     threads: int = 1,
     log=print,
 ) -> Path:
     """Train ``algorithm`` (seeded with ``seed``: ``d3rlpy.seed``) for ``n_steps`` gradient steps
     on the export's transitions, saving the greedy policy every ``checkpoint_every`` steps into
-    the policy folder ``out`` (default :func:`policy_dir`); returns that folder."""
+    the policy folder ``out`` (default :func:`policy_dir`); returns that folder. ``variant`` names
+    a choice of ``params`` (its folder and its ``mode`` tag, :func:`mode_tag`, are its own)."""
     import d3rlpy
     import torch
     from d3rlpy.logging import NoopAdapterFactory
@@ -270,10 +296,11 @@ def train(
             f"--n-steps {n_steps} must be a positive multiple of --checkpoint-every "
             f"{checkpoint_every}"
         )
+    check_variant(variant)
     params = dict(params or {})
     arrays, identity = read_export(export_dir)
     config = algorithm_config(algorithm, params)
-    out = Path(out) if out is not None else policy_dir(export_dir, algorithm, seed)
+    out = Path(out) if out is not None else policy_dir(export_dir, algorithm, seed, variant)
     out.mkdir(parents=True, exist_ok=True)
     # a retrain replaces the folder: no manifest until its first checkpoint, no old policies
     (out / MANIFEST).unlink(missing_ok=True)
@@ -290,7 +317,8 @@ def train(
         "torch_version": torch.__version__,
         "algorithm": algorithm,
         "algorithm_class": type(algo).__name__,
-        "mode": ALGORITHMS[algorithm][1],
+        "mode": mode_tag(algorithm, variant),
+        "variant": variant,
         "seed": seed,
         "n_steps": n_steps,
         "checkpoint_every": checkpoint_every,
@@ -314,7 +342,7 @@ def train(
     fitter = algo.fitter(
         dataset, n_steps=n_steps, n_steps_per_epoch=checkpoint_every,
         logger_adapter=NoopAdapterFactory(), show_progress=False, with_timestamp=False,
-        experiment_name=f"{algorithm}_seed{seed}",
+        experiment_name=out.name,
     )  # fmt: skip
     for epoch, metrics in fitter:
         train_s = time.perf_counter() - t0  # saving the policy below is not training
@@ -361,6 +389,10 @@ def parser() -> argparse.ArgumentParser:
         "--param", action="append", default=[], metavar="KEY=VALUE",
         help="a d3rlpy config field instead of its default (JSON value), e.g. alpha=4.0",
     )  # fmt: skip
+    t.add_argument(
+        "--variant", default=None, metavar="NAME",
+        help="a name for these --param settings: its own policy folder and mode tag",
+    )  # fmt: skip
     t.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     c = sub.add_parser("check", help="print the conversion's counts of an export")
     c.add_argument("export_dir", type=Path, metavar="EXPORT_DIR")
@@ -380,7 +412,8 @@ def main(argv: list[str] | None = None) -> int:
             for seed in args.seed:
                 out = train(
                     args.export_dir, algorithm, seed, n_steps=args.n_steps,
-                    checkpoint_every=args.checkpoint_every, params=params, threads=args.threads,
+                    checkpoint_every=args.checkpoint_every, params=params, variant=args.variant,
+                    threads=args.threads,
                 )  # fmt: skip
                 print(f"policies: {out}")
     except PeerDataError as err:

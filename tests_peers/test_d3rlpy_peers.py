@@ -191,6 +191,21 @@ def test_training_saves_a_greedy_policy_per_checkpoint(tmp_path):
     assert out.shape == (5,) and out.dtype == torch.int64
 
 
+def test_a_variant_has_its_own_folder_and_mode(tmp_path):
+    export = write_export(tmp_path / "export", synthetic())
+    params = {"batch_size": 4, "target_update_interval": 5}
+    folder = dp.train(export, "dqn", 1, n_steps=10, checkpoint_every=10, params=params,
+                      variant="small_lr", log=lambda s: None)  # fmt: skip
+    assert folder == export / "policies" / "dqn-small_lr_seed1"
+    manifest = json.loads((folder / "manifest.json").read_text())
+    assert manifest["mode"] == "d3rlpy-dqn-small_lr" and manifest["variant"] == "small_lr"
+    assert manifest["config"]["target_update_interval"] == 5
+    assert not (export / "policies" / "dqn_seed1").exists()  # the default's folder untouched
+    with pytest.raises(dp.PeerDataError, match="--variant 'Small LR'"):
+        dp.train(export, "dqn", 1, n_steps=10, checkpoint_every=10, variant="Small LR")
+    assert not (export / "policies" / "dqn-Small LR_seed1").exists()  # refused before any work
+
+
 @pytest.mark.parametrize("algorithm", sorted(dp.ALGORITHMS))
 def test_save_policy_is_the_greedy_predict(tmp_path, algorithm):
     """``save_policy`` (TorchScript) maps float32 states (B, d) to the actions of d3rlpy's own

@@ -359,6 +359,8 @@ def run_key(pf: PolicyFolder, plain: Mapping, version: str) -> str:
                 "config",
             )
         },  # fmt: skip
+        # a named variant (d3rlpy_peers.py --variant) is its own series, even with the same settings
+        **({"variant": m["variant"]} if m.get("variant") else {}),
         "transitions_sha256": pf.identity.get("transitions_sha256"),
         "eval": eval_params(plain),
         "env": pf.identity["env"]["name"],

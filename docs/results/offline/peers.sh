@@ -4,21 +4,30 @@
 # folder whose manifest says finished is not trained again, and a folder already scored is
 # skipped by `score`. Needs `make peers` (.venv-peers).
 #   docs/results/offline/peers.sh REGIME [SEEDS...]     e.g. peers.sh random 0 1 2 3 4
+# A variant of d3rlpy's defaults (its own policy folders and mode tags):
+#   VARIANT=small_lr PARAMS="learning_rate=0.001 target_update_interval=100" \
+#     ALGOS="dqn double_dqn discrete_cql discrete_bcq" peers.sh random 0
 set -euo pipefail
 cd "$(dirname "$0")/../../.."
 regime=${1:?usage: peers.sh REGIME [SEEDS...]}
 shift
 seeds=${*:-0 1 2 3 4}
 py=.venv/bin/python
+algos=${ALGOS:-dqn double_dqn discrete_cql discrete_bcq discrete_bc}
+extra=()
+if [[ -n ${VARIANT:-} ]]; then
+  extra+=(--variant "$VARIANT")
+  for p in ${PARAMS:-}; do extra+=(--param "$p"); done
+fi
 out=data/peers/cartpole-$regime
 [[ -f $out/dataset.json ]] || $py src/peers.py export dataset="$regime" --out "$out"
 for seed in $seeds; do
-  for algo in dqn double_dqn discrete_cql discrete_bcq discrete_bc; do
-    manifest=$out/policies/${algo}_seed$seed/manifest.json
+  for algo in $algos; do
+    manifest=$out/policies/${algo}${VARIANT:+-$VARIANT}_seed$seed/manifest.json
     if [[ -f $manifest ]] && $py -c "import json,sys; sys.exit(0 if json.load(open('$manifest')).get('finished') else 1)"; then
       continue
     fi
-    $py src/peers.py train "$out" --algorithm "$algo" --seed "$seed"
+    $py src/peers.py train "$out" --algorithm "$algo" --seed "$seed" "${extra[@]}"
   done
 done
 $py src/peers.py score "$out" tracking.experiment=qmax-offline
