@@ -52,6 +52,10 @@ case ${1:-} in
     $A --out docs/results/earned/policy \
       $(for v in distill distill-seeds5-9; do
           echo --sweep $STORE/multirun/study-earned-$v; done)
+    $A --out docs/results/earned/compare \
+      $(for v in baseline-distill distill-levers; do
+          echo --sweep $STORE/multirun/study-earned-$v; done)
+    $A --out docs/results/earned/final --sweep $STORE/multirun/study-earned-distill-100
     $PY docs/results/earned/table.py > docs/results/earned/table.md
     ;;
   *) echo "usage: $0 screen|policy|compare|final|report" >&2; exit 2 ;;

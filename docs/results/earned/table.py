@@ -9,7 +9,8 @@ whose selected policy works, success >= 0.99), runs whose final iteration's poli
 share of iterations that work, the final gap target mean - policy value, the median agreement of
 the acting policy with its targets' best action, and the mean seconds per iteration. The select
 column names the discount of the runs' `policy_value_select` (the screen: rollout.gamma 0.99;
-the policy sweeps: eval.select_gamma=1, undiscounted). Reference rows from earlier studies on the same seeds, cut at the same iteration count: the paper setting
+the policy, compare and final sweeps: eval.select_gamma=1, undiscounted). The final candidate's
+100-iteration runs also get a row cut at 50 iterations, the screening length. Reference rows from earlier studies on the same seeds, cut at the same iteration count: the paper setting
 (docs/results/paper-kernels) and all-action targets (docs/results/stability2, variant all); they
 did not log `policy_value_select`.
 """
@@ -58,8 +59,10 @@ def row(name: str, rs: list[list[dict]], gamma: str | None = None) -> str:
     final = [f(its[-1], "success_rate") for its in rs]
     working = [st.mean(f(r, "success_rate") >= WORKS for r in its) for its in rs]
     gap = [f(its[-1], "target_mean") - f(its[-1], "policy_value") for its in rs]
-    agree_key = "policy_target_agreement" if f(every[0], "distill_epochs") is not None else (
-        "target_greedy_agreement"
+    agree_key = (
+        "policy_target_agreement"
+        if f(every[0], "distill_epochs") is not None
+        else ("target_greedy_agreement")
     )
     agree = [f(r, agree_key) for r in every if f(r, agree_key) is not None]
     secs = [f(r, "time_iteration_s") for r in every]
@@ -76,15 +79,16 @@ def row(name: str, rs: list[list[dict]], gamma: str | None = None) -> str:
     )  # fmt: skip
 
 
-# the study's two analysis reports and the discount their runs' policy_value_select used
-REPORTS = (("screen", "0.99"), ("policy", "1"))  # report folder, select gamma
+# the study's analysis reports and the discount their runs' policy_value_select used
+REPORTS = (("screen", "0.99"), ("policy", "1"), ("compare", "1"), ("final", "1"))
+CUTS = (50,)  # the final (100-iteration) runs also cut at the screening length
 
 
 def main() -> None:
     studies = [(HERE / name / "iterations.csv", g) for name, g in REPORTS]
     studies = [(p, g) for p, g in studies if p.exists()]
-    rows = [r for p, _ in studies for r in csv.DictReader(p.open())]
-    cap = max(int(r["iteration"]) for r in rows) + 1
+    lengths = sorted({max(int(r["iteration"]) for r in csv.DictReader(p.open())) + 1
+                      for p, _ in studies})  # fmt: skip
     seed_sets = sorted({frozenset(int(r["seed"]) for r in csv.DictReader(p.open()))
                         for p, _ in studies}, key=len)  # fmt: skip
     print(
@@ -95,22 +99,32 @@ def main() -> None:
     print("|---|---|---|---|---|---|---|---|---|---|")
     paper = RESULTS / "paper-kernels" / "iterations.csv"
     stab = RESULTS / "stability2" / "iterations.csv"
-    for seeds in seed_sets:
-        on = f"seeds {min(seeds)}-{max(seeds)}, first {cap}"
-        print(row(f"paper (pointwise; earlier draw, {on})", runs(paper, "max", None, seeds, cap)))
-        print(row(f"baseline, paper (earlier draw, {on})",
-                  runs(paper, "baseline", None, seeds, cap)))  # fmt: skip
-        print(row(f"all-action targets (stability2, {on})", runs(stab, "max", "all", seeds, cap)))
+    for cap in lengths:
+        for seeds in seed_sets:
+            on = f"seeds {min(seeds)}-{max(seeds)}, first {cap}"
+            print(row(f"paper (pointwise; earlier draw, {on})",
+                      runs(paper, "max", None, seeds, cap)))  # fmt: skip
+            print(row(f"baseline, paper (earlier draw, {on})",
+                      runs(paper, "baseline", None, seeds, cap)))  # fmt: skip
+            all_action = runs(stab, "max", "all", seeds, cap)
+            if all_action and len(all_action[0]) == cap:  # stability2 ran 50 iterations
+                print(row(f"all-action targets (stability2, {on})", all_action))
     for path, gamma in studies:
         names = {r["variant"] for r in csv.DictReader(path.open())}
         for v in sorted(names, key=lambda n: ORDER.index(n) if n in ORDER else len(ORDER)):
             for mode in ("max", "baseline"):
                 rs = runs(path, mode, v, None, None)
-                if rs:
-                    print(row(v if mode == "max" else f"baseline, {v}", rs, gamma))
+                if not rs:
+                    continue
+                name = v if mode == "max" else f"baseline, {v.removeprefix('baseline_')}"
+                n_it = max(len(its) for its in rs)
+                for cap in (c for c in CUTS if c < n_it):
+                    print(row(f"{name} (first {cap})", runs(path, mode, v, None, cap), gamma))
+                print(row(name, rs, gamma))
 
 
-ORDER = ["pointwise", "window", "decayed", "best_policy", "distill", "combo", "baseline_combo"]
+ORDER = ["pointwise", "window", "decayed", "best_policy", "distill", "distill_levers", "distill_100",
+         "baseline_distill"]  # fmt: skip
 
 if __name__ == "__main__":
     main()
