@@ -17,7 +17,8 @@ score: every checkpoint's greedy policy on our evaluator (the start states, step
 criterion of the config: the export's overrides plus the ones given here, which may change eval.*
 and tracking.*, not the data), one MLflow run per policy folder in the qmax runs' experiment
 (tag mode=d3rlpy-<algorithm>, step = gradient steps). A folder already scored with the same
-evaluation is skipped. Then src/analyze.py lists the peers beside the qmax runs on the same data.
+evaluation is skipped, and so is (with a note) an export's folder whose training has not
+finished. Then src/analyze.py lists the peers beside the qmax runs on the same data.
 Exit status 2 with a message when the config, the data, a policy folder or the store is unusable.
 """
 
@@ -121,8 +122,15 @@ def main(argv: list[str] | None = None) -> int:
                 f"env {ident['env']['name']}, dataset {ident['tags']['dataset']})"
             )
             return 0
-        for folder in peers.policy_folders(args.path):
-            pf = peers.read_policy_folder(folder)
+        folders = peers.policy_folders(args.path)
+        for folder in folders:
+            try:
+                pf = peers.read_policy_folder(folder)
+            except peers.UnfinishedTraining as err:
+                if len(folders) == 1 and folder == args.path:
+                    raise  # the folder named itself: an error
+                print(f"skipped: {err}")  # an export's training still running, or stopped early
+                continue
             overrides = [*pf.identity.get("overrides", []), *args.overrides]
             c, plain = typed_config(overrides)
             done = peers.score(pf, c, plain, args.overrides, say=print)

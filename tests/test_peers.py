@@ -10,6 +10,7 @@ itself is tested in tests_peers/ (`make peers-test`, in .venv-peers)."""
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import gymnasium
@@ -275,6 +276,26 @@ BAD = {
     "other data": "dataset.seed: '0' -> '1'",
     "other transitions": "not those the peer was trained on",
 }
+
+
+def test_an_export_s_unfinished_training_is_skipped_and_the_others_scored(
+    export_dir, tmp_path, capsys
+):
+    """Scoring an export while one of its trainings still runs: the finished folder is scored,
+    the unfinished one is named and skipped; named by itself it stays an error."""
+    export = tmp_path / "export"
+    shutil.copytree(export_dir, export, ignore=shutil.ignore_patterns("policies"))
+    write_policy_folder(export / "policies" / "a_seed0", export, mode="d3rlpy-done")
+    write_policy_folder(export / "policies" / "b_seed0", export, mode="d3rlpy-running",
+                        finished=False)  # fmt: skip
+    assert peers_cli.main(["score", str(export)]) == 0
+    out = capsys.readouterr().out
+    assert "skipped: " in out and "b_seed0" in out and "the training did not finish" in out
+    client = analysis.open_store(uri_of(export_dir.parent))
+    exp = client.get_experiment_by_name("qmax-cartpole")
+    assert client.search_runs([exp.experiment_id], "tags.mode = 'd3rlpy-done'")
+    assert not client.search_runs([exp.experiment_id], "tags.mode = 'd3rlpy-running'")
+    assert peers_cli.main(["score", str(export / "policies" / "b_seed0")]) == 2
 
 
 @pytest.mark.parametrize("case", list(BAD))

@@ -68,6 +68,10 @@ class PeerError(RuntimeError):
     """A peer cannot be exported, read or scored: the message names the file and the problem."""
 
 
+class UnfinishedTraining(PeerError):
+    """The policy folder's training has not finished (still running, or stopped early)."""
+
+
 # -- export ----------------------------------------------------------------------------------------
 def transitions_sha256(data: Transitions) -> str:
     """SHA-256 of the transitions with their episode starts (:func:`qmax.data.episode_starts`):
@@ -240,7 +244,7 @@ def read_policy_folder(folder: Path) -> PolicyFolder:
             f"{mpath}: format {manifest['format']!r}, this code reads {MANIFEST_FORMAT}"
         )
     if not manifest["finished"]:
-        raise PeerError(
+        raise UnfinishedTraining(
             f"{mpath}: the training did not finish ({len(manifest['checkpoints'])} checkpoints "
             "of a run stopped early); train again"
         )
