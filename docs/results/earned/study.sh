@@ -7,6 +7,7 @@
 #   bash docs/results/earned/study.sh screen   # the three target rules, data targets, seeds 0-4
 #   bash docs/results/earned/study.sh policy   # the distilled policy, seeds 0-9
 #   bash docs/results/earned/study.sh compare  # baseline + distill; distill + average=5 + per-action head
+#   bash docs/results/earned/study.sh screen50 # decayed (the best rule), 50 iterations, seeds 0-9
 #   bash docs/results/earned/study.sh final    # the distilled policy, 100 iterations, seeds 0-9
 #   bash docs/results/earned/study.sh report   # the two analysis reports and the table
 # Every run logs policy_value_select (horizon 5,000, the success criterion's; the screen at
@@ -41,6 +42,10 @@ case ${1:-} in
     sweep distill-levers "range(10)" mode=max $DISTILL network.average=5 network.head=per_action \
       variant=distill_levers
     ;;
+  screen50)  # the best target rule of the screen at the screening length, seeds 0-9
+    sweep decayed-50 "range(10)" mode=max variant=decayed_50 targets.max=decayed \
+      targets.decay=0.8 iterations=50
+    ;;
   final)  # the final candidate (the distilled policy) at the paper's 100 iterations
     sweep distill-100 "range(10)" mode=max $DISTILL iterations=100 variant=distill_100
     ;;
@@ -55,8 +60,9 @@ case ${1:-} in
     $A --out docs/results/earned/compare \
       $(for v in baseline-distill distill-levers; do
           echo --sweep $STORE/multirun/study-earned-$v; done)
-    $A --out docs/results/earned/final --sweep $STORE/multirun/study-earned-distill-100
+    $A --out docs/results/earned/final --sweep $STORE/multirun/study-earned-distill-100 \
+      --sweep $STORE/multirun/study-earned-decayed-50
     $PY docs/results/earned/table.py > docs/results/earned/table.md
     ;;
-  *) echo "usage: $0 screen|policy|compare|final|report" >&2; exit 2 ;;
+  *) echo "usage: $0 screen|policy|compare|screen50|final|report" >&2; exit 2 ;;
 esac

@@ -123,7 +123,7 @@ def main() -> None:
                 print(row(name, rs, gamma))
 
 
-ORDER = ["pointwise", "window", "decayed", "best_policy", "distill", "distill_levers", "distill_100",
+ORDER = ["pointwise", "window", "decayed", "decayed_50", "best_policy", "distill", "distill_levers", "distill_100",
          "baseline_distill"]  # fmt: skip
 
 if __name__ == "__main__":
