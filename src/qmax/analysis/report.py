@@ -343,25 +343,25 @@ def _model_section(report_data: dict, selection: Selection, gb: list[str]) -> li
     )
     lines.append("")
     rows = []
-    for _, combo, sub in _iter_series(quality, gb):
-        for r in sub.to_dict("records"):
-            rows.append(
-                {
-                    "series": ", ".join([combo["mode"], *(f"{g}={combo[g]}" for g in gb)]),
-                    "runs": r["runs"],
-                    "one-step NMSE": _per_variable(r, MODEL_ONE_STEP),
-                    f"{k}-step RMSE, random actions": _per_variable(r, MODEL_KSTEP_RANDOM),
-                    f"{k}-step RMSE, selected policy": _per_variable(
-                        r, f"selected_{MODEL_KSTEP_POLICY}"
-                    ),
-                    "optimism, selected": _pm(
-                        r.get("selected_optimism_mean", np.nan),
-                        r.get("selected_optimism_std", np.nan),
-                        2,
-                    ),
-                    "mean abs optimism": f"{r.get('abs_optimism_mean', np.nan):.2f}",
-                }
-            )
+    for label, _combo, sub in _iter_series(quality, gb):
+        r = sub.iloc[0].to_dict()  # one row per series
+        rows.append(
+            {
+                "series": label,
+                "runs": r["runs"],
+                "one-step NMSE": _per_variable(r, MODEL_ONE_STEP),
+                f"{k}-step RMSE, random actions": _per_variable(r, MODEL_KSTEP_RANDOM),
+                f"{k}-step RMSE, selected policy": _per_variable(
+                    r, f"selected_{MODEL_KSTEP_POLICY}"
+                ),
+                "optimism, selected": _pm(
+                    r.get("selected_optimism_mean", np.nan),
+                    r.get("selected_optimism_std", np.nan),
+                    2,
+                ),
+                "mean abs optimism": f"{r.get('abs_optimism_mean', np.nan):.2f}",
+            }
+        )
     lines.append(_md_table(pd.DataFrame(rows)))
     return lines
 
