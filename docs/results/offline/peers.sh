@@ -4,6 +4,7 @@
 # folder whose manifest says finished is not trained again, and a folder already scored is
 # skipped by `score`. Needs `make peers` (.venv-peers).
 #   docs/results/offline/peers.sh REGIME [SEEDS...]     e.g. peers.sh random 0 1 2 3 4
+# Another data size of a regime (the size curve): SIZE=2000 ALGOS=discrete_cql peers.sh random 0 1 2
 # A variant of d3rlpy's defaults (its own policy folders and mode tags):
 #   VARIANT=small_lr PARAMS="learning_rate=0.001 target_update_interval=100" \
 #     ALGOS="dqn double_dqn discrete_cql discrete_bcq" peers.sh random 0
@@ -19,8 +20,10 @@ if [[ -n ${VARIANT:-} ]]; then
   extra+=(--variant "$VARIANT")
   for p in ${PARAMS:-}; do extra+=(--param "$p"); done
 fi
-out=data/peers/cartpole-$regime
-[[ -f $out/dataset.json ]] || $py src/peers.py export dataset="$regime" --out "$out"
+out=data/peers/cartpole-$regime${SIZE:+-n$SIZE}
+export_args=(dataset="$regime")
+[[ -z ${SIZE:-} ]] || export_args+=(dataset.size="$SIZE")
+[[ -f $out/dataset.json ]] || $py src/peers.py export "${export_args[@]}" --out "$out"
 for seed in $seeds; do
   for algo in $algos; do
     manifest=$out/policies/${algo}${VARIANT:+-$VARIANT}_seed$seed/manifest.json

@@ -8,7 +8,7 @@ set -euo pipefail
 cd "$(dirname "$0")/../../.."
 py=.venv/bin/python
 common=(dynamics=learned tracking.experiment=qmax-offline)
-phase=${1:?usage: study.sh headline|variants|learned_rt|regimes|acrobot|sizes|peers|report}
+phase=${1:?usage: study.sh headline|variants|learned_rt|regimes|acrobot|sizes|peers|peers_sizes|report}
 case $phase in
   # 1. the headline: the paper's 20k random cart-pole transitions, the env's known reward and
   #    termination, baseline and max, seeds 0-9, 50 iterations (max mode's targets level off
@@ -45,6 +45,11 @@ case $phase in
   peers)
     for regime in random medium expert mixed; do
       docs/results/offline/peers.sh "$regime" 0 1 2 3 4
+    done ;;
+  # 7b. the size curve's peer: the best peer of the headline on the other sizes, 3 seeds
+  peers_sizes)
+    for size in 2000 5000 100000; do
+      SIZE=$size ALGOS=${ALGOS:-discrete_cql} docs/results/offline/peers.sh random 0 1 2
     done ;;
   # 8. the reports: each regime's analysis by policy_value and by model_survival (the peers
   #    beside the runs), then the headline tables (docs/results/offline/table.py)
