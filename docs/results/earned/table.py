@@ -8,8 +8,8 @@ criterion's) and by `model_survival` (ties to the earliest iteration; mean over 
 whose selected policy works, success >= 0.99), runs whose final iteration's policy works, the
 share of iterations that work, the final gap target mean - policy value, the median agreement of
 the acting policy with its targets' best action, and the mean seconds per iteration. The select
-column names the discount of the runs' `policy_value_select` (the screen: rollout.gamma 0.99;
-the policy, compare and final sweeps: eval.select_gamma=1, undiscounted). The final candidate's
+column names the discount of the runs' `policy_value_select` (the target rules: rollout.gamma 0.99;
+the distilled policy's sweeps: eval.select_gamma=1, undiscounted). The final candidate's
 100-iteration runs also get a row cut at 50 iterations, the screening length. Reference rows from earlier studies on the same seeds, cut at the same iteration count: the paper setting
 (docs/results/paper-kernels) and all-action targets (docs/results/stability2, variant all); they
 did not log `policy_value_select`.
@@ -79,18 +79,25 @@ def row(name: str, rs: list[list[dict]], gamma: str | None = None) -> str:
     )  # fmt: skip
 
 
-# the study's analysis reports and the discount their runs' policy_value_select used
-REPORTS = (("screen", "0.99"), ("policy", "1"), ("compare", "1"), ("final", "1"))
+# the study's analysis reports
+REPORTS = ("screen", "policy", "compare", "final")
+
+
+def select_gamma(variant: str) -> str:
+    """The discount of the variant's policy_value_select (study.sh: the distilled policy's sweeps
+    set eval.select_gamma=1; the target rules ran at rollout.gamma 0.99)."""
+    return "1" if "distill" in variant else "0.99"
+
+
 CUTS = (50,)  # the final (100-iteration) runs also cut at the screening length
 
 
 def main() -> None:
-    studies = [(HERE / name / "iterations.csv", g) for name, g in REPORTS]
-    studies = [(p, g) for p, g in studies if p.exists()]
+    studies = [p for p in (HERE / name / "iterations.csv" for name in REPORTS) if p.exists()]
     lengths = sorted({max(int(r["iteration"]) for r in csv.DictReader(p.open())) + 1
-                      for p, _ in studies})  # fmt: skip
+                      for p in studies})  # fmt: skip
     seed_sets = sorted({frozenset(int(r["seed"]) for r in csv.DictReader(p.open()))
-                        for p, _ in studies}, key=len)  # fmt: skip
+                        for p in studies}, key=len)  # fmt: skip
     print(
         "| variant | runs x iterations | selected by policy_value: success (works) "
         "| by policy_value_select (horizon 5,000; gamma) | by model_survival | final works "
@@ -109,7 +116,7 @@ def main() -> None:
             all_action = runs(stab, "max", "all", seeds, cap)
             if all_action and len(all_action[0]) == cap:  # stability2 ran 50 iterations
                 print(row(f"all-action targets (stability2, {on})", all_action))
-    for path, gamma in studies:
+    for path in studies:
         names = {r["variant"] for r in csv.DictReader(path.open())}
         for v in sorted(names, key=lambda n: ORDER.index(n) if n in ORDER else len(ORDER)):
             for mode in ("max", "baseline"):
@@ -119,8 +126,9 @@ def main() -> None:
                 name = v if mode == "max" else f"baseline, {v.removeprefix('baseline_')}"
                 n_it = max(len(its) for its in rs)
                 for cap in (c for c in CUTS if c < n_it):
-                    print(row(f"{name} (first {cap})", runs(path, mode, v, None, cap), gamma))
-                print(row(name, rs, gamma))
+                    print(row(f"{name} (first {cap})", runs(path, mode, v, None, cap),
+                              select_gamma(v)))  # fmt: skip
+                print(row(name, rs, select_gamma(v)))
 
 
 ORDER = ["pointwise", "window", "decayed", "decayed_50", "best_policy", "distill", "distill_levers", "distill_100",
