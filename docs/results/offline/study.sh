@@ -8,7 +8,7 @@ set -euo pipefail
 cd "$(dirname "$0")/../../.."
 py=.venv/bin/python
 common=(dynamics=learned tracking.experiment=qmax-offline)
-phase=${1:?usage: study.sh headline|variants|learned_rt|regimes|acrobot|sizes|peers|peers_sizes|report}
+phase=${1:?usage: study.sh headline|variants|distill|learned_rt|regimes|acrobot|sizes|peers|peers_sizes|report}
 case $phase in
   # 1. the headline: the paper's 20k random cart-pole transitions, the env's known reward and
   #    termination, baseline and max, seeds 0-9, 50 iterations (max mode's targets level off
@@ -23,6 +23,12 @@ case $phase in
       variant=average_per_action iterations=50 "${common[@]}" hydra.sweep.dir=multirun/offline-variants
     $py src/main.py -m 'seed=range(10)' mode=fqi fqi.double=true variant=fqi_double \
       iterations=50 "${common[@]}" hydra.sweep.dir=multirun/offline-fqi ;;
+  # 2b. the distilled policy (docs/studies/earned.md: max mode's most reliable variant on the
+  #     true equations), all-action targets on the learned model (2x the rollouts), 30 iterations
+  distill)
+    $py src/main.py -m 'seed=range(10)' mode=max targets.actions=all policy.distill=true \
+      eval.select_gamma=1.0 variant=distill iterations=30 "${common[@]}" \
+      hydra.sweep.dir=multirun/offline-distill ;;
   # 3. env=none-style: the reward and the termination learned too
   learned_rt)
     $py src/main.py -m 'seed=range(5)' mode=baseline,max dynamics.reward=learned \
