@@ -7,7 +7,7 @@ cannot live beside the project's Gymnasium); it imports d3rlpy, numpy and torch,
 .venv-peers/bin/python src/d3rlpy_peers.py train EXPORT_DIR --algorithm discrete_cql --seed 0 \\
     --n-steps 30000 --checkpoint-every 3000 --param alpha=4.0
 .venv-peers/bin/python src/d3rlpy_peers.py train EXPORT_DIR --algorithm dqn --seed 0 \
-    --param learning_rate=0.001 --param target_update_interval=100 --variant small_lr
+    --param learning_rate=0.001 --param target_update_interval=100 --variant lr1e3_tu100
 .venv-peers/bin/python src/d3rlpy_peers.py check EXPORT_DIR     # the conversion's counts
 
 EXPORT_DIR is what ``python src/peers.py export`` wrote: ``transitions.npz`` (``s_t (N, d)``,
@@ -253,7 +253,7 @@ VARIANT_NAME = re.compile(r"[a-z0-9][a-z0-9_]*")  # --variant: a settings' name 
 def check_variant(variant: str | None) -> None:
     if variant is not None and not VARIANT_NAME.fullmatch(variant):
         raise PeerDataError(
-            f"--variant {variant!r}: use lowercase letters, digits and _ (e.g. small_lr)"
+            f"--variant {variant!r}: use lowercase letters, digits and _ (e.g. lr1e3_tu100)"
         )
 
 
@@ -264,7 +264,7 @@ def policy_dir(export_dir: Path, algorithm: str, seed: int, variant: str | None 
 
 
 def mode_tag(algorithm: str, variant: str | None = None) -> str:
-    """The MLflow ``mode`` tag of the peer's runs: e.g. ``d3rlpy-dqn``, ``d3rlpy-dqn-small_lr``
+    """The MLflow ``mode`` tag of the peer's runs: e.g. ``d3rlpy-dqn``, ``d3rlpy-dqn-lr1e3_tu100``
     (a variant is its own series in the analysis)."""
     base = ALGORITHMS[algorithm][1]
     return base if variant is None else f"{base}-{variant}"

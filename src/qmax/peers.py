@@ -246,7 +246,7 @@ def read_policy_folder(folder: Path) -> PolicyFolder:
     if not manifest["finished"]:
         raise UnfinishedTraining(
             f"{mpath}: the training did not finish ({len(manifest['checkpoints'])} checkpoints "
-            "of a run stopped early); train again"
+            "so far: still training, or stopped early; then train again)"
         )
     ident = manifest["dataset"]
     try:

@@ -6,7 +6,7 @@
 #   docs/results/offline/peers.sh REGIME [SEEDS...]     e.g. peers.sh random 0 1 2 3 4
 # Another data size of a regime (the size curve): SIZE=2000 ALGOS=discrete_cql peers.sh random 0 1 2
 # A variant of d3rlpy's defaults (its own policy folders and mode tags):
-#   VARIANT=small_lr PARAMS="learning_rate=0.001 target_update_interval=100" \
+#   VARIANT=lr1e3_tu100 PARAMS="learning_rate=0.001 target_update_interval=100" \
 #     ALGOS="dqn double_dqn discrete_cql discrete_bcq" peers.sh random 0
 set -euo pipefail
 cd "$(dirname "$0")/../../.."
