@@ -4,10 +4,22 @@
 # the MLflow experiment qmax-offline, each into its own sweep folder, and resume=auto (the
 # default) carries an interrupted sweep on where it stopped. Run the phases in order; each is
 # a separate command so that a session can run as many as it has time for.
+#
+# STORE (default: this checkout) is where mlflow.db, data/ and multirun/ live, and PY the Python
+# (default: .venv/bin/python), so that a frozen copy of the code can run the sweeps while the
+# worktree is edited (the runs' identity includes the numerics' code version:
+# `python -c "import qmax.runner as r; print(r.code_version())"`), e.g. from the worktree:
+#   git archive HEAD | tar -x -C /tmp/study
+#   STORE=$PWD PY="env PYTHONPATH=/tmp/study/src $PWD/.venv/bin/python" \
+#     nice -n 19 /tmp/study/docs/results/offline/study.sh headline
+# (peers.sh runs from the worktree: the peers' scoring does not touch the qmax runs.)
 set -euo pipefail
+STORE=$(realpath "${STORE:-$(dirname "$0")/../../..}")
 cd "$(dirname "$0")/../../.."
-py=.venv/bin/python
-common=(dynamics=learned tracking.experiment=qmax-offline)
+py=${PY:-.venv/bin/python}
+sweeps=$STORE/multirun
+where=(tracking.uri=sqlite:///$STORE/mlflow.db dataset.cache_dir=$STORE/data/cache)
+common=(dynamics=learned tracking.experiment=qmax-offline "${where[@]}")
 phase=${1:?usage: study.sh headline|variants|distill|learned_rt|regimes|acrobot|sizes|peers|peers_sizes|report}
 case $phase in
   # 1. the headline: the paper's 20k random cart-pole transitions, the env's known reward and
@@ -15,38 +27,38 @@ case $phase in
   #    within ~10)
   headline)
     $py src/main.py -m 'seed=range(10)' mode=baseline,max iterations=50 "${common[@]}" \
-      hydra.sweep.dir=multirun/offline-random ;;
+      hydra.sweep.dir=$sweeps/offline-random ;;
   # 2. the most reliable stability variant (docs/studies/stability2.md: network.average=5 with
   #    the per-action head) and fqi's best remedy (docs/studies/remedies.md: clipped double Q)
   variants)
     $py src/main.py -m 'seed=range(10)' mode=max network.average=5 network.head=per_action \
-      variant=average_per_action iterations=50 "${common[@]}" hydra.sweep.dir=multirun/offline-variants
+      variant=average_per_action iterations=50 "${common[@]}" hydra.sweep.dir=$sweeps/offline-variants
     $py src/main.py -m 'seed=range(10)' mode=fqi fqi.double=true variant=fqi_double \
-      iterations=50 "${common[@]}" hydra.sweep.dir=multirun/offline-fqi ;;
+      iterations=50 "${common[@]}" hydra.sweep.dir=$sweeps/offline-fqi ;;
   # 2b. the distilled policy (docs/studies/earned.md: max mode's most reliable variant on the
   #     true equations), all-action targets on the learned model (2x the rollouts), 30 iterations
   distill)
     $py src/main.py -m 'seed=range(10)' mode=max targets.actions=all policy.distill=true \
       eval.select_gamma=1.0 variant=distill iterations=30 "${common[@]}" \
-      hydra.sweep.dir=multirun/offline-distill ;;
+      hydra.sweep.dir=$sweeps/offline-distill ;;
   # 3. env=none-style: the reward and the termination learned too
   learned_rt)
     $py src/main.py -m 'seed=range(5)' mode=baseline,max dynamics.reward=learned \
       dynamics.termination=learned variant=learned_rt iterations=30 "${common[@]}" \
-      hydra.sweep.dir=multirun/offline-learned-rt ;;
+      hydra.sweep.dir=$sweeps/offline-learned-rt ;;
   # 4. the other data regimes, 5 seeds, 30 iterations
   regimes)
     $py src/main.py -m 'seed=range(5)' mode=baseline,max dataset=medium,expert,mixed \
-      iterations=30 "${common[@]}" hydra.sweep.dir=multirun/offline-regimes ;;
+      iterations=30 "${common[@]}" hydra.sweep.dir=$sweeps/offline-regimes ;;
   # 5. acrobot: random data and the expert's
   acrobot)
     $py src/main.py -m 'seed=range(5)' env=acrobot mode=baseline,max dataset=random,expert \
-      iterations=30 dynamics=learned tracking.experiment=qmax-offline-acrobot \
-      hydra.sweep.dir=multirun/offline-acrobot ;;
+      iterations=30 dynamics=learned tracking.experiment=qmax-offline-acrobot "${where[@]}" \
+      hydra.sweep.dir=$sweeps/offline-acrobot ;;
   # 6. the data-size curve on random data, 3 seeds
   sizes)
     $py src/main.py -m 'seed=range(3)' mode=max dataset.size=2000,5000,100000 \
-      iterations=30 "${common[@]}" hydra.sweep.dir=multirun/offline-sizes ;;
+      iterations=30 "${common[@]}" hydra.sweep.dir=$sweeps/offline-sizes ;;
   # 7. the peers (docs/results/offline/peers.sh: export, train, score), 5 seeds per regime
   peers)
     for regime in random medium expert mixed; do
@@ -60,10 +72,11 @@ case $phase in
   # 8. the reports: each regime's analysis by policy_value and by model_survival (the peers
   #    beside the runs), then the headline tables (docs/results/offline/table.py)
   report)
-    A=($py src/analyze.py --experiment qmax-offline --no-log --no-register)
+    A=($py src/analyze.py --experiment qmax-offline --tracking-uri "sqlite:///$STORE/mlflow.db"
+       --no-log --no-register)
     for by in policy_value model_survival; do
       suffix=$([ $by = policy_value ] || echo -survival)
-      "${A[@]}" --select-by $by --sweep "$PWD/multirun/offline-random" \
+      "${A[@]}" --select-by $by --sweep "$sweeps/offline-random" \
         --out "docs/results/offline/random$suffix"
     done
     $py docs/results/offline/table.py ;;
