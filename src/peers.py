@@ -122,13 +122,12 @@ def main(argv: list[str] | None = None) -> int:
                 f"env {ident['env']['name']}, dataset {ident['tags']['dataset']})"
             )
             return 0
-        folders = peers.policy_folders(args.path)
-        for folder in folders:
+        for folder in peers.policy_folders(args.path):
             try:
                 pf = peers.read_policy_folder(folder)
             except peers.UnfinishedTraining as err:
-                if len(folders) == 1 and folder == args.path:
-                    raise  # the folder named itself: an error
+                if folder == args.path:
+                    raise  # the policy folder was named itself: an error
                 print(f"skipped: {err}")  # an export's training still running, or stopped early
                 continue
             overrides = [*pf.identity.get("overrides", []), *args.overrides]

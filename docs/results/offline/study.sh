@@ -9,9 +9,9 @@
 # (default: .venv/bin/python), so that a frozen copy of the code can run the sweeps while the
 # worktree is edited (the runs' identity includes the numerics' code version:
 # `python -c "import qmax.runner as r; print(r.code_version())"`), e.g. from the worktree:
-#   git archive HEAD | tar -x -C /tmp/study
-#   STORE=$PWD PY="env PYTHONPATH=/tmp/study/src $PWD/.venv/bin/python" \
-#     nice -n 19 /tmp/study/docs/results/offline/study.sh headline
+#   mkdir ../qmax-study && git archive HEAD | tar -x -C ../qmax-study
+#   STORE=$PWD PY="env PYTHONPATH=$(realpath ../qmax-study)/src $PWD/.venv/bin/python" \
+#     nice -n 19 ../qmax-study/docs/results/offline/study.sh headline
 # (peers.sh runs from the worktree: the peers' scoring does not touch the qmax runs.)
 set -euo pipefail
 STORE=$(realpath "${STORE:-$(dirname "$0")/../../..}")
