@@ -47,14 +47,19 @@ case $phase in
       dynamics.termination=learned variant=learned_rt iterations=30 "${common[@]}" \
       hydra.sweep.dir=$sweeps/offline-learned-rt ;;
   # 4. the other data regimes, 5 seeds, 30 iterations
+  #    (each into its own sweep folder, the report's unit)
   regimes)
-    $py src/main.py -m 'seed=range(5)' mode=baseline,max dataset=medium,expert,mixed \
-      iterations=30 "${common[@]}" hydra.sweep.dir=$sweeps/offline-regimes ;;
+    for regime in medium expert mixed; do
+      $py src/main.py -m 'seed=range(5)' mode=baseline,max dataset=$regime iterations=30 \
+        "${common[@]}" hydra.sweep.dir=$sweeps/offline-$regime
+    done ;;
   # 5. acrobot: random data and the expert's
   acrobot)
-    $py src/main.py -m 'seed=range(5)' env=acrobot mode=baseline,max dataset=random,expert \
-      iterations=30 dynamics=learned tracking.experiment=qmax-offline-acrobot "${where[@]}" \
-      hydra.sweep.dir=$sweeps/offline-acrobot ;;
+    for regime in random expert; do
+      $py src/main.py -m 'seed=range(5)' env=acrobot mode=baseline,max dataset=$regime \
+        iterations=30 dynamics=learned tracking.experiment=qmax-offline-acrobot "${where[@]}" \
+        hydra.sweep.dir=$sweeps/offline-acrobot-$regime
+    done ;;
   # 6. the data-size curve on random data, 3 seeds
   sizes)
     $py src/main.py -m 'seed=range(3)' mode=max dataset.size=2000,5000,100000 \
@@ -69,16 +74,36 @@ case $phase in
     for size in 2000 5000 100000; do
       SIZE=$size ALGOS=${ALGOS:-discrete_cql} docs/results/offline/peers.sh random 0 1 2
     done ;;
-  # 8. the reports: each regime's analysis by policy_value and by model_survival (the peers
-  #    beside the runs), then the headline tables (docs/results/offline/table.py)
+  # 8. the reports: each cart-pole regime's analysis by policy_value and by model_survival (the
+  #    peers beside the runs; on random data every series of phases 1-3 that has run, told apart
+  #    by --group-by variant), acrobot's, the size curve's (max mode and the peers grouped by the
+  #    data size, the headline's seeds 0-2 as its 20k point), then the tables and the curve
   report)
     A=($py src/analyze.py --experiment qmax-offline --tracking-uri "sqlite:///$STORE/mlflow.db"
        --no-log --no-register)
+    random=()
+    for s in offline-random offline-distill offline-variants offline-fqi offline-learned-rt; do
+      [[ ! -d $sweeps/$s ]] || random+=(--sweep "$sweeps/$s")
+    done
     for by in policy_value model_survival; do
       suffix=$([ $by = policy_value ] || echo -survival)
-      "${A[@]}" --select-by $by --sweep "$sweeps/offline-random" \
+      "${A[@]}" --select-by $by "${random[@]}" --group-by variant \
         --out "docs/results/offline/random$suffix"
+      for regime in medium expert mixed; do
+        [[ ! -d $sweeps/offline-$regime ]] || "${A[@]}" --select-by $by \
+          --sweep "$sweeps/offline-$regime" --out "docs/results/offline/$regime$suffix"
+      done
     done
+    for regime in random expert; do
+      [[ ! -d $sweeps/offline-acrobot-$regime ]] || "${A[@]}" --experiment qmax-offline-acrobot \
+        --sweep "$sweeps/offline-acrobot-$regime" --out "docs/results/offline/acrobot-$regime"
+    done
+    if [[ -d $sweeps/offline-sizes ]]; then
+      "${A[@]}" --sweep "$sweeps/offline-sizes" --sweep "$sweeps/offline-random" --mode max \
+        --filter params.seed=0 --filter params.seed=1 --filter params.seed=2 \
+        --group-by dataset.size --out docs/results/offline/sizes
+      $py docs/results/offline/size_curve.py docs/results/offline/sizes
+    fi
     $py docs/results/offline/table.py ;;
   *) echo "unknown phase $phase" >&2; exit 2 ;;
 esac

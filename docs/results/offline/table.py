@@ -51,6 +51,13 @@ def cell(values: list[float]) -> str:
     return f"{mean:.3f}{spread} ({sum(v >= WORKS for v in values)} / {len(values)})"
 
 
+def series(r: dict) -> str:
+    """A row's series: its mode, and its variant where the report has one (``--group-by
+    variant``: the headline's mode=max and the distilled policy's are other series)."""
+    variant = r.get("variant") or ""
+    return r["mode"] if variant in ("", "None", "nan") else f"{r['mode']} ({variant})"
+
+
 def headline(folders: dict[str, Path]) -> list[str]:
     """Methods x regimes: the selected, final and peers' success (from each report's
     ``selection.csv`` and ``peers.csv``: one row per run)."""
@@ -62,12 +69,12 @@ def headline(folders: dict[str, Path]) -> list[str]:
     peers: list[str] = []
     for reg in folders:
         for r in report(reg, "", "selection.csv"):
-            ours += [r["mode"]] if r["mode"] not in ours else []
+            ours += [series(r)] if series(r) not in ours else []
         for r in report(reg, "", "peers.csv"):
-            peers += [r["mode"]] if r["mode"] not in peers else []
+            peers += [series(r)] if series(r) not in peers else []
 
-    def values(rows: list[dict], mode: str, column: str) -> list[float]:
-        return [num(r[column]) for r in rows if r["mode"] == mode]
+    def values(rows: list[dict], name: str, column: str) -> list[float]:
+        return [num(r[column]) for r in rows if series(r) == name]
 
     out = ["| method | " + " | ".join(folders) + " |", "|---|" + "---|" * len(folders)]
     for mode in ours:
@@ -98,7 +105,7 @@ def model(folders: dict[str, Path]) -> list[str]:
         nmse = max(num(v) for k, v in first.items() if k.startswith("model_val_nmse_"))
         theta = num(first.get("model_kstep_random_rmse_theta"))
         opt = ", ".join(
-            f"{r['mode']} {num(r['selected_optimism_mean']):+.2f}"
+            f"{series(r)} {num(r['selected_optimism_mean']):+.2f}"
             for r in rows if "selected_optimism_mean" in r
         )  # fmt: skip
         out.append(f"| {reg} | {nmse:.2g} | {theta:.2g} | {opt or 'n/a'} |")
