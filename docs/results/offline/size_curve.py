@@ -17,27 +17,18 @@ the rows on a log axis; ``size_curve.md`` is the same as a table (cells: mean ±
 
 from __future__ import annotations
 
-import csv
-import math
 import statistics
 import sys
 from pathlib import Path
 
+from table import WORKS, num, read  # this folder's headline tables: the same CSV reading
+
 HERE = Path(__file__).resolve().parent
 SIZE = "dataset.size"
-WORKS = 0.99  # a policy that works: success >= 0.99
 QMAX = (("selected", "selected_success", "-"), ("final iteration", "final_success", ":"))
 PEER = (("final checkpoint", "final_success", "-"),
         ("best checkpoint in hindsight (upper bound)", "best_success", "--"))  # fmt: skip
 Curve = dict[int, list[tuple[float, str]]]  # size -> (success, budget) per run
-
-
-def read(path: Path) -> list[dict]:
-    return list(csv.DictReader(path.open())) if path.exists() else []
-
-
-def num(v: str | None) -> float:
-    return float(v) if v not in (None, "") else math.nan
 
 
 def curves(selection: list[dict], peers: list[dict]) -> dict[tuple[str, str, str], Curve]:
