@@ -7,7 +7,8 @@ Each data regime has two reports of `src/analyze.py` over its sweep folders: `<r
 policy selected by `policy_value`) and `<regime>-survival/` (`--select-by model_survival`). The
 first table: rows = methods (each qmax series with its selection rule and its final iteration;
 each peer's final checkpoint and its best checkpoint in hindsight, an upper bound no offline user
-has), columns = regimes, cells = success mean ± std over seeds (runs whose policy works, success
+has; the peers with d3rlpy's defaults, the checks of other settings are in the reports), columns
+= regimes, cells = success mean ± std over seeds (runs whose policy works, success
 >= 0.99, out of the runs). The second: the learned model of each regime (the ensemble is fitted
 once per dataset, so its one-step and random-action errors are the regime's), and its optimism
 `policy_value - policy_value_true` about the policy each qmax series selects.
@@ -58,6 +59,12 @@ def series(r: dict) -> str:
     return r["mode"] if variant in ("", "None", "nan") else f"{r['mode']} ({variant})"
 
 
+def default_peer(r: dict) -> str:
+    """The mode tag of a peer trained with d3rlpy's defaults (``d3rlpy-<algorithm>``; a
+    ``--variant`` run appends its name)."""
+    return "d3rlpy-" + r["algorithm"].replace("_", "-")
+
+
 def headline(folders: dict[str, Path]) -> list[str]:
     """Methods x regimes: the selected, final and peers' success (from each report's
     ``selection.csv`` and ``peers.csv``: one row per run)."""
@@ -71,7 +78,8 @@ def headline(folders: dict[str, Path]) -> list[str]:
         for r in report(reg, "", "selection.csv"):
             ours += [series(r)] if series(r) not in ours else []
         for r in report(reg, "", "peers.csv"):
-            peers += [series(r)] if series(r) not in peers else []
+            if r["mode"] == default_peer(r):  # a check of other settings: its report lists it
+                peers += [series(r)] if series(r) not in peers else []
 
     def values(rows: list[dict], name: str, column: str) -> list[float]:
         return [num(r[column]) for r in rows if series(r) == name]
