@@ -13,11 +13,15 @@
 #   STORE=$PWD PY="env PYTHONPATH=$(realpath ../qmax-study)/src $PWD/.venv/bin/python" \
 #     nice -n 19 ../qmax-study/docs/results/offline/study.sh headline
 # (peers.sh runs from the worktree: the peers' scoring does not touch the qmax runs.)
+# REPORTS (default: docs/results/offline) is where `report` writes: a study continued in a new
+# store (its machine's store lost) writes its part there, e.g. REPORTS=docs/results/offline/part2,
+# and table.py takes every part's runs together (a run in two parts must agree).
 set -euo pipefail
 STORE=$(realpath "${STORE:-$(dirname "$0")/../../..}")
 cd "$(dirname "$0")/../../.."
 py=${PY:-.venv/bin/python}
 sweeps=$STORE/multirun
+reports=${REPORTS:-docs/results/offline}
 where=(tracking.uri=sqlite:///$STORE/mlflow.db dataset.cache_dir=$STORE/data/cache)
 common=(dynamics=learned tracking.experiment=qmax-offline "${where[@]}")
 phase=${1:?usage: study.sh headline|variants|distill|learned_rt|regimes|acrobot|sizes|peers|peers_sizes|report}
@@ -88,21 +92,21 @@ case $phase in
     for by in policy_value model_survival; do
       suffix=$([ $by = policy_value ] || echo -survival)
       "${A[@]}" --select-by $by "${random[@]}" --group-by variant \
-        --out "docs/results/offline/random$suffix"
+        --out "$reports/random$suffix"
       for regime in medium expert mixed; do
         [[ ! -d $sweeps/offline-$regime ]] || "${A[@]}" --select-by $by \
-          --sweep "$sweeps/offline-$regime" --out "docs/results/offline/$regime$suffix"
+          --sweep "$sweeps/offline-$regime" --out "$reports/$regime$suffix"
       done
     done
     for regime in random expert; do
       [[ ! -d $sweeps/offline-acrobot-$regime ]] || "${A[@]}" --experiment qmax-offline-acrobot \
-        --sweep "$sweeps/offline-acrobot-$regime" --out "docs/results/offline/acrobot-$regime"
+        --sweep "$sweeps/offline-acrobot-$regime" --out "$reports/acrobot-$regime"
     done
     if [[ -d $sweeps/offline-sizes ]]; then
       "${A[@]}" --sweep "$sweeps/offline-sizes" --sweep "$sweeps/offline-random" --mode max \
         --filter params.seed=0 --filter params.seed=1 --filter params.seed=2 \
-        --group-by dataset.size --out docs/results/offline/sizes
-      $py docs/results/offline/size_curve.py docs/results/offline/sizes
+        --group-by dataset.size --out "$reports/sizes"
+      $py docs/results/offline/size_curve.py "$reports/sizes"
     fi
     $py docs/results/offline/table.py ;;
   *) echo "unknown phase $phase" >&2; exit 2 ;;

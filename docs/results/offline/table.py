@@ -1,7 +1,15 @@
 """The offline study's headline tables (docs/results/offline/, the README) from the analysis's CSVs.
 
     python docs/results/offline/table.py                 # every regime whose reports exist
-    python docs/results/offline/table.py random=screen   # a regime read from another folder
+    python docs/results/offline/table.py random=other    # a regime read from another folder
+    python docs/results/offline/table.py --part part2    # only the reports of one store
+
+A study's reports come in **parts**, one per MLflow store the sweeps ran into: this folder's
+`<regime>/` folders are part 1, and a study continued in a new store (a machine's store lost)
+writes its reports into `part<N>/<regime>/` (`REPORTS=docs/results/offline/part<N>
+study.sh report`). The tables take every part's rows together (by default this folder and each
+`part*/` under it): a run that two parts hold (the same `run_name`) must have the same numbers
+in both (the runs are bit-reproducible at one code version), else the table stops and names it.
 
 Each data regime has two reports of `src/analyze.py` over its sweep folders: `<regime>/` (the
 policy selected by `policy_value`) and `<regime>-survival/` (`--select-by model_survival`). The
@@ -37,6 +45,23 @@ def read(path: Path) -> list[dict]:
     return list(csv.DictReader(path.open())) if path.exists() else []
 
 
+def merged(paths: list[Path], *by: str) -> list[dict]:
+    """The rows of one report file over the study's parts, each run (or each run's row ``by``
+    columns such as the iteration) once: a row that two parts hold (the same ``run_name``,
+    series and ``by``) must agree on everything but its MLflow run id (an identical rerun in
+    another store), else ``SystemExit`` naming the run and the columns."""
+    out: dict[tuple[str, ...], dict] = {}
+    for path in paths:
+        for r in read(path):
+            key = (r["run_name"], series(r), *(r[k] for k in by))
+            seen = out.setdefault(key, r)
+            differ = [k for k in r if k != "run_id" and seen.get(k) != r[k]]
+            if differ:
+                sys.exit(f"{path}: run {key[0]!r} ({key[1]}) differs from another part's in "
+                         f"{', '.join(differ)}: the parts are not the same study")
+    return list(out.values())
+
+
 def num(v: str | None) -> float:
     return float(v) if v not in (None, "") else math.nan
 
@@ -65,12 +90,12 @@ def default_peer(r: dict) -> str:
     return "d3rlpy-" + r["algorithm"].replace("_", "-")
 
 
-def headline(folders: dict[str, Path]) -> list[str]:
+def headline(folders: dict[str, list[Path]]) -> list[str]:
     """Methods x regimes: the selected, final and peers' success (from each report's
-    ``selection.csv`` and ``peers.csv``: one row per run)."""
+    ``selection.csv`` and ``peers.csv``: one row per run, over the parts)."""
 
     def report(reg: str, suffix: str, name: str) -> list[dict]:
-        return read(folders[reg].parent / f"{folders[reg].name}{suffix}" / name)
+        return merged([f.parent / f"{f.name}{suffix}" / name for f in folders[reg]])
 
     ours: list[str] = []
     peers: list[str] = []
@@ -98,34 +123,59 @@ def headline(folders: dict[str, Path]) -> list[str]:
     return out
 
 
-def model(folders: dict[str, Path]) -> list[str]:
-    """Per regime: the model's one-step and random-action K-step errors, and its optimism."""
+def model(folders: dict[str, list[Path]]) -> list[str]:
+    """Per regime: the model's one-step and random-action K-step errors (the ensemble is fitted
+    once per dataset: the first part's), and its optimism about the policy each qmax series
+    selects (``policy_value_gap`` at each run's selected iteration, mean over the parts' runs)."""
     out = [
         "| regime | one-step NMSE (largest variable) | open-loop RMSE of theta, random actions (`dynamics.error_horizon` steps) "
         "| optimism about the selected policy (by series) |",
         "|---|---|---|---|",
     ]
-    for reg, folder in folders.items():
-        rows = read(folder / "model_quality.csv")
+    for reg, parts in folders.items():
+        rows = next((rs for rs in (read(f / "model_quality.csv") for f in parts) if rs), [])
         if not rows:
             continue
         first = rows[0]
         nmse = max(num(v) for k, v in first.items() if k.startswith("model_val_nmse_"))
         theta = num(first.get("model_kstep_random_rmse_theta"))
-        opt = ", ".join(
-            f"{series(r)} {num(r['selected_optimism_mean']):+.2f}"
-            for r in rows if "selected_optimism_mean" in r
-        )  # fmt: skip
+        steps = {(r["run_name"], series(r), r["iteration"]): r
+                 for r in merged([f / "iterations.csv" for f in parts], "iteration")}  # fmt: skip
+        gaps: dict[str, list[float]] = {}
+        for r in merged([f / "selection.csv" for f in parts]):
+            step = steps.get((r["run_name"], series(r), r["selected_iteration"]))
+            if step and step.get("policy_value_gap") not in (None, ""):
+                gaps.setdefault(series(r), []).append(num(step["policy_value_gap"]))
+        opt = ", ".join(f"{name} {sum(g) / len(g):+.2f}" for name, g in gaps.items())
         out.append(f"| {reg} | {nmse:.2g} | {theta:.2g} | {opt or 'n/a'} |")
     return out
 
 
+def parts_of(argv: list[str]) -> tuple[list[Path], list[str]]:
+    """The ``--part DIR`` arguments (folders relative to this one; default: this folder and
+    every ``part*/`` under it), and the rest."""
+    parts, rest = [], []
+    args = iter(argv)
+    for arg in args:
+        if arg == "--part":
+            part = HERE / next(args, "")
+            if not part.is_dir():
+                sys.exit(f"--part {part.relative_to(HERE)}: no such report folder under {HERE}")
+            parts.append(part)
+        else:
+            rest.append(arg)
+    return parts or [HERE, *sorted(HERE.glob("part*/"))], rest
+
+
 def main(argv: list[str]) -> None:
-    folders = {reg: HERE / reg for reg in REGIMES}
+    parts, argv = parts_of(argv)
+    names = {reg: reg for reg in REGIMES}
     for arg in argv:
         reg, _, name = arg.partition("=")
-        folders[reg] = HERE / name
-    folders = {reg: f for reg, f in folders.items() if (f / "selection.csv").exists()}
+        names[reg] = name
+    folders = {reg: [p / name for p in parts if (p / name / "selection.csv").exists()]
+               for reg, name in names.items()}  # fmt: skip
+    folders = {reg: fs for reg, fs in folders.items() if fs}
     if not folders:
         sys.exit(f"no regime's report under {HERE} yet (run src/analyze.py first)")
     print("\n".join(headline(folders)))
