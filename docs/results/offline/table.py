@@ -57,8 +57,10 @@ def merged(paths: list[Path], *by: str) -> list[dict]:
             seen = out.setdefault(key, r)
             differ = [k for k in r if k != "run_id" and seen.get(k) != r[k]]
             if differ:
-                sys.exit(f"{path}: run {key[0]!r} ({key[1]}) differs from another part's in "
-                         f"{', '.join(differ)}: the parts are not the same study")
+                sys.exit(
+                    f"{path}: run {key[0]!r} ({key[1]}) differs from another part's in "
+                    f"{', '.join(differ)}: the parts are not the same study"
+                )
     return list(out.values())
 
 
