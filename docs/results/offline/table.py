@@ -45,17 +45,25 @@ def read(path: Path) -> list[dict]:
     return list(csv.DictReader(path.open())) if path.exists() else []
 
 
+def machine_dependent(column: str) -> bool:
+    """A column that an identical rerun in another store may change: the MLflow run id, wall
+    times, whether the model came from the data cache."""
+    return column in ("run_id", "model_fit_s", "model_from_cache", "train_seconds") or (
+        column.startswith("time_")
+    )
+
+
 def merged(paths: list[Path], *by: str) -> list[dict]:
     """The rows of one report file over the study's parts, each run (or each run's row ``by``
     columns such as the iteration) once: a row that two parts hold (the same ``run_name``,
-    series and ``by``) must agree on everything but its MLflow run id (an identical rerun in
-    another store), else ``SystemExit`` naming the run and the columns."""
+    series and ``by``) must agree on everything but its machine-dependent columns (an identical
+    rerun in another store), else ``SystemExit`` naming the run and the columns."""
     out: dict[tuple[str, ...], dict] = {}
     for path in paths:
         for r in read(path):
             key = (r["run_name"], series(r), *(r[k] for k in by))
             seen = out.setdefault(key, r)
-            differ = [k for k in r if k != "run_id" and seen.get(k) != r[k]]
+            differ = [k for k in r if not machine_dependent(k) and seen.get(k) != r[k]]
             if differ:
                 sys.exit(
                     f"{path}: run {key[0]!r} ({key[1]}) differs from another part's in "
