@@ -168,7 +168,10 @@ def parts_of(argv: list[str]) -> tuple[list[Path], list[str]]:
     args = iter(argv)
     for arg in args:
         if arg == "--part":
-            part = HERE / next(args, "")
+            name = next(args, None)
+            if not name:
+                sys.exit("--part needs a report folder (e.g. --part part2)")
+            part = HERE / name
             if not part.is_dir():
                 sys.exit(f"--part {part.relative_to(HERE)}: no such report folder under {HERE}")
             parts.append(part)
