@@ -53,11 +53,11 @@ def machine_dependent(column: str) -> bool:
     )
 
 
-def merged(paths: list[Path], *by: str) -> list[dict]:
+def merged(paths: list[Path], *by: str) -> dict[tuple[str, ...], dict]:
     """The rows of one report file over the study's parts, each run (or each run's row ``by``
-    columns such as the iteration) once: a row that two parts hold (the same ``run_name``,
-    series and ``by``) must agree on everything but its machine-dependent columns (an identical
-    rerun in another store), else ``SystemExit`` naming the run and the columns."""
+    columns such as the iteration) once, keyed by ``(run_name, series, *by)``: a row that two
+    parts hold must agree on everything but its machine-dependent columns (an identical rerun
+    in another store), else ``SystemExit`` naming the run and the columns."""
     out: dict[tuple[str, ...], dict] = {}
     for path in paths:
         for r in read(path):
@@ -69,7 +69,7 @@ def merged(paths: list[Path], *by: str) -> list[dict]:
                     f"{path}: run {key[0]!r} ({key[1]}) differs from another part's in "
                     f"{', '.join(differ)}: the parts are not the same study"
                 )
-    return list(out.values())
+    return out
 
 
 def num(v: str | None) -> float:
@@ -104,8 +104,14 @@ def headline(folders: dict[str, list[Path]]) -> list[str]:
     """Methods x regimes: the selected, final and peers' success (from each report's
     ``selection.csv`` and ``peers.csv``: one row per run, over the parts)."""
 
+    reports: dict[tuple[str, str, str], list[dict]] = {}
+
     def report(reg: str, suffix: str, name: str) -> list[dict]:
-        return merged([f.parent / f"{f.name}{suffix}" / name for f in folders[reg]])
+        """One report file of a regime over the parts (read and checked once)."""
+        if (reg, suffix, name) not in reports:
+            paths = [f.parent / f"{f.name}{suffix}" / name for f in folders[reg]]
+            reports[reg, suffix, name] = list(merged(paths).values())
+        return reports[reg, suffix, name]
 
     ours: list[str] = []
     peers: list[str] = []
@@ -149,10 +155,9 @@ def model(folders: dict[str, list[Path]]) -> list[str]:
         first = rows[0]
         nmse = max(num(v) for k, v in first.items() if k.startswith("model_val_nmse_"))
         theta = num(first.get("model_kstep_random_rmse_theta"))
-        steps = {(r["run_name"], series(r), r["iteration"]): r
-                 for r in merged([f / "iterations.csv" for f in parts], "iteration")}  # fmt: skip
+        steps = merged([f / "iterations.csv" for f in parts], "iteration")
         gaps: dict[str, list[float]] = {}
-        for r in merged([f / "selection.csv" for f in parts]):
+        for r in merged([f / "selection.csv" for f in parts]).values():
             step = steps.get((r["run_name"], series(r), r["selected_iteration"]))
             if step and step.get("policy_value_gap") not in (None, ""):
                 gaps.setdefault(series(r), []).append(num(step["policy_value_gap"]))
