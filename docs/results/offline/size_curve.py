@@ -1,13 +1,18 @@
 """The offline study's data-size curve: success against the number of logged transitions (random
 cart-pole data), qmax against the peers, from the analysis's ``selection.csv`` and ``peers.csv``.
 
-    python docs/results/offline/size_curve.py            # reads sizes/, writes sizes/size_curve.*
-    python docs/results/offline/size_curve.py FOLDER     # another report folder
+    python docs/results/offline/size_curve.py            # every part's sizes/, writes sizes/size_curve.*
+    python docs/results/offline/size_curve.py FOLDER     # one report folder only
 
-The report folder is one `src/analyze.py` run over the size sweep and the headline's sweep,
-grouped by the data size (``--group-by dataset.size``, `study.sh report`), so that its
+A size report is one `src/analyze.py` run over the size sweep and the headline's sweep, grouped
+by the data size (``--group-by dataset.size``, `study.sh report`), so that its
 ``selection.csv`` (one row per qmax run) and ``peers.csv`` (one row per peer run) carry each
-run's ``dataset.size``. Per method and data size: each qmax series' policy selected by its
+run's ``dataset.size``. By default the curve takes the study's parts together (as `table.py`
+does: this folder and every ``part*/``, each run once, a run in two parts agreeing): each part's
+``sizes/`` report, and as the 20,000-row point the headline's runs from each part's ``random/``
+report, the series and seeds that the size reports have at their other sizes (a store that lost
+the headline's seeds 0-2 still has its 20,000-row point in the part that ran them). The curve is
+written into the last part's ``sizes/``. Per method and data size: each qmax series' policy selected by its
 report's metric and its final iteration, each peer's final checkpoint and its best one in
 hindsight (an upper bound no offline user has). The figure draws every series that has a point
 at two sizes or more: the success mean over seeds with the seeds' standard deviation as a band,
@@ -21,10 +26,11 @@ import statistics
 import sys
 from pathlib import Path
 
-from table import WORKS, num, read  # this folder's headline tables: the same CSV reading
+from table import WORKS, merge, num, read, series  # this folder's headline tables
 
 HERE = Path(__file__).resolve().parent
 SIZE = "dataset.size"
+HEADLINE_ROWS = 20_000  # the headline's data: the random regime's default size
 QMAX = (("selected", "selected_success", "-"), ("final iteration", "final_success", ":"))
 PEER = (("final checkpoint", "final_success", "-"),
         ("best checkpoint in hindsight (upper bound)", "best_success", "--"))  # fmt: skip
@@ -96,13 +102,53 @@ def figure(found: dict[tuple[str, str, str], Curve]):
     return fig
 
 
+def rows_size(r: dict) -> int:
+    return int(float(r[SIZE]))
+
+
+def over_parts(parts: list[Path], name: str) -> list[dict]:
+    """One report file (``selection.csv`` or ``peers.csv``) of the size curve over the parts:
+    each part's ``sizes/`` rows, and the headline's (each part's ``random/``) as the
+    20,000-row point of the series and seeds that the size reports have at their other sizes."""
+    sources = []
+    for part in parts:
+        rows = read(part / "sizes" / name)
+        if rows and SIZE not in rows[0]:
+            sys.exit(
+                f"{part / 'sizes' / name} has no {SIZE} column: analyse with --group-by {SIZE}"
+            )
+        sources.append(
+            (str(part / "sizes" / name), [dict(r, **{SIZE: str(rows_size(r))}) for r in rows])
+        )
+    seeds: dict[str, set[str]] = {}
+    for _, rows in sources:
+        for r in rows:
+            if rows_size(r) != HEADLINE_ROWS:
+                seeds.setdefault(series(r), set()).add(r["seed"])
+    for part in parts:
+        headline = [dict(r, **{SIZE: str(HEADLINE_ROWS)}) for r in read(part / "random" / name)
+                    if r["seed"] in seeds.get(series(r), ())]  # fmt: skip
+        sources.append((str(part / "random" / name), headline))
+    rows = merge(sources).values()
+    return [
+        r for r in rows if rows_size(r) != HEADLINE_ROWS or r["seed"] in seeds.get(series(r), ())
+    ]
+
+
 def main(argv: list[str]) -> None:
-    folder = Path(argv[0]) if argv else HERE / "sizes"
-    selection = read(folder / "selection.csv")
+    if argv:
+        folder = Path(argv[0])
+        selection, peers = read(folder / "selection.csv"), read(folder / "peers.csv")
+    else:
+        parts = [HERE, *sorted(HERE.glob("part*/"))]
+        folder = next(
+            (p / "sizes" for p in reversed(parts) if (p / "sizes").is_dir()), HERE / "sizes"
+        )
+        selection, peers = over_parts(parts, "selection.csv"), over_parts(parts, "peers.csv")
     if not selection:
         sys.exit(f"{folder}/selection.csv: not found (run `study.sh report`, or src/analyze.py "
                  f"with --group-by {SIZE}, first)")  # fmt: skip
-    found = curves(selection, read(folder / "peers.csv"))
+    found = curves(selection, peers)
     if not found:
         sys.exit(f"{folder}: no method has runs at two data sizes yet")
     lines = table(found)

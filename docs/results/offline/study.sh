@@ -106,7 +106,7 @@ case $phase in
       "${A[@]}" --sweep "$sweeps/offline-sizes" --sweep "$sweeps/offline-random" --mode max \
         --filter params.seed=0 --filter params.seed=1 --filter params.seed=2 \
         --group-by dataset.size --out "$reports/sizes"
-      $py docs/results/offline/size_curve.py "$reports/sizes"
+      $py docs/results/offline/size_curve.py  # over every part (the 20k point: the headline's)
     fi
     $py docs/results/offline/table.py ;;
   *) echo "unknown phase $phase" >&2; exit 2 ;;

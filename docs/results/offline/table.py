@@ -54,19 +54,24 @@ def machine_dependent(column: str) -> bool:
 
 
 def merged(paths: list[Path], *by: str) -> dict[tuple[str, ...], dict]:
-    """The rows of one report file over the study's parts, each run (or each run's row ``by``
+    """The rows of one report file over the study's parts (`merge` of each path's rows)."""
+    return merge([(str(path), read(path)) for path in paths], *by)
+
+
+def merge(sources: list[tuple[str, list[dict]]], *by: str) -> dict[tuple[str, ...], dict]:
+    """Rows from several reports (``(name, rows)`` pairs), each run (or each run's row ``by``
     columns such as the iteration) once, keyed by ``(run_name, series, *by)``: a row that two
-    parts hold must agree on everything but its machine-dependent columns (an identical rerun
-    in another store), else ``SystemExit`` naming the run and the columns."""
+    reports hold must agree on every column both have but the machine-dependent ones (an
+    identical rerun in another store), else ``SystemExit`` naming the report, run and columns."""
     out: dict[tuple[str, ...], dict] = {}
-    for path in paths:
-        for r in read(path):
+    for name, rows in sources:
+        for r in rows:
             key = (r["run_name"], series(r), *(r[k] for k in by))
             seen = out.setdefault(key, r)
-            differ = [k for k in r if not machine_dependent(k) and seen.get(k) != r[k]]
+            differ = [k for k in r if k in seen and not machine_dependent(k) and seen[k] != r[k]]
             if differ:
                 sys.exit(
-                    f"{path}: run {key[0]!r} ({key[1]}) differs from another part's in "
+                    f"{name}: run {key[0]!r} ({key[1]}) differs from another part's in "
                     f"{', '.join(differ)}: the parts are not the same study"
                 )
     return out
