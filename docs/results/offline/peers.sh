@@ -5,6 +5,8 @@
 # skipped by `score`. Needs `make peers` (.venv-peers).
 #   docs/results/offline/peers.sh REGIME [SEEDS...]     e.g. peers.sh random 0 1 2 3 4
 # Another data size of a regime (the size curve): SIZE=2000 ALGOS=discrete_cql peers.sh random 0 1 2
+# Another environment's data (scored into its own experiment, qmax-offline-<env>):
+#   ENV=acrobot peers.sh expert 0 1 2 3 4
 # A variant of d3rlpy's defaults (its own policy folders and mode tags):
 #   VARIANT=lr1e3_tu100 PARAMS="learning_rate=0.001 target_update_interval=100" \
 #     ALGOS="dqn double_dqn discrete_cql discrete_bcq" peers.sh random 0
@@ -20,8 +22,12 @@ if [[ -n ${VARIANT:-} ]]; then
   extra+=(--variant "$VARIANT")
   for p in ${PARAMS:-}; do extra+=(--param "$p"); done
 fi
-out=data/peers/cartpole-$regime${SIZE:+-n$SIZE}
+env=${ENV:-cartpole}
+experiment=qmax-offline${ENV:+-$ENV}
+[[ $env != cartpole ]] || experiment=qmax-offline
+out=data/peers/$env-$regime${SIZE:+-n$SIZE}
 export_args=(dataset="$regime")
+[[ $env = cartpole ]] || export_args+=(env="$env")
 [[ -z ${SIZE:-} ]] || export_args+=(dataset.size="$SIZE")
 [[ -f $out/dataset.json ]] || $py src/peers.py export "${export_args[@]}" --out "$out"
 for seed in $seeds; do
@@ -33,4 +39,4 @@ for seed in $seeds; do
     $py src/peers.py train "$out" --algorithm "$algo" --seed "$seed" "${extra[@]}"
   done
 done
-$py src/peers.py score "$out" tracking.experiment=qmax-offline
+$py src/peers.py score "$out" tracking.experiment="$experiment"

@@ -24,7 +24,7 @@ sweeps=$STORE/multirun
 reports=${REPORTS:-docs/results/offline}
 where=(tracking.uri=sqlite:///$STORE/mlflow.db dataset.cache_dir=$STORE/data/cache)
 common=(dynamics=learned tracking.experiment=qmax-offline "${where[@]}")
-phase=${1:?usage: study.sh headline|variants|distill|learned_rt|regimes|acrobot|sizes|peers|peers_sizes|report}
+phase=${1:?usage: study.sh headline|variants|distill|learned_rt|regimes|acrobot|sizes|peers|peers_acrobot|peers_sizes|report}
 case $phase in
   # 1. the headline: the paper's 20k random cart-pole transitions, the env's known reward and
   #    termination, baseline and max, seeds 0-9, 50 iterations (max mode's targets level off
@@ -72,6 +72,11 @@ case $phase in
   peers)
     for regime in random medium expert mixed; do
       docs/results/offline/peers.sh "$regime" 0 1 2 3 4
+    done ;;
+  # 7a. acrobot's peers, 5 seeds on each of its regimes (into qmax-offline-acrobot)
+  peers_acrobot)
+    for regime in random expert; do
+      ENV=acrobot docs/results/offline/peers.sh "$regime" 0 1 2 3 4
     done ;;
   # 7b. the size curve's peer: the best peer of the headline on the other sizes, 3 seeds
   peers_sizes)

@@ -19,7 +19,9 @@ has; the peers with d3rlpy's defaults, the checks of other settings are in the r
 = regimes, cells = success mean ± std over seeds (runs whose policy works, success
 >= 0.99, out of the runs). The second: the learned model of each regime (the ensemble is fitted
 once per dataset, so its one-step and random-action errors are the regime's), and its optimism
-`policy_value - policy_value_true` about the policy each qmax series selects.
+`policy_value - policy_value_true` about the policy each qmax series selects. Acrobot's reports
+(`acrobot-<regime>/`, its own experiment and success criterion) get the same two tables after
+cart-pole's, once they exist.
 """
 
 from __future__ import annotations
@@ -31,6 +33,7 @@ from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 REGIMES = ("random", "medium", "expert", "mixed")
+ACROBOT = {"random": "acrobot-random", "expert": "acrobot-expert"}  # regime -> report folder
 WORKS = 0.99  # a policy that works: success >= 0.99
 QMAX_ROWS = (  # row name, report folder suffix, selection.csv column
     ("selected by policy_value", "", "selected_success"),
@@ -144,12 +147,14 @@ def headline(folders: dict[str, list[Path]]) -> list[str]:
     return out
 
 
-def model(folders: dict[str, list[Path]]) -> list[str]:
+def model(folders: dict[str, list[Path]], angle: str = "theta") -> list[str]:
     """Per regime: the model's one-step and random-action K-step errors (the ensemble is fitted
     once per dataset: the first part's), and its optimism about the policy each qmax series
-    selects (``policy_value_gap`` at each run's selected iteration, mean over the parts' runs)."""
+    selects (``policy_value_gap`` at each run's selected iteration, mean over the parts' runs).
+    ``angle``: the state variable whose open-loop error the table shows (cart-pole's pole angle
+    ``theta``, acrobot's first joint ``theta1``)."""
     out = [
-        "| regime | one-step NMSE (largest variable) | open-loop RMSE of theta, random actions (`dynamics.error_horizon` steps) "
+        f"| regime | one-step NMSE (largest variable) | open-loop RMSE of {angle}, random actions (`dynamics.error_horizon` steps) "
         "| optimism about the selected policy (by series) |",
         "|---|---|---|---|",
     ]
@@ -159,7 +164,7 @@ def model(folders: dict[str, list[Path]]) -> list[str]:
             continue
         first = rows[0]
         nmse = max(num(v) for k, v in first.items() if k.startswith("model_val_nmse_"))
-        theta = num(first.get("model_kstep_random_rmse_theta"))
+        theta = num(first.get(f"model_kstep_random_rmse_{angle}"))
         steps = merged([f / "iterations.csv" for f in parts], "iteration")
         gaps: dict[str, list[float]] = {}
         for r in merged([f / "selection.csv" for f in parts]).values():
@@ -196,14 +201,25 @@ def main(argv: list[str]) -> None:
     for arg in argv:
         reg, _, name = arg.partition("=")
         names[reg] = name
-    folders = {reg: [p / name for p in parts if (p / name / "selection.csv").exists()]
-               for reg, name in names.items()}  # fmt: skip
-    folders = {reg: fs for reg, fs in folders.items() if fs}
-    if not folders:
+
+    def found(names: dict[str, str]) -> dict[str, list[Path]]:
+        """Each regime's report folder in every part that has it (regimes with none left out)."""
+        folders = {reg: [p / name for p in parts if (p / name / "selection.csv").exists()]
+                   for reg, name in names.items()}  # fmt: skip
+        return {reg: fs for reg, fs in folders.items() if fs}
+
+    folders, acrobot = found(names), found(ACROBOT)
+    if not folders and not acrobot:
         sys.exit(f"no regime's report under {HERE} yet (run src/analyze.py first)")
-    print("\n".join(headline(folders)))
-    print()
-    print("\n".join(model(folders)))
+    if folders:
+        print("\n".join(headline(folders)))
+        print()
+        print("\n".join(model(folders)))
+    if acrobot:  # its own tables: another environment and success criterion
+        print("\nAcrobot (experiment qmax-offline-acrobot):\n" if folders else "", end="")
+        print("\n".join(headline(acrobot)))
+        print()
+        print("\n".join(model(acrobot, angle="theta1")))
 
 
 if __name__ == "__main__":
