@@ -1,7 +1,7 @@
 """The offline study's data-size curve: success against the number of logged transitions (random
 cart-pole data), qmax against the peers, from the analysis's ``selection.csv`` and ``peers.csv``.
 
-    python docs/results/offline/size_curve.py            # every part's sizes/, writes sizes/size_curve.*
+    python docs/results/offline/size_curve.py            # every part's sizes/ (and random/)
     python docs/results/offline/size_curve.py FOLDER     # one report folder only
 
 A size report is one `src/analyze.py` run over the size sweep and the headline's sweep, grouped
@@ -11,12 +11,12 @@ run's ``dataset.size``. By default the curve takes the study's parts together (a
 does: this folder and every ``part*/``, each run once, a run in two parts agreeing): each part's
 ``sizes/`` report, and as the 20,000-row point the headline's runs from each part's ``random/``
 report, the series and seeds that the size reports have at their other sizes (a store that lost
-the headline's seeds 0-2 still has its 20,000-row point in the part that ran them). The curve is
-written into the last part's ``sizes/``. Per method and data size: each qmax series' policy selected by its
-report's metric and its final iteration, each peer's final checkpoint and its best one in
-hindsight (an upper bound no offline user has). The figure draws every series that has a point
-at two sizes or more: the success mean over seeds with the seeds' standard deviation as a band,
-the rows on a log axis; ``size_curve.md`` is the same as a table (cells: mean ± std, runs
+the headline's seeds 0-2 still has its 20,000-row point in the part that ran them). The curve
+is written into the last part's ``sizes/``. Per method and data size: each qmax series' policy
+selected by its report's metric and its final iteration, each peer's final checkpoint and its
+best one in hindsight (an upper bound no offline user has). The figure draws every series that
+has a point at two sizes or more: the success mean over seeds with the seeds' standard deviation
+as a band, the rows on a log axis; ``size_curve.md`` is the same as a table (cells: mean ± std, runs
 >= 0.99 out of the runs, and the budget: iterations or gradient steps).
 """
 
