@@ -23,11 +23,10 @@ if [[ -n ${VARIANT:-} ]]; then
   for p in ${PARAMS:-}; do extra+=(--param "$p"); done
 fi
 env=${ENV:-cartpole}
-experiment=qmax-offline${ENV:+-$ENV}
-[[ $env != cartpole ]] || experiment=qmax-offline
 out=data/peers/$env-$regime${SIZE:+-n$SIZE}
+experiment=qmax-offline
 export_args=(dataset="$regime")
-[[ $env = cartpole ]] || export_args+=(env="$env")
+[[ $env = cartpole ]] || { experiment+=-$env; export_args+=(env="$env"); }
 [[ -z ${SIZE:-} ]] || export_args+=(dataset.size="$SIZE")
 [[ -f $out/dataset.json ]] || $py src/peers.py export "${export_args[@]}" --out "$out"
 for seed in $seeds; do

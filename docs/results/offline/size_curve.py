@@ -126,10 +126,9 @@ def over_parts(parts: list[Path], name: str) -> list[dict]:
             if rows_size(r) != HEADLINE_ROWS:
                 seeds.setdefault(series(r), set()).add(r["seed"])
     for part in parts:
-        headline = [dict(r, **{SIZE: str(HEADLINE_ROWS)}) for r in read(part / "random" / name)
-                    if r["seed"] in seeds.get(series(r), ())]  # fmt: skip
+        headline = [dict(r, **{SIZE: str(HEADLINE_ROWS)}) for r in read(part / "random" / name)]
         sources.append((str(part / "random" / name), headline))
-    rows = merge(sources).values()
+    rows = merge(sources).values()  # the 20k point: the series and seeds of the other sizes
     return [
         r for r in rows if rows_size(r) != HEADLINE_ROWS or r["seed"] in seeds.get(series(r), ())
     ]

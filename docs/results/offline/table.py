@@ -211,15 +211,15 @@ def main(argv: list[str]) -> None:
     folders, acrobot = found(names), found(ACROBOT)
     if not folders and not acrobot:
         sys.exit(f"no regime's report under {HERE} yet (run src/analyze.py first)")
-    if folders:
-        print("\n".join(headline(folders)))
-        print()
-        print("\n".join(model(folders)))
+
+    def tables(regimes: dict[str, list[Path]], angle: str) -> str:
+        return "\n".join(headline(regimes)) + "\n\n" + "\n".join(model(regimes, angle))
+
+    out = [tables(folders, "theta")] if folders else []
     if acrobot:  # its own tables: another environment and success criterion
-        print("\nAcrobot (experiment qmax-offline-acrobot):\n" if folders else "", end="")
-        print("\n".join(headline(acrobot)))
-        print()
-        print("\n".join(model(acrobot, angle="theta1")))
+        title = "Acrobot (experiment qmax-offline-acrobot):\n" if folders else ""
+        out.append(title + tables(acrobot, "theta1"))
+    print("\n\n".join(out))
 
 
 if __name__ == "__main__":
