@@ -96,7 +96,9 @@ case $phase in
     done
     for by in policy_value model_survival; do
       suffix=$([ $by = policy_value ] || echo -survival)
-      "${A[@]}" --select-by $by "${random[@]}" --group-by variant \
+      # (a part with no random-data sweep has no random report: analyze.py without --sweep
+      # would take the newest sweep of any regime)
+      [[ ${#random[@]} -eq 0 ]] || "${A[@]}" --select-by $by "${random[@]}" --group-by variant \
         --out "$reports/random$suffix"
       for regime in medium expert mixed; do
         [[ ! -d $sweeps/offline-$regime ]] || "${A[@]}" --select-by $by \
