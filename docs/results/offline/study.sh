@@ -33,12 +33,15 @@ case $phase in
     $py src/main.py -m 'seed=range(10)' mode=baseline,max iterations=50 "${common[@]}" \
       hydra.sweep.dir=$sweeps/offline-random ;;
   # 2. the most reliable stability variant (docs/studies/stability2.md: network.average=5 with
-  #    the per-action head) and fqi's best remedy (docs/studies/remedies.md: clipped double Q)
+  #    the per-action head) and fqi's best remedy (docs/studies/remedies.md: clipped double Q);
+  #    fqi runs the paper's 100 iterations, as in that study: its bootstrapped targets rise at
+  #    every iteration (by about gamma^i: after 50 iterations at 1 - 0.99^50 = 40 % of their limit),
+  #    and its iterations are cheap (~2 s: no rollouts in the targets)
   variants)
     $py src/main.py -m 'seed=range(10)' mode=max network.average=5 network.head=per_action \
       variant=average_per_action iterations=50 "${common[@]}" hydra.sweep.dir=$sweeps/offline-variants
     $py src/main.py -m 'seed=range(10)' mode=fqi fqi.double=true variant=fqi_double \
-      iterations=50 "${common[@]}" hydra.sweep.dir=$sweeps/offline-fqi ;;
+      iterations=100 "${common[@]}" hydra.sweep.dir=$sweeps/offline-fqi ;;
   # 2b. the distilled policy (docs/studies/earned.md: max mode's most reliable variant on the
   #     true equations), all-action targets on the learned model (2x the rollouts), 30 iterations
   distill)
