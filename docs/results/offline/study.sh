@@ -24,7 +24,7 @@ sweeps=$STORE/multirun
 reports=${REPORTS:-docs/results/offline}
 where=(tracking.uri=sqlite:///$STORE/mlflow.db dataset.cache_dir=$STORE/data/cache)
 common=(dynamics=learned tracking.experiment=qmax-offline "${where[@]}")
-phase=${1:?usage: study.sh headline|variants|distill|learned_rt|regimes|acrobot|sizes|peers|peers_acrobot|peers_sizes|report}
+phase=${1:?usage: study.sh headline|variants|variants_regimes|distill|learned_rt|regimes|acrobot|sizes|peers|peers_acrobot|peers_sizes|report}
 case $phase in
   # 1. the headline: the paper's 20k random cart-pole transitions, the env's known reward and
   #    termination, baseline and max, seeds 0-9, 50 iterations (max mode's targets level off
@@ -42,6 +42,14 @@ case $phase in
       variant=average_per_action iterations=50 "${common[@]}" hydra.sweep.dir=$sweeps/offline-variants
     $py src/main.py -m 'seed=range(10)' mode=fqi fqi.double=true variant=fqi_double \
       iterations=100 "${common[@]}" hydra.sweep.dir=$sweeps/offline-fqi ;;
+  # 2a. the stability variant on the data where max mode does worst (mixed, expert; 5 seeds,
+  #     30 iterations), each regime's into its own sweep folder beside the regime's
+  variants_regimes)
+    for regime in mixed expert; do
+      $py src/main.py -m 'seed=range(5)' mode=max network.average=5 network.head=per_action \
+        variant=average_per_action dataset=$regime iterations=30 "${common[@]}" \
+        hydra.sweep.dir=$sweeps/offline-$regime-variants
+    done ;;
   # 2b. the distilled policy (docs/studies/earned.md: max mode's most reliable variant on the
   #     true equations), all-action targets on the learned model (2x the rollouts), 30 iterations
   distill)
@@ -87,8 +95,9 @@ case $phase in
       SIZE=$size ALGOS=${ALGOS:-discrete_cql} docs/results/offline/peers.sh random 0 1 2
     done ;;
   # 8. the reports: each cart-pole regime's analysis by policy_value and by model_survival (the
-  #    peers beside the runs; on random data every series of phases 1-3 that has run, told apart
-  #    by --group-by variant), acrobot's, the size curve's (max mode and the peers grouped by the
+  #    peers beside the runs; the series told apart by --group-by variant: on random data every
+  #    series of phases 1-3 that has run, on the others the regime's sweep and its variants'),
+  #    acrobot's, the size curve's (max mode and the peers grouped by the
   #    data size, the headline's seeds 0-2 as its 20k point), then the tables and the curve
   report)
     A=($py src/analyze.py --experiment qmax-offline --tracking-uri "sqlite:///$STORE/mlflow.db"
@@ -104,8 +113,12 @@ case $phase in
       [[ ${#random[@]} -eq 0 ]] || "${A[@]}" --select-by $by "${random[@]}" --group-by variant \
         --out "$reports/random$suffix"
       for regime in medium expert mixed; do
-        [[ ! -d $sweeps/offline-$regime ]] || "${A[@]}" --select-by $by \
-          --sweep "$sweeps/offline-$regime" --out "$reports/$regime$suffix"
+        sw=()
+        for s in offline-$regime offline-$regime-variants; do
+          [[ ! -d $sweeps/$s ]] || sw+=(--sweep "$sweeps/$s")
+        done
+        [[ ${#sw[@]} -eq 0 ]] || "${A[@]}" --select-by $by "${sw[@]}" --group-by variant \
+          --out "$reports/$regime$suffix"
       done
     done
     for regime in random expert; do
