@@ -24,7 +24,7 @@ sweeps=$STORE/multirun
 reports=${REPORTS:-docs/results/offline}
 where=(tracking.uri=sqlite:///$STORE/mlflow.db dataset.cache_dir=$STORE/data/cache)
 common=(dynamics=learned tracking.experiment=qmax-offline "${where[@]}")
-phase=${1:?usage: study.sh headline|variants|variants_regimes|distill|learned_rt|regimes|acrobot|sizes|peers|peers_acrobot|peers_sizes|report}
+phase=${1:?usage: study.sh headline|variants|variants_regimes|distill|distill_regimes|learned_rt|regimes|acrobot|sizes|peers|peers_acrobot|peers_sizes|report}
 case $phase in
   # 1. the headline: the paper's 20k random cart-pole transitions, the env's known reward and
   #    termination, baseline and max, seeds 0-9, 50 iterations (max mode's targets level off
@@ -56,6 +56,13 @@ case $phase in
     $py src/main.py -m 'seed=range(10)' mode=max targets.actions=all policy.distill=true \
       eval.select_gamma=1.0 variant=distill iterations=30 "${common[@]}" \
       hydra.sweep.dir=$sweeps/offline-distill ;;
+  # 2c. the distilled policy on the expert's and the mixed data (5 seeds, 30 iterations)
+  distill_regimes)
+    for regime in expert mixed; do
+      $py src/main.py -m 'seed=range(5)' mode=max targets.actions=all policy.distill=true \
+        eval.select_gamma=1.0 variant=distill dataset=$regime iterations=30 "${common[@]}" \
+        hydra.sweep.dir=$sweeps/offline-$regime-distill
+    done ;;
   # 3. env=none-style: the reward and the termination learned too
   learned_rt)
     $py src/main.py -m 'seed=range(5)' mode=baseline,max dynamics.reward=learned \
@@ -96,8 +103,8 @@ case $phase in
     done ;;
   # 8. the reports: each cart-pole regime's analysis by policy_value and by model_survival (the
   #    peers beside the runs; the series told apart by --group-by variant: on random data every
-  #    series of phases 1-3 that has run, on the others the regime's sweep and its variants'),
-  #    acrobot's, the size curve's (max mode and the peers grouped by the
+  #    series of phases 1-3 that has run, on the others the regime's sweep, its variant's and its
+  #    distilled policy's), acrobot's, the size curve's (max mode and the peers grouped by the
   #    data size, the headline's seeds 0-2 as its 20k point), then the tables and the curve
   report)
     A=($py src/analyze.py --experiment qmax-offline --tracking-uri "sqlite:///$STORE/mlflow.db"
@@ -114,7 +121,7 @@ case $phase in
         --out "$reports/random$suffix"
       for regime in medium expert mixed; do
         sw=()
-        for s in offline-$regime offline-$regime-variants; do
+        for s in offline-$regime offline-$regime-variants offline-$regime-distill; do
           [[ ! -d $sweeps/$s ]] || sw+=(--sweep "$sweeps/$s")
         done
         [[ ${#sw[@]} -eq 0 ]] || "${A[@]}" --select-by $by "${sw[@]}" --group-by variant \
