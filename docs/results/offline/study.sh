@@ -56,12 +56,14 @@ case $phase in
     $py src/main.py -m 'seed=range(10)' mode=max targets.actions=all policy.distill=true \
       eval.select_gamma=1.0 variant=distill iterations=30 "${common[@]}" \
       hydra.sweep.dir=$sweeps/offline-distill ;;
-  # 2c. the distilled policy on the expert's data, where qmax trails the peers (5 seeds, 30
-  #     iterations; its sweep folder offline-<regime>-distill, so another regime can follow)
+  # 2c. the distilled policy on the other cart-pole regimes, the expert's first (where qmax's
+  #     plain modes trail the peers; 5 seeds, 30 iterations)
   distill_regimes)
-    $py src/main.py -m 'seed=range(5)' mode=max targets.actions=all policy.distill=true \
-      eval.select_gamma=1.0 variant=distill dataset=expert iterations=30 "${common[@]}" \
-      hydra.sweep.dir=$sweeps/offline-expert-distill ;;
+    for regime in expert mixed medium; do
+      $py src/main.py -m 'seed=range(5)' mode=max targets.actions=all policy.distill=true \
+        eval.select_gamma=1.0 variant=distill dataset=$regime iterations=30 "${common[@]}" \
+        hydra.sweep.dir=$sweeps/offline-$regime-distill
+    done ;;
   # 3. env=none-style: the reward and the termination learned too
   learned_rt)
     $py src/main.py -m 'seed=range(5)' mode=baseline,max dynamics.reward=learned \
