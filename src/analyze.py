@@ -89,7 +89,7 @@ def parser() -> argparse.ArgumentParser:
         action="append",
         default=None,
         help="value of the runs' `sweep` tag (the absolute Hydra sweep folder); repeat to analyse "
-        "several sweeps together. Default: the sweep of the most recently started run that is "
+        "several sweeps together (each must hold runs). Default: the sweep of the most recently started run that is "
         "not an analysis run",
     )
     sel.add_argument(

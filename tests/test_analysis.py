@@ -465,6 +465,16 @@ def test_group_by_variant_allows_the_settings_each_variant_fixes(tmp_path):
         analysis.select_runs(client, uri, EXPERIMENT, sweep, group_by=["variant"])
 
 
+def test_a_sweep_with_no_runs_among_several_is_refused_by_name(tmp_path):
+    uri, sweep = _runs(tmp_path, ("mode=max", "iterations=2"))
+    client = analysis.open_store(uri)
+    assert len(analysis.select_runs(client, uri, EXPERIMENT, [sweep]).runs) == 1
+    typo = sweep + "-typo"
+    with pytest.raises(analysis.NoRunsError, match=f"no runs in sweep '{typo}'") as err:
+        analysis.select_runs(client, uri, EXPERIMENT, [sweep, typo])
+    assert sweep in str(err.value)  # the store's sweeps are listed
+
+
 def test_reliability_counts_working_policies_by_hand():
     # Two max runs, 4 iterations each; success >= 0.99 counts as a working policy.
     rows = []

@@ -134,7 +134,9 @@ case $phase in
         --sweep "$sweeps/offline-acrobot-$regime" --out "$reports/acrobot-$regime"
     done
     if [[ -d $sweeps/offline-sizes ]]; then
-      "${A[@]}" --sweep "$sweeps/offline-sizes" --sweep "$sweeps/offline-random" --mode max \
+      headline=()  # this part's headline runs, where it has them (else another part's)
+      [[ ! -d $sweeps/offline-random ]] || headline=(--sweep "$sweeps/offline-random")
+      "${A[@]}" --sweep "$sweeps/offline-sizes" "${headline[@]}" --mode max \
         --filter params.seed=0 --filter params.seed=1 --filter params.seed=2 \
         --group-by dataset.size --out "$reports/sizes"
       $py docs/results/offline/size_curve.py  # over every part (the 20k point: the headline's)

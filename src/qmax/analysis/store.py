@@ -346,6 +346,22 @@ def select_runs(
         )
 
     in_sweep = [r for r in candidates if member(r) and not is_analysis(r) and not is_peer(r)]
+    # several sweeps: each must hold runs (a mistyped one would drop out of the union unnoticed)
+    empty = [
+        name
+        for name in sweeps
+        if len(sweeps) > 1
+        and not any(
+            r.data.tags.get("sweep") == name or r.data.tags.get(also_sweep_tag(name)) == name
+            for r in in_sweep
+        )
+    ]
+    if empty:
+        raise NoRunsError(
+            f"no runs in sweep {', '.join(map(repr, empty))} (experiment {experiment!r} in "
+            f"{uri}), one of the {len(sweeps)} sweeps asked for.\n"
+            + _describe_sweeps(list_sweeps(client, exp_id))
+        )
     matching = [r for r in in_sweep if _matches(r, filters)]
     runs = [r for r in matching if include_unfinished or r.info.status == "FINISHED"]
     if not runs:
