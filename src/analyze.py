@@ -89,8 +89,8 @@ def parser() -> argparse.ArgumentParser:
         action="append",
         default=None,
         help="value of the runs' `sweep` tag (the absolute Hydra sweep folder); repeat to analyse "
-        "several sweeps together (each must hold runs). Default: the sweep of the most recently started run that is "
-        "not an analysis run",
+        "several sweeps together (each must hold runs). Default: the sweep of the most recently "
+        "started run that is not an analysis run",
     )
     sel.add_argument(
         "--mode", action="append", default=None, metavar="MODE",

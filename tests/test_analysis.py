@@ -5,6 +5,7 @@ histories read straight from MLflow, and every error a person can run into."""
 from __future__ import annotations
 
 import json
+import re
 import shutil
 import subprocess
 import sys
@@ -470,7 +471,7 @@ def test_a_sweep_with_no_runs_among_several_is_refused_by_name(tmp_path):
     client = analysis.open_store(uri)
     assert len(analysis.select_runs(client, uri, EXPERIMENT, [sweep]).runs) == 1
     typo = sweep + "-typo"
-    with pytest.raises(analysis.NoRunsError, match=f"no runs in sweep '{typo}'") as err:
+    with pytest.raises(analysis.NoRunsError, match=re.escape(f"no runs in sweep '{typo}'")) as err:
         analysis.select_runs(client, uri, EXPERIMENT, [sweep, typo])
     assert sweep in str(err.value)  # the store's sweeps are listed
 
