@@ -35,8 +35,8 @@ case $phase in
   # 2. the most reliable stability variant (docs/studies/stability2.md: network.average=5 with
   #    the per-action head) and fqi's best remedy (docs/studies/remedies.md: clipped double Q);
   #    fqi runs the paper's 100 iterations, as in that study: its bootstrapped targets rise at
-  #    every iteration (by about gamma^i: after 50 iterations at 1 - 0.99^50 = 40 % of their limit),
-  #    and its iterations are cheap (~2 s: no rollouts in the targets)
+  #    every iteration (by about gamma^i: after 50 iterations at 1 - 0.99^50 = 40 % of their
+  #    limit), and its iterations are cheap (~2 s: no rollouts in the targets)
   variants)
     $py src/main.py -m 'seed=range(10)' mode=max network.average=5 network.head=per_action \
       variant=average_per_action iterations=50 "${common[@]}" hydra.sweep.dir=$sweeps/offline-variants
@@ -110,10 +110,13 @@ case $phase in
   report)
     A=($py src/analyze.py --experiment qmax-offline --tracking-uri "sqlite:///$STORE/mlflow.db"
        --no-log --no-register)
-    random=()
-    for s in offline-random offline-distill offline-variants offline-fqi offline-learned-rt; do
-      [[ ! -d $sweeps/$s ]] || random+=(--sweep "$sweeps/$s")
-    done
+    # existing NAME...: found=(--sweep <folder> ...) for each sweep folder this store has
+    existing() {
+      found=()
+      for s in "$@"; do [[ ! -d $sweeps/$s ]] || found+=(--sweep "$sweeps/$s"); done
+    }
+    existing offline-random offline-distill offline-variants offline-fqi offline-learned-rt
+    random=("${found[@]}")
     for by in policy_value model_survival; do
       suffix=$([ $by = policy_value ] || echo -survival)
       # (a part with no random-data sweep has no random report: analyze.py without --sweep
@@ -121,11 +124,8 @@ case $phase in
       [[ ${#random[@]} -eq 0 ]] || "${A[@]}" --select-by $by "${random[@]}" --group-by variant \
         --out "$reports/random$suffix"
       for regime in medium expert mixed; do
-        sw=()
-        for s in offline-$regime offline-$regime-variants offline-$regime-distill; do
-          [[ ! -d $sweeps/$s ]] || sw+=(--sweep "$sweeps/$s")
-        done
-        [[ ${#sw[@]} -eq 0 ]] || "${A[@]}" --select-by $by "${sw[@]}" --group-by variant \
+        existing offline-$regime offline-$regime-variants offline-$regime-distill
+        [[ ${#found[@]} -eq 0 ]] || "${A[@]}" --select-by $by "${found[@]}" --group-by variant \
           --out "$reports/$regime$suffix"
       done
     done
@@ -134,9 +134,8 @@ case $phase in
         --sweep "$sweeps/offline-acrobot-$regime" --out "$reports/acrobot-$regime"
     done
     if [[ -d $sweeps/offline-sizes ]]; then
-      headline=()  # this part's headline runs, where it has them (else another part's)
-      [[ ! -d $sweeps/offline-random ]] || headline=(--sweep "$sweeps/offline-random")
-      "${A[@]}" --sweep "$sweeps/offline-sizes" "${headline[@]}" --mode max \
+      existing offline-sizes offline-random  # the headline's runs where this part has them
+      "${A[@]}" "${found[@]}" --mode max \
         --filter params.seed=0 --filter params.seed=1 --filter params.seed=2 \
         --group-by dataset.size --out "$reports/sizes"
       $py docs/results/offline/size_curve.py  # over every part (the 20k point: the headline's)

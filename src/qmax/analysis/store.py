@@ -339,23 +339,20 @@ def select_runs(
                 candidates.append(r)
                 seen.add(r.info.run_id)
 
-    def member(r) -> bool:
+    def member(r, name: str) -> bool:
+        """Whether run ``r`` belongs to the sweep ``name`` (its own, or one that skipped it)."""
         tags = r.data.tags
-        return tags.get("sweep") in sweeps or any(
-            tags.get(also_sweep_tag(name)) == name for name in sweeps
-        )
+        return tags.get("sweep") == name or tags.get(also_sweep_tag(name)) == name
 
-    in_sweep = [r for r in candidates if member(r) and not is_analysis(r) and not is_peer(r)]
-    # several sweeps: each must hold runs (a mistyped one would drop out of the union unnoticed)
-    empty = [
-        name
-        for name in sweeps
-        if len(sweeps) > 1
-        and not any(
-            r.data.tags.get("sweep") == name or r.data.tags.get(also_sweep_tag(name)) == name
-            for r in in_sweep
-        )
+    in_sweep = [
+        r
+        for r in candidates
+        if any(member(r, name) for name in sweeps) and not is_analysis(r) and not is_peer(r)
     ]
+    # several sweeps: each must hold runs (a mistyped one would drop out of the union unnoticed)
+    empty = (
+        [n for n in sweeps if not any(member(r, n) for r in in_sweep)] if len(sweeps) > 1 else []
+    )
     if empty:
         raise NoRunsError(
             f"no runs in sweep {', '.join(map(repr, empty))} (experiment {experiment!r} in "
