@@ -3,7 +3,9 @@ basic-auth``, on 127.0.0.1, started by the test; default permission NO_PERMISSIO
 without a login, or with a wrong password, is refused in one line with exit status 2 and writes
 nothing; credentials in the tracking address are refused before the server is asked; a sweep with
 the credentials in MLflow's environment variables (MLFLOW_TRACKING_USERNAME /
-MLFLOW_TRACKING_PASSWORD) runs, and the password appears in none of its params, tags or artifacts.
+MLFLOW_TRACKING_PASSWORD) runs, and the password appears in none of its params, tags or artifacts;
+an experiment whose permission is granted a moment after it exists (as for a sweep's jobs racing
+to create it) is waited for, not refused.
 
 Skipped, saying why, where the basic-auth app cannot start (it needs Flask-WTF, the
 ``mlflow[auth]`` extra).
@@ -14,12 +16,16 @@ from __future__ import annotations
 import base64
 import json
 import secrets
+import threading
+import time
 import urllib.request
 from pathlib import Path
 
 import pytest
+from mlflow.server.auth.routes import GRANT_USER_PERMISSION
 from mlflow.tracking import MlflowClient
 
+from qmax import tracking
 from servers import MlflowServer, auth_available
 from test_sweep import CORE, SMOKE, SMOKE_ITERATIONS, main
 
@@ -28,14 +34,16 @@ pytestmark = [pytest.mark.slow, pytest.mark.long]
 USER = "qmax-sweeper"
 
 
-def _request(uri: str, path: str, body: dict, login: tuple[str, str]) -> int:
+def _request(uri: str, path: str, body: dict, login: tuple[str, str]) -> dict:
+    """POST ``body`` to the server's REST ``path`` as ``login``; its JSON answer (an HTTP error
+    status raises)."""
     token = base64.b64encode(f"{login[0]}:{login[1]}".encode()).decode()
     req = urllib.request.Request(
         f"{uri}{path}", data=json.dumps(body).encode(), method="POST",
         headers={"Authorization": f"Basic {token}", "Content-Type": "application/json"},
     )  # fmt: skip
     with urllib.request.urlopen(req, timeout=30) as r:
-        return r.status
+        return json.loads(r.read() or b"{}")
 
 
 @pytest.fixture(scope="module")
@@ -47,11 +55,10 @@ def server(tmp_path_factory):
     try:
         srv.wait_up()
         srv.user = (USER, secrets.token_urlsafe(16))
-        status = _request(
+        _request(
             srv.uri, "/api/2.0/mlflow/users/create",
             {"username": srv.user[0], "password": srv.user[1]}, srv.admin,
         )  # fmt: skip
-        assert status == 200
         yield srv
     finally:
         srv.stop()
@@ -125,3 +132,35 @@ def test_an_authenticated_sweep_runs_and_logs_no_credentials(server, tmp_path, m
         for path in [*local.rglob("*")]:
             if path.is_file() and path.suffix in (".yaml", ".log", ".json", ".txt"):
                 assert password not in path.read_text(errors="replace"), path
+
+
+def test_an_experiment_whose_permission_comes_a_moment_late_is_waited_for(server, monkeypatch):
+    """MLflow's basic-auth app grants an experiment's creator its permission after the request
+    that created it, so a sweep's other jobs (same user, all starting together) are refused the
+    experiment (HTTP 403) for a moment. Here that moment is made long: the admin creates the
+    experiment and grants the user EDIT 1.5 s later; connecting as the user in between waits for
+    the grant. An experiment whose permission never comes is still refused, in one line."""
+    monkeypatch.setenv("MLFLOW_TRACKING_USERNAME", server.user[0])
+    monkeypatch.setenv("MLFLOW_TRACKING_PASSWORD", server.user[1])
+    late, never = (f"{what}-{secrets.token_hex(4)}" for what in ("granted-late", "never-granted"))
+    ids = {
+        name: _request(
+            server.uri, "/api/2.0/mlflow/experiments/create", {"name": name}, server.admin
+        )["experiment_id"]
+        for name in (late, never)
+    }
+    grant = threading.Timer(1.5, _request, (
+        server.uri, GRANT_USER_PERMISSION,
+        {"username": USER, "resource_type": "experiment", "resource_id": ids[late],
+         "permission": "EDIT"}, server.admin,
+    ))  # fmt: skip
+    started = time.monotonic()
+    grant.start()
+    try:
+        _, experiment_id = tracking.connect(server.uri, late)
+    finally:
+        grant.join()
+    assert experiment_id == ids[late]
+    assert time.monotonic() - started >= 1.5
+    with pytest.raises(tracking.TrackingError, match=f"user {USER!r} lacks the permission"):
+        tracking.connect(server.uri, never)

@@ -15,21 +15,50 @@ when the rollout kernels began to advance 4 rows together: the compiler vectoris
 policy's sum over the hidden units of the new loop in another order, so a few rollouts' near-tie
 choices went the other way. Iterations 0 and 1, and every fit, are unchanged.
 
-Pins per CPU capability (torch's ``get_cpu_capability()``): the float32 sums of the compiled
-kernels run in the vector's lanes, whose width and fused multiply-adds the compiler picks for the
-CPU, so an AVX2-only machine (AMD EPYC, where these tests ran from December 2026) rounds the
-first fit's validation error and iteration 2's near-tie rollouts differently from the machine the
-numbers were first pinned on (AVX-512, inferred from its fused relu gradients; its CPU was not
-recorded). A CPU of another capability fails with the numbers it got, to be pinned after a look."""
+Pins per CPU: the float32 sums of the compiled kernels run in the vector's lanes, whose width and
+fused multiply-adds LLVM picks for the CPU it compiles for (numba's target: LLVM's name of the
+host CPU, e.g. ``znver5``), so the numbers are pinned by that name. An AVX2-only machine (AMD
+EPYC, where these tests ran from December 2026) rounds the first fit's validation error and
+iteration 2's near-tie rollouts differently from the machine the numbers were first pinned on
+(AVX-512, inferred from its fused relu gradients). An AMD EPYC of the Zen 5 family (``znver5``,
+AVX-512 as well) rounds the first fit's sums differently from both: its first fit stops at
+another epoch, and from there every number differs. The CPU names of the first two machines were
+not recorded, so their pins stay keyed by torch's ``get_cpu_capability()`` and are used for a
+CPU whose name has no pins. A CPU with neither fails with its name and the numbers it got, to be
+pinned after a look."""
 
+import os
+
+import llvmlite.binding
 import pytest
 import torch
 
 from conftest import typed_config
 from qmax import data, envs, loop
 
-# CPU capability -> mode -> iteration -> (target_mean, policy_value, success_rate, fit_val_mse, fit_epochs)
-PINNED = {
+# mode -> iteration -> (target_mean, policy_value, success_rate, fit_val_mse, fit_epochs)
+# by LLVM's name of the CPU
+PINNED_BY_CPU = {
+    "znver5": {  # AMD EPYC (Zen 5), December 2026
+        "baseline": [
+            (8.203472320390555, 8.203472320390555, 0.0, 6.643856977461837e-06, 136.0),
+            (56.98711847237225, 56.98711847237225, 0.005, 18.917503356933594, 644.0),
+            (63.26216757433985, 63.26216757433985, 0.0, 57.93687057495117, 535.0),
+        ],
+        "max": [
+            (8.203472320390555, 8.203472320390555, 0.0, 6.643856977461837e-06, 136.0),
+            (56.995069205686406, 56.98711847237225, 0.005, 18.917503356933594, 644.0),
+            (73.49774720482596, 69.77015981413966, 1.0, 54.938812255859375, 818.0),
+        ],
+        "fqi": [
+            (1.7067168531052426, 8.203472320390555, 0.0, 6.643856977461837e-06, 136.0),
+            (2.489957560072921, 30.825945940831, 0.0, 0.0013088552514091134, 101.0),
+            (3.246194233620043, 73.3504471908252, 0.0, 0.001876352820545435, 361.0),
+        ],
+    },
+}
+# by torch's CPU capability, for the machines whose CPU name was not recorded
+PINNED_BY_CAPABILITY = {
     "AVX512": {
         "baseline": [
             (13.734833677094832, 13.734833677094832, 0.0, 5.009095275454456e-06, 215.0),
@@ -83,7 +112,9 @@ def test_paper_settings_reproduce_the_pinned_numbers(paper_data, mode):
         paper_data, loop.Settings.of(cfg), env=env, model=envs.EquationsModel(env)
     )
     got = [tuple(r.metrics[k] for k in KEYS) for r in results]
-    cpu = torch.backends.cpu.get_cpu_capability()
-    if cpu not in PINNED:
-        pytest.fail(f"no numbers pinned for CPU capability {cpu}; this machine gives {got}")
-    assert got == PINNED[cpu][mode]
+    name = os.environ.get("NUMBA_CPU_NAME") or llvmlite.binding.get_host_cpu_name()
+    capability = torch.backends.cpu.get_cpu_capability()
+    pinned = PINNED_BY_CPU.get(name) or PINNED_BY_CAPABILITY.get(capability)
+    if pinned is None:
+        pytest.fail(f"no numbers pinned for CPU {name} ({capability}); this machine gives {got}")
+    assert got == pinned[mode], f"CPU {name} ({capability}) gives {got}"

@@ -259,6 +259,12 @@ def store_lock(uri: str) -> Iterator[None]:
 CHECK_TIMEOUT_S = 10
 CHECK_ATTEMPTS = 6
 
+# How long a server's "permission denied" (HTTP 403) on an experiment is asked about again before
+# it counts: MLflow's basic-auth app grants an experiment's creator its permission after the
+# request that created the experiment, so another job of the same user (a sweep's jobs start
+# together and race to create it) is refused in between, for a moment.
+PERMISSION_WAIT_S = 5.0
+
 
 @contextlib.contextmanager
 def fail_fast_http() -> Iterator[None]:
@@ -348,7 +354,7 @@ def _connect(uri: str, experiment: str) -> tuple[MlflowClient, str]:
         check_sqlite_file(uri)
         with store_lock(uri), fail_fast_http():
             client = MlflowClient(tracking_uri=uri)
-            exp = _retry(client.get_experiment_by_name, experiment)
+            exp = _experiment_by_name(client, experiment)
             if exp is None:
                 location = None
                 if uri.startswith("sqlite:///"):
@@ -361,7 +367,7 @@ def _connect(uri: str, experiment: str) -> tuple[MlflowClient, str]:
                 except MlflowException as err:  # a server: another launch created it just now
                     if err.error_code != "RESOURCE_ALREADY_EXISTS":
                         raise
-                    exp = _retry(client.get_experiment_by_name, experiment)
+                    exp = _experiment_by_name(client, experiment)
                     if exp is None:
                         raise
             if exp.lifecycle_stage != "active":
@@ -373,6 +379,20 @@ def _connect(uri: str, experiment: str) -> tuple[MlflowClient, str]:
         raise
     except Exception as err:
         raise TrackingError(f"cannot use tracking store {uri!r}: {_one_line(err)}") from err
+
+
+def _experiment_by_name(client: MlflowClient, name: str):
+    """``client.get_experiment_by_name(name)``, asked again for :data:`PERMISSION_WAIT_S` while
+    the server answers HTTP 403 (the experiment was created a moment ago and its creator's
+    permission is not granted yet); a refusal that lasts longer is raised."""
+    deadline = time.monotonic() + PERMISSION_WAIT_S
+    while True:
+        try:
+            return _retry(client.get_experiment_by_name, name)
+        except MlflowException as err:
+            if "error code 403" not in str(err) or time.monotonic() >= deadline:
+                raise
+            time.sleep(0.25)
 
 
 def _one_line(err: BaseException) -> str:
