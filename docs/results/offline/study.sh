@@ -24,7 +24,7 @@ sweeps=$STORE/multirun
 reports=${REPORTS:-docs/results/offline}
 where=(tracking.uri=sqlite:///$STORE/mlflow.db dataset.cache_dir=$STORE/data/cache)
 common=(dynamics=learned tracking.experiment=qmax-offline "${where[@]}")
-phase=${1:?usage: study.sh headline|variants|variants_regimes|distill|distill_regimes|learned_rt|regimes|acrobot|sizes|peers|peers_acrobot|peers_sizes|report}
+phase=${1:?usage: study.sh headline|variants|variants_regimes|distill|distill_regimes|learned_rt|regimes|acrobot|distill_acrobot|sizes|peers|peers_acrobot|peers_sizes|report}
 case $phase in
   # 1. the headline: the paper's 20k random cart-pole transitions, the env's known reward and
   #    termination, baseline and max, seeds 0-9, 50 iterations (max mode's targets level off
@@ -83,6 +83,14 @@ case $phase in
         iterations=30 dynamics=learned tracking.experiment=qmax-offline-acrobot "${where[@]}" \
         hydra.sweep.dir=$sweeps/offline-acrobot-$regime
     done ;;
+  # 5a. the distilled policy on acrobot, its expert's data first (where qmax trails the peers)
+  distill_acrobot)
+    for regime in expert random; do
+      $py src/main.py -m 'seed=range(5)' env=acrobot mode=max targets.actions=all \
+        policy.distill=true eval.select_gamma=1.0 variant=distill dataset=$regime iterations=30 \
+        dynamics=learned tracking.experiment=qmax-offline-acrobot "${where[@]}" \
+        hydra.sweep.dir=$sweeps/offline-acrobot-$regime-distill
+    done ;;
   # 6. the data-size curve on random data, 3 seeds
   sizes)
     $py src/main.py -m 'seed=range(3)' mode=max dataset.size=2000,5000,100000 \
@@ -130,8 +138,9 @@ case $phase in
       done
     done
     for regime in random expert; do
-      [[ ! -d $sweeps/offline-acrobot-$regime ]] || "${A[@]}" --experiment qmax-offline-acrobot \
-        --sweep "$sweeps/offline-acrobot-$regime" --out "$reports/acrobot-$regime"
+      existing offline-acrobot-$regime offline-acrobot-$regime-distill
+      [[ ${#found[@]} -eq 0 ]] || "${A[@]}" --experiment qmax-offline-acrobot "${found[@]}" \
+        --group-by variant --out "$reports/acrobot-$regime"
     done
     if [[ -d $sweeps/offline-sizes ]]; then
       existing offline-sizes offline-random  # the headline's runs where this part has them
