@@ -42,10 +42,10 @@ case $phase in
       variant=average_per_action iterations=50 "${common[@]}" hydra.sweep.dir=$sweeps/offline-variants
     $py src/main.py -m 'seed=range(10)' mode=fqi fqi.double=true variant=fqi_double \
       iterations=100 "${common[@]}" hydra.sweep.dir=$sweeps/offline-fqi ;;
-  # 2a. the stability variant on the data where max mode does worst (mixed, expert; 5 seeds,
-  #     30 iterations), each regime's into its own sweep folder beside the regime's
+  # 2a. the stability variant on the data where max mode does worst (mixed, expert), then on
+  #     medium; 5 seeds, 30 iterations, each regime's into its own sweep folder beside the regime's
   variants_regimes)
-    for regime in mixed expert; do
+    for regime in mixed expert medium; do
       $py src/main.py -m 'seed=range(5)' mode=max network.average=5 network.head=per_action \
         variant=average_per_action dataset=$regime iterations=30 "${common[@]}" \
         hydra.sweep.dir=$sweeps/offline-$regime-variants
