@@ -24,6 +24,10 @@ sweeps=$STORE/multirun
 reports=${REPORTS:-docs/results/offline}
 where=(tracking.uri=sqlite:///$STORE/mlflow.db dataset.cache_dir=$STORE/data/cache)
 common=(dynamics=learned tracking.experiment=qmax-offline "${where[@]}")
+# the two levers, each one setting on every regime: max mode's most reliable stability variant
+# (docs/studies/stability2.md) and the distilled policy (docs/studies/earned.md)
+averaged=(mode=max network.average=5 network.head=per_action variant=average_per_action)
+distilled=(mode=max targets.actions=all policy.distill=true eval.select_gamma=1.0 variant=distill)
 phase=${1:?usage: study.sh headline|variants|variants_regimes|distill|distill_regimes|learned_rt|regimes|acrobot|distill_acrobot|sizes|peers|peers_acrobot|peers_sizes|report}
 case $phase in
   # 1. the headline: the paper's 20k random cart-pole transitions, the env's known reward and
@@ -38,31 +42,28 @@ case $phase in
   #    every iteration (by about gamma^i: after 50 iterations at 1 - 0.99^50 = 40 % of their
   #    limit), and its iterations are cheap (~2 s: no rollouts in the targets)
   variants)
-    $py src/main.py -m 'seed=range(10)' mode=max network.average=5 network.head=per_action \
-      variant=average_per_action iterations=50 "${common[@]}" hydra.sweep.dir=$sweeps/offline-variants
+    $py src/main.py -m 'seed=range(10)' "${averaged[@]}" iterations=50 "${common[@]}" \
+      hydra.sweep.dir=$sweeps/offline-variants
     $py src/main.py -m 'seed=range(10)' mode=fqi fqi.double=true variant=fqi_double \
       iterations=100 "${common[@]}" hydra.sweep.dir=$sweeps/offline-fqi ;;
   # 2a. the stability variant on the data where max mode does worst (mixed, expert), then on
   #     medium; 5 seeds, 30 iterations, each regime's into its own sweep folder beside the regime's
   variants_regimes)
     for regime in mixed expert medium; do
-      $py src/main.py -m 'seed=range(5)' mode=max network.average=5 network.head=per_action \
-        variant=average_per_action dataset=$regime iterations=30 "${common[@]}" \
-        hydra.sweep.dir=$sweeps/offline-$regime-variants
+      $py src/main.py -m 'seed=range(5)' "${averaged[@]}" dataset=$regime iterations=30 \
+        "${common[@]}" hydra.sweep.dir=$sweeps/offline-$regime-variants
     done ;;
   # 2b. the distilled policy (docs/studies/earned.md: max mode's most reliable variant on the
   #     true equations), all-action targets on the learned model (2x the rollouts), 30 iterations
   distill)
-    $py src/main.py -m 'seed=range(10)' mode=max targets.actions=all policy.distill=true \
-      eval.select_gamma=1.0 variant=distill iterations=30 "${common[@]}" \
+    $py src/main.py -m 'seed=range(10)' "${distilled[@]}" iterations=30 "${common[@]}" \
       hydra.sweep.dir=$sweeps/offline-distill ;;
   # 2c. the distilled policy on the other cart-pole regimes, the expert's first (where qmax's
   #     plain modes trail the peers; 5 seeds, 30 iterations)
   distill_regimes)
     for regime in expert mixed medium; do
-      $py src/main.py -m 'seed=range(5)' mode=max targets.actions=all policy.distill=true \
-        eval.select_gamma=1.0 variant=distill dataset=$regime iterations=30 "${common[@]}" \
-        hydra.sweep.dir=$sweeps/offline-$regime-distill
+      $py src/main.py -m 'seed=range(5)' "${distilled[@]}" dataset=$regime iterations=30 \
+        "${common[@]}" hydra.sweep.dir=$sweeps/offline-$regime-distill
     done ;;
   # 3. env=none-style: the reward and the termination learned too
   learned_rt)
@@ -86,9 +87,8 @@ case $phase in
   # 5a. the distilled policy on acrobot, its expert's data first (where qmax trails the peers)
   distill_acrobot)
     for regime in expert random; do
-      $py src/main.py -m 'seed=range(5)' env=acrobot mode=max targets.actions=all \
-        policy.distill=true eval.select_gamma=1.0 variant=distill dataset=$regime iterations=30 \
-        dynamics=learned tracking.experiment=qmax-offline-acrobot "${where[@]}" \
+      $py src/main.py -m 'seed=range(5)' env=acrobot "${distilled[@]}" dataset=$regime \
+        iterations=30 dynamics=learned tracking.experiment=qmax-offline-acrobot "${where[@]}" \
         hydra.sweep.dir=$sweeps/offline-acrobot-$regime-distill
     done ;;
   # 6. the data-size curve on random data, 3 seeds
