@@ -17,9 +17,19 @@ PEERS_PY := $(PEERS_VENV)/bin/python
 
 .PHONY: run test test-long test-stress test-fast lint docs ui bench clean-venv peers peers-test
 
+# .venv with what `make run` and `make test` need (the package and its test extra); the long
+# tests and the docs add their extras to the same .venv on first use
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --disable-pip-version-check -e '.[test]'
+	touch $@
+
+$(VENV)/.installed-dev: $(VENV)/.installed
 	$(PY) -m pip install --quiet --disable-pip-version-check -e '.[dev]'
+	touch $@
+
+$(VENV)/.installed-docs: $(VENV)/.installed
+	$(PY) -m pip install --quiet --disable-pip-version-check -e '.[docs]'
 	touch $@
 
 run: $(VENV)/.installed
@@ -30,14 +40,14 @@ test: $(VENV)/.installed
 	$(PY) -m pytest $(PYTEST_ARGS) -m "not long" $(ARGS)
 
 # the long tests (servers, races, stress), one file after another: they start many processes each
-test-long: $(VENV)/.installed
+test-long: $(VENV)/.installed-dev
 	$(PY) -m pytest -m "long and not stress" $(ARGS)
 
 # the SIGTERM stress test (signals at random moments of >= 30 short runs, then their resume)
-test-stress: $(VENV)/.installed
+test-stress: $(VENV)/.installed-dev
 	$(PY) -m pytest -m stress $(ARGS)
 
-# the tests not marked slow (no multirun subprocesses, clusters or servers): about a minute
+# the tests not marked slow (no multirun subprocesses, clusters or servers): about 4 minutes on two cores
 test-fast: $(VENV)/.installed
 	$(PY) -m pytest $(PYTEST_ARGS) -m "not slow" $(ARGS)
 
@@ -60,7 +70,7 @@ peers: $(PEERS_VENV)/.installed
 peers-test: $(PEERS_VENV)/.installed $(VENV)/.installed
 	$(PEERS_PY) -m pytest tests_peers $(ARGS)
 
-docs: $(VENV)/.installed
+docs: $(VENV)/.installed-docs
 	NO_MKDOCS_2_WARNING=1 $(VENV)/bin/mkdocs build --strict --site-dir site
 
 # prints the address that opens on the runs of UI_EXPERIMENT (MLflow 3 opens on its GenAI page)

@@ -47,17 +47,18 @@ nav:
       - Metrics: metrics.md
   - Studies:
       - studies/index.md
-      - "The paper's sweep": studies/paper.md
-      - "The paper's sweep on generated kernels": studies/paper-kernels.md
-      - "The paper's sweep in lanes": studies/paper-lanes.md
-      - "The paper's sweep, exact shortcuts": studies/paper-exact.md
-      - "Sensitivity: K and warm start": studies/sensitivity.md
+      - "From logged data alone": studies/offline.md
+      - "The paper's sweep": studies/paper-exact.md
       - Acrobot: studies/acrobot.md
+      - Mountain car: studies/mountaincar.md
       - "Remedies of bootstrapped targets": studies/remedies.md
-      - "Stable max-mode policies (screen)": studies/stability.md
       - "Stable max-mode policies": studies/stability2.md
       - "Targets a policy can earn": studies/earned.md
-      - Mountain car: studies/mountaincar.md
-      - "From logged data alone": studies/offline.md
+      - "Sensitivity: K and warm start": studies/sensitivity.md
       - "Your own data, end to end": studies/userdata.md
+      - Archive:
+          - "Paper's sweep, first draw (superseded by the paper's sweep)": studies/paper.md
+          - "Paper's sweep on generated kernels (superseded by the paper's sweep)": studies/paper-kernels.md
+          - "Paper's sweep in lanes (superseded by the paper's sweep)": studies/paper-lanes.md
+          - "Stability screen (superseded by stable max-mode policies)": studies/stability.md
   - Changelog: changelog.md

@@ -1,6 +1,6 @@
 # qmax: one Hydra job = one experiment = one MLflow run.
 # Defaults: the paper's cart-pole experiment in max mode. Every value lives once, here in conf/;
-# the schema (src/qmax/config.py) gives the types, and the ranges are checked before any work.
+# the schema (src/qmax/experiment/config.py) gives the types, and the ranges are checked before any work.
 defaults:
   - qmax_schema  # the structured schema, registered by src/main.py
   - mode: max  # target mode: baseline (Eq. 5), max (Eq. 6), fqi (Eq. 2)

@@ -1,6 +1,6 @@
 """Print the behaviour of the data regimes: for each environment and regime, the dataset exactly
 as a run composes it (conf/, with the overrides given), collected or read from the cache, and its
-statistics (qmax.behaviour.statistics): complete episodes, mean / min / max length, mean return
+statistics (qmax.data.behaviour.statistics): complete episodes, mean / min / max length, mean return
 (the data's reward), terminal transitions. A markdown table, the one in docs/own-data.md.
 
 python scripts/data_regimes.py                                   # cartpole, acrobot; 20k, seed 0
@@ -20,9 +20,10 @@ from hydra import compose, initialize_config_dir  # noqa: E402
 from hydra.core.config_store import ConfigStore  # noqa: E402
 from omegaconf import OmegaConf  # noqa: E402
 
-from qmax import behaviour, data, envs  # noqa: E402
+from qmax import data, envs  # noqa: E402
 from qmax.choices import DATA_REGIMES, PROJECT_ROOT  # noqa: E402
-from qmax.config import QmaxConfig, typed  # noqa: E402
+from qmax.data import behaviour  # noqa: E402
+from qmax.experiment.config import QmaxConfig, typed  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -2,7 +2,7 @@
 
 MLflow 3 opens on its GenAI onboarding page; the machine-learning view of an experiment, with its
 runs table and charts, is ``#/experiments/<id>?workflowType=machine_learning``. This script reads
-the experiment's id straight from the SQLite store and prints that address (qmax.tracking.ui_url); without the store or the experiment it prints the experiments list in the
+the experiment's id straight from the SQLite store and prints that address (qmax.experiment.tracking.ui_url); without the store or the experiment it prints the experiments list in the
 same view.
 
 python scripts/ui_url.py [--db mlflow.db] [--experiment qmax-cartpole] [--port 5000]
@@ -36,7 +36,7 @@ def experiment_id(db: Path, name: str) -> str | None:
 
 
 def ui_url(db: Path, name: str, host: str = "127.0.0.1", port: int = 5000) -> str:
-    from qmax.tracking import ui_url as page  # the one definition of the address
+    from qmax.experiment.tracking import ui_url as page  # the one definition of the address
 
     return page(f"http://{host}:{port}", experiment_id(db, name))
 

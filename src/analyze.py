@@ -26,9 +26,10 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # run from a checkout without installing
 
-from qmax import analysis, registry  # noqa: E402
+from qmax import analysis  # noqa: E402
 from qmax.choices import PROJECT_ROOT  # noqa: E402
-from qmax.controller import ControllerError  # noqa: E402
+from qmax.interop import registry
+from qmax.interop.export import ControllerError  # noqa: E402
 
 TRACKING_YAML = PROJECT_ROOT / "conf" / "tracking" / "local.yaml"
 

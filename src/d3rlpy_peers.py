@@ -58,7 +58,7 @@ from pathlib import Path
 import numpy as np
 
 MANIFEST_FORMAT = 1
-EXPORT_FORMAT = 1  # the format of transitions.npz + dataset.json (qmax.peers.EXPORT_FORMAT)
+EXPORT_FORMAT = 1  # the format of transitions.npz + dataset.json (qmax.interop.peers.EXPORT_FORMAT)
 ARRAYS = ("s_t", "a_t", "r_t", "s_tp1", "terminal_t", "episode_start")
 # The training budget of a peer: gradient steps, and a checkpoint (a saved policy) every so many.
 # 30k steps took 220-460 s per algorithm on one core here; 10 checkpoints give the curve.

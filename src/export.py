@@ -21,8 +21,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # run from a checkout without installing
 
-from qmax import controller  # noqa: E402
 from qmax.choices import PROJECT_ROOT  # noqa: E402
+from qmax.interop import export  # noqa: E402
 
 
 def parser() -> argparse.ArgumentParser:
@@ -43,7 +43,7 @@ def parser() -> argparse.ArgumentParser:
         "the earliest (the default)",
     )  # fmt: skip
     p.add_argument(
-        "--select-by", choices=controller.SELECT_BY, default="policy_value",
+        "--select-by", choices=export.SELECT_BY, default="policy_value",
         help="the offline metric --selected maximises (default: policy_value, the paper's)",
     )  # fmt: skip
     p.add_argument("--out", type=Path, required=True, metavar="FILE", help="the file to write")
@@ -62,10 +62,10 @@ def main(argv: list[str] | None = None) -> int:
     uri = args.tracking_uri or analysis.default_uri(PROJECT_ROOT)
     try:
         client = analysis.open_store(uri)
-        module = controller.from_run(client, args.run_id, args.iteration, args.select_by)
-        meta = controller.metadata_of(module)
-        controller.save(controller.script(module), args.out, meta)
-    except (controller.ControllerError, analysis.AnalysisError) as err:
+        module = export.from_run(client, args.run_id, args.iteration, args.select_by)
+        meta = export.metadata_of(module)
+        export.save(export.script(module), args.out, meta)
+    except (export.ControllerError, analysis.AnalysisError) as err:
         print(f"export: error: {err}", file=sys.stderr)
         return 2
     print(

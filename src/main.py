@@ -1,4 +1,4 @@
-"""Entry point: compose the Hydra config, then hand it to ``qmax.runner.run``.
+"""Entry point: compose the Hydra config, then hand it to ``qmax.experiment.runner.run``.
 
 python src/main.py                                   # the paper's experiment, max mode, seed 0
 python src/main.py -m mode=baseline,max seed='range(10)'   # the paper's sweep
@@ -21,14 +21,14 @@ from omegaconf import DictConfig, OmegaConf
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # run from a checkout without installing
 
 from qmax.choices import PROJECT_ROOT  # noqa: E402
-from qmax.config import ConfigError, QmaxConfig, run_name  # noqa: E402
-from qmax.runner import run  # noqa: E402
-from qmax.tracking import (  # noqa: E402
+from qmax.data.user_data import DatasetError  # noqa: E402
+from qmax.experiment.config import ConfigError, QmaxConfig, run_name  # noqa: E402
+from qmax.experiment.runner import run  # noqa: E402
+from qmax.experiment.tracking import (  # noqa: E402
     JobInfo,  # noqa: E402
     LiveRunError,
     TrackingError,
 )
-from qmax.user_data import DatasetError  # noqa: E402
 
 ConfigStore.instance().store(name="qmax_schema", node=QmaxConfig)
 if not OmegaConf.has_resolver("project_root"):

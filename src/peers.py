@@ -47,7 +47,7 @@ def compose(overrides: list[str]):
     from hydra.core.config_store import ConfigStore
     from omegaconf import OmegaConf
 
-    from qmax.config import QmaxConfig
+    from qmax.experiment.config import QmaxConfig
 
     ConfigStore.instance().store(name="qmax_schema", node=QmaxConfig)
     if not OmegaConf.has_resolver("project_root"):
@@ -58,7 +58,7 @@ def compose(overrides: list[str]):
 
 def typed_config(overrides: list[str]):
     """``(typed config, resolved plain dict)`` of ``overrides``, validated."""
-    from qmax.config import as_plain, typed
+    from qmax.experiment.config import as_plain, typed
 
     cfg = compose(overrides)
     return typed(cfg), as_plain(cfg)
@@ -107,10 +107,10 @@ def main(argv: list[str] | None = None) -> int:
     from hydra.errors import HydraException
     from omegaconf.errors import OmegaConfBaseException
 
-    from qmax import peers
-    from qmax.config import ConfigError
-    from qmax.tracking import TrackingError
-    from qmax.user_data import DatasetError
+    from qmax.data.user_data import DatasetError
+    from qmax.experiment.config import ConfigError
+    from qmax.experiment.tracking import TrackingError
+    from qmax.interop import peers
 
     try:
         if args.command == "export":

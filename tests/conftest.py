@@ -7,9 +7,10 @@ import pytest
 import torch
 from hydra import compose, initialize_config_dir
 from hydra.core.config_store import ConfigStore
+from hydra.core.global_hydra import GlobalHydra
 from omegaconf import OmegaConf
 
-from qmax.config import QmaxConfig, typed
+from qmax.experiment.config import QmaxConfig, typed
 
 ROOT = Path(__file__).resolve().parents[1]
 CONF = ROOT / "conf"
@@ -20,7 +21,7 @@ CONF = ROOT / "conf"
 # when it is done, so these go first and the many short files fill in at the end: the workers
 # finish together. A file not listed keeps its place after them; a wrong order only costs time.
 # test_kernels.py is first although shorter: it compiles each env's kernels of the paper's
-# network into the shared disk cache (`qmax.kernels.kernel_dir`), so that test_sweep.py (with two
+# network into the shared disk cache (`qmax.compiled.kernels.kernel_dir`), so that test_sweep.py (with two
 # workers, next on the same one) sweeps acrobot and mountain car in subprocesses on warm kernels.
 LONGEST_FIRST = (
     "test_kernels.py", "test_reliability.py", "test_sweep.py", "test_analysis.py",
@@ -55,15 +56,27 @@ def compose_config(*overrides: str):
         return compose(config_name="config", overrides=list(overrides))
 
 
+def compose_in(conf, *overrides: str):
+    """``config.yaml`` of the config folder ``conf`` (e.g. a test's edited copy of conf/) composed
+    with ``overrides``, Hydra's global state cleared before and after."""
+    GlobalHydra.instance().clear()
+    try:
+        with initialize_config_dir(config_dir=str(conf), version_base="1.3"):
+            return compose(config_name="config", overrides=list(overrides))
+    finally:
+        GlobalHydra.instance().clear()
+
+
 def typed_config(*overrides: str) -> QmaxConfig:
-    """The typed config object of ``overrides`` (what ``qmax.runner.run`` hands the loop)."""
+    """The typed config object of ``overrides`` (what ``qmax.experiment.runner.run`` hands the loop)."""
     return typed(compose_config(*overrides))
 
 
 def cartpole_loop(d, *overrides: str, on_iteration=None, resume=None):
     """``qmax.loop.run_loop`` on data ``d`` with cart-pole's true equations and the config ``overrides``."""
     from qmax import loop
-    from qmax.envs import EquationsModel, cartpole
+    from qmax.envs import cartpole
+    from qmax.models import EquationsModel
 
     return loop.run_loop(
         d, loop.Settings.of(typed_config(*overrides)), env=cartpole.ENV, model=EquationsModel(cartpole.ENV),

@@ -1,4 +1,4 @@
-"""One launch of a config as a real process, for the claim-race and the SIGTERM stress tests: ``qmax.runner.run`` on the
+"""One launch of a config as a real process, for the claim-race and the SIGTERM stress tests: ``qmax.experiment.runner.run`` on the
 composed config ``OVERRIDES...``, started only once the file ``BARRIER`` exists (so that all the
 launches of a test reach the store within milliseconds of each other); ``BARRIER.ready.JOB_NUM``
 says that it is waiting. Prints ``run <id>`` and
@@ -19,7 +19,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from conftest import compose_config  # noqa: E402
-from qmax import runner, tracking  # noqa: E402
+from qmax.experiment import runner, tracking  # noqa: E402
 
 
 def meet_after_the_first_look(barrier: str, job_num: str, n: int, timeout: float = 300) -> None:

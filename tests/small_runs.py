@@ -1,4 +1,4 @@
-"""Small real runs for the controller and registry tests: ``qmax.runner.run`` on a composed config
+"""Small real runs for the controller and registry tests: ``qmax.experiment.runner.run`` on a composed config
 (``experiment=smoke``) into a store the test owns, and the two CLIs loaded from ``src/``."""
 
 from __future__ import annotations
@@ -7,7 +7,7 @@ import importlib.util
 from pathlib import Path
 
 from conftest import ROOT, compose_config
-from qmax import runner
+from qmax.experiment import runner
 
 
 def small_run(uri: str, tmp: Path, *overrides: str, seed: int = 0, job: int = 0) -> str:

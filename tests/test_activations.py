@@ -4,7 +4,8 @@ names qmax.choices'; and the one layer layout the kernels index."""
 import pytest
 import torch
 
-from qmax import activations, choices, networks
+from qmax import choices
+from qmax.method import activations, networks
 
 
 def test_the_tables_have_the_choices_names():

@@ -9,11 +9,13 @@ import pytest
 import torch
 
 from conftest import typed_config
-from qmax import backends, data, envs, loop
-from qmax.envs import EquationsModel, cartpole
+from qmax import data, envs, loop
+from qmax.envs import cartpole
 from qmax.loop import modes
 from qmax.loop import rows as ex
-from qmax.networks import QNetwork
+from qmax.method import backends
+from qmax.method.networks import QNetwork
+from qmax.models import EquationsModel
 
 SMALL = (
     "fit.patience=5", "fit.max_epochs=30", "rollout.horizon=50", "eval.episodes=50",

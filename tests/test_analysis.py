@@ -25,8 +25,6 @@ ROOT = Path(__file__).resolve().parents[1]
 EXPERIMENT = "qmax-cartpole"
 METRICS = ("target_mean", "policy_value", "fit_val_mse", "success_rate")
 
-pytestmark = pytest.mark.slow
-
 
 def _sweep(tmp: Path, *overrides: str) -> tuple[str, str]:
     """A real multirun of src/main.py into ``tmp``; returns (tracking URI, sweep dir). The basic
@@ -45,7 +43,7 @@ def _sweep(tmp: Path, *overrides: str) -> tuple[str, str]:
 
 
 def _runs(tmp: Path, *jobs: tuple[str, ...]) -> tuple[str, str]:
-    """``jobs`` (each its overrides of ``experiment=smoke``) run by ``qmax.runner`` in this process
+    """``jobs`` (each its overrides of ``experiment=smoke``) run by ``qmax.experiment.runner`` in this process
     as one sweep's Hydra jobs (``tests/small_runs.py``), into the store and sweep folder of
     :func:`_sweep`: for the tests of the analysis's rules, without a subprocess's start-up (the
     store fixture's sweep is the real multirun). Returns (tracking URI, sweep dir)."""
@@ -98,6 +96,7 @@ def _avg_rank(a: np.ndarray) -> np.ndarray:
     return np.array([(a < v).sum() + ((a == v).sum() + 1) / 2 for v in a])
 
 
+@pytest.mark.slow
 def test_report_files_are_valid(store):
     out = store["out"]
     for stem in ("figure1_probe_targets", "figure2_targets_success"):
@@ -151,6 +150,7 @@ def test_report_paths_are_relative_to_the_project():
     assert display_uri("http://host:5000") == "http://host:5000"
 
 
+@pytest.mark.slow
 def test_correlations_equal_direct_computation(store):
     hist = _histories(store["uri"], store["sweep"])
     corr = pd.read_csv(store["out"] / "correlations.csv")
@@ -172,6 +172,7 @@ def test_correlations_equal_direct_computation(store):
             np.testing.assert_allclose(row["spearman"], want_s, rtol=1e-9, equal_nan=True)
 
 
+@pytest.mark.slow
 def test_selection_is_argmax_of_policy_value(store):
     hist = _histories(store["uri"], store["sweep"])
     sel = pd.read_csv(store["out"] / "selection.csv").set_index("run_id")
@@ -189,6 +190,7 @@ def test_selection_is_argmax_of_policy_value(store):
         assert bool(row["selected_within"]) == (succ.max() - h["success_rate"][pick] <= 0.01)
 
 
+@pytest.mark.slow
 def test_max_mode_target_mean_never_decreases(store):
     conv = pd.read_csv(store["out"] / "convergence.csv")
     assert (conv.loc[conv["mode"] == "max", "decreases"] == 0).all()
@@ -198,6 +200,7 @@ def test_max_mode_target_mean_never_decreases(store):
         assert conv.set_index("run_id").loc[run_id, "decreases"] == (np.diff(tm) < 0).sum()
 
 
+@pytest.mark.slow
 def test_analysis_run_is_logged_and_excluded(store):
     """The analysis run goes to its own experiment (the training runs' chart view shows training
     curves only), and the two are linked both ways by tags."""
@@ -224,6 +227,7 @@ def test_analysis_run_is_logged_and_excluded(store):
     assert run.info.run_id not in set(table["run_id"]) and table["run_id"].nunique() == 4
 
 
+@pytest.mark.slow
 def test_empty_sweep_names_what_was_searched(store):
     with pytest.raises(analysis.NoRunsError) as err:
         analysis.load_runs(store["uri"], EXPERIMENT, sweep="/no/such/sweep")
@@ -233,6 +237,7 @@ def test_empty_sweep_names_what_was_searched(store):
         analysis.load_runs(store["uri"], EXPERIMENT, filters={"mode": ["fqi"]})
 
 
+@pytest.mark.slow
 def test_missing_metric_names_metric_and_run(store, tmp_path):
     # A copy of the sweep's store (a new SQLite store costs seconds of schema migrations) plus
     # a run made by hand that logged only some metrics.
@@ -253,6 +258,7 @@ def test_missing_metric_names_metric_and_run(store, tmp_path):
     assert "by-hand" in msg and run.info.run_id in msg
 
 
+@pytest.mark.slow
 def test_mixed_settings_refused_unless_grouped(tmp_path):
     uri, sweep = _runs(
         tmp_path, *[("mode=max", f"rollout.horizon={h}", "iterations=2") for h in (10, 30)]
@@ -278,6 +284,7 @@ def test_mixed_settings_refused_unless_grouped(tmp_path):
     assert sel.sweep == sweep
 
 
+@pytest.mark.slow
 def test_unreachable_store_is_not_created(tmp_path):
     missing = tmp_path / "absent.db"
     with pytest.raises(analysis.StoreError, match="no database file"):
@@ -334,6 +341,7 @@ def _grid_npz(path: Path, **arrays) -> Path:
     return path
 
 
+@pytest.mark.slow
 def test_figure_probe_three_actions(tmp_path):
     values = np.linspace(-2.0, 2.0, 9)
     grid = analysis.ProbeGrid(values, "x", "cart position x (m)", (0, 1, 2),
@@ -384,6 +392,7 @@ def test_probe_grid_old_format_falls_back_to_cartpole():
         analysis.ProbeGrid.from_arrays({"actions": np.array([0, 1])})
 
 
+@pytest.mark.slow
 def test_load_probe_reads_new_grid_format(store, tmp_path):
     shutil.copy(store["tmp"] / "mlflow.db", tmp_path / "mlflow.db")  # no schema migrations
     client = MlflowClient(tracking_uri=f"sqlite:///{tmp_path}/mlflow.db")
@@ -424,6 +433,7 @@ def test_load_probe_reads_new_grid_format(store, tmp_path):
 
 
 # -- the CLI's default experiment ----------------------------------------------------------------
+@pytest.mark.slow
 def test_default_experiment_plain_and_interpolated(tmp_path):
     import importlib.util
 
@@ -446,6 +456,7 @@ def test_default_experiment_plain_and_interpolated(tmp_path):
     assert cli.parser().parse_args(["--env", "acrobot"]).env == "acrobot"
 
 
+@pytest.mark.slow
 def test_group_by_variant_allows_the_settings_each_variant_fixes(tmp_path):
     uri, sweep = _runs(
         tmp_path,
@@ -466,6 +477,7 @@ def test_group_by_variant_allows_the_settings_each_variant_fixes(tmp_path):
         analysis.select_runs(client, uri, EXPERIMENT, sweep, group_by=["variant"])
 
 
+@pytest.mark.slow
 def test_a_sweep_with_no_runs_among_several_is_refused_by_name(tmp_path):
     uri, sweep = _runs(tmp_path, ("mode=max", "iterations=2"))
     client = analysis.open_store(uri)
@@ -499,6 +511,7 @@ def test_reliability_counts_working_policies_by_hand():
     assert row["selected_success_mean"] == pytest.approx(0.5)
 
 
+@pytest.mark.slow
 def test_select_by_model_survival(store, tmp_path):
     out = tmp_path / "by_survival"
     proc = _analyze("--tracking-uri", store["uri"], "--out", str(out), "--no-log",
@@ -518,6 +531,7 @@ def test_select_by_model_survival(store, tmp_path):
     assert set(default["selected_by"]) == {"policy_value"}
 
 
+@pytest.mark.slow
 def test_select_by_model_survival_without_it_says_how_to_log_it(store):
     table = analysis.load_runs(store["uri"], EXPERIMENT).drop(columns="model_survival")
     with pytest.raises(analysis.MissingMetricError, match="eval.survival=true"):

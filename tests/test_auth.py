@@ -22,12 +22,11 @@ import urllib.request
 from pathlib import Path
 
 import pytest
-from mlflow.server.auth.routes import GRANT_USER_PERMISSION
 from mlflow.tracking import MlflowClient
 
-from qmax import tracking
+from qmax.experiment import tracking
 from servers import MlflowServer, auth_available
-from test_sweep import CORE, SMOKE, SMOKE_ITERATIONS, main
+from sweeps import CORE, SMOKE, SMOKE_ITERATIONS, main
 
 pytestmark = [pytest.mark.slow, pytest.mark.long]
 
@@ -149,6 +148,9 @@ def test_an_experiment_whose_permission_comes_a_moment_late_is_waited_for(server
         )["experiment_id"]
         for name in (late, never)
     }
+    # the auth app's routes need its extra (Flask-WTF): imported where the server runs
+    from mlflow.server.auth.routes import GRANT_USER_PERMISSION
+
     grant = threading.Timer(1.5, _request, (
         server.uri, GRANT_USER_PERMISSION,
         {"username": USER, "resource_type": "experiment", "resource_id": ids[late],

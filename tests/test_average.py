@@ -5,8 +5,8 @@ import pytest
 import torch
 
 from conftest import cartpole_loop, compose_config, untimed
-from qmax.config import ConfigError, validate
-from qmax.networks import QNetwork, average
+from qmax.experiment.config import ConfigError, validate
+from qmax.method.networks import QNetwork, average
 
 SMALL = (
     "fit.patience=5", "fit.max_epochs=30", "rollout.horizon=50", "eval.episodes=50",

@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 import torch
 
-from qmax.envs import EquationsModel, cartpole
+from qmax.envs import cartpole
+from qmax.models import EquationsModel
 
 # Ranges that cover and exceed the termination bounds (|x| > 2.4, |theta| > 0.2094).
 LOW = np.array([-3.0, -3.0, -0.3, -3.0])

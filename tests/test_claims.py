@@ -4,7 +4,7 @@ released together from a barrier, ``tests/run_job.py``, and held after their fir
 the store until all have looked: the worst case) end with one run holding the history,
 equal to an uncontested run's, and every other launch exiting 2 with a message naming that run.
 A server has no file lock: the claim is written first and decided by a tie-break
-(``qmax.tracking.claim``); the runs of the launches that lost are withdrawn (tagged, deleted).
+(``qmax.experiment.tracking.claim``); the runs of the launches that lost are withdrawn (tagged, deleted).
 
 Scenarios: 2 and 8 launches of a new config; 8 relaunches of a run that SIGTERM ended KILLED
 mid-run (exactly one continues it, from where it stopped).
@@ -24,9 +24,9 @@ import pytest
 from mlflow.entities import ViewType
 from mlflow.tracking import MlflowClient
 
-from qmax import tracking
+from qmax.experiment import tracking
 from servers import MlflowServer
-from test_sweep import CORE, LONG, LONG_ITERATIONS, SMOKE, SMOKE_ITERATIONS, env, without_time
+from sweeps import CORE, LONG, LONG_ITERATIONS, SMOKE, SMOKE_ITERATIONS, env, without_time
 
 pytestmark = [pytest.mark.slow, pytest.mark.long]
 

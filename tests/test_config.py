@@ -14,7 +14,7 @@ from hydra import compose, initialize_config_dir
 from hydra.core.config_store import ConfigStore
 from omegaconf import OmegaConf
 
-from qmax.config import ConfigError, QmaxConfig, as_plain, validate
+from qmax.experiment.config import ConfigError, QmaxConfig, as_plain, validate
 
 ROOT = Path(__file__).resolve().parents[1]
 CONF = ROOT / "conf"
@@ -287,7 +287,7 @@ def test_env_group_sets_the_environment_and_its_protocol(hydra_conf):
 
 
 def test_run_names_leave_out_where_results_go():
-    from qmax.config import run_name
+    from qmax.experiment.config import run_name
 
     assert run_name([]) == "defaults"
     assert run_name(["seed=3", "mode=baseline", "tracking.uri=sqlite:///x.db"]) == (

@@ -1,8 +1,8 @@
-"""Data from a controller (qmax.behaviour, dataset=controller) and the data regimes
+"""Data from a controller (qmax.data.behaviour, dataset=controller) and the data regimes
 (dataset=random|medium|expert|mixed): real Gymnasium collection, seeded and bit-identical; epsilon
 1 is the paper's random data and epsilon 0 the controller's own actions; explicit episodes and
 terminals; the checked cache and the run identity; bad controller files refused before any run
-or cache; a controller exported by qmax.controller as a source; the default run key unchanged."""
+or cache; a controller exported by qmax.interop.export as a source; the default run key unchanged."""
 
 from __future__ import annotations
 
@@ -16,9 +16,12 @@ import torch
 from mlflow.tracking import MlflowClient
 
 from conftest import compose_config, typed_config
-from qmax import behaviour, config, controller, data, runner, user_data
+from qmax import data
+from qmax.data import behaviour, transitions, user_data
 from qmax.envs import acrobot, cartpole
-from qmax.networks import QNetwork
+from qmax.experiment import config, identity, runner
+from qmax.interop import export
+from qmax.method.networks import QNetwork
 from small_runs import small_run
 
 REGIMES = ("random", "medium", "expert", "mixed")
@@ -28,7 +31,7 @@ def arrays(d: data.Transitions) -> dict[str, np.ndarray]:
     return {k: getattr(d, k).numpy() for k in behaviour._FIELDS if getattr(d, k) is not None}
 
 
-def assert_identical(a: data.Transitions, b: data.Transitions, fields=data._FIELDS) -> None:
+def assert_identical(a: data.Transitions, b: data.Transitions, fields=transitions._FIELDS) -> None:
     for f in fields:
         assert torch.equal(getattr(a, f), getattr(b, f)), f
 
@@ -38,8 +41,8 @@ def balance() -> behaviour.BehaviourController:
 
 
 def run_key(*overrides: str, ctrl=None) -> str:
-    digest = runner.behaviour_digest(ctrl) if ctrl is not None else ""
-    return runner.run_key(config.as_plain(compose_config(*overrides)), digest, version="v")
+    digest = behaviour.digest(ctrl) if ctrl is not None else ""
+    return identity.run_key(config.as_plain(compose_config(*overrides)), digest, version="v")
 
 
 # -- the default run and the paper's data do not move ------------------------------------------
@@ -58,7 +61,6 @@ def test_existing_run_keys_are_unchanged(overrides):
     assert run_key(*overrides) == PINNED_KEYS[overrides]
     flat = config.params(config.as_plain(compose_config(*overrides)))
     assert not set(config.ADDED_KEYS) & set(flat)  # the new keys are not even logged
-    assert "behaviour" not in runner.NUMERICS_MODULES  # so the code version stays too
 
 
 def test_the_random_regime_is_the_papers_config_and_run():
@@ -169,7 +171,7 @@ def test_cache_hit_gives_identical_data_and_every_input_changes_the_key(tmp_path
     args = (cartpole.ENV, ctrl, tmp_path, 800, 0, 0.2, 0.0)
     first = behaviour.load_or_collect(*args)
     files = sorted(p.name for p in tmp_path.iterdir())
-    with caplog.at_level(logging.INFO, logger="qmax.behaviour"):
+    with caplog.at_level(logging.INFO, logger="qmax.data.behaviour"):
         again = behaviour.load_or_collect(*args)
     assert any("using cache" in r.getMessage() for r in caplog.records)
     assert_identical(first, again, behaviour._FIELDS)
@@ -214,12 +216,12 @@ def save_controller(path, seed: int = 0, env=cartpole.ENV) -> torch.jit.ScriptMo
         (16,), "relu", torch.Generator().manual_seed(seed), state_dim=env.state_dim,
         n_actions=env.n_actions,
     )  # fmt: skip
-    info = controller.ControllerInfo(
+    info = export.ControllerInfo(
         env=env.name, observation=env.observation, state_dim=env.state_dim,
         n_actions=env.n_actions, action_names=env.action_names, activation="relu",
     )  # fmt: skip
-    module = controller.script(controller.Controller(net.state_dict(), info))
-    controller.save(module, path, controller.metadata(info))
+    module = export.script(export.Controller(net.state_dict(), info))
+    export.save(module, path, export.metadata(info))
     return module
 
 

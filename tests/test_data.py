@@ -26,7 +26,7 @@ def data_warnings(caplog) -> list[str]:
     return [
         r.getMessage()
         for r in caplog.records
-        if r.name == "qmax.data" and r.levelno == logging.WARNING
+        if r.name == "qmax.data.transitions" and r.levelno == logging.WARNING
     ]
 
 
@@ -72,7 +72,7 @@ def test_collect_is_seeded(collected):
 
 
 def test_cache_is_written_then_used(tmp_path, caplog, collected):
-    caplog.set_level(logging.INFO, logger="qmax.data")
+    caplog.set_level(logging.INFO, logger="qmax.data.transitions")
     first = data.load_or_collect(cartpole.ENV, tmp_path, SIZE, 0)
     npz, meta = data.cache_paths(tmp_path, cartpole.ENV, SIZE, 0)
     assert npz.exists() and meta.exists()
@@ -107,7 +107,7 @@ def test_corrupt_npz_is_rebuilt_with_checksum_reason(tmp_path, caplog, collected
     raw[mid : mid + 16] = bytes(b ^ 0xFF for b in raw[mid : mid + 16])
     npz.write_bytes(bytes(raw))
 
-    caplog.set_level(logging.INFO, logger="qmax.data")
+    caplog.set_level(logging.INFO, logger="qmax.data.transitions")
     rebuilt = data.load_or_collect(cartpole.ENV, tmp_path, SIZE, 0)
     warnings = data_warnings(caplog)
     assert len(warnings) == 1 and "checksum" in warnings[0], warnings
@@ -128,7 +128,7 @@ def test_metadata_mismatch_is_rebuilt_naming_the_key(tmp_path, caplog, collected
     meta["metadata"][key] = value
     meta_path.write_text(json.dumps(meta))
 
-    caplog.set_level(logging.INFO, logger="qmax.data")
+    caplog.set_level(logging.INFO, logger="qmax.data.transitions")
     rebuilt = data.load_or_collect(cartpole.ENV, tmp_path, SIZE, 0)
     warnings = data_warnings(caplog)
     assert len(warnings) == 1 and f"'{key}'" in warnings[0], warnings
@@ -145,7 +145,7 @@ def test_unreadable_metadata_is_rebuilt(tmp_path, caplog, collected):
     _, meta_path = data.cache_paths(tmp_path, cartpole.ENV, SIZE, 0)
     meta_path.write_text('{"metadata": {"size": 5')
 
-    caplog.set_level(logging.INFO, logger="qmax.data")
+    caplog.set_level(logging.INFO, logger="qmax.data.transitions")
     rebuilt = data.load_or_collect(cartpole.ENV, tmp_path, SIZE, 0)
     warnings = data_warnings(caplog)
     assert len(warnings) == 1 and "unreadable" in warnings[0], warnings
@@ -156,7 +156,7 @@ def test_unreadable_metadata_is_rebuilt(tmp_path, caplog, collected):
 def test_missing_metadata_means_collect_again(tmp_path, caplog, collected):
     data.load_or_collect(cartpole.ENV, tmp_path, SIZE, 0)
     data.cache_paths(tmp_path, cartpole.ENV, SIZE, 0)[1].unlink()
-    caplog.set_level(logging.INFO, logger="qmax.data")
+    caplog.set_level(logging.INFO, logger="qmax.data.transitions")
     assert_same(data.load_or_collect(cartpole.ENV, tmp_path, SIZE, 0), collected)
     assert "collecting" in caplog.text and "using cache" not in caplog.text
 

@@ -4,17 +4,22 @@ best_policy), the distilled greedy policy (``policy.distill``) and the selection
 the real loop on real cart-pole data, composed by Hydra from conf/."""
 
 import math
+from pathlib import Path
 
 import pytest
 import torch
 
+import qmax
 from conftest import compose_config, typed_config, untimed
-from qmax import backends, config, data, distill, loop, runner, targets
+from qmax import data, loop
 from qmax.data import episode_starts
-from qmax.envs import EquationsModel, cartpole
+from qmax.envs import cartpole
+from qmax.experiment import config, identity
 from qmax.loop import modes
 from qmax.loop.rows import probe_transitions
-from qmax.networks import QNetwork
+from qmax.method import backends, distill, targets
+from qmax.method.networks import QNetwork
+from qmax.models import EquationsModel
 
 SMALL = (
     "fit.patience=5", "fit.max_epochs=30", "rollout.horizon=50", "eval.episodes=30",
@@ -288,7 +293,7 @@ def test_invalid_options_are_refused_before_any_work(overrides, message):
 
 def test_the_options_are_part_of_the_run_identity():
     def key(*overrides):
-        return runner.run_key(config.as_plain(compose_config(*overrides)), version="v")
+        return identity.run_key(config.as_plain(compose_config(*overrides)), version="v")
 
     keys = {
         key(), key("targets.max=window"), key("targets.max=window", "targets.window=3"),
@@ -298,4 +303,4 @@ def test_the_options_are_part_of_the_run_identity():
     }  # fmt: skip
     assert len(keys) == 9
     assert key("tracking.experiment=elsewhere") == key()  # where results go is not identity
-    assert "distill" in runner.NUMERICS_MODULES
+    assert "distill.py" in {p.name for p in identity.hashed_files(Path(qmax.__file__).parent)}

@@ -12,9 +12,10 @@ import numpy as np
 import pytest
 import torch
 
-from qmax.backends import evaluate as evaluate_greedy
-from qmax.envs import ENVS, EquationsModel, acrobot, mountaincar
-from qmax.networks import QNetwork
+from qmax.envs import ENVS, acrobot, mountaincar
+from qmax.method.backends import evaluate as evaluate_greedy
+from qmax.method.networks import QNetwork
+from qmax.models import EquationsModel
 
 NAMES = sorted(ENVS)
 SUCCESS_OF = {"cartpole": "survive", "acrobot": "goal", "mountaincar": "goal"}

@@ -1,12 +1,13 @@
-"""qmax.evaluate: success rate and episode lengths on the true cart-pole, checked against Gymnasium."""
+"""qmax.method.evaluate: success rate and episode lengths on the true cart-pole, checked against Gymnasium."""
 
 import gymnasium
 import numpy as np
 import pytest
 import torch
 
-from qmax.envs import EquationsModel, cartpole
-from qmax.evaluate import evaluate
+from qmax.envs import cartpole
+from qmax.method.evaluate import evaluate
+from qmax.models import EquationsModel
 
 MODEL = EquationsModel(cartpole.ENV)
 

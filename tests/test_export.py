@@ -1,4 +1,4 @@
-"""The exported controller (src/export.py, qmax.controller) on real runs in a SQLite store of the
+"""The exported controller (src/export.py, qmax.interop.export) on real runs in a SQLite store of the
 test's own: the TorchScript file alone (no qmax import) plays Gymnasium's CartPole-v1 exactly as
 the project's evaluator plays the run's policy; on acrobot and on a normalised, averaged tanh
 network its actions are QNetwork.greedy's; and every error stops before a file is written."""
@@ -15,17 +15,16 @@ import numpy as np
 import pytest
 import torch
 
-from qmax import analysis, controller, envs
-from qmax.envs import EquationsModel
-from qmax.evaluate import episode_lengths
-from qmax.networks import QNetwork
+from qmax import analysis, envs
+from qmax.interop import export
+from qmax.method.evaluate import episode_lengths
+from qmax.method.networks import QNetwork
+from qmax.models import EquationsModel
 from small_runs import cli, small_run
 
 EXPERIMENT = "qmax-cartpole"
 SEEDS = list(range(8))  # Gymnasium reset seeds of the episodes
 CAP = 500  # steps per episode (CartPole-v1's time limit)
-
-pytestmark = pytest.mark.slow
 
 # Runs in a fresh interpreter: only torch, gymnasium and numpy; reports whether qmax got imported.
 PLAY = r"""
@@ -85,10 +84,13 @@ def cartpole_states(n: int) -> torch.Tensor:
     return (torch.rand(n, 4, generator=g, dtype=torch.float64) * 2 - 1) * box
 
 
+@pytest.mark.slow
 def test_exported_controller_plays_cartpole_like_the_evaluator(store, tmp_path):
     out = tmp_path / "controller.pt"
-    export = cli("export")
-    assert export.main([store["run_id"], "--out", str(out), "--tracking-uri", store["uri"]]) == 0
+    export_cli = cli("export")
+    assert (
+        export_cli.main([store["run_id"], "--out", str(out), "--tracking-uri", store["uri"]]) == 0
+    )
     proc = subprocess.run(
         [sys.executable, "-c", PLAY, str(out), json.dumps(SEEDS), str(CAP)],
         cwd=tmp_path, capture_output=True, text=True, timeout=120,
@@ -111,7 +113,7 @@ def test_exported_controller_plays_cartpole_like_the_evaluator(store, tmp_path):
         game = gym.make("CartPole-v1")
         game.reset(seed=s)
         starts.append(env.get_state(game.unwrapped))
-    state = controller.load_checkpoint(client, store["run_id"], meta["iteration"])
+    state = export.load_checkpoint(client, store["run_id"], meta["iteration"])
     net = network_of(state, "relu", env.state_dim, env.n_actions)
     lengths, _ = episode_lengths(
         net.greedy, EquationsModel(env), torch.tensor(np.stack(starts)), CAP
@@ -119,12 +121,13 @@ def test_exported_controller_plays_cartpole_like_the_evaluator(store, tmp_path):
     assert played["lengths"] == lengths.tolist()
 
 
+@pytest.mark.slow
 def test_explicit_iteration_and_metadata(store, tmp_path):
     out = tmp_path / "c1.pt"
-    export = cli("export")
+    export_cli = cli("export")
     argv = [store["run_id"], "--iteration", "1", "--out", str(out), "--tracking-uri", store["uri"]]
-    assert export.main(argv) == 0
-    meta = controller.load_metadata(out)
+    assert export_cli.main(argv) == 0
+    meta = export.load_metadata(out)
     run = analysis.open_store(store["uri"]).get_run(store["run_id"])
     assert meta["run_id"] == store["run_id"] and meta["experiment"] == EXPERIMENT
     assert meta["env"] == "cartpole" and meta["observation"] == "identity"
@@ -158,12 +161,13 @@ def _obs_and_states(gym_id: str, env, seeds, steps: int):
     return torch.from_numpy(np.stack(obs)), torch.from_numpy(np.stack(states))
 
 
+@pytest.mark.slow
 def test_acrobot_controller_is_greedy_on_the_internal_states(tmp_path):
     uri = f"sqlite:///{tmp_path}/mlflow.db"
     run_id = small_run(uri, tmp_path, "env=acrobot", "iterations=2")
     client = analysis.open_store(uri)
-    out = controller.save(
-        controller.script(controller.from_run(client, run_id, 1)), tmp_path / "acrobot.pt", {}
+    out = export.save(
+        export.script(export.from_run(client, run_id, 1)), tmp_path / "acrobot.pt", {}
     )
     module = torch.jit.load(str(out))
     env = envs.get("acrobot")
@@ -177,21 +181,22 @@ def test_acrobot_controller_is_greedy_on_the_internal_states(tmp_path):
     assert (angle_err - math.pi).abs().max() < 1e-6
     assert torch.equal(converted[:, 2:], states[:, 2:].float())  # velocities: float32 as they are
 
-    net = network_of(controller.load_checkpoint(client, run_id, 1), "relu", 4, 3)
+    net = network_of(export.load_checkpoint(client, run_id, 1), "relu", 4, 3)
     actions = module(obs)
     assert torch.equal(actions, net.greedy(converted))
     assert torch.equal(actions, net.greedy(states))
     assert torch.equal(module.q_values(converted), net.q_values(converted))
 
 
+@pytest.mark.slow
 def test_normalized_averaged_tanh_network(tmp_path):
     uri = f"sqlite:///{tmp_path}/mlflow.db"
     overrides = ("network.normalize=true", "network.average=2", "network.activation=tanh")
     run_id = small_run(uri, tmp_path, "mode=max", *overrides)
     client = analysis.open_store(uri)
-    state = controller.load_checkpoint(client, run_id, 2)
+    state = export.load_checkpoint(client, run_id, 2)
     assert "normalizer.shift" in state and state["0.weight"].shape == (128, 5)  # 2 x 64 hidden
-    module = controller.script(controller.from_run(client, run_id, 2))
+    module = export.script(export.from_run(client, run_id, 2))
     net = network_of(state, "tanh", 4, 2)
     assert net.normalizer is not None
     s = cartpole_states(4000)
@@ -202,14 +207,15 @@ def test_normalized_averaged_tanh_network(tmp_path):
     assert 0 < int(actions.sum()) < len(actions)  # both actions occur: the test can tell them apart
 
 
+@pytest.mark.slow
 def test_per_action_head_normalized(tmp_path):
     uri = f"sqlite:///{tmp_path}/mlflow.db"
     overrides = ("network.head=per_action", "network.normalize=true", "targets.actions=all")
     run_id = small_run(uri, tmp_path, "mode=max", *overrides)
     client = analysis.open_store(uri)
-    state = controller.load_checkpoint(client, run_id, 2)
+    state = export.load_checkpoint(client, run_id, 2)
     assert state["0.weight"].shape == (64, 4) and state["2.weight"].shape == (2, 64)  # s -> A
-    module = controller.script(controller.from_run(client, run_id, 2))
+    module = export.script(export.from_run(client, run_id, 2))
     assert module.per_action
     net = network_of(state, "relu", 4, 2, head="per_action")
     s = cartpole_states(4000)
@@ -221,30 +227,31 @@ def test_per_action_head_normalized(tmp_path):
 
 def test_info_from_run_sizes_from_tags_or_registry():
     params = {"env.name": "none", "network.activation": "relu"}
-    info = controller.info_from_run(params, {"state_dim": "3", "n_actions": "4"}, "r")
+    info = export.info_from_run(params, {"state_dim": "3", "n_actions": "4"}, "r")
     assert (info.observation, info.state_dim, info.obs_dim, info.n_actions) == ("identity", 3, 3, 4)
     assert info.action_names == ("a0", "a1", "a2", "a3")
-    with pytest.raises(controller.ControllerError, match="needs the tags state_dim and n_actions"):
-        controller.info_from_run(params, {}, "r")
-    old = controller.info_from_run({"network.activation": "tanh"}, {"env": "acrobot"}, "r")
+    with pytest.raises(export.ControllerError, match="needs the tags state_dim and n_actions"):
+        export.info_from_run(params, {}, "r")
+    old = export.info_from_run({"network.activation": "tanh"}, {"env": "acrobot"}, "r")
     assert (old.env, old.observation, old.state_dim, old.obs_dim, old.n_actions) == (
         "acrobot", "acrobot", 4, 6, 3,
     )  # fmt: skip
-    with pytest.raises(controller.ControllerError, match="unknown env 'pendulum'"):
-        controller.info_from_run({"env.name": "pendulum", "network.activation": "relu"}, {}, "r")
-    with pytest.raises(controller.ControllerError, match="network.activation"):
-        controller.info_from_run({"env.name": "cartpole"}, {}, "r")
+    with pytest.raises(export.ControllerError, match="unknown env 'pendulum'"):
+        export.info_from_run({"env.name": "pendulum", "network.activation": "relu"}, {}, "r")
+    with pytest.raises(export.ControllerError, match="network.activation"):
+        export.info_from_run({"env.name": "cartpole"}, {}, "r")
 
 
 def test_selected_iteration_rule():
-    assert controller.selected_iteration({0: 1.0, 1: 3.0, 2: 3.0, 3: float("nan")}) == 1
-    assert controller.selected_iteration({2: 0.5, 0: 0.5}) == 0
-    with pytest.raises(controller.ControllerError):
-        controller.selected_iteration({0: float("nan")})
+    assert export.selected_iteration({0: 1.0, 1: 3.0, 2: 3.0, 3: float("nan")}) == 1
+    assert export.selected_iteration({2: 0.5, 0: 0.5}) == 0
+    with pytest.raises(export.ControllerError):
+        export.selected_iteration({0: float("nan")})
 
 
+@pytest.mark.slow
 def test_errors_write_nothing(store, tmp_path, capsys):
-    export = cli("export")
+    export_cli = cli("export")
     out = tmp_path / "never.pt"
     uri = ["--tracking-uri", store["uri"]]
     cases = [
@@ -255,11 +262,11 @@ def test_errors_write_nothing(store, tmp_path, capsys):
          "no database file"),
     ]  # fmt: skip
     for argv, message in cases:
-        assert export.main(argv) == 2
+        assert export_cli.main(argv) == 2
         err = capsys.readouterr().err
         assert err.startswith("export: error:") and message in err, err
         assert not out.exists()
     assert not (tmp_path / "absent.db").exists()
     with pytest.raises(SystemExit) as exc:
-        export.main([store["run_id"], "--iteration", "1", "--selected", "--out", str(out)])
+        export_cli.main([store["run_id"], "--iteration", "1", "--selected", "--out", str(out)])
     assert exc.value.code == 2 and "not allowed with argument" in capsys.readouterr().err

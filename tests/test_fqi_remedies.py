@@ -8,11 +8,13 @@ import pytest
 import torch
 
 from conftest import compose_config, typed_config
-from qmax import data, loop, targets
-from qmax.config import FQI_PLAIN, ConfigError, validate
-from qmax.envs import EquationsModel, cartpole
-from qmax.fit import cql_terms, fit, split_indices
-from qmax.networks import QNetwork, inputs
+from qmax import data, loop
+from qmax.envs import cartpole
+from qmax.experiment.config import FQI_PLAIN, ConfigError, validate
+from qmax.method import targets
+from qmax.method.fit import cql_terms, fit, split_indices
+from qmax.method.networks import QNetwork, inputs
+from qmax.models import EquationsModel
 
 SMALL = (
     "mode=fqi", "fit.patience=5", "fit.max_epochs=30", "rollout.horizon=50", "eval.episodes=50",

@@ -18,7 +18,8 @@ import pytest
 from mlflow.tracking import MlflowClient
 
 from conftest import compose_config
-from qmax import backends, runner, tracking
+from qmax.experiment import runner, signals, tracking
+from qmax.method import backends
 
 
 @numba.njit(nogil=True, cache=False)
@@ -47,28 +48,28 @@ _busy(10)  # compiled at import, not inside the signal's window
 
 
 def test_a_signal_raised_as_compiled_code_returns_is_found_as_the_interruption():
-    previous = signal.signal(signal.SIGTERM, runner._raise_terminated)
+    previous = signal.signal(signal.SIGTERM, signals._raise_terminated)
     try:
         with pytest.raises(BaseException) as caught:
             _signal_inside_busy()
     finally:
         signal.signal(signal.SIGTERM, previous)
     err = caught.value
-    found = runner.interruption(err)
-    assert isinstance(found, runner._Terminated), repr(err)
+    found = signals.interruption(err)
+    assert isinstance(found, signals._Terminated), repr(err)
     assert str(found) == "terminated by SIGTERM"
     # plain errors are no interruption, also with a chain, and a cycle in the chain ends the walk
-    assert runner.interruption(ValueError("x")) is None
+    assert signals.interruption(ValueError("x")) is None
     a, b = ValueError("a"), RuntimeError("b")
     a.__context__, b.__context__ = b, a
-    assert runner.interruption(a) is None
+    assert signals.interruption(a) is None
     try:
         try:
             raise KeyboardInterrupt
         except KeyboardInterrupt as inner:
             raise RuntimeError("wrapped") from inner
     except RuntimeError as outer:
-        assert isinstance(runner.interruption(outer), KeyboardInterrupt)
+        assert isinstance(signals.interruption(outer), KeyboardInterrupt)
 
 
 def test_sigterm_inside_a_kernel_ends_the_run_killed_and_the_next_launch_finishes_it(
@@ -90,7 +91,7 @@ def test_sigterm_inside_a_kernel_ends_the_run_killed_and_the_next_launch_finishe
     monkeypatch.setattr(backends, "rollout_values", rollout_then_interrupted)
     with pytest.raises(KeyboardInterrupt, match="terminated by SIGTERM"):
         runner.run(compose_config(*overrides))
-    assert signal.getsignal(signal.SIGTERM) is not runner._raise_terminated  # the handler is gone
+    assert signal.getsignal(signal.SIGTERM) is not signals._raise_terminated  # the handler is gone
 
     client = MlflowClient(tracking_uri=f"sqlite:///{tmp_path / 'mlflow.db'}")
     (killed,) = client.search_runs([client.get_experiment_by_name("interrupt").experiment_id])

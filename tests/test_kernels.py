@@ -10,14 +10,16 @@ import numpy as np
 import pytest
 import torch
 
-from qmax import envs, kernels
-from qmax.backends import evaluate as evaluate_greedy
-from qmax.backends import rollout_values as greedy_rollout_values
-from qmax.envs import EquationsModel, cartpole
-from qmax.evaluate import evaluate
-from qmax.fit import fit, split_indices
-from qmax.networks import QNetwork, action_gap, inputs
-from qmax.rollout import rollout_values
+from qmax import envs
+from qmax.compiled import kernels
+from qmax.envs import cartpole
+from qmax.method.backends import evaluate as evaluate_greedy
+from qmax.method.backends import rollout_values as greedy_rollout_values
+from qmax.method.evaluate import evaluate
+from qmax.method.fit import fit, split_indices
+from qmax.method.networks import QNetwork, action_gap, inputs
+from qmax.method.rollout import rollout_values
+from qmax.models import EquationsModel
 
 CARTPOLE_SHAPE = {
     "state_dim": 4,
@@ -50,10 +52,10 @@ def env_net(request):
 
 
 def test_kernels_apply_only_to_one_hidden_layer_on_the_equations(env_net):
-    """The one rule (qmax.backends): numba, one hidden layer, a model that declares kernels."""
+    """The one rule (qmax.method.backends): numba, one hidden layer, a model that declares kernels."""
     from types import SimpleNamespace
 
-    from qmax import backends
+    from qmax.method import backends
 
     env, net = env_net
     assert backends.compiled_rollouts(net, EquationsModel(env), "numba")
@@ -308,7 +310,7 @@ def test_cql_fit_kernel_follows_the_autograd_fit(n_actions, activation):
 def test_generated_kernels_are_cached_on_disk_for_the_next_process(tmp_path):
     """The first process compiles the generated modules, a second one loads them from disk."""
     code = (
-        "import json, torch; from qmax import envs, kernels; from qmax.networks import QNetwork;"
+        "import json, torch; from qmax import envs; from qmax.compiled import kernels; from qmax.method.networks import QNetwork;"
         "env = envs.get('cartpole');"
         "net = QNetwork((8,), 'relu', torch.Generator().manual_seed(0), state_dim=4, n_actions=2);"
         "s = env.reset_states(5, torch.Generator().manual_seed(0));"
@@ -366,7 +368,8 @@ def test_the_cql_epoch_compiles_the_generated_epochs_adam_step(monkeypatch):
 
 
 def test_kernel_codes_come_from_the_network_and_the_activation_table():
-    from qmax import activations, choices
+    from qmax import choices
+    from qmax.method import activations
 
     assert (kernels.RELU, kernels.TANH) == (0, 1)  # the generated sources' branches
     assert set(activations.KERNEL) == set(choices.ACTIVATIONS)

@@ -1,4 +1,4 @@
-"""qmax.learned: the ensemble's fit on held-out data, its on-disk cache, rollouts on it (member
+"""qmax.models.learned: the ensemble's fit on held-out data, its on-disk cache, rollouts on it (member
 use, pessimism), the config, and one real `dynamics=learned` run end to end."""
 
 import json
@@ -16,12 +16,13 @@ from hydra.core.global_hydra import GlobalHydra
 from mlflow.tracking import MlflowClient
 from omegaconf import OmegaConf
 
-from qmax import data, learned
-from qmax.config import ConfigError, QmaxConfig, typed, validate
-from qmax.envs import EquationsModel, cartpole
-from qmax.evaluate import evaluate
-from qmax.networks import QNetwork
-from qmax.rollout import rollout_values
+from qmax import data
+from qmax.envs import cartpole
+from qmax.experiment.config import ConfigError, QmaxConfig, typed, validate
+from qmax.method.evaluate import evaluate
+from qmax.method.networks import QNetwork
+from qmax.method.rollout import rollout_values
+from qmax.models import EquationsModel, learned
 
 CARTPOLE_SHAPE = {
     "state_dim": 4,
@@ -202,7 +203,7 @@ def test_open_loop_error_is_zero_for_the_true_model_and_grows_with_k(small_data,
 
 # -- the cache ----------------------------------------------------------------------------------
 def test_cache_is_reused_and_a_corrupt_cache_is_rebuilt(tmp_path, small_data, caplog):
-    caplog.set_level(logging.INFO, logger="qmax.learned")
+    caplog.set_level(logging.INFO, logger="qmax.models.learned")
     fit = learned.EnsembleSettings(**{**FIT.__dict__, "max_epochs": 3, "members": 2})
     ens, report, val_idx, _, cached = learned.load_or_fit(small_data, fit, tmp_path)
     assert not cached
@@ -361,8 +362,7 @@ def test_dataset_digest_is_user_datas_digest_of_the_required_arrays_unnamed():
     names, no episode starts), the run identity's the same with each array's name before it."""
     import hashlib
 
-    from qmax import user_data
-    from qmax.data import Transitions
+    from qmax.data import Transitions, user_data
 
     g = torch.Generator().manual_seed(0)
     tr = Transitions(

@@ -1,7 +1,7 @@
-"""qmax.learned_kernels: the compiled rollouts and episodes of the learned ensemble (every member
+"""qmax.compiled.learned: the compiled rollouts and episodes of the learned ensemble (every member
 use, both pessimisms, known or learned reward and termination, max
 mode's early stop) against the torch path (LearnedModel.rollout_values), and the one rule that
-chooses them (qmax.backends)."""
+chooses them (qmax.method.backends)."""
 
 import dataclasses
 import math
@@ -10,9 +10,11 @@ import tempfile
 import pytest
 import torch
 
-from qmax import backends, data, learned
+from qmax import data
 from qmax.envs import cartpole
-from qmax.networks import QNetwork, action_gap
+from qmax.method import backends
+from qmax.method.networks import QNetwork, action_gap
+from qmax.models import learned
 
 ENV = cartpole.ENV
 SIZE = 2000
@@ -47,7 +49,7 @@ def q_net(head: str, normalize: bool) -> QNetwork:
     net = QNetwork((64,), "relu", torch.Generator().manual_seed(3), state_dim=4, n_actions=2,
                    head=head)  # fmt: skip
     if normalize:
-        from qmax.networks import Normalizer
+        from qmax.method.networks import Normalizer
 
         shift = torch.tensor([0.1, -0.2, 0.01, 0.05, 0.5], dtype=torch.float32)
         scale = torch.tensor([1.5, 0.8, 9.0, 2.0, 2.0], dtype=torch.float32)
@@ -399,7 +401,7 @@ EPISODE_NETS = {"balancing": balancing_net, "failing": lambda: q_net("action_inp
 
 
 def torch_episodes(model, net, starts, steps):
-    from qmax.evaluate import episode_lengths
+    from qmax.method.evaluate import episode_lengths
 
     return episode_lengths(net.greedy, model.mean, starts, steps)
 
@@ -474,9 +476,9 @@ def test_compiled_episodes_agree_with_torch_over_thousands_of_steps(
 
 
 def test_model_survival_compiled_matches_torch(episode_model, small_data, monkeypatch):
-    """``model_survival`` through :func:`qmax.backends.survival`: the compiled episodes of the
+    """``model_survival`` through :func:`qmax.method.backends.survival`: the compiled episodes of the
     ensemble mean against ``backend=torch`` (the same definition, the data's episode starts)."""
-    from qmax import kernels
+    from qmax.compiled import kernels
 
     starts = small_data.s_t[data.episode_starts(small_data)]
     assert len(starts) > 50
@@ -515,7 +517,8 @@ def test_the_loop_logs_model_survival_on_the_compiled_path(small_data, monkeypat
     learned model's compiled episodes (its kernel called once an iteration, for ``eval.steps``
     steps; the equations' episode kernel is the simulator's evaluation's, not asked here)."""
     from conftest import typed_config
-    from qmax import learned_kernels, loop
+    from qmax import loop
+    from qmax.compiled import learned as learned_kernels
 
     calls = []
     real = learned_kernels.episode_lengths

@@ -9,8 +9,9 @@ import torch
 
 from conftest import typed_config
 from qmax import analysis, choices, data, envs, loop
-from qmax.envs import EquationsModel, cartpole
-from qmax.evaluate import evaluate
+from qmax.envs import cartpole
+from qmax.method.evaluate import evaluate
+from qmax.models import EquationsModel
 
 # Small settings (the data is passed in, so dataset.size plays no part).
 SMALL = (

@@ -9,12 +9,15 @@ import torch
 from hydra import compose, initialize_config_dir
 from hydra.core.global_hydra import GlobalHydra
 
-from conftest import CONF, register
-from qmax import choices, config, loop, targets
+from conftest import CONF, compose_in, register
+from qmax import choices, loop
 from qmax.data import Transitions
-from qmax.envs import EquationsModel, cartpole
+from qmax.envs import cartpole
+from qmax.experiment import config
 from qmax.loop import modes
-from qmax.networks import QNetwork
+from qmax.method import targets
+from qmax.method.networks import QNetwork
+from qmax.models import EquationsModel
 
 SMALL = (
     "fit.patience=5", "fit.max_epochs=30", "rollout.horizon=30", "eval.episodes=20",
@@ -86,15 +89,6 @@ def test_a_new_mode_is_an_entry_a_config_file_and_its_name(tmp_path, monkeypatch
     monkeypatch.undo()  # taken away again: the config rejects it
     with pytest.raises(config.ConfigError, match="mode='halved' is invalid"):
         config.validate(compose_in(conf, "mode=halved"))
-
-
-def compose_in(conf, *overrides):
-    GlobalHydra.instance().clear()
-    try:
-        with initialize_config_dir(config_dir=str(conf), version_base="1.3"):
-            return compose(config_name="config", overrides=list(overrides))
-    finally:
-        GlobalHydra.instance().clear()
 
 
 def cartpole_data(tmp_path) -> Transitions:

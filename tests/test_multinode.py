@@ -18,7 +18,7 @@ import uuid
 import pytest
 from mlflow.tracking import MlflowClient
 
-from test_sweep import SMOKE, Store, finish, start, sweep_args, without_time
+from sweeps import SMOKE, Store, finish, start, sweep_args, without_time
 from testbed import job_logs, login, on_head
 
 pytestmark = [pytest.mark.slow, pytest.mark.long]

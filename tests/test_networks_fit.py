@@ -1,4 +1,4 @@
-"""qmax.networks and qmax.fit: the hand-written MLP, its backward pass, Adam and early stopping,
+"""qmax.method.networks and qmax.method.fit: the hand-written MLP, its backward pass, Adam and early stopping,
 checked against plain PyTorch (nn.Sequential, autograd, torch.optim.Adam)."""
 
 import math
@@ -8,8 +8,8 @@ import torch
 
 from qmax import data
 from qmax.envs import cartpole
-from qmax.fit import fit, mse, split_indices
-from qmax.networks import QNetwork, inputs
+from qmax.method.fit import fit, mse, split_indices
+from qmax.method.networks import QNetwork, inputs
 
 CARTPOLE_SHAPE = {
     "state_dim": 4,

@@ -10,7 +10,7 @@ Ray worker), as a power failure would. Then:
   ``qmxc-n2``; Ray sees the node die and retries its tasks on the head (a task's
   ``max_retries``, here ``hydra.launcher.ray.remote.max_retries``);
 * each continued job finds its run RUNNING under the lost node's lease and, with
-  ``resume=wait``, waits for the lease to go stale (:data:`qmax.tracking.LEASE_TTL_S` after the
+  ``resume=wait``, waits for the lease to go stale (:data:`qmax.experiment.tracking.LEASE_TTL_S` after the
   last heartbeat), then continues the same MLflow run from its last checkpoint.
 
 Checked for both sweeps: every run FINISHED, one run per config (deleted runs counted too), every
@@ -32,7 +32,7 @@ import pytest
 from mlflow.entities import ViewType
 from mlflow.tracking import MlflowClient
 
-from test_sweep import CORE, Store, start, sweep_args, without_time
+from sweeps import CORE, Store, start, sweep_args, without_time
 from testbed import job_logs, login, on_head, script
 
 pytestmark = [pytest.mark.slow, pytest.mark.long]

@@ -7,10 +7,12 @@ import pytest
 import torch
 
 from conftest import compose_config, typed_config
-from qmax import data, envs, kernels, loop
-from qmax.config import ConfigError, validate
-from qmax.envs import EquationsModel, cartpole
-from qmax.networks import Normalizer, QNetwork, action_gap, inputs
+from qmax import data, envs, loop
+from qmax.compiled import kernels
+from qmax.envs import cartpole
+from qmax.experiment.config import ConfigError, validate
+from qmax.method.networks import Normalizer, QNetwork, action_gap, inputs
+from qmax.models import EquationsModel
 
 
 def test_normalizer_of_the_dataset_by_hand():

@@ -1,10 +1,10 @@
-"""qmax.optim: Adam is torch.optim.Adam bit for bit; early stopping on hand-made validation
+"""qmax.method.optim: Adam is torch.optim.Adam bit for bit; early stopping on hand-made validation
 curves (per member, best parameters restored)."""
 
 import pytest
 import torch
 
-from qmax.optim import TORCH_BETAS, TORCH_EPS, Adam, early_stopping
+from qmax.method.optim import TORCH_BETAS, TORCH_EPS, Adam, early_stopping
 
 
 @pytest.mark.parametrize(

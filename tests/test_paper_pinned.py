@@ -35,6 +35,7 @@ import torch
 
 from conftest import typed_config
 from qmax import data, envs, loop
+from qmax.models import EquationsModel
 
 # mode -> iteration -> (target_mean, policy_value, success_rate, fit_val_mse, fit_epochs)
 # by LLVM's name of the CPU
@@ -108,9 +109,7 @@ def paper_data(tmp_path_factory):
 def test_paper_settings_reproduce_the_pinned_numbers(paper_data, mode):
     env = envs.get("cartpole")
     cfg = typed_config(f"mode={mode}", "iterations=3")
-    results = loop.run_loop(
-        paper_data, loop.Settings.of(cfg), env=env, model=envs.EquationsModel(env)
-    )
+    results = loop.run_loop(paper_data, loop.Settings.of(cfg), env=env, model=EquationsModel(env))
     got = [tuple(r.metrics[k] for k in KEYS) for r in results]
     name = os.environ.get("NUMBA_CPU_NAME") or llvmlite.binding.get_host_cpu_name()
     capability = torch.backends.cpu.get_cpu_capability()

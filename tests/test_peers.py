@@ -19,9 +19,11 @@ import pytest
 import torch
 
 from conftest import ROOT, compose_config
-from qmax import analysis, data, peers, user_data
-from qmax.config import as_plain, typed
+from qmax import analysis, data
+from qmax.data import user_data
 from qmax.envs import cartpole
+from qmax.experiment.config import as_plain, typed
+from qmax.interop import peers
 from small_runs import cli, small_run
 
 peers_cli = cli("peers")

@@ -7,9 +7,10 @@ import pytest
 import torch
 
 from conftest import cartpole_loop, untimed
-from qmax import envs, kernels
-from qmax.fit import fit
-from qmax.networks import Normalizer, QNetwork, action_gap, average, inputs
+from qmax import envs
+from qmax.compiled import kernels
+from qmax.method.fit import fit
+from qmax.method.networks import Normalizer, QNetwork, action_gap, average, inputs
 
 SMALL = (
     "fit.patience=5", "fit.max_epochs=30", "rollout.horizon=50", "eval.episodes=50",

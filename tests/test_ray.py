@@ -25,7 +25,7 @@ from pathlib import Path
 
 import pytest
 
-from test_sweep import SMOKE, Store, finish, start, uri_of, without_time
+from sweeps import SMOKE, Store, finish, start, uri_of, without_time
 
 pytestmark = [pytest.mark.slow, pytest.mark.long]  # a Ray cluster: `make test-long`
 

@@ -1,4 +1,4 @@
-"""The Model Registry (qmax.registry, called by src/analyze.py) on real runs: a 2-run sweep in a
+"""The Model Registry (qmax.interop.registry, called by src/analyze.py) on real runs: a 2-run sweep in a
 SQLite store of the test's own and on an MLflow server started for the test; one version per
 run with the analysis's selection as tags, the alias on the best, no duplicates on re-analysis,
 and ``models:/<name>@selected`` loaded in a fresh interpreter acting like the exported file."""
@@ -26,14 +26,12 @@ import torch
 from mlflow.tracking import MlflowClient
 
 from conftest import ROOT
-from qmax import controller, registry
-from qmax.networks import QNetwork
+from qmax.interop import export, registry
+from qmax.method.networks import QNetwork
 from small_runs import cli, small_run
 
 EXPERIMENT = "qmax-cartpole"
 NAME = "qmax-cartpole-controller"
-
-pytestmark = pytest.mark.slow
 
 # In a fresh interpreter: the registered controller by alias, through both MLflow flavours.
 LOAD = r"""
@@ -138,16 +136,19 @@ def store(tmp_path_factory):
             "printed": printed, "versions": _versions(client)}  # fmt: skip
 
 
+@pytest.mark.slow
 def test_no_register_registers_nothing(store):
     assert store["unregistered"] == []
 
 
+@pytest.mark.slow
 def test_analysis_registers_each_runs_selected_policy(store):
     client = MlflowClient(tracking_uri=store["uri"])
     _check_registration(client, store["run_ids"], store["tmp"] / "report")
     assert f"registered model '{NAME}': 2 run(s), 2 new version(s)" in store["printed"]
 
 
+@pytest.mark.slow
 def test_second_analysis_adds_no_version(store):
     client = MlflowClient(tracking_uri=store["uri"])
     alias_before = client.get_model_version_by_alias(NAME, "selected").version
@@ -160,6 +161,7 @@ def test_second_analysis_adds_no_version(store):
     assert client.get_model_version_by_alias(NAME, "selected").version == alias_before
 
 
+@pytest.mark.slow
 def test_load_by_alias_in_a_fresh_process_acts_like_the_export(store):
     obs, loaded = _load_by_alias(store["uri"], store["tmp"])
     assert "float32" in loaded["input"] and "(-1, 4)" in loaded["input"]
@@ -170,6 +172,7 @@ def test_load_by_alias_in_a_fresh_process_acts_like_the_export(store):
     assert len(set(exported)) == 2  # both actions occur among the observations
 
 
+@pytest.mark.slow
 def test_env_none_run_without_success_rate(tmp_path, monkeypatch):
     """A user's dataset (env=none, eval=none): no success_rate, sizes from the run's tags; the
     analysis registers it with no selected_success tag, and the registered controller is
@@ -197,7 +200,7 @@ def test_env_none_run_without_success_rate(tmp_path, monkeypatch):
     module = mlflow.pytorch.load_model("models:/qmax-none-controller@selected")
     assert (module.env, module.obs_dim, module.n_actions) == ("none", 4, 2)
     assert list(module.action_names) == ["a0", "a1"]
-    state = controller.load_checkpoint(client, run_id, int(version.tags["iteration"]))
+    state = export.load_checkpoint(client, run_id, int(version.tags["iteration"]))
     net = QNetwork((64,), "relu", torch.Generator(), state_dim=4, n_actions=2)
     net.load_state_dict(state)
     with np.load(data) as f:
@@ -259,6 +262,7 @@ def mlflow_server(tmp: Path):
 
 
 @pytest.mark.long  # an `mlflow server` started for it: `make test-long`
+@pytest.mark.slow
 def test_registry_on_an_mlflow_server(tmp_path):
     with mlflow_server(tmp_path) as uri:
         run_ids = _sweep(uri, tmp_path)

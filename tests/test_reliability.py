@@ -12,10 +12,9 @@ from pathlib import Path
 import pytest
 
 from conftest import compose_config
-from qmax import analysis, runner, tracking
-from test_sweep import LONG, LONG_ITERATIONS, SMOKE, Store, finish, main, start, uri_of
-
-pytestmark = pytest.mark.slow
+from qmax import analysis
+from qmax.experiment import runner, tracking
+from sweeps import LONG, LONG_ITERATIONS, SMOKE, Store, finish, main, start, uri_of
 
 
 def single(folder: Path, name: str, *overrides: str) -> list[str]:
@@ -37,6 +36,7 @@ def wait_for(proc, text: str, timeout: float = 300) -> str:
     return "".join(seen)
 
 
+@pytest.mark.slow
 def test_a_second_launch_leaves_a_live_run_alone(tmp_path):
     """The reported corruption: the same config launched again while its run is RUNNING. The
     second launch exits 2 naming the run and its holder; the first finishes one clean history.
@@ -61,6 +61,7 @@ def test_a_second_launch_leaves_a_live_run_alone(tmp_path):
     assert tracking.LEASE_TAG in run.data.tags
 
 
+@pytest.mark.slow
 def test_resume_wait_waits_for_the_live_run_then_skips_it(tmp_path):
     first = start(single(tmp_path, "a", *LONG))
     wait_for(first, "iter   0/")
@@ -91,6 +92,7 @@ def test_lease_freshness():
     assert not tracking.lease_is_fresh(None, now) and not tracking.lease_is_fresh("{bad", now)
 
 
+@pytest.mark.slow
 def test_a_failure_after_the_store_is_reached_leaves_a_failed_run(tmp_path):
     """The dataset cache cannot be written (its folder lies under a plain file): the run exists,
     ends FAILED, carries the error as a tag and the job's log as an artifact."""
@@ -116,6 +118,7 @@ def _sqlite_ok(path: Path) -> bool:
 
 
 @pytest.mark.parametrize("case", ["not_a_database", "directory", "read_only", "no_server"])
+@pytest.mark.slow
 def test_a_store_error_is_one_line_exit_2_and_writes_nothing(tmp_path, case):
     if case == "read_only" and os.geteuid() == 0:
         pytest.skip("root writes to read-only folders: the case cannot happen as root")
@@ -147,6 +150,7 @@ def test_a_store_error_is_one_line_exit_2_and_writes_nothing(tmp_path, case):
     assert not (tmp_path / "cache").exists()
 
 
+@pytest.mark.slow
 def test_a_relaunched_sweep_analyses_whole(tmp_path):
     """A sweep relaunched into a new folder skips its FINISHED runs; the analysis of the new
     sweep still sees all of them (tag also_sweep_<hash>), and the old sweep keeps them."""
@@ -177,6 +181,7 @@ LEARNED = [
 
 
 @pytest.mark.parametrize("members_use", ["random_step", "random_rollout"])
+@pytest.mark.slow
 def test_a_learned_run_with_random_members_resumes_exactly(tmp_path, members_use):
     """The learned model's member draws are in the resume state: SIGKILL after iteration 1, the
     relaunch continues the same MLflow run with the history of an uninterrupted run."""

@@ -1,4 +1,4 @@
-"""qmax.rollout (Eq. 4) against discounted sums stepped through Gymnasium, and qmax.targets
+"""qmax.method.rollout (Eq. 4) against discounted sums stepped through Gymnasium, and qmax.method.targets
 (Eq. 2, 5, 6) on real rollout values of a real dataset."""
 
 import gymnasium
@@ -6,10 +6,12 @@ import numpy as np
 import pytest
 import torch
 
-from qmax import data, targets
-from qmax.envs import EquationsModel, cartpole
-from qmax.networks import QNetwork
-from qmax.rollout import rollout_values
+from qmax import data
+from qmax.envs import cartpole
+from qmax.method import targets
+from qmax.method.networks import QNetwork
+from qmax.method.rollout import rollout_values
+from qmax.models import EquationsModel
 
 CARTPOLE_SHAPE = {
     "state_dim": 4,

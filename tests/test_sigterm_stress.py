@@ -24,8 +24,8 @@ from pathlib import Path
 
 import pytest
 
-from qmax import tracking
-from test_sweep import (
+from qmax.experiment import tracking
+from sweeps import (
     CORE,
     SMOKE,
     Store,

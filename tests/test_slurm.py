@@ -18,7 +18,7 @@ from pathlib import Path
 
 import pytest
 
-from test_sweep import CORE, ROOT, Store, finish, start, uri_of, without_time
+from sweeps import CORE, ROOT, Store, finish, start, uri_of, without_time
 
 pytestmark = [pytest.mark.slow, pytest.mark.long]  # a Slurm cluster: `make test-long`
 

@@ -9,10 +9,7 @@ and the tests share the stores of a few session-scoped sweeps.
 
 from __future__ import annotations
 
-import os
 import signal
-import subprocess
-import sys
 import threading
 import time
 from dataclasses import dataclass
@@ -23,142 +20,42 @@ import pytest
 import torch
 from hydra import compose, initialize_config_dir
 from hydra.core.config_store import ConfigStore
-from mlflow.entities import ViewType
 from mlflow.tracking import MlflowClient
 from omegaconf import OmegaConf
 
-from qmax import choices, runner, tracking
-from qmax.backends import evaluate as evaluate_greedy
-from qmax.config import QmaxConfig, as_plain
-from qmax.envs import EquationsModel, cartpole
-from qmax.evaluate import evaluate
-from qmax.networks import QNetwork
+from qmax import choices
+from qmax.envs import cartpole
+from qmax.experiment import identity, runner, tracking
+from qmax.experiment.config import QmaxConfig, as_plain
+from qmax.method.backends import evaluate as evaluate_greedy
+from qmax.method.evaluate import evaluate
+from qmax.method.networks import QNetwork
+from qmax.models import EquationsModel
+from sweeps import (
+    CORE,
+    LONG,
+    LONG_ITERATIONS,
+    NAMES,
+    ROOT,
+    SMOKE,
+    SMOKE_EPISODES,
+    SMOKE_ITERATIONS,
+    SMOKE_PROBE,
+    SMOKE_STEPS,
+    Store,
+    finish,
+    kill_after,
+    main,
+    start,
+    sweep_args,
+    uri_of,
+    without_time,
+)  # fmt: skip
 
 CARTPOLE_SHAPE = {
     "state_dim": 4,
     "n_actions": 2,
 }  # the paper's network: 4 state variables, 2 actions
-
-pytestmark = pytest.mark.slow
-
-ROOT = Path(__file__).resolve().parents[1]
-EXPERIMENT = "qmax-cartpole"
-SMOKE = ["experiment=smoke"]  # 3 iterations; eval: 20 episodes of 200 steps from seed 0
-SMOKE_ITERATIONS, SMOKE_EPISODES, SMOKE_STEPS, SMOKE_PROBE = 3, 20, 200, 101
-# Long enough to be killed mid-run after the "iter   2/" line, short enough for a test.
-LONG = ["experiment=smoke", "iterations=8", "fit.max_epochs=100", "fit.patience=100"]
-LONG_ITERATIONS = 8
-CORE = [
-    "target_mean", "policy_value", "fit_train_mse", "fit_val_mse", "fit_epochs",
-    "fit_best_epoch", "success_rate", "mean_episode_length", "action_gap_median",
-    "action_gap_over_rmse",
-    "time_fit_s", "time_rollout_s", "time_eval_s", "time_iteration_s",
-]  # fmt: skip
-NAMES = [f"experiment=smoke,mode={m},seed={s}" for m in ("baseline", "max") for s in (0, 1)]
-
-
-# -- helpers --------------------------------------------------------------------------------------
-def env(**extra: str) -> dict[str, str]:
-    e = {**os.environ, "PYTHONUNBUFFERED": "1", "HYDRA_FULL_ERROR": "0", **extra}
-    if "MLFLOW_TRACKING_URI" not in extra:
-        e.pop("MLFLOW_TRACKING_URI", None)
-    return e
-
-
-def uri_of(folder: Path) -> str:
-    return f"sqlite:///{folder / 'mlflow.db'}"
-
-
-def start(args: list[str], **extra_env: str) -> subprocess.Popen:
-    """`python src/main.py ARGS` from the project root, stdout and stderr merged."""
-    return subprocess.Popen(
-        [sys.executable, "src/main.py", *args],
-        cwd=ROOT,
-        env=env(**extra_env),
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-    )
-
-
-def finish(proc: subprocess.Popen, timeout: float = 300) -> tuple[int, str]:
-    out, _ = proc.communicate(timeout=timeout)
-    return proc.returncode, out
-
-
-def main(args: list[str], **extra_env: str) -> tuple[int, str]:
-    return finish(start(args, **extra_env))
-
-
-def sweep_args(folder: Path, experiment: str, *overrides: str) -> list[str]:
-    """A multirun into the store in ``folder``, MLflow experiment ``experiment``; the basic
-    launcher (its jobs one after another in the one process: a joblib worker would import torch
-    and MLflow again; the launchers themselves are the ``sweeps`` fixture's)."""
-    return [
-        "-m", *overrides, "hydra/launcher=basic", f"tracking.uri={uri_of(folder)}",
-        f"tracking.experiment={experiment}",
-        f"hydra.sweep.dir={folder / experiment}", f"dataset.cache_dir={folder / 'cache'}",
-    ]  # fmt: skip
-
-
-def kill_after(args: list[str], line: str, sig: int) -> tuple[int, str, bool]:
-    """Run `src/main.py ARGS`, send ``sig`` when ``line`` appears; (rc, output, sent)."""
-    proc = start(args)
-    out, sent = [], False
-    for text in proc.stdout:
-        out.append(text)
-        if line in text and not sent:
-            os.kill(proc.pid, sig)
-            sent = True
-            if sig == signal.SIGKILL:
-                break
-    rest, _ = proc.communicate(timeout=120)
-    return proc.returncode, "".join(out) + rest, sent
-
-
-class Store:
-    """Read access to one MLflow experiment (the tests' view; the code under test only writes)."""
-
-    def __init__(self, folder: Path, experiment: str = EXPERIMENT):
-        self.client = MlflowClient(tracking_uri=uri_of(folder))
-        self.experiment = experiment
-
-    def runs(self) -> list:
-        exp = self.client.get_experiment_by_name(self.experiment)
-        if exp is None:
-            return []
-        return self.client.search_runs([exp.experiment_id], run_view_type=ViewType.ALL)
-
-    def by_name(self) -> dict:
-        runs = self.runs()
-        named = {r.info.run_name: r for r in runs}
-        assert len(named) == len(runs), "two runs with one name"
-        return named
-
-    def history(self, run_id: str) -> dict[str, list[tuple[int, float]]]:
-        run = self.client.get_run(run_id)
-        return {
-            key: sorted((m.step, m.value) for m in self.client.get_metric_history(run_id, key))
-            for key in run.data.metrics
-        }
-
-    def timestamps(self, run_id: str) -> dict[int, set[int]]:
-        out: dict[int, set[int]] = {}
-        for key in self.client.get_run(run_id).data.metrics:
-            for m in self.client.get_metric_history(run_id, key):
-                out.setdefault(m.step, set()).add(m.timestamp)
-        return out
-
-    def load(self, run_id: str, path: str, tmp: Path):
-        local = self.client.download_artifacts(run_id, path, str(tmp))
-        if path.endswith(".npz"):
-            with np.load(local) as f:
-                return {k: f[k] for k in f.files}
-        return torch.load(local, weights_only=True)
-
-
-def without_time(history: dict) -> dict:
-    return {k: v for k, v in history.items() if not k.startswith("time_")}
 
 
 # -- the shared sweeps ----------------------------------------------------------------------------
@@ -209,6 +106,7 @@ def sweeps(tmp_path_factory) -> Sweeps:
     return s
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("launcher", ["basic", "joblib", "submitit"])
 def test_sweep_exits_cleanly(sweeps, launcher):
     rc, out = sweeps.outputs[launcher]
@@ -222,6 +120,7 @@ def test_sweep_exits_cleanly(sweeps, launcher):
     assert "Traceback" not in out and "database is locked" not in out, out[-3000:]
 
 
+@pytest.mark.slow
 def test_basic_sweep_makes_one_finished_run_per_job_with_tags_and_params(sweeps):
     runs = sweeps.of("basic").by_name()
     assert sorted(runs) == sorted(NAMES)
@@ -233,7 +132,7 @@ def test_basic_sweep_makes_one_finished_run_per_job_with_tags_and_params(sweeps)
         assert run.info.status == "FINISHED"
         assert tags["mode"] == mode and tags["seed"] == seed and tags["dynamics"] == "equations"
         assert tags["sweep"] == sweep_dir
-        assert tags["code_version"] == runner.code_version()
+        assert tags["code_version"] == identity.code_version()
         assert len(tags["run_key"]) == 16 and tags["git_commit"]
         jobs.add(tags["job"])
         assert params["mode"] == mode and params["seed"] == seed
@@ -244,6 +143,7 @@ def test_basic_sweep_makes_one_finished_run_per_job_with_tags_and_params(sweeps)
     assert len({r.data.tags["run_key"] for r in runs.values()}) == 4
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("launcher", ["basic", "joblib"])
 def test_every_iteration_logs_every_metric_once_in_one_call(sweeps, launcher):
     store = sweeps.of(launcher)
@@ -262,6 +162,7 @@ def test_every_iteration_logs_every_metric_once_in_one_call(sweeps, launcher):
         assert all(len(ts) == 1 for ts in store.timestamps(run.info.run_id).values())
 
 
+@pytest.mark.slow
 def test_launchers_give_the_same_numbers(sweeps):
     basic, joblib, submitit = sweeps.of("basic"), sweeps.of("joblib"), sweeps.of("submitit")
     a, b, c = basic.by_name(), joblib.by_name(), submitit.by_name()
@@ -281,6 +182,7 @@ def test_launchers_give_the_same_numbers(sweeps):
     )
 
 
+@pytest.mark.slow
 def test_checkpoints_load_into_plain_torch_and_reproduce_the_logged_policy(sweeps, tmp_path):
     store = sweeps.of("basic")
     run = store.by_name()["experiment=smoke,mode=max,seed=0"]
@@ -319,6 +221,7 @@ def test_checkpoints_load_into_plain_torch_and_reproduce_the_logged_policy(sweep
         assert ev_torch.mean_episode_length == hist["mean_episode_length"][i][1]
 
 
+@pytest.mark.slow
 def test_probe_hydra_and_resume_artifacts(sweeps, tmp_path):
     store = sweeps.of("basic")
     for name, run in store.by_name().items():
@@ -344,6 +247,7 @@ def test_probe_hydra_and_resume_artifacts(sweeps, tmp_path):
         assert store.load(rid, choices.RESUME_ARTIFACT, tmp_path / rid)["next_iteration"] >= 2
 
 
+@pytest.mark.slow
 def test_relaunching_a_finished_sweep_skips_every_job(sweeps):
     store = sweeps.of("basic")
     before = {r.info.run_id for r in store.runs()}
@@ -370,6 +274,7 @@ def test_relaunching_a_finished_sweep_skips_every_job(sweeps):
 
 
 # -- kill and resume ------------------------------------------------------------------------------
+@pytest.mark.slow
 def test_killed_runs_continue_in_the_same_mlflow_run(tmp_path):
     """SIGKILL (left RUNNING) and SIGTERM (ended KILLED) after iteration 2; the relaunched sweep
     finishes both in their own MLflow runs, with the metric history of uninterrupted runs (run
@@ -434,6 +339,7 @@ def test_killed_runs_continue_in_the_same_mlflow_run(tmp_path):
         assert len(store.client.list_artifacts(rid, "checkpoints")) == LONG_ITERATIONS
 
 
+@pytest.mark.slow
 def test_a_failing_run_ends_failed_with_its_message_on_the_terminal(sweeps):
     """The experiment's artifact folder lies under a plain file, so the first artifact fails."""
     rc, out = sweeps.outputs["failing"]
@@ -538,7 +444,7 @@ def test_a_busy_server_is_asked_again_and_a_silent_one_fails_with_the_reason(mon
 
 def test_run_key_is_the_computation_not_where_it_is_logged(compose_cfg):
     def key(*overrides: str) -> str:
-        return runner.run_key(as_plain(compose_cfg(*SMOKE, *overrides)))
+        return identity.run_key(as_plain(compose_cfg(*SMOKE, *overrides)))
 
     base = key()
     assert base == key("tracking.uri=sqlite:////elsewhere/mlflow.db", "tracking=server")
@@ -546,6 +452,7 @@ def test_run_key_is_the_computation_not_where_it_is_logged(compose_cfg):
     assert len({base, key("seed=1"), key("mode=baseline"), key("rollout.horizon=31")}) == 4
 
 
+@pytest.mark.slow
 def test_joblib_sweep_over_environments_logs_every_metric(tmp_path):
     # -m env=acrobot,mountaincar mode=baseline,max with joblib: one MLflow experiment per env
     # (tracking.experiment defaults to qmax-${env.name}), 3-action probes, every core metric.

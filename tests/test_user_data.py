@@ -14,10 +14,11 @@ import pytest
 import torch
 
 from conftest import ROOT, compose_config, typed_config
-from qmax import analysis, learned, user_data
-from qmax.config import ConfigError, validate
-from qmax.data import Transitions, episode_starts
-from qmax.runner import JobInfo, run
+from qmax import analysis
+from qmax.data import Transitions, episode_starts, user_data
+from qmax.experiment.config import ConfigError, validate
+from qmax.experiment.runner import JobInfo, run
+from qmax.models import learned
 
 # A learned model small enough for tests (its numbers are not a result).
 TINY_MODEL = [

@@ -1,6 +1,6 @@
 # Offline dataset: transitions of a controller on the environment (gymnasium.make(id)), a share
 # epsilon of its actions uniformly random; reset on termination or truncation, as random_policy
-# (qmax.behaviour). The controller is checked by one call on a reset observation before any run.
+# (qmax.data.behaviour). The controller is checked by one call on a reset observation before any run.
 name: controller  # the source: transitions collected with a controller
 controller: null  # required: builtin:NAME (cartpole builtin:balance, acrobot builtin:swing_up, mountaincar builtin:push) or a TorchScript file as src/export.py writes it
 epsilon: 0.0  # share of steps with a uniformly random action instead of the controller's

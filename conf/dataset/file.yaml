@@ -1,4 +1,4 @@
-# A user's own logged transitions from an .npz file (schema: README "Your own data", qmax.user_data):
+# A user's own logged transitions from an .npz file (schema: README "Your own data", qmax.data.user_data):
 # s_t (N, d), a_t (N,) int in [0, A), r_t (N,), s_tp1 (N, d), terminal_t (N,) bool, optional
 # episode_start (N,) bool. Checked before any run or cache exists.
 name: file  # the source: a user's .npz file

@@ -4,7 +4,7 @@ A page holds a marker line, ``<!-- generated: NAME -->``; :func:`on_page_markdow
 with ``GENERATORS[NAME]()``:
 
 * ``metrics``: the table of every logged metric, from :data:`qmax.glossary.METRICS`;
-* ``config``: the configuration reference, from the schema (:class:`qmax.config.QmaxConfig`, its
+* ``config``: the configuration reference, from the schema (:class:`qmax.experiment.config.QmaxConfig`, its
   dataclasses and their types) and the values and ``#`` comments of ``conf/**/*.yaml``;
 * ``changelog``: the top-level ``CHANGELOG.md``, its links into ``docs/`` made relative to the
   site.
@@ -98,10 +98,10 @@ def _type_words(tp) -> str:
 
 
 def schema_keys() -> dict[str, SchemaKey]:
-    """Every leaf of :class:`qmax.config.QmaxConfig`, by dotted key, in the schema's order."""
+    """Every leaf of :class:`qmax.experiment.config.QmaxConfig`, by dotted key, in the schema's order."""
     from omegaconf import MISSING
 
-    from qmax.config import QmaxConfig
+    from qmax.experiment.config import QmaxConfig
 
     out: dict[str, SchemaKey] = {}
 
@@ -248,7 +248,7 @@ def config_reference() -> str:
         for s in opt.settings:
             if s.key not in schema and s.key not in containers and not s.key.startswith("hydra"):
                 log.warning(
-                    "%s sets %s, which the schema (qmax.config.QmaxConfig) does not have",
+                    "%s sets %s, which the schema (qmax.experiment.config.QmaxConfig) does not have",
                     opt.path,
                     s.key,
                 )

@@ -1,6 +1,6 @@
 """The project's enumerations and naming conventions, in one module that imports nothing heavy.
 
-The configuration schema (:mod:`qmax.config`) and the analysis (:mod:`qmax.analysis`) read their
+The configuration schema (:mod:`qmax.experiment.config`) and the analysis (:mod:`qmax.analysis`) read their
 choices here, so that neither loads torch, numba or gymnasium; the modules that implement a
 choice check at import (or in a test) that their own table has exactly these names.
 """
@@ -18,20 +18,20 @@ ENVS = ("cartpole", "acrobot", "mountaincar")  # environments with equations (qm
 NO_ENV = "none"  # env=none: a user's dataset without equations (qmax.envs.logged)
 ENV_NAMES = (*ENVS, NO_ENV)  # the `env` config group's options
 DYNAMICS = ("equations", "learned")  # rollout models
-ACTIVATIONS = ("relu", "tanh")  # the Q-network's hidden activation (qmax.networks)
+ACTIVATIONS = ("relu", "tanh")  # the Q-network's hidden activation (qmax.method.networks)
 ACTION_INPUT, PER_ACTION = "action_input", "per_action"
 HEADS = (ACTION_INPUT, PER_ACTION)  # network.head: [s, a] -> Q(s, a), or s -> Q(s, .)
 BACKENDS = ("torch", "numba")  # plain tensor ops, or compiled kernels where they apply
 RESUME = ("auto", "wait", "never")
 TARGET_ACTIONS = ("data", "all")  # targets for the logged action only, or for every action
-# targets.max: how max mode combines the iterations' rollout values (qmax.targets): the paper's
+# targets.max: how max mode combines the iterations' rollout values (qmax.method.targets): the paper's
 # point-wise max, the best policy's values, the max over a window, a decayed max
 MAX_RULES = ("pointwise", "best_policy", "window", "decayed")
 DATASETS = ("random_policy", "controller", "file", "minari")  # the dataset sources
 # the data regimes: `dataset` options that name a source's settings per env (random is
-# random_policy itself; the others conf/dataset/regime/<env>_<regime>.yaml, qmax.behaviour)
+# random_policy itself; the others conf/dataset/regime/<env>_<regime>.yaml, qmax.data.behaviour)
 DATA_REGIMES = ("random", "medium", "expert", "mixed")
-# dynamics=learned (qmax.learned)
+# dynamics=learned (qmax.models.learned)
 MODEL_ACTIVATIONS = ("relu", "tanh", "silu")
 MODEL_REWARDS = ("known", "learned")
 MODEL_TERMINATIONS = ("known", "learned")
@@ -46,7 +46,7 @@ PROBE = "probe/probe_iter_{:03d}.npz"  # Figure 1's targets of iteration i
 PROBE_GRID = "probe/grid.npz"  # the probed values, variable and actions
 RESUME_ARTIFACT = "resume/state.pt"  # what continuing an interrupted run needs
 # a peer's run (another library's algorithm on a run's transitions, scored by our evaluator:
-# qmax.peers): this tag names the library; its `mode` tag is e.g. d3rlpy-dqn
+# qmax.interop.peers): this tag names the library; its `mode` tag is e.g. d3rlpy-dqn
 PEER_TAG = "qmax.peer"
 
 

@@ -7,8 +7,8 @@
 #
 # STORE (default: this checkout) is where mlflow.db, data/ and multirun/ live, and PY the Python
 # (default: .venv/bin/python), so that a frozen copy of the code can run the sweeps while the
-# worktree is edited (the runs' identity includes the numerics' code version:
-# `python -c "import qmax.runner as r; print(r.code_version())"`), e.g. from the worktree:
+# worktree is edited (the runs' identity includes the hashed rooms' code version:
+# `python -c "from qmax.experiment import identity; print(identity.code_version())"`), e.g. from the worktree:
 #   mkdir ../qmax-study && git archive HEAD | tar -x -C ../qmax-study
 #   STORE=$PWD PY="env PYTHONPATH=$(realpath ../qmax-study)/src $PWD/.venv/bin/python" \
 #     nice -n 19 ../qmax-study/docs/results/offline/study.sh headline

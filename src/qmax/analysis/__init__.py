@@ -10,7 +10,7 @@ artifacts ``probe/grid.npz`` and ``probe/probe_iter_NNN.npz``). The layers, one 
   :func:`load_probe`; :func:`load_runs` does the first three in one call;
 * pure statistics on that table (:mod:`~qmax.analysis.stats`, no MLflow): :func:`correlations`,
   :func:`select_policies`, :func:`selection_summary`, :func:`convergence`; the peers (other
-  libraries on the same data, :mod:`qmax.peers`: :func:`peer_runs`, :func:`peer_table`) beside
+  libraries on the same data, :mod:`qmax.interop.peers`: :func:`peer_runs`, :func:`peer_table`) beside
   the runs: :func:`peer_selection`, :func:`comparison`;
 * one function per figure (:mod:`~qmax.analysis.figures`): :func:`figure_probe` (Figure 1),
   :func:`figure_targets_success` (Figure 2); both return a ``matplotlib.figure.Figure`` drawn on

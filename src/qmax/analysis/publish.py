@@ -56,7 +56,7 @@ def log_report(selection: Selection, report: Report, run_name: str | None = None
     """
     from mlflow.tracking import MlflowClient
 
-    from qmax.tracking import FINISHED, RunLog, connect
+    from qmax.experiment.tracking import FINISHED, RunLog, connect
 
     client = MlflowClient(tracking_uri=selection.uri)
     target = analysis_experiment(selection.experiment)

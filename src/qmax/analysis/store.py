@@ -31,8 +31,8 @@ from qmax.analysis.stats import (
     probe_iterations,
 )
 from qmax.choices import PEER_TAG, PROJECT_ROOT
-from qmax.config import NON_IDENTITY_KEYS
-from qmax.tracking import also_sweep_tag
+from qmax.experiment.config import NON_IDENTITY_KEYS
+from qmax.experiment.tracking import also_sweep_tag
 
 ANALYSIS_TAG = "qmax.analysis"  # tag of the analysis runs: never part of a sweep's data
 # Metrics every analysed run must have: the figures and tables are built from these (a run
@@ -54,7 +54,7 @@ PROBE_FALLBACK_ACTION_NAMES = ("push left", "push right")
 def default_uri(project_root: Path = PROJECT_ROOT) -> str:
     """``$MLFLOW_TRACKING_URI`` if set, else the project's embedded SQLite store (the same
     resolution as the training runs')."""
-    from qmax.tracking import resolve_uri
+    from qmax.experiment.tracking import resolve_uri
 
     return resolve_uri(None, project_root)
 
@@ -68,7 +68,7 @@ def open_store(uri: str):
     """
     from mlflow.tracking import MlflowClient
 
-    from qmax.tracking import fail_fast_http
+    from qmax.experiment.tracking import fail_fast_http
 
     if uri.startswith("sqlite:"):
         from sqlalchemy.engine import make_url
@@ -130,7 +130,7 @@ def is_analysis(run) -> bool:
 
 
 def is_peer(run) -> bool:
-    """Whether ``run`` is a peer's (another library's algorithm, :mod:`qmax.peers`): never part
+    """Whether ``run`` is a peer's (another library's algorithm, :mod:`qmax.interop.peers`): never part
     of a sweep's data; :func:`peer_runs` lists them beside it."""
     return bool(run.data.tags.get(PEER_TAG))
 

@@ -16,7 +16,7 @@ import pandas as pd
 
 from qmax.analysis.store import _all_runs, _quote, is_analysis
 from qmax.choices import PROJECT_ROOT
-from qmax.tracking import also_sweep_tag, resolve_uri, ui_url
+from qmax.experiment.tracking import also_sweep_tag, resolve_uri, ui_url
 
 
 def sweep_runs(client, sweep: str) -> list:

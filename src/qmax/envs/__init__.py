@@ -7,7 +7,7 @@ Adding one: a module beside these that builds an ``Env`` named ``ENV``, a line h
 from __future__ import annotations
 
 from qmax.envs import acrobot, cartpole, logged, mountaincar
-from qmax.envs.base import Env, EquationsModel, Probe, Transition
+from qmax.envs.base import Env, Probe
 from qmax.envs.logged import NoEquationsError, from_data
 
 ENVS: dict[str, Env] = {m.ENV.name: m.ENV for m in (cartpole, acrobot, mountaincar)}
@@ -27,6 +27,5 @@ def get(name: str) -> Env:
 
 
 __all__ = [
-    "ENVS", "NAMES", "NONE", "Env", "EquationsModel", "NoEquationsError", "Probe", "Transition",
-    "from_data", "get",
+    "ENVS", "NAMES", "NONE", "Env", "NoEquationsError", "Probe", "from_data", "get",
 ]  # fmt: skip

@@ -5,7 +5,7 @@ All torch functions are pure and batched over leading dimensions; states are flo
 ``env.unwrapped.state``, not its 6-d ``cos/sin`` observation); ``theta1`` is the angle of the
 first link from hanging straight down, ``theta2`` the angle of the second link relative to the
 first. Actions are integer tensors ``(...)``: 0, 1, 2 apply the torque -1, 0, +1 to the joint
-between the links. The ``*_nb`` functions are the compiled twins used by :mod:`qmax.kernels`
+between the links. The ``*_nb`` functions are the compiled twins used by :mod:`qmax.compiled.kernels`
 (the same expressions, one state at a time).
 
 The dynamics are Gymnasium's default ``book_or_nips = "book"`` equations (Sutton & Barto), one

@@ -24,15 +24,6 @@ SUCCESS = (
 
 
 @dataclass(frozen=True)
-class Transition:
-    """What a transition model returns for a batch of ``(s_t, a_t)``."""
-
-    s_tp1: torch.Tensor  # (N, d) float64
-    r_t: torch.Tensor  # (N,) float64, reward of the transition
-    terminal_t: torch.Tensor  # (N,) bool, s_tp1 is terminal
-
-
-@dataclass(frozen=True)
 class Probe:
     """Figure 1's probe: state variable ``variable`` swept over ``[low, high]``, the others at
     ``fixed`` (a full state vector whose entry ``variable`` is ignored)."""
@@ -86,7 +77,7 @@ class Env:
     # rollout whose value can no longer exceed the running max (the same numbers, fewer steps)
     reward_max: float | None = None
     # Gymnasium observation -> internal state, for an exported controller: the name of a
-    # conversion in qmax.controller (``identity``: the observation is the state, as float32)
+    # conversion in qmax.interop.export (``identity``: the observation is the state, as float32)
     observation: str = "identity"
     # False for the environment of a user's dataset (env=none): no step, reward, terminal,
     # reset distribution or Gymnasium twin; only the dimensions, names and probe are real
@@ -99,6 +90,18 @@ class Env:
     @property
     def n_actions(self) -> int:
         return len(self.action_names)
+
+    def probe_grid(self, points: int) -> dict[str, np.ndarray]:
+        """What a run logs of Figure 1's probe (``probe/grid.npz``): the ``points`` swept values,
+        the variable, its axis label, the actions and their names."""
+        values = self.probe.states(points)[:, self.probe.variable]
+        return {
+            "values": values.numpy(),
+            "variable": np.array(self.state_names[self.probe.variable]),
+            "label": np.array(self.probe.label),
+            "actions": np.arange(self.n_actions),
+            "action_names": np.array(self.action_names),
+        }
 
     def __post_init__(self):
         if self.success not in SUCCESS:
@@ -113,60 +116,3 @@ def state_of(env) -> np.ndarray:
 def set_state_of(env, s: np.ndarray) -> None:
     """Write ``s`` (d,) into a classic-control Gymnasium env's ``state``, as float64."""
     env.state = np.array(s, dtype=np.float64)
-
-
-class EquationsModel:
-    """An environment's true equations as the rollout model ``M`` with reward ``R``.
-
-    A rollout model (:class:`qmax.rollout.RolloutModel`) is a one-step callable
-    ``model(s_t, a_t) -> Transition`` that declares what it supports; rollouts and the evaluator
-    only see that interface, so a learned model can stand in for this one. The equations have
-    compiled kernels (``kernels``), are their own point prediction (``mean``) and draw nothing.
-    """
-
-    name = "equations"
-    kernels = True  # the compiled rollout kernels step these equations (compiled_rollouts)
-    episode_kernels = True  # and the compiled episode kernels (the evaluator, model_survival)
-    generator = None  # no random stream of its own
-
-    def __init__(self, env: Env):
-        self.env = env
-
-    @property
-    def mean(self) -> EquationsModel:
-        """The point prediction: the equations themselves."""
-        return self
-
-    def rollout_values(self, policy, s_0: torch.Tensor, horizon: int, gamma: float) -> torch.Tensor:
-        """``V_MB^pi(s_0)`` on the equations (:func:`qmax.rollout.rollout_values`)."""
-        from qmax.rollout import rollout_values  # rollout imports this module's Transition
-
-        return rollout_values(self, policy, s_0, horizon, gamma)
-
-    def compiled_rollouts(self, net, s_0: torch.Tensor, horizon: int, gamma: float, floor=None):
-        """``V_MB^{greedy(net)}(s_0)`` in the compiled kernels (:func:`qmax.kernels.rollout_values`;
-        ``floor``: see :func:`qmax.backends.rollout_values`)."""
-        from qmax import kernels  # kernels imports qmax.envs
-
-        return kernels.rollout_values(self.env, net, s_0, horizon, gamma, floor=floor)
-
-    def compiled_episodes(self, net, starts: torch.Tensor, steps: int):
-        """Episode lengths and termination flags of ``greedy(net)`` from ``starts`` in the
-        compiled kernels (:func:`qmax.kernels.episode_lengths`)."""
-        from qmax import kernels  # kernels imports qmax.envs
-
-        return kernels.episode_lengths(self.env, net, starts, steps)
-
-    def quality_metrics(self, data) -> dict[str, float]:
-        """Once-per-run metrics of the model (a learned one's errors): none for the equations."""
-        return {}
-
-    def iteration_metrics(self, net, data, policy_value, horizon, gamma, backend) -> dict:
-        """Per-iteration checks of the model against the truth: none (it is the truth)."""
-        return {}
-
-    def __call__(self, s_t: torch.Tensor, a_t: torch.Tensor) -> Transition:
-        s_tp1 = self.env.step(s_t, a_t)
-        return Transition(
-            s_tp1=s_tp1, r_t=self.env.reward(s_t, a_t, s_tp1), terminal_t=self.env.terminal(s_tp1)
-        )

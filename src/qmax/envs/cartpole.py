@@ -4,7 +4,7 @@ All torch functions are pure and batched over leading dimensions; states are flo
 ``(..., 4)`` ordered ``(x, x_dot, theta, theta_dot)``; actions are integer tensors ``(...)`` with
 0 = push left, 1 = push right. The physical constants live here once (they are the environment's
 definition, not experiment settings). The ``*_nb`` functions are the compiled twins used by
-:mod:`qmax.kernels` (the same expressions, one state at a time).
+:mod:`qmax.compiled.kernels` (the same expressions, one state at a time).
 """
 
 from __future__ import annotations

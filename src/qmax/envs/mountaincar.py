@@ -3,7 +3,7 @@
 All torch functions are pure and batched over leading dimensions; states are float64 tensors
 ``(..., 2)`` ordered ``(position, velocity)``; actions are integer tensors ``(...)``: 0 = push
 left, 1 = no push, 2 = push right. The ``*_nb`` functions are the compiled twins used by
-:mod:`qmax.kernels` (the same expressions, one state at a time).
+:mod:`qmax.compiled.kernels` (the same expressions, one state at a time).
 
 Precision: Gymnasium computes in float64. Its reset state is ``np.array([uniform(-0.6, -0.4),
 0])``, a float64 array; ``step`` unpacks it into NumPy float64 scalars, adds

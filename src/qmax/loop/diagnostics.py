@@ -11,10 +11,10 @@ from dataclasses import dataclass
 
 import torch
 
-from qmax.distill import DistillResult
-from qmax.evaluate import EvalResult
-from qmax.fit import FitResult
-from qmax.networks import action_gap, greedy_actions
+from qmax.method.distill import DistillResult
+from qmax.method.evaluate import EvalResult
+from qmax.method.fit import FitResult
+from qmax.method.networks import action_gap, greedy_actions
 
 
 @dataclass(frozen=True)

@@ -10,13 +10,13 @@ import time
 
 import torch
 
-from qmax import distill, targets
-from qmax.fit import FitResult, fit
 from qmax.loop.modes import Bootstrap
 from qmax.loop.rows import FitRows
 from qmax.loop.settings import Settings
 from qmax.loop.state import LoopState
-from qmax.networks import QNetwork, average
+from qmax.method import distill, targets
+from qmax.method.fit import FitResult, fit
+from qmax.method.networks import QNetwork, average
 
 
 class Learner:

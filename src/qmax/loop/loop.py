@@ -25,7 +25,6 @@ from dataclasses import dataclass
 
 import torch
 
-from qmax import backends, distill, targets
 from qmax.choices import probe_iterations
 from qmax.data import Transitions, episode_starts
 from qmax.envs import Env
@@ -34,7 +33,8 @@ from qmax.loop.learner import Learner
 from qmax.loop.rows import fit_rows, probe_transitions
 from qmax.loop.settings import Settings
 from qmax.loop.state import LoopState
-from qmax.rollout import RolloutModel
+from qmax.method import backends, distill, targets
+from qmax.method.rollout import RolloutModel
 
 log = logging.getLogger("qmax.loop")
 

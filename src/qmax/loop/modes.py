@@ -6,7 +6,7 @@ in every mode:
 * ``baseline`` (Eq. 5): ``y_i = r_t + gamma v_i``
 * ``max`` (Eq. 6): ``m_i = max(m_{i-1}, v_i)`` point-wise, ``y_i = r_t + gamma m_i``
 * ``fqi`` (Eq. 2): ``y_i = r_t + gamma max_a Q^-(s_tp1, a)`` with the remedies of the ``fqi``
-  node (clipped double Q, clipping, a target network, a running max; :mod:`qmax.targets`)
+  node (clipped double Q, clipping, a target network, a running max; :mod:`qmax.method.targets`)
 
 An entry says how the mode turns rollout values into targets and what it needs:
 
@@ -36,11 +36,11 @@ from dataclasses import dataclass
 
 import torch
 
-from qmax import targets
 from qmax.choices import MAX_RULES
 from qmax.data import Transitions
 from qmax.loop.settings import MaxRuleSettings
-from qmax.networks import QNetwork
+from qmax.method import targets
+from qmax.method.networks import QNetwork
 
 Tensor = torch.Tensor
 
@@ -80,7 +80,7 @@ def rule_targets(
     rule: MaxRuleSettings,
     improved: bool,
 ) -> tuple[Tensor, Tensor]:
-    """Max mode under the rule ``targets.max`` (:mod:`qmax.targets`): ``y_i = r_t + gamma m_i``
+    """Max mode under the rule ``targets.max`` (:mod:`qmax.method.targets`): ``y_i = r_t + gamma m_i``
     with ``m_i`` the rule's combination of the rollout values. The running state: ``m_i``
     (decayed), the best policy's values (best_policy: ``improved`` says whether ``pi_i`` is that
     policy now), or the last values kept, (k, N) oldest first (window)."""

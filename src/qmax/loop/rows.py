@@ -8,9 +8,9 @@ from dataclasses import dataclass
 import torch
 
 from qmax.data import Transitions
-from qmax.fit import split_indices
-from qmax.networks import Normalizer, inputs
-from qmax.rollout import Model
+from qmax.method.fit import split_indices
+from qmax.method.networks import Normalizer, inputs
+from qmax.method.rollout import Model
 
 
 @dataclass(frozen=True)

@@ -8,7 +8,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
-    from qmax.config import QmaxConfig
+    from qmax.experiment.config import QmaxConfig
 
 
 @dataclass(frozen=True)
@@ -16,7 +16,7 @@ class NetworkSettings:
     hidden: tuple[int, ...]  # hidden layer sizes of Q
     activation: str  # relu | tanh
     head: str  # action_input | per_action
-    normalize: bool  # standardised inputs and targets (qmax.networks.Normalizer)
+    normalize: bool  # standardised inputs and targets (qmax.method.networks.Normalizer)
     average: int  # pi_i is greedy on the mean of the last `average` fitted networks
 
 
@@ -58,7 +58,7 @@ class EvalSettings:
 
 @dataclass(frozen=True)
 class MaxRuleSettings:
-    """How max mode combines the iterations' rollout values (``targets.max``, :mod:`qmax.targets`)."""
+    """How max mode combines the iterations' rollout values (``targets.max``, :mod:`qmax.method.targets`)."""
 
     name: str  # a name of qmax.choices.MAX_RULES
     window: int  # window: the iterations looked back over
@@ -80,7 +80,7 @@ class Settings:
     mode: str  # a name of qmax.loop.modes.MODES
     seed: int  # the run's split, initialisation and mini-batch order
     iterations: int
-    backend: str  # numba | torch (qmax.backends)
+    backend: str  # numba | torch (qmax.method.backends)
     horizon: int  # rollout horizon K
     gamma: float
     all_actions: bool  # targets.actions=all: a target for every action of every dataset state

@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 
 import torch
 
-from qmax.fit import FitResult
+from qmax.method.fit import FitResult
 
 
 @dataclass
@@ -30,7 +30,9 @@ class LoopState:
     history: list[torch.Tensor] | None = None  # network.average > 1: the last fitted networks
     model_generator_state: torch.Tensor | None = None  # a learned model's member draws
     policy_flat: torch.Tensor | None = None  # policy.distill: the classifier C_{next_iteration}
-    distill: dict | None = None  # policy.distill: its fit (qmax.distill.DistillResult's fields)
+    distill: dict | None = (
+        None  # policy.distill: its fit (qmax.method.distill.DistillResult's fields)
+    )
     distill_seconds: float = 0.0  # ... and its wall seconds
     best_value: float | None = None  # the highest policy_value so far (targets.max=best_policy)
 
