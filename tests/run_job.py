@@ -19,7 +19,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from conftest import compose_config  # noqa: E402
-from qmax.experiment import runner, tracking  # noqa: E402
+from qmax.experiment import runner, signals, tracking  # noqa: E402
 
 
 def meet_after_the_first_look(barrier: str, job_num: str, n: int, timeout: float = 300) -> None:
@@ -87,7 +87,7 @@ def main(argv: list[str]) -> int:
         return 2
     except KeyboardInterrupt as err:  # the runner's SIGTERM (ended the run KILLED first)
         print(f"terminated in {where(err)}", flush=True)
-        return 130
+        signals.exit_now(130)  # as src/main.py
     print(f"run {run_id}", flush=True)
     return 0
 

@@ -44,6 +44,7 @@ JOB = ROOT / "tests" / "run_job.py"
 RUNS = 36
 PARALLEL = 3
 HELD = "MLflow run "  # the runner's line once the run is claimed (and SIGTERM handled)
+EXIT_S = 2.0  # the most seconds from a SIGTERM to the exit of a run it ends KILLED
 ITERATIONS = 8  # longer than the smoke run's 3: signals land in every phase of the loop
 LONGER = [*SMOKE, f"iterations={ITERATIONS}"]
 
@@ -84,15 +85,18 @@ def terminate_at_random(i: int, folder: Path, after: int | None, delay: float) -
             break
     try:
         rest, _ = proc.communicate(timeout=300)
+        exit_s = None if sent is None else time.monotonic() - sent
     except subprocess.TimeoutExpired:  # hung: faulthandler prints every thread's stack on SIGABRT
         proc.send_signal(signal.SIGABRT)
         rest, _ = proc.communicate(timeout=60)
+        exit_s = None
     out = "".join(seen) + rest
     where = [
         t.split("terminated in ", 1)[1].strip() for t in out.splitlines() if "terminated in " in t
     ]
     return {"seed": i, "rc": proc.returncode, "out": out, "delay": delay, "after": after,
-            "where": where[0] if where else None, "sent": sent is not None}  # fmt: skip
+            "where": where[0] if where else None, "sent": sent is not None,
+            "exit_s": exit_s}  # fmt: skip
 
 
 def test_sigterm_at_random_moments_ends_killed_and_resumes_exactly(tmp_path):
@@ -128,6 +132,8 @@ def test_sigterm_at_random_moments_ends_killed_and_resumes_exactly(tmp_path):
     for r in killed:
         run = runs[r["seed"]]
         assert "ends KILLED" in r["out"] and "Traceback" not in r["out"], r["out"][-3000:]
+        # from the signal to the process's exit (a kernel stops within a step; no teardown)
+        assert r["exit_s"] is not None and r["exit_s"] < EXIT_S, (r["seed"], r["exit_s"])
         assert run.info.status == "KILLED", (r["seed"], run.info.status)
         lease = run.data.tags[tracking.LEASE_TAG]
         assert '"released": true' in lease, lease
@@ -161,7 +167,8 @@ def test_sigterm_at_random_moments_ends_killed_and_resumes_exactly(tmp_path):
     print(
         f"\n{RUNS} runs, SIGTERM {sum(r['sent'] for r in results)}x: {len(killed)} ended KILLED "
         f"(logged iterations before: {collections.Counter(logged.values())}), "
-        f"{len(done)} had finished; no crash; {kill_wall:.0f} s.\n"
+        f"{len(done)} had finished; no crash; {kill_wall:.0f} s; signal to exit at most "
+        f"{max(r['exit_s'] for r in killed):.2f} s.\n"
         f"relaunch: all {RUNS} FINISHED, {steps} metric points checked against the reference, "
         f"{resume_wall:.0f} s.\nwhere the signals landed: {dict(where.most_common())}"
     )

@@ -9,16 +9,20 @@ definition; these kernels compute the same things without per-op overhead:
   (:attr:`qmax.envs.Env.jit_step`, ``jit_reward``, ``jit_terminal``) under the greedy policy of
   ``Q`` (:func:`greedy_lines`), a few rows at a time, each row stopping at its own termination:
 
-  - ``rollout(flat, shift, scale, s_0, horizon, gamma)``: Eq. 4,
+  - ``rollout(flat, shift, scale, s_0, horizon, gamma, stop)``: Eq. 4,
     ``V_MB^pi(s) = sum_{k=0}^{K-1} gamma^k R(s_k, pi(s_k), s_{k+1})``, termination absorbing
     (the reward into a terminal state counts, nothing after it);
-  - ``rollout_above(flat, shift, scale, s_0, horizon, gamma, floor, reward_max)``: the same
+  - ``rollout_above(flat, shift, scale, s_0, horizon, gamma, floor, reward_max, stop)``: the same
     and a flag per row: a row stops (flagged, its value left at 0) once its value cannot
     exceed ``floor[row]`` (finite) even if every later reward were ``reward_max`` (>= 0; max
     mode's running max: ``max(m, V) = m`` then);
-  - ``episodes(flat, shift, scale, s_0, steps)``: the evaluator's episode lengths (steps until
-    termination, capped at ``steps``) and whether each episode terminated;
+  - ``episodes(flat, shift, scale, s_0, steps, stop)``: the evaluator's episode lengths (steps
+    until termination, capped at ``steps``) and whether each episode terminated;
   - ``actions(flat, shift, scale, s)``: the greedy actions.
+
+  ``stop`` (one uint8) is :mod:`qmax.compiled.interrupt`'s flag: the kernels run on a worker
+  thread, and a signal that reaches the waiting main thread sets it; the kernel reads it once
+  per step of its lanes and returns (its results then unused).
 
 They apply to a :class:`~qmax.method.networks.QNetwork` with exactly one hidden layer (the paper's
 5-64-1, either head) and to an :class:`~qmax.models.EquationsModel`; :mod:`qmax.method.backends` says when.
@@ -56,6 +60,7 @@ from numba import njit, types
 from numba.extending import intrinsic
 
 from qmax import choices
+from qmax.compiled import interrupt
 from qmax.envs import Env
 from qmax.method import activations
 from qmax.method.networks import QNetwork
@@ -808,7 +813,7 @@ def env_kernels_source(
         """``fresh``: what a lane resets when it takes a row (besides its state, row, count)."""
         lines = [
             _JIT,
-            f"def {name}(flat, shift, scale, s_0, {args}):",
+            f"def {name}(flat, shift, scale, s_0, {args}, stop):",
             "    n = s_0.shape[0]",
             *_indent(result, 4),
             f"    if n == 0 or {empty}:",
@@ -821,7 +826,8 @@ def env_kernels_source(
             reset = [v.format(l=lane) for v in fresh]
             lines += _indent([*(f"s{lane}_{k} = 0.0" for k in range(d)), f"t{lane} = 0", *reset], 4)
             lines += _indent(take(lane, reset), 4)
-        lines += ["    while live > 0:"]
+        # interrupt.run's flag, read once per step of the lanes: a signal ends the call at once
+        lines += ["    while live > 0:", "        if stop[0] != 0:", "            break"]
         if prepared:  # idle lanes too: their (stale) state costs a call, not a branch
             lines += [f"        p{lane} = prepare({state(lane)})" for lane in range(lanes)]
         lines += _indent(greedy, 8)
@@ -957,6 +963,13 @@ def _kernels(env: Env, net: QNetwork) -> tuple[EnvKernels, tuple]:
     return kernels, (net.flat.numpy(), *_input_map(net))
 
 
+def _interruptible(kernel, *args):
+    """``kernel(*args, stop)`` through :func:`qmax.compiled.interrupt.run`: a signal ends it
+    within a step of its lanes."""
+    (result,) = interrupt.run([lambda stop: kernel(*args, stop)])
+    return result
+
+
 FLOOR_CAP = 1e300  # |floor| beyond this is clipped to it (the kernel's arithmetic stays finite)
 
 
@@ -976,7 +989,7 @@ def rollout_values(
     ker, args = _kernels(env, net)
     s = np.ascontiguousarray(s_0.numpy())
     if floor is None or env.reward_max is None:
-        return torch.from_numpy(ker.rollout(*args, s, horizon, gamma))
+        return torch.from_numpy(_interruptible(ker.rollout, *args, s, horizon, gamma))
     # the kernel is fast-math, which assumes finite numbers: no floor (-inf, nan) is -FLOOR_CAP
     low = np.nan_to_num(floor.numpy().astype(np.float64), nan=-FLOOR_CAP).clip(
         -FLOOR_CAP, FLOOR_CAP
@@ -984,7 +997,7 @@ def rollout_values(
     # the rest of a row's value is at most reward_max (tail[t]) where the rewards are positive;
     # where they are not, termination may end the sum at once: at most 0
     best = max(env.reward_max, 0.0)
-    out, stopped = ker.rollout_above(*args, s, horizon, gamma, low, best)
+    out, stopped = _interruptible(ker.rollout_above, *args, s, horizon, gamma, low, best)
     out[stopped] = -np.inf
     return torch.from_numpy(out)
 
@@ -996,7 +1009,7 @@ def episode_lengths(
     ``env``'s equations: (E,) int64, (E,) bool."""
     ker, args = _kernels(env, net)
     s = np.ascontiguousarray(start_states.numpy())
-    lengths, terminated = ker.episodes(*args, s, steps)
+    lengths, terminated = _interruptible(ker.episodes, *args, s, steps)
     return torch.from_numpy(lengths), torch.from_numpy(terminated)
 
 

@@ -15,7 +15,7 @@ rollout is the torch path's loop (:func:`qmax.method.rollout.rollout_values_of`,
 the compiled :func:`step` (the greedy action and the drawn member's step of every row).
 
 ``rollout(flat, shift, scale, w0, b0, .., x_mean, x_std, y_mean, y_std, [tw0, tb0, ..,
-t_mean, t_std,] s_0, horizon, gamma, sel, penalty, r_lo, r_hi, floor, bound, use_floor)``
+t_mean, t_std,] s_0, horizon, gamma, sel, penalty, r_lo, r_hi, floor, bound, use_floor, stop)``
 computes Eq. 4 as :class:`qmax.models.learned.StepModel` steps:
 
     ``a_k = argmax_a Q(s_k, a)`` (:func:`qmax.compiled.kernels.greedy_lines`, ties to the lowest action),
@@ -37,11 +37,11 @@ kernel on one member's slice (:meth:`qmax.models.learned.Ensemble.member`); with
 every member's output) on all members with ``sel`` the member. A module with ``spread`` keeps
 every member's output for ``sel`` and ``u``; without, only their sum.
 
-``step(flat, shift, scale, w0, b0, .., [tw0, .., t_std,] s_0, draws, penalty, r_lo, r_hi)``
+``step(flat, shift, scale, w0, b0, .., [tw0, .., t_std,] s_0, draws, penalty, r_lo, r_hi, stop)``
 (in a module with ``spread`` only) takes one such step of every row on its member ``draws[row]``
 and returns the next states, the rewards and the terminations.
 
-``episodes(flat, shift, scale, w0, b0, .., [tw0, .., t_std,] s_0, steps)`` takes the same steps
+``episodes(flat, shift, scale, w0, b0, .., [tw0, .., t_std,] s_0, steps, stop)`` takes the same steps
 of the ensemble mean (the same lines; no reward) from each start state for up to ``steps``
 steps and returns ``lengths`` (int64: the step ``t`` at which ``s_t`` is terminal, the terminal
 step included; ``steps`` if none) and ``terminated`` (bool), as
@@ -63,13 +63,15 @@ call, so the numbers are the same on any thread count. A row's value may move to
 the rows that share its block (BLAS blocks a short matrix differently), as torch's batched
 products do.
 
+``stop`` is :mod:`qmax.compiled.interrupt`'s flag, read once per step of a block: a signal to
+the waiting main thread ends the call within one step.
+
 SiLU is ``z / (1 + exp(-z))`` in float32 (torch's formula) with a vectorisable ``exp``
 (:func:`exp32`; ``math.exp`` is a scalar libm call here: no SVML), about 1 ulp from torch's.
 """
 
 from __future__ import annotations
 
-import concurrent.futures
 import contextlib
 import functools
 import importlib.util
@@ -80,7 +82,7 @@ import torch
 from numba import njit, types
 from numba.extending import intrinsic
 
-from qmax.compiled import kernels
+from qmax.compiled import interrupt, kernels
 from qmax.envs import Env
 from qmax.method.networks import QNetwork
 
@@ -263,7 +265,7 @@ def learned_source(
         return [
             kernels._JIT,
             f"def {name}(flat, shift, scale, {params}, x_mean, x_std, y_mean, y_std, {t_params}"
-            f"s_0, {args}):",
+            f"s_0, {args}, stop):",
             "    n = s_0.shape[0]",
             *kernels._indent(result, 4),
             f"    if n == 0 or {empty}:",
@@ -303,6 +305,8 @@ def learned_source(
         ),
         "        g = 1.0",
         "        for k in range(horizon):",
+        "            if stop[0] != 0:  # interrupt.run's flag, once per step of the block",
+        "                return out, stopped",
         *_step_lines(d, spec, lanes, greedy, value=True),
         "            kept = 0",
         "            for i in range(m):",
@@ -336,6 +340,8 @@ def learned_source(
     episodes = [
         *head("episodes", "steps", result, "lengths, terminated", "steps <= 0"),
         "        for t in range(1, steps + 1):",
+        "            if stop[0] != 0:",
+        "                return lengths, terminated",
         *_step_lines(d, spec, lanes, greedy, value=False),
         "            kept = 0",
         "            for i in range(m):",
@@ -568,19 +574,24 @@ def _call(kernel: str, model: KernelModel, spread: bool, env: Env, net: QNetwork
     """Kernel ``kernel`` of ``for_env`` for ``net`` and ``model`` on the states ``s_0`` (N, d);
     ``args(rows)`` gives its trailing arguments for a range of rows. With torch's ``threads`` > 1
     the rows go in that many ranges of whole blocks to as many threads (the kernels release the
-    GIL), each product on one BLAS thread: the same numbers on any thread count."""
+    GIL), each product on one BLAS thread: the same numbers on any thread count. Every range
+    runs on a worker thread of :func:`qmax.compiled.interrupt.run` (a signal stops them all)."""
     _, _, q_act, q_n_h, q_head = kernels._shape(net)
     module = for_env(env, q_act, q_n_h, q_head, net.normalizer is None, model.spec(spread))
     fn = getattr(module, kernel)
     s = np.ascontiguousarray(s_0.numpy(), dtype=np.float64)
     lead = (net.flat.numpy(), *kernels._input_map(net), *model.arrays())
     parts = _parts(s.shape[0], torch.get_num_threads())
+    calls = [functools.partial(_part, fn, lead, s[rows], args(rows)) for rows in parts]
     with _blas_threads():
-        if len(parts) == 1:
-            return fn(*lead, s, *args(parts[0]))
-        with concurrent.futures.ThreadPoolExecutor(len(parts)) as pool:
-            done = list(pool.map(lambda rows: fn(*lead, s[rows], *args(rows)), parts))
+        done = interrupt.run(calls)
+    if len(done) == 1:
+        return done[0]
     return tuple(np.concatenate(piece) for piece in zip(*done, strict=True))
+
+
+def _part(fn, lead: tuple, s: np.ndarray, tail: tuple, stop: np.ndarray):
+    return fn(*lead, s, *tail, stop)
 
 
 NO_CLIP = 1e300  # r_lo, r_hi without a reward range (fast-math: the kernel's numbers stay finite)

@@ -146,10 +146,13 @@ def _end_failed(run_log: tracking.RunLog, job: JobInfo, err: BaseException) -> N
     it from its last iteration."""
     interrupted = isinstance(err, KeyboardInterrupt | SystemExit)
     status = tracking.KILLED if interrupted else tracking.FAILED
+    resume = f"; resume it with: {job.command}" if interrupted and job.command else ""
     log.error(
-        "%s: MLflow run %s ends %s: %s: %s",
-        job.name, run_log.run_id, status, type(err).__name__, err,
+        "%s: MLflow run %s ends %s: %s: %s%s",
+        job.name, run_log.run_id, status, type(err).__name__, err, resume,
     )  # fmt: skip
+    if interrupted:  # the entry point says nothing more (the line above is the run's last)
+        err.qmax_ended = run_log.run_id
     try:
         run_log.set_tags({"error": f"{type(err).__name__}: {err}"[:4000]})
         _attach_log(run_log, job)

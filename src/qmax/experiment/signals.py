@@ -4,7 +4,9 @@ Ctrl-C, so that the run ends KILLED and the next launch continues it."""
 from __future__ import annotations
 
 import logging
+import os
 import signal
+import sys
 import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -58,3 +60,14 @@ def interruption(err: BaseException) -> BaseException | None:
         seen.add(id(current))
         current = current.__cause__ or current.__context__
     return None
+
+
+def exit_now(status: int) -> None:
+    """Exit the process at once with ``status``, the logs flushed: for a run that an interruption
+    has already ended in the store (KILLED, its lease released). The interpreter's own teardown
+    of torch, numba and MLflow takes a second or more, which a scheduler's window between
+    SIGTERM and SIGKILL may not have."""
+    logging.shutdown()
+    for stream in (sys.stdout, sys.stderr):
+        stream.flush()
+    os._exit(status)

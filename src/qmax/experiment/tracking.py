@@ -600,6 +600,7 @@ class JobInfo:
     job_num: int = 0
     hydra_dir: Path | None = None  # the job's .hydra folder, logged as an artifact
     log_file: Path | None = None  # the job's log file, logged as the artifact logs/ at the end
+    command: str = ""  # the command that runs this job alone (said when it is interrupted)
 
 
 @dataclass(frozen=True)
