@@ -274,3 +274,34 @@ def test_every_logged_metric_is_in_the_glossary(small_data, overrides):
     for r in run(small_data, *overrides, "iterations=2"):
         unknown = [name for name in r.metrics if not glossary.known(name)]
         assert not unknown, unknown
+
+
+def test_the_diagnostics_schedules_thin_the_probe_and_model_survival_and_change_nothing_else(
+    small_data,
+):
+    """eval.probe_every / survival_every / survival_starts: the probe and model_survival at
+    iterations 0, k, 2k, .. and the last only, model_survival from the first starts (their count
+    logged); every other number, the fit and the data's running max, as without them."""
+    n, base = 6, ("mode=max", "iterations=6", "eval.survival=true")
+    full = run(small_data, *base)
+    thin = run(small_data, *base, "eval.probe_every=4", "eval.survival_every=2",
+               "eval.survival_starts=3")  # fmt: skip
+    assert loop.loop.scheduled(n, 4) == {0, 4, 5} and loop.loop.scheduled(n, 2) == {0, 2, 4, 5}
+    assert loop.loop.scheduled(n, 0) == set() and loop.loop.scheduled(n, 1) == set(range(n))
+    assert [r.probe_targets is not None for r in thin] == [i in (0, 4, 5) for i in range(n)]
+    assert ["model_survival" in r.metrics for r in thin] == [i in (0, 2, 4, 5) for i in range(n)]
+    assert all(r.metrics.get("model_survival_starts", 3.0) == 3.0 for r in thin)
+    assert (
+        "model_survival_starts" in thin[0].metrics
+        and "model_survival_starts" not in full[0].metrics
+    )
+    diagnostics = ("model_survival", "model_survival_starts")
+    for a, b in zip(thin, full, strict=True):
+        same = {k: v for k, v in untimed(a.metrics).items() if k not in diagnostics}
+        assert same == {k: v for k, v in untimed(b.metrics).items() if k not in diagnostics}
+        assert all(torch.equal(a.q_state[k], b.q_state[k]) for k in a.q_state)
+    # the probe's running max at 0 is the full run's; at 4 it has seen iterations 0 and 4 only
+    assert torch.equal(thin[0].probe_targets, full[0].probe_targets)
+    assert bool((thin[4].probe_targets <= full[4].probe_targets).all())
+    none = run(small_data, "mode=max", "iterations=2", "eval.probe_every=0")
+    assert all(r.probe_targets is None for r in none)

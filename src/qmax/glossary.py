@@ -62,6 +62,11 @@ METRICS: dict[str, tuple[str, str]] = {
         "model (a learned ensemble: its mean) within `eval.steps` steps: needs only the data and "
         "the model, so it is an offline selection metric",
     ),
+    "model_survival_starts": (
+        "with `model_survival` and `eval.survival_starts`",
+        "how many of the dataset's episode starts `model_survival` ran from (the first "
+        "`eval.survival_starts` of them)",
+    ),
     "target_greedy_agreement": (
         "with `targets.actions=all`",
         "fraction of dataset states where `argmax_a Q_i(s_t, a)` equals `argmax_a y_{i-1}(s_t, a)`,"

@@ -571,7 +571,9 @@ def load_probe(
             raise MissingArtifactError(
                 f"run {run_id} has no artifact {path!r} (Figure 1 needs probe/grid.npz and "
                 f"probe/probe_iter_NNN.npz; baseline runs log the probe only at the 4 iterations "
-                f"Figure 1 draws by default unless run with eval.probe_all=true): {err}"
+                f"Figure 1 draws by default unless run with eval.probe_all=true; a run with "
+                f"eval.probe_every=k logs it at iterations 0, k, 2k, .. and the last, with 0 "
+                f"never): {err}"
             ) from err
         with np.load(local) as npz:
             return {k: npz[k] for k in npz.files}

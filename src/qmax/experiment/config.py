@@ -45,7 +45,10 @@ ModelTermination = _choices("ModelTermination", choices.MODEL_TERMINATIONS)
 NON_IDENTITY_KEYS = ("tracking", "resume", "dataset.cache_dir")
 # Keys added after runs were logged: left out of a run's identity and params while they are
 # unset (None), so that every earlier run keeps its run key.
-ADDED_KEYS = ("dataset.controller", "dataset.epsilon", "dataset.random_part")
+ADDED_KEYS = (
+    "dataset.controller", "dataset.epsilon", "dataset.random_part",
+    "eval.probe_every", "eval.survival_every", "eval.survival_starts",
+)  # fmt: skip
 
 
 @dataclass
@@ -117,6 +120,12 @@ class EvalConfig:
     # model_survival: None (auto) only where it is more than the evaluation again
     # (qmax.loop.settings.survival_logged); true / false: always / never
     survival: bool | None = None
+    # the diagnostics' schedule (None: every iteration that needs them, as the paper's runs):
+    # the probe's targets every this many iterations and the last (0: never), model_survival
+    # likewise (every >= 1), from at most this many of the data's episode starts (the first)
+    probe_every: int | None = None
+    survival_every: int | None = None
+    survival_starts: int | None = None
     # policy_value_select: the episode starts' rollout value at this horizon (None: not logged)
     select_horizon: int | None = None
     select_gamma: float | None = None  # its discount (None: rollout.gamma)
@@ -259,6 +268,9 @@ _RULES: list[tuple[str, Any, str]] = [
     ("targets.decay", lambda v: 0 <= v < 1, "a number in [0, 1)"),
     ("policy.patience", lambda v: v >= 1, "an integer >= 1"),
     ("eval.select_horizon", lambda v: v is None or v >= 1, "an integer >= 1 (or null)"),
+    ("eval.probe_every", lambda v: v is None or v >= 0, "an integer >= 0 (0: no probe; or null)"),
+    ("eval.survival_every", lambda v: v is None or v >= 1, "an integer >= 1 (or null)"),
+    ("eval.survival_starts", lambda v: v is None or v >= 1, "an integer >= 1 (or null: all)"),
     ("eval.select_gamma", lambda v: v is None or 0 < v <= 1, "a number in (0, 1] (or null)"),
 ]
 # The fqi remedies with the values that make them plain fqi: any other value needs mode=fqi.

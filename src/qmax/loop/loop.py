@@ -50,6 +50,14 @@ class IterationResult:
     # where the probe was not computed (baseline mode outside probe_iterations, eval.probe_all=false)
 
 
+def scheduled(iterations: int, every: int) -> set[int]:
+    """The iterations of a diagnostic's schedule: ``0, every, 2 every, ..`` and the last
+    (``every`` 0: none)."""
+    if every == 0 or iterations == 0:
+        return set()
+    return {*range(0, iterations, every), iterations - 1}
+
+
 def run_loop(
     data: Transitions,
     s: Settings,
@@ -77,7 +85,11 @@ def run_loop(
     probed = (
         set(range(s.iterations)) if ev.probe_all else set(probe_iterations(range(s.iterations)))
     )
-    survival_starts = data.s_t[episode_starts(data)]  # (E_data, d): the logged resets
+    if ev.probe_every is not None:  # the user's schedule, in every mode (0: no probe)
+        probed = scheduled(s.iterations, ev.probe_every)
+    surveyed = scheduled(s.iterations, ev.survival_every or 1) if ev.survival else set()
+    starts_data = data.s_t[episode_starts(data)]  # (E_data, d): the logged resets
+    survival_starts = starts_data[: ev.survival_starts]  # the first ones (None: all)
     values = lambda tr, net, floor=None: backends.next_state_values(  # noqa: E731
         model, net, tr, s.horizon, s.gamma, s.backend, floor
     )
@@ -112,7 +124,11 @@ def run_loop(
         # behind policy_value; with data targets every row is one of them)
         v_rows = values(rows, pnet, mode.floor(m_data, logged) if logged is not None else None)
         v = v_rows if logged is None else v_rows[logged]  # the logged transitions' v_i
-        probe_now = mode.probe_every_iteration or i in probed
+        probe_now = (
+            i in probed
+            if ev.probe_every is not None
+            else (mode.probe_every_iteration or i in probed)
+        )
         v_probe = (
             values(probe_tr, pnet, mode.floor(m_probe))
             if probe_now and mode.probe_rollouts
@@ -140,7 +156,7 @@ def run_loop(
         t0 = time.perf_counter()
         survival = (
             backends.survival(env, model, pnet, survival_starts, ev.steps, s.backend)
-            if ev.survival
+            if i in surveyed
             else None
         )
         t_survival = time.perf_counter() - t0
@@ -148,7 +164,7 @@ def run_loop(
         select_value = (  # the episode starts' value at the selection's own horizon
             float(
                 backends.rollout_values(
-                    model, pnet, survival_starts, ev.select_horizon, ev.select_gamma, s.backend
+                    model, pnet, starts_data, ev.select_horizon, ev.select_gamma, s.backend
                 ).mean()
             )
             if ev.select_horizon is not None
@@ -181,6 +197,8 @@ def run_loop(
             if s.policy.distill:  # C_{i+1}: the best actions of y_i
                 distilled, distill_seconds = learner.fit_policy(y)
             y_prev = y if s.all_actions else None
+        if survival is not None and ev.survival_starts is not None:
+            metrics["model_survival_starts"] = float(survival_starts.shape[0])
         metrics["time_iteration_s"] = time.perf_counter() - t_start
         metrics.update(checks)
         log.info("%s", diagnostics.summary_line(i, s.iterations, metrics))

@@ -52,6 +52,9 @@ class EvalSettings:
     probe_points: int  # Figure 1's probe states
     probe_all: bool  # the probe's targets at every iteration in every mode
     survival: bool  # log model_survival (resolved from eval.survival: see `Settings.of`)
+    probe_every: int | None  # the probe at iterations 0, k, 2k, .. and the last (0: never)
+    survival_every: int | None  # model_survival at iterations 0, k, 2k, .. and the last
+    survival_starts: int | None  # model_survival from the first this many episode starts
     select_horizon: int | None  # policy_value_select's horizon (None: not logged)
     select_gamma: float  # ... and its discount
 
@@ -125,6 +128,9 @@ class Settings:
                 probe_points=e.probe_points,
                 probe_all=e.probe_all,
                 survival=survival_logged(e.survival, str(cfg.dynamics.name), e.simulator),
+                probe_every=e.probe_every,
+                survival_every=e.survival_every,
+                survival_starts=e.survival_starts,
                 select_horizon=e.select_horizon,
                 select_gamma=cfg.rollout.gamma if e.select_gamma is None else e.select_gamma,
             ),
