@@ -30,3 +30,8 @@ members_use: mean  # next state in rollouts: mean (ensemble mean) | random_step 
 pessimism: none
 penalty: 1.0  # c of pessimism=penalty (u is in standard deviations of the data's state change)
 error_horizon: 20  # K of the open-loop K-step model error metrics (random and greedy actions)
+# the environment's angles (acrobot's theta1, theta2: wrapped into [-pi, pi]): null (raw): real
+# numbers, the change regressed as it is (a crossing of +-pi is a jump of 2 pi); sincos: each
+# angle enters as (sin, cos), the model predicts its wrapped change and wraps the next state,
+# and the error metrics wrap the difference. No effect where the env has no periodic variable.
+angles: null

@@ -35,6 +35,10 @@ DATA_REGIMES = ("random", "medium", "expert", "mixed")
 MODEL_ACTIVATIONS = ("relu", "tanh", "silu")
 MODEL_REWARDS = ("known", "learned")
 MODEL_TERMINATIONS = ("known", "learned")
+MODEL_ANGLES = (
+    "raw",
+    "sincos",
+)  # dynamics.angles: the env's periodic state variables as numbers / angles
 MEMBERS_USE = ("mean", "random_step", "random_rollout")
 PESSIMISM = ("none", "min_members", "penalty")
 

@@ -19,10 +19,12 @@ t_mean, t_std,] s_0, horizon, gamma, sel, penalty, r_lo, r_hi, floor, bound, use
 computes Eq. 4 as :class:`qmax.models.learned.StepModel` steps:
 
     ``a_k = argmax_a Q(s_k, a)`` (:func:`qmax.compiled.kernels.greedy_lines`, ties to the lowest action),
-    ``z_x = float32(([s_k, a_k] - mu_x) / sigma_x)``,
+    ``z_x = float32(([f(s_k), a_k] - mu_x) / sigma_x)`` (``f``: each periodic state variable as
+    its sine and cosine, :func:`qmax.models.learned.angles.features`; the identity without),
     ``z = (1/E) sum_e member_e(z_x)`` (``sel < 0``), or ``z = member_sel(z_x)`` (float32; each
     member ``h <- act(h W_l + b_l)``, no activation on the last layer),
-    ``s_{k+1} = s_k + (float64(z) sigma_y + mu_y)`` (the state outputs),
+    ``s_{k+1} = s_k + (float64(z) sigma_y + mu_y)`` (the state outputs; a periodic variable then
+    wrapped into ``[-pi, pi)``),
     ``r_k = R(s_k, a_k, s_{k+1})`` (the env's ``jit_reward``), or the reward output
     ``clip(float64(z_d) sigma_y,d + mu_y,d, r_lo, r_hi)``; with ``penalty > 0`` less
     ``penalty u``, ``u = mean_j std_e(z_e,j)`` over the state outputs (float32),
@@ -154,9 +156,10 @@ KNOWN, LEARNED = "known", "learned"  # where a kernel's reward and termination c
 @dataclass(frozen=True)
 class Spec:
     """What a generated module is specialised to besides the Q-network's shape: the members'
-    layer sizes ``(d + 1, h_1, .., out)`` and activation ``m_act``; where the reward and the
+    layer sizes ``(d + P + 1, h_1, .., out)`` (``P`` periodic state variables, each two inputs)
+    and activation ``m_act``; where the reward and the
     termination come from (``known``: the env's twins; ``learned``: the members' reward output,
-    and the classifier of layer sizes ``t_sizes = (d, h_1, .., 1)`` and activation ``t_act``);
+    and the classifier of layer sizes ``t_sizes = (d + P, h_1, .., 1)`` and activation ``t_act``);
     and ``spread``: the step keeps every member's output, for a chosen member (``sel``) and the
     disagreement ``u`` of ``pessimism=penalty``, instead of only their sum."""
 
@@ -167,12 +170,33 @@ class Spec:
     t_sizes: tuple[int, ...] = ()
     t_act: str = ""
     spread: bool = False
+    periodic: tuple[int, ...] = ()  # state columns taken as (sin, cos) and wrapped
 
     def tag(self) -> str:
         """A readable part of the generated module's name."""
         term = "k" if self.termination == KNOWN else "l" + "x".join(map(str, self.t_sizes))
         parts = (self.m_act, "x".join(map(str, self.sizes)), self.reward[0], term, self.t_act)
-        return "_".join(p for p in (*parts, "spread" if self.spread else "") if p)
+        angles = "p" + "".join(map(str, self.periodic)) if self.periodic else ""
+        return "_".join(p for p in (*parts, "spread" if self.spread else "", angles) if p)
+
+
+def _feature_lines(out: str, src: str, mean: str, std: str, d: int, periodic) -> list[str]:
+    """Row ``i``'s standardised state input ``out[i, :]`` from ``src[i, :]``: each column
+    ``(x - mean) / std`` in float32, a periodic column ``j`` as ``sin``, then ``cos``, in its
+    place (:func:`qmax.models.learned.angles.features`)."""
+    lines, c = [], 0
+    for j in range(d):
+        values = (
+            [f"math.sin({src}[i, {j}])", f"math.cos({src}[i, {j}])"]
+            if j in periodic
+            else [f"{src}[i, {j}]"]
+        )
+        for v in values:
+            lines.append(
+                f"                {out}[i, {c}] = np.float32(({v} - {mean}[{c}]) / {std}[{c}])"
+            )
+            c += 1
+    return lines
 
 
 def _mlp_lines(
@@ -256,7 +280,7 @@ def learned_source(
             *(f"H{i} = np.empty(({block}, {sizes[i]}), np.float32)" for i in range(1, layers + 1)),
             f"Z = np.empty(({block}, {sizes[-1]}), np.float32)",
             *([f"ZE = np.empty((n_e, {block}, {sizes[-1]}), np.float32)"] if spec.spread else []),
-            *([f"TX = np.empty(({block}, {d}), np.float32)"] if learned_term else []),
+            *([f"TX = np.empty(({block}, {spec.t_sizes[0]}), np.float32)"] if learned_term else []),
             *(
                 f"T{i} = np.empty(({block}, {spec.t_sizes[i]}), np.float32)"
                 for i in range(1, t_layers + 1)
@@ -402,13 +426,11 @@ def _step_lines(
     for lane in range(lanes):
         body += [f"A[i{lane}] = a{lane}"]
     lines += kernels._indent(body, 16)
+    p, n_x = spec.periodic, d + len(spec.periodic)  # the action's input column: after the state's
     lines += [
         "            for i in range(m):",
-        *(
-            f"                X[i, {k}] = np.float32((S[i, {k}] - x_mean[{k}]) / x_std[{k}])"
-            for k in range(d)
-        ),
-        f"                X[i, {d}] = np.float32((np.float64(A[i]) - x_mean[{d}]) / x_std[{d}])",
+        *_feature_lines("X", "S", "x_mean", "x_std", d, p),
+        f"                X[i, {n_x}] = np.float32((np.float64(A[i]) - x_mean[{n_x}]) / x_std[{n_x}])",
     ]
     if not spec.spread:  # the members' outputs summed as they come
         lines += [
@@ -454,18 +476,18 @@ def _step_lines(
             for k in range(d)
         ),
     ]
+    for k in p:  # an angle's next state wrapped into [-pi, pi) (qmax.models.learned.angles.wrap)
+        lines += [
+            f"                w = NS[i, {k}] + math.pi",
+            f"                NS[i, {k}] = w - 2.0 * math.pi * math.floor(w / (2.0 * math.pi)) - math.pi",
+        ]
     if value and spec.reward == LEARNED:
         lines += [
             f"                r = np.float64(Z[i, {d}] / div) * y_std[{d}] + y_mean[{d}]",
             "                RW[i] = min(max(r, r_lo), r_hi)",
         ]
     if spec.termination == LEARNED:  # the classifier on the standardised next states
-        lines += [
-            *(
-                f"                TX[i, {k}] = np.float32((NS[i, {k}] - t_mean[{k}]) / t_std[{k}])"
-                for k in range(d)
-            )
-        ]
+        lines += _feature_lines("TX", "NS", "t_mean", "t_std", d, p)
         t_last = len(spec.t_sizes) - 1
         keep = f"T{t_last}[i, j] = {{h}} + {{bias}}"
         lines += kernels._indent(
@@ -545,10 +567,13 @@ class KernelModel:
         ens, cls = self.members, self.classifier
         sizes = (ens.weights[0].shape[1], *(w.shape[2] for w in ens.weights))
         if cls is None:
-            return Spec(sizes, ens.activation, self.reward, spread=spread)
+            return Spec(sizes, ens.activation, self.reward, spread=spread, periodic=ens.periodic)
         net = cls.net
         t_sizes = (net.weights[0].shape[1], *(w.shape[2] for w in net.weights))
-        return Spec(sizes, ens.activation, self.reward, LEARNED, t_sizes, net.activation, spread)
+        return Spec(
+            sizes, ens.activation, self.reward, LEARNED, t_sizes, net.activation, spread,
+            ens.periodic,
+        )  # fmt: skip
 
     def arrays(self) -> list[np.ndarray]:
         """The kernel's arguments after the Q-network's: members, normaliser, classifier."""

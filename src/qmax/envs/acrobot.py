@@ -273,5 +273,6 @@ ENV = Env(
     jit_reward=reward_nb,
     jit_terminal=terminal_nb,
     reward_max=0.0,  # -1 per step, 0 on the step that reaches the goal
+    periodic=(0, 1),  # theta1, theta2: wrapped into [-pi, pi] by every step
     observation="acrobot",  # Gymnasium's [cos t1, sin t1, cos t2, sin t2, dt1, dt2] -> the state
 )

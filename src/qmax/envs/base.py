@@ -82,6 +82,9 @@ class Env:
     # False for the environment of a user's dataset (env=none): no step, reward, terminal,
     # reset distribution or Gymnasium twin; only the dimensions, names and probe are real
     equations: bool = True
+    # the state variables that are angles wrapped into [-pi, pi] (acrobot's theta1, theta2): a
+    # learned model with dynamics.angles=sincos takes them as (sin, cos) and wraps them
+    periodic: tuple[int, ...] = ()
 
     @property
     def state_dim(self) -> int:

@@ -39,6 +39,7 @@ Pessimism = _choices("Pessimism", choices.PESSIMISM)
 TargetActions = _choices("TargetActions", choices.TARGET_ACTIONS)
 MaxRule = _choices("MaxRule", choices.MAX_RULES)
 ModelTermination = _choices("ModelTermination", choices.MODEL_TERMINATIONS)
+ModelAngles = _choices("ModelAngles", choices.MODEL_ANGLES)
 
 # Keys that say where results go, not what is computed: left out of a run's identity (its run
 # key) and of its name. Defined here once; the runner and the entry point both use it.
@@ -47,7 +48,7 @@ NON_IDENTITY_KEYS = ("tracking", "resume", "dataset.cache_dir")
 # unset (None), so that every earlier run keeps its run key.
 ADDED_KEYS = (
     "dataset.controller", "dataset.epsilon", "dataset.random_part",
-    "eval.probe_every", "eval.survival_every", "eval.survival_starts",
+    "eval.probe_every", "eval.survival_every", "eval.survival_starts", "dynamics.angles",
 )  # fmt: skip
 
 
@@ -76,6 +77,9 @@ class DynamicsConfig:
     penalty: float | None = None
     error_horizon: int | None = None
     reward_clip: bool | None = None
+    # the env's periodic state variables (qmax.envs.Env.periodic): None or raw: real numbers;
+    # sincos: (sin, cos) inputs, wrapped change and next state (qmax.models.learned.angles)
+    angles: ModelAngles | None = None
 
 
 @dataclass
@@ -347,6 +351,13 @@ def validate(cfg: DictConfig) -> None:
         )
     problems += _policy_problems(cfg)
     problems += _data_problems(cfg)
+    if OmegaConf.select(cfg, "dynamics.name") != "learned" and OmegaConf.select(
+        cfg, "dynamics.angles"
+    ) not in (None, "raw"):
+        problems.append(
+            "dynamics.angles=sincos is invalid with dynamics=equations: it is how a learned "
+            "model takes the periodic state variables (the equations wrap them themselves)"
+        )
     if OmegaConf.select(cfg, "dynamics.name") == "learned":
         for key, ok, allowed in _LEARNED_RULES:
             value = OmegaConf.select(cfg, key)

@@ -9,6 +9,7 @@ import torch
 
 from qmax.method import activations
 from qmax.method.networks import linear_init
+from qmax.models.learned.angles import features
 from qmax.models.learned.settings import ACTIVATIONS, DTYPE
 
 log = logging.getLogger(__name__)
@@ -26,7 +27,8 @@ class Normaliser:
 
 
 class Ensemble:
-    """``E`` MLPs as one batched network: ``W_l`` (E, in, out), ``b_l`` (E, 1, out), float32."""
+    """``E`` MLPs as one batched network: ``W_l`` (E, in, out), ``b_l`` (E, 1, out), float32.
+    ``periodic``: the state columns that enter as ``(sin, cos)`` (:mod:`.angles`; () : none)."""
 
     def __init__(
         self,
@@ -34,12 +36,14 @@ class Ensemble:
         biases: list[torch.Tensor],
         activation: str,
         norm: Normaliser,
+        periodic: tuple[int, ...] = (),
     ):
         self.weights, self.biases = weights, biases
         if activation not in ACTIVATIONS:
             raise ValueError(f"activation must be one of {list(ACTIVATIONS)}, got {activation!r}")
         self.activation = activation
         self.norm = norm
+        self.periodic = tuple(periodic)
         self.members = weights[0].shape[0]
         self.outputs = weights[-1].shape[-1]
 
@@ -81,12 +85,14 @@ class Ensemble:
         """Member ``e`` alone, as a one-member ensemble (the same normaliser)."""
         sl = slice(e, e + 1)
         return Ensemble(
-            [w[sl] for w in self.weights], [b[sl] for b in self.biases], self.activation, self.norm
-        )
+            [w[sl] for w in self.weights], [b[sl] for b in self.biases], self.activation,
+            self.norm, self.periodic,
+        )  # fmt: skip
 
     def standardise_inputs(self, s_t: torch.Tensor, a_t: torch.Tensor) -> torch.Tensor:
-        """``z_x = ([s_t, a_t] - mu_x) / sigma_x``: (N, 4), (N,) -> (N, 5) float32."""
-        x = torch.cat((s_t, a_t.to(s_t.dtype).unsqueeze(-1)), dim=-1)
+        """``z_x = ([f(s_t), a_t] - mu_x) / sigma_x`` (``f``: :func:`.angles.features`, the
+        identity without periodic columns): (N, d), (N,) -> (N, d + P + 1) float32."""
+        x = torch.cat((features(s_t, self.periodic), a_t.to(s_t.dtype).unsqueeze(-1)), dim=-1)
         return ((x - self.norm.x_mean) / self.norm.x_std).to(DTYPE)
 
     def predict_z(
@@ -110,13 +116,15 @@ class Ensemble:
             "biases": [b.detach().clone() for b in self.biases],
             "activation": self.activation,
             "norm": asdict(self.norm),
+            **({"periodic": list(self.periodic)} if self.periodic else {}),
         }
 
     @classmethod
     def from_state(cls, state: dict) -> Ensemble:
         return cls(
-            state["weights"], state["biases"], state["activation"], Normaliser(**state["norm"])
-        )
+            state["weights"], state["biases"], state["activation"], Normaliser(**state["norm"]),
+            tuple(state.get("periodic", ())),
+        )  # fmt: skip
 
 
 # -- the termination classifier -----------------------------------------------------------------
@@ -128,8 +136,9 @@ class TerminationClassifier:
         self.net = net
 
     def logits(self, s: torch.Tensor) -> torch.Tensor:
-        """``f(z_s)``: (N, d) float64 -> (N,) float32."""
-        z = ((s - self.net.norm.x_mean) / self.net.norm.x_std).to(DTYPE)
+        """``f(z_s)``: (N, d) float64 -> (N,) float32 (periodic columns as sin, cos)."""
+        x = features(s, self.net.periodic)
+        z = ((x - self.net.norm.x_mean) / self.net.norm.x_std).to(DTYPE)
         return self.net.forward(z)[0, :, 0]
 
     def __call__(self, s: torch.Tensor) -> torch.Tensor:

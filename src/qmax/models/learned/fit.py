@@ -16,6 +16,7 @@ import torch
 from qmax.data import Transitions, cache, user_data
 from qmax.method.fit import split_indices
 from qmax.method.optim import TORCH_BETAS, TORCH_EPS, Adam, early_stopping
+from qmax.models.learned import angles
 from qmax.models.learned.ensemble import Ensemble, Normaliser, TerminationClassifier
 from qmax.models.learned.settings import CACHE_FORMAT, DTYPE, EnsembleSettings
 
@@ -33,9 +34,10 @@ class FitReport:
     seconds: float  # wall time of the fit
 
 
-def _targets(data: Transitions, reward: str) -> torch.Tensor:
-    """What the ensemble predicts: ``delta = s_tp1 - s_t`` (N, d), with ``r_t`` appended if learned."""
-    delta = data.s_tp1 - data.s_t
+def _targets(data: Transitions, reward: str, periodic: tuple[int, ...] = ()) -> torch.Tensor:
+    """What the ensemble predicts: ``delta = s_tp1 - s_t`` (N, d), its periodic columns wrapped
+    (:mod:`.angles`), with ``r_t`` appended if learned."""
+    delta = angles.wrapped_change(data.s_t, data.s_tp1, periodic)
     return torch.cat((delta, data.r_t.unsqueeze(-1)), dim=-1) if reward == "learned" else delta
 
 
@@ -93,7 +95,7 @@ def _train(
         params, epoch, val_loss, patience=fit.patience, max_epochs=fit.max_epochs
     )
     nw = len(ens.weights)
-    fitted = Ensemble(stopped.best[:nw], stopped.best[nw:], ens.activation, ens.norm)
+    fitted = Ensemble(stopped.best[:nw], stopped.best[nw:], ens.activation, ens.norm, ens.periodic)
     return fitted, stopped.best_val, stopped.best_epoch, stopped.epochs
 
 
@@ -110,8 +112,9 @@ def fit_ensemble(
     t0 = time.perf_counter()
     generator = torch.Generator().manual_seed(fit.seed)
     train_idx, val_idx = split_indices(len(data), fit.val_fraction, generator)
-    x = torch.cat((data.s_t, data.a_t.double().unsqueeze(-1)), dim=-1)  # (N, d + 1) float64
-    y = _targets(data, fit.reward)  # (N, out) float64
+    p = fit.periodic
+    x = torch.cat((angles.features(data.s_t, p), data.a_t.double().unsqueeze(-1)), dim=-1)
+    y = _targets(data, fit.reward, p)  # (N, out) float64
     x_tr, y_tr = x[train_idx], y[train_idx]
     norm = Normaliser(
         x_mean=x_tr.mean(0),
@@ -126,7 +129,7 @@ def fit_ensemble(
     e = fit.members
     sizes = (x.shape[1], *fit.hidden, y.shape[1])
     weights, biases = Ensemble.init(e, sizes, generator)
-    ens = Ensemble(weights, biases, fit.activation, norm)
+    ens = Ensemble(weights, biases, fit.activation, norm, p)
     fitted, best_val, best_epoch, epoch = _train(
         ens, zx_tr, zy_tr, zx_val, zy_val, fit, generator, _mse
     )
@@ -158,7 +161,7 @@ def fit_termination(
     """The termination classifier on the logged ``(s_tp1, terminal_t)``: the model's split and
     settings (hidden sizes, activation, learning rate, batch size, patience), the binary
     cross-entropy as the loss, inputs standardised on the training part."""
-    s = data.s_tp1
+    s = angles.features(data.s_tp1, fit.periodic)
     label = data.terminal_t.to(DTYPE).unsqueeze(-1)  # (N, 1) in {0, 1}
     s_tr = s[train_idx]
     one = torch.ones(1, dtype=torch.float64)
@@ -167,7 +170,7 @@ def fit_termination(
     )
     z = ((s - norm.x_mean) / norm.x_std).to(DTYPE)
     weights, biases = Ensemble.init(1, (s.shape[1], *fit.hidden, 1), generator)
-    net = Ensemble(weights, biases, fit.activation, norm)
+    net = Ensemble(weights, biases, fit.activation, norm, fit.periodic)
     fitted, best_val, _, epochs = _train(
         net, z[train_idx], label[train_idx], z[val_idx], label[val_idx], fit, generator, _bce
     )
@@ -193,7 +196,12 @@ def cache_metadata(data: Transitions, fit: EnsembleSettings) -> dict:
         "model": "ensemble of MLPs predicting s_tp1 - s_t (and r_t if reward=learned)",
         "dataset_sha256": dataset_digest(data),
         "dataset_size": len(data),
-        "settings": {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(fit).items()},
+        # periodic only where there are any: the raw model's key is the one it always had
+        "settings": {
+            k: list(v) if isinstance(v, tuple) else v
+            for k, v in asdict(fit).items()
+            if k != "periodic" or v
+        },
     }
 
 

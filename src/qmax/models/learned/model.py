@@ -14,6 +14,7 @@ from qmax.data import Transitions
 from qmax.envs import Env
 from qmax.method.networks import QNetwork
 from qmax.method.rollout import Policy, Transition, rollout_values, rollout_values_of
+from qmax.models.learned import angles
 from qmax.models.learned.ensemble import Ensemble, TerminationClassifier
 from qmax.models.learned.fit import FitReport, load_or_fit
 from qmax.models.learned.quality import iteration_metrics, quality_metrics
@@ -86,7 +87,7 @@ class StepModel:
             else:
                 z = z_all[self.select]
         y = self.ens.unstandardise(z)  # (N, out) float64
-        s_tp1 = s_t + y[:, :d]
+        s_tp1 = angles.wrap_columns(s_t + y[:, :d], self.ens.periodic)
         if self.reward == "known":
             r_t = self.env.reward(s_t, a_t, s_tp1)
         else:
@@ -280,7 +281,7 @@ def build(
 ) -> LearnedModel:
     """The learned model of the typed ``dynamics`` config, fitted on ``data`` (or from the cache);
     ``env`` supplies the known reward and termination applied to its predicted states."""
-    fit, use = settings(dynamics)
+    fit, use = settings(dynamics, env.periodic)
     ens, report, val_idx, classifier, cached = load_or_fit(data, fit, cache_dir)
     clip = fit.reward == "learned" and use.reward_clip
     reward_range = (float(data.r_t.min()), float(data.r_t.max())) if clip else None

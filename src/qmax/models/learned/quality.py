@@ -17,6 +17,7 @@ from qmax.method import backends
 from qmax.method.networks import QNetwork
 from qmax.method.rollout import Transition
 from qmax.models.equations import EquationsModel
+from qmax.models.learned import angles
 from qmax.models.learned.ensemble import TerminationClassifier
 
 if TYPE_CHECKING:  # the model's metrics methods call these functions
@@ -31,11 +32,13 @@ def one_step_errors(model: LearnedModel, data: Transitions) -> dict[str, float]:
 
     Per state variable ``j``: ``model_val_rmse_j = sqrt(mean((s_hat_tp1,j - s_tp1,j)^2))`` and
     ``model_val_nmse_j = mean(err^2) / var(s_tp1,j - s_t,j)``, the share of the variance of the
-    state change that the model does not explain; with a learned reward also ``_r``.
+    state change that the model does not explain; with a learned reward also ``_r``. A model
+    that takes angles as angles (``dynamics.angles=sincos``) wraps both differences.
     """
     tr = model.mean(data.s_t, data.a_t)
-    err = tr.s_tp1 - data.s_tp1  # (N, d)
-    var = (data.s_tp1 - data.s_t).var(0)
+    p = model.ens.periodic
+    err = angles.difference(tr.s_tp1, data.s_tp1, p)  # (N, d)
+    var = angles.wrapped_change(data.s_t, data.s_tp1, p).var(0)
     out = {}
     for j, name in enumerate(model.env.state_names):
         mse = float(err[:, j].square().mean())
@@ -70,6 +73,7 @@ def open_loop_errors(
     s_0: torch.Tensor,
     horizon: int,
     actions: Callable[[torch.Tensor], torch.Tensor],
+    periodic: tuple[int, ...] = (),
 ) -> tuple[torch.Tensor, float]:
     """Open-loop ``K``-step error of ``model`` against ``env``'s true equations.
 
@@ -78,7 +82,8 @@ def open_loop_errors(
     ``s_hat_{k+1} = M(s_hat_k, a_k)`` on the same actions, never corrected. Returns the RMSE per
     state variable of ``s_hat_K - s_K`` (d,) over the rows whose true trajectory stayed
     non-terminal through step ``K - 1`` (a rollout would have stopped the others), and the
-    fraction of rows counted.
+    fraction of rows counted. ``periodic``: columns whose difference is wrapped (an angle's
+    error of 2 pi is none).
     """
     s_true = s_hat = s_0
     counted = torch.ones(s_0.shape[0], dtype=torch.bool)
@@ -88,7 +93,7 @@ def open_loop_errors(
         s_hat = model(s_hat, a).s_tp1
         if k < horizon - 1:
             counted &= ~env.terminal(s_true)
-    err = (s_hat - s_true)[counted]
+    err = angles.difference(s_hat, s_true, periodic)[counted]
     rmse = err.square().mean(0).sqrt() if len(err) else torch.full((env.state_dim,), math.nan)
     return rmse, float(counted.double().mean())
 
@@ -116,8 +121,9 @@ def quality_metrics(model: LearnedModel, data: Transitions, seed: int) -> dict[s
 
     if model.env.equations:  # the K-step errors need the true equations
         rmse, counted = open_loop_errors(
-            model.mean, model.env, held_out.s_t, model.use.error_horizon, random_actions
-        )
+            model.mean, model.env, held_out.s_t, model.use.error_horizon, random_actions,
+            model.ens.periodic,
+        )  # fmt: skip
         out.update(_kstep_metrics("model_kstep_random", rmse, counted, model.env.state_names))
     report = model.report
     out.update(
@@ -155,7 +161,7 @@ def iteration_metrics(
     true_value = backends.policy_value(EquationsModel(env), net, data, horizon, gamma, backend)
     held_out = data.subset(model.val_idx)
     rmse, counted = open_loop_errors(
-        model.mean, env, held_out.s_t, model.use.error_horizon, net.greedy
+        model.mean, env, held_out.s_t, model.use.error_horizon, net.greedy, model.ens.periodic
     )
     out = {
         "policy_value_true": true_value,

@@ -39,6 +39,7 @@ class EnsembleSettings:
     reward: str  # known | learned: does the ensemble also predict r_t
     termination: str  # known | learned: is a termination classifier fitted too
     seed: int  # the model's split, initialisation and mini-batch order
+    periodic: tuple[int, ...] = ()  # state columns taken as angles (dynamics.angles=sincos)
 
 
 @dataclass(frozen=True)
@@ -52,9 +53,11 @@ class UseSettings:
     reward_clip: bool = True  # a learned reward clipped to the data's reward range
 
 
-def settings(d) -> tuple[EnsembleSettings, UseSettings]:
+def settings(d, periodic: tuple[int, ...] = ()) -> tuple[EnsembleSettings, UseSettings]:
     """The learned model's settings from the typed ``dynamics`` config
-    (:class:`qmax.experiment.config.DynamicsConfig`): what the cache key covers, and how it is used."""
+    (:class:`qmax.experiment.config.DynamicsConfig`): what the cache key covers, and how it is used.
+    ``periodic``: the environment's angles (:attr:`qmax.envs.Env.periodic`), taken as angles
+    with ``dynamics.angles=sincos`` (null or ``raw``: as real numbers)."""
     fit = EnsembleSettings(
         members=d.members,
         hidden=tuple(d.hidden),
@@ -67,6 +70,7 @@ def settings(d) -> tuple[EnsembleSettings, UseSettings]:
         reward=str(d.reward),
         termination=str(d.termination),
         seed=d.seed,
+        periodic=tuple(periodic) if d.angles == "sincos" else (),
     )
     use = UseSettings(
         members_use=str(d.members_use),
