@@ -28,7 +28,7 @@ import torch
 from qmax.choices import probe_iterations
 from qmax.data import Transitions, episode_starts
 from qmax.envs import Env
-from qmax.loop import diagnostics, modes
+from qmax.loop import diagnostics, modes, reuse
 from qmax.loop.learner import Learner
 from qmax.loop.rows import fit_rows, probe_transitions
 from qmax.loop.settings import Settings
@@ -93,6 +93,7 @@ def run_loop(
     values = lambda tr, net, floor=None: backends.next_state_values(  # noqa: E731
         model, net, tr, s.horizon, s.gamma, s.backend, floor
     )
+    walked = reuse.Walked()  # the previous iteration's policy and what depended on it alone
 
     if resume is None:
         fit_result, fit_seconds = learner.fit_to(rows.r_t)  # Q_0: the immediate rewards
@@ -120,17 +121,22 @@ def run_loop(
     for i in range(first, s.iterations):
         t_start = t0 = time.perf_counter()
         pnet = learner.policy()  # pi_i = greedy(pnet)
+        # the previous policy to the bit, on a deterministic model: what depends on the policy
+        # alone is the previous iteration's (qmax.loop.reuse)
+        walked.start(reuse.policy_digest(pnet) if model.deterministic else None)
         # the mode's floor: rows that cannot matter may stop early (never the logged rows
         # behind policy_value; with data targets every row is one of them)
-        v_rows = values(rows, pnet, mode.floor(m_data, logged) if logged is not None else None)
+        floor_rows = mode.floor(m_data, logged) if logged is not None else None
+        v_rows = walked.once("rows", values, rows, pnet, floor_rows, floor=floor_rows).clone()
         v = v_rows if logged is None else v_rows[logged]  # the logged transitions' v_i
         probe_now = (
             i in probed
             if ev.probe_every is not None
             else (mode.probe_every_iteration or i in probed)
         )
+        floor_probe = mode.floor(m_probe)
         v_probe = (
-            values(probe_tr, pnet, mode.floor(m_probe))
+            walked.once("probe", values, probe_tr, pnet, floor_probe, floor=floor_probe).clone()
             if probe_now and mode.probe_rollouts
             else None
         )
@@ -150,12 +156,23 @@ def run_loop(
 
         t0 = time.perf_counter()
         evaluation = (
-            backends.evaluate(env, pnet, starts, ev.steps, s.backend) if ev.simulator else None
+            walked.once("evaluation", backends.evaluate, env, pnet, starts, ev.steps, s.backend)
+            if ev.simulator
+            else None
         )
         t_eval = time.perf_counter() - t0
         t0 = time.perf_counter()
         survival = (
-            backends.survival(env, model, pnet, survival_starts, ev.steps, s.backend)
+            walked.once(
+                "survival",
+                backends.survival,
+                env,
+                model,
+                pnet,
+                survival_starts,
+                ev.steps,
+                s.backend,
+            )  # fmt: skip
             if i in surveyed
             else None
         )
@@ -163,10 +180,17 @@ def run_loop(
         t0 = time.perf_counter()
         select_value = (  # the episode starts' value at the selection's own horizon
             float(
-                backends.rollout_values(
-                    model, pnet, starts_data, ev.select_horizon, ev.select_gamma, s.backend
+                walked.once(
+                    "select",
+                    backends.rollout_values,
+                    model,
+                    pnet,
+                    starts_data,
+                    ev.select_horizon,
+                    ev.select_gamma,
+                    s.backend,
                 ).mean()
-            )
+            )  # fmt: skip
             if ev.select_horizon is not None
             else None
         )
@@ -184,7 +208,15 @@ def run_loop(
             select_value=select_value, select_seconds=t_select,
         )  # fmt: skip
         # the model's own checks of pi_i (a learned model against the true equations)
-        checks = model.iteration_metrics(pnet, data, policy_value, s.horizon, s.gamma, s.backend)
+        t0 = time.perf_counter()
+        checks = dict(
+            walked.once(
+                "checks", model.iteration_metrics, pnet, data, policy_value, s.horizon, s.gamma,
+                s.backend,
+            )
+        )  # fmt: skip
+        if "time_model_check_s" in checks:  # this iteration's time (~0 where taken over)
+            checks["time_model_check_s"] = time.perf_counter() - t0
         result = IterationResult(
             iteration=i,
             metrics=metrics,

@@ -39,6 +39,7 @@ class RolloutModel(Protocol):
         bool  # whether its episodes run compiled (qmax.method.backends): compiled_episodes
     )
     generator: torch.Generator | None  # its own random stream (saved with the resume state)
+    deterministic: bool  # the same policy from the same states gives the same numbers (no draws)
 
     def __call__(self, s_t: torch.Tensor, a_t: torch.Tensor) -> Transition: ...
 

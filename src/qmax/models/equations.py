@@ -22,6 +22,7 @@ class EquationsModel:
     kernels = True  # the compiled rollout kernels step these equations (compiled_rollouts)
     episode_kernels = True  # and the compiled episode kernels (the evaluator, model_survival)
     generator = None  # no random stream of its own
+    deterministic = True  # the same policy from the same states: the same numbers
 
     def __init__(self, env: Env):
         self.env = env

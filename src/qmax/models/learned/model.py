@@ -155,6 +155,12 @@ class LearnedModel:
         self._compiled = learned_kernels.KernelModel(ens, classifier, reward)
 
     @property
+    def deterministic(self) -> bool:
+        """Whether the same policy from the same states gives the same numbers: the members'
+        mean, or the minimum over every member's own rollout (no draws)."""
+        return self.use.members_use == "mean" or self.use.pessimism == "min_members"
+
+    @property
     def reward_max(self) -> float | None:
         """An upper bound of every reward of the rollouts, or None: the env's with a known
         reward; the data's maximum with a clipped learned reward (a penalty only lowers it)."""
