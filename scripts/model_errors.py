@@ -4,6 +4,7 @@ the same data.
 
     python scripts/model_errors.py env=acrobot --variant raw: \
         --variant sincos:dynamics.angles=sincos
+    python scripts/model_errors.py env=acrobot --variant 'big:dynamics.hidden=[200,200];dynamics.members=7'
     python scripts/model_errors.py env=acrobot dataset=acrobot_expert --variant ...
 
 Every error is a wrapped difference on the env's periodic variables (an angle off by 2 pi is
@@ -77,7 +78,7 @@ def measure(c, k_steps: tuple[int, ...], cost_rows: int, cost_steps: int) -> dic
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--variant", action="append", required=True,
-                    help="NAME:override,override (dynamics settings of one model)")  # fmt: skip
+                    help="NAME:override;override (dynamics settings of one model)")  # fmt: skip
     ap.add_argument("--k", type=int, action="append", default=None, help="k-step horizons")
     ap.add_argument("--cost-rows", type=int, default=2000)
     ap.add_argument("--cost-steps", type=int, default=500)
@@ -89,7 +90,7 @@ def main() -> None:
     rows = {}
     for spec in args.variant:
         name, _, extra = spec.partition(":")
-        c = compose_typed(["dynamics=learned", *args.overrides, *filter(None, extra.split(","))])
+        c = compose_typed(["dynamics=learned", *args.overrides, *filter(None, extra.split(";"))])
         rows[name] = measure(c, ks, args.cost_rows, args.cost_steps)
         print(name, json.dumps({k: round(v, 5) for k, v in rows[name].items()}), flush=True)
     if args.out is not None:

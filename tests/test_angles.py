@@ -120,3 +120,29 @@ def test_without_angles_the_option_changes_nothing(tmp_path):
         ConfigError, match="dynamics.angles=sincos is invalid with dynamics=equations"
     ):
         typed_config("dynamics.angles=sincos")
+
+
+def test_elites_keep_the_members_of_lowest_held_out_error_and_weight_decay_moves_the_fit(
+    acrobot_data,
+):
+    base = learned.EnsembleSettings(**FIT, termination="known")
+    ens, report, _, _ = learned.fit_ensemble(acrobot_data, base)
+    elite, rep_e, _, _ = learned.fit_ensemble(
+        acrobot_data, learned.EnsembleSettings(**FIT, termination="known", elites=2)
+    )
+    assert elite.members == 2 and rep_e.val_mse == report.val_mse  # the same fit, then a choice
+    best = sorted(sorted(range(3), key=lambda e: report.val_mse[e])[:2])
+    for w_e, w in zip(elite.weights, ens.weights, strict=True):
+        assert torch.equal(w_e, w[best])
+    decayed, _, _, _ = learned.fit_ensemble(
+        acrobot_data, learned.EnsembleSettings(**FIT, termination="known", weight_decay=1e-2)
+    )
+    assert not torch.equal(decayed.weights[0], ens.weights[0])
+    assert decayed.weights[0].norm() < ens.weights[0].norm()
+    d = acrobot_data
+    assert "elites" not in learned.fit.cache_metadata(d, base)["settings"]
+    assert learned.fit.cache_metadata(d, base) != learned.fit.cache_metadata(
+        d, learned.EnsembleSettings(**FIT, termination="known", elites=2)
+    )
+    with pytest.raises(ConfigError, match="dynamics.elites=9 is invalid"):
+        typed_config("dynamics=learned", "dynamics.elites=9")

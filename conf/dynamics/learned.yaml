@@ -35,3 +35,5 @@ error_horizon: 20  # K of the open-loop K-step model error metrics (random and g
 # angle enters as (sin, cos), the model predicts its wrapped change and wraps the next state,
 # and the error metrics wrap the difference. No effect where the env has no periodic variable.
 angles: null
+weight_decay: null  # L2 on the members' weights, w * W added to each weight's gradient (mbrl-lib: 5e-5); null: none
+elites: null  # keep the members of lowest held-out MSE (mbrl-lib, MBPO: 5 of 7); null: every member

@@ -49,6 +49,7 @@ NON_IDENTITY_KEYS = ("tracking", "resume", "dataset.cache_dir")
 ADDED_KEYS = (
     "dataset.controller", "dataset.epsilon", "dataset.random_part",
     "eval.probe_every", "eval.survival_every", "eval.survival_starts", "dynamics.angles",
+    "dynamics.weight_decay", "dynamics.elites",
 )  # fmt: skip
 
 
@@ -80,6 +81,8 @@ class DynamicsConfig:
     # the env's periodic state variables (qmax.envs.Env.periodic): None or raw: real numbers;
     # sincos: (sin, cos) inputs, wrapped change and next state (qmax.models.learned.angles)
     angles: ModelAngles | None = None
+    weight_decay: float | None = None  # L2 on the members' weights (None: 0)
+    elites: int | None = None  # keep this many members of lowest held-out error (None: all)
 
 
 @dataclass
@@ -275,6 +278,8 @@ _RULES: list[tuple[str, Any, str]] = [
     ("eval.probe_every", lambda v: v is None or v >= 0, "an integer >= 0 (0: no probe; or null)"),
     ("eval.survival_every", lambda v: v is None or v >= 1, "an integer >= 1 (or null)"),
     ("eval.survival_starts", lambda v: v is None or v >= 1, "an integer >= 1 (or null: all)"),
+    ("dynamics.weight_decay", lambda v: v is None or v >= 0, "a number >= 0 (or null: 0)"),
+    ("dynamics.elites", lambda v: v is None or v >= 1, "an integer >= 1 (or null: all)"),
     ("eval.select_gamma", lambda v: v is None or 0 < v <= 1, "a number in (0, 1] (or null)"),
 ]
 # The fqi remedies with the values that make them plain fqi: any other value needs mode=fqi.
@@ -357,6 +362,14 @@ def validate(cfg: DictConfig) -> None:
         problems.append(
             "dynamics.angles=sincos is invalid with dynamics=equations: it is how a learned "
             "model takes the periodic state variables (the equations wrap them themselves)"
+        )
+    elites, members = (
+        OmegaConf.select(cfg, "dynamics.elites"),
+        OmegaConf.select(cfg, "dynamics.members"),
+    )
+    if elites is not None and members is not None and elites > members:
+        problems.append(
+            f"dynamics.elites={elites} is invalid: more than dynamics.members={members}"
         )
     if OmegaConf.select(cfg, "dynamics.name") == "learned":
         for key, ok, allowed in _LEARNED_RULES:

@@ -89,7 +89,12 @@ def _train(
                 p.grad = None
             loss.backward()
             with torch.no_grad():
-                adam.step([p.grad for p in params])
+                grads = [p.grad for p in params]
+                if fit.weight_decay > 0:  # L2 on the weights (Adam's weight_decay), not biases
+                    nw = len(ens.weights)
+                    grads = [g + fit.weight_decay * p if k < nw else g
+                             for k, (g, p) in enumerate(zip(grads, params, strict=True))]  # fmt: skip
+                adam.step(grads)
 
     stopped = early_stopping(
         params, epoch, val_loss, patience=fit.patience, max_epochs=fit.max_epochs
@@ -133,6 +138,13 @@ def fit_ensemble(
     fitted, best_val, best_epoch, epoch = _train(
         ens, zx_tr, zy_tr, zx_val, zy_val, fit, generator, _mse
     )
+    if fit.elites is not None and fit.elites < e:  # the members of lowest held-out error
+        keep = sorted(torch.argsort(best_val, stable=True)[: fit.elites].tolist())
+        fitted = Ensemble(
+            [w[keep] for w in fitted.weights], [b[keep] for b in fitted.biases],
+            fitted.activation, fitted.norm, fitted.periodic,
+        )  # fmt: skip
+        log.info("learned model: elites %s of %d members (held-out MSE)", keep, e)
     classifier = (
         fit_termination(data, fit, train_idx, val_idx, generator)
         if fit.termination == "learned"
@@ -189,6 +201,9 @@ def dataset_digest(data: Transitions) -> str:
     return user_data.digest(data, user_data.REQUIRED, named=False)
 
 
+LATER_SETTINGS = {"periodic": (), "weight_decay": 0.0, "elites": None}  # and their defaults
+
+
 def cache_metadata(data: Transitions, fit: EnsembleSettings) -> dict:
     """What a cached model must have been built from to be used for this request."""
     return {
@@ -196,11 +211,12 @@ def cache_metadata(data: Transitions, fit: EnsembleSettings) -> dict:
         "model": "ensemble of MLPs predicting s_tp1 - s_t (and r_t if reward=learned)",
         "dataset_sha256": dataset_digest(data),
         "dataset_size": len(data),
-        # periodic only where there are any: the raw model's key is the one it always had
+        # the later settings only where they are not their defaults: the key of a model
+        # without them is the one it always had
         "settings": {
             k: list(v) if isinstance(v, tuple) else v
             for k, v in asdict(fit).items()
-            if k != "periodic" or v
+            if k not in LATER_SETTINGS or v != LATER_SETTINGS[k]
         },
     }
 
@@ -238,8 +254,9 @@ def _read_fitted(pt: Path, fit: EnsembleSettings):
     classifier = None if term is None else TerminationClassifier.from_state(term)
     if (classifier is not None) != (fit.termination == "learned"):
         raise ValueError("the termination classifier does not match the settings")
-    if ens.members != fit.members:
-        return None, f"cache holds {ens.members} members, not {fit.members}"
+    kept = fit.members if fit.elites is None else min(fit.elites, fit.members)
+    if ens.members != kept:
+        return None, f"cache holds {ens.members} members, not {kept}"
     return (ens, FitReport(**saved["report"]), saved["val_idx"], classifier), None
 
 

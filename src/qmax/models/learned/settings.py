@@ -40,6 +40,8 @@ class EnsembleSettings:
     termination: str  # known | learned: is a termination classifier fitted too
     seed: int  # the model's split, initialisation and mini-batch order
     periodic: tuple[int, ...] = ()  # state columns taken as angles (dynamics.angles=sincos)
+    weight_decay: float = 0.0  # L2 on the members' weights: w * W added to each weight's gradient
+    elites: int | None = None  # keep the members with the lowest held-out error (None: all)
 
 
 @dataclass(frozen=True)
@@ -71,6 +73,8 @@ def settings(d, periodic: tuple[int, ...] = ()) -> tuple[EnsembleSettings, UseSe
         termination=str(d.termination),
         seed=d.seed,
         periodic=tuple(periodic) if d.angles == "sincos" else (),
+        weight_decay=0.0 if d.weight_decay is None else float(d.weight_decay),
+        elites=d.elites,
     )
     use = UseSettings(
         members_use=str(d.members_use),
