@@ -62,6 +62,11 @@ METRICS: dict[str, tuple[str, str]] = {
         "model (a learned ensemble: its mean) within `eval.steps` steps: needs only the data and "
         "the model, so it is an offline selection metric",
     ),
+    "data_return_active": (
+        "with `targets.data_returns=true`",
+        "share of the transitions with a logged return whose running max `m_i` is that return "
+        "(no rollout of `pi_0 .. pi_i` has exceeded what the data did)",
+    ),
     "model_survival_starts": (
         "with `model_survival` and `eval.survival_starts`",
         "how many of the dataset's episode starts `model_survival` ran from (the first "

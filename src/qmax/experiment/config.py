@@ -49,7 +49,7 @@ NON_IDENTITY_KEYS = ("tracking", "resume", "dataset.cache_dir")
 ADDED_KEYS = (
     "dataset.controller", "dataset.epsilon", "dataset.random_part",
     "eval.probe_every", "eval.survival_every", "eval.survival_starts", "dynamics.angles",
-    "dynamics.weight_decay", "dynamics.elites",
+    "dynamics.weight_decay", "dynamics.elites", "targets.data_returns",
 )  # fmt: skip
 
 
@@ -158,6 +158,9 @@ class TargetsConfig:
     max: MaxRule = MISSING  # type: ignore[valid-type]
     window: int = MISSING  # targets.max=window only
     decay: float = MISSING  # targets.max=decayed only
+    # mode=max, targets.max=pointwise: the data's own logged K-step returns join the running max
+    # as one more lower bound (qmax.method.targets.logged_returns); None: false
+    data_returns: bool | None = None
 
 
 @dataclass
@@ -384,6 +387,12 @@ def _policy_problems(cfg: DictConfig) -> list[str]:
     """The max-mode target rules and the distilled policy: where they apply."""
     sel = lambda key: OmegaConf.select(cfg, key)  # noqa: E731
     problems = []
+    if sel("targets.data_returns") and (sel("mode") != "max" or sel("targets.max") != "pointwise"):
+        problems.append(
+            f"targets.data_returns=true is invalid with mode={sel('mode')} "
+            f"targets.max={sel('targets.max')}: the logged returns join max mode's point-wise "
+            "running max (mode=max targets.max=pointwise)"
+        )
     rule = sel("targets.max")
     if rule != "pointwise" and sel("mode") != "max":
         problems.append(

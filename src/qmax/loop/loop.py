@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -76,6 +77,17 @@ def run_loop(
         generator=generator, normalize=s.network.normalize, gamma=s.gamma, head=s.network.head,
     )  # fmt: skip
     rows, logged, n_a = fr.rows, fr.logged, env.n_actions
+    # targets.data_returns: the data's own K-step returns, a lower bound in max mode's running
+    # max from the start (on the logged rows; -inf elsewhere)
+    bound = None
+    if s.data_returns:
+        g = targets.logged_returns(
+            data.r_t, data.terminal_t, episode_starts(data), s.horizon, s.gamma,
+            float(data.r_t.min()),
+        )  # fmt: skip
+        bound = g if logged is None else torch.full((len(rows),), -math.inf, dtype=torch.float64)
+        if logged is not None:
+            bound[logged] = g
     learner = Learner(s, fr, env.state_dim, n_a, generator)
     ev = s.eval
     starts = (
@@ -102,6 +114,7 @@ def run_loop(
             learner.fit_policy(rows.r_t) if s.policy.distill else (None, 0.0)
         )
         m_data = m_probe = greedy_prev = None  # the mode's running state (max: m_i)
+        m_data = bound  # the data's returns before any rollout (None without them)
         y_prev = rows.r_t if s.all_actions else None  # what Q_i was fitted to (agreement)
         best_value = None  # the highest policy_value so far
         first = 0
@@ -231,6 +244,9 @@ def run_loop(
             y_prev = y if s.all_actions else None
         if survival is not None and ev.survival_starts is not None:
             metrics["model_survival_starts"] = float(survival_starts.shape[0])
+        if bound is not None:  # where the running max is the data's return
+            known = torch.isfinite(bound)
+            metrics["data_return_active"] = float((m_data[known] == bound[known]).double().mean())
         metrics["time_iteration_s"] = time.perf_counter() - t_start
         metrics.update(checks)
         log.info("%s", diagnostics.summary_line(i, s.iterations, metrics))

@@ -87,6 +87,7 @@ class Settings:
     horizon: int  # rollout horizon K
     gamma: float
     all_actions: bool  # targets.actions=all: a target for every action of every dataset state
+    data_returns: bool  # targets.data_returns: the logged K-step returns in max mode's running max
     network: NetworkSettings
     fit: FitSettings
     fqi: FqiSettings
@@ -106,6 +107,7 @@ class Settings:
             horizon=cfg.rollout.horizon,
             gamma=cfg.rollout.gamma,
             all_actions=str(cfg.targets.actions) == "all",
+            data_returns=bool(cfg.targets.data_returns),
             network=NetworkSettings(
                 tuple(n.hidden), str(n.activation), str(n.head), n.normalize, n.average
             ),

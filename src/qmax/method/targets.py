@@ -32,6 +32,8 @@ network that bootstraps (``Q_i``, or a delayed copy: :func:`target_network_due`)
 
 from __future__ import annotations
 
+import math
+
 import torch
 
 MODES = ("baseline", "max", "fqi")
@@ -57,6 +59,51 @@ def baseline_target(
 ) -> torch.Tensor:
     """Eq. 5: ``y_i = r_t + gamma v_i`` (``r_t`` if terminal)."""
     return bootstrap(r_t, v_tp1, terminal_t, gamma)
+
+
+def logged_returns(
+    r_t: torch.Tensor,
+    terminal_t: torch.Tensor,
+    episode_start: torch.Tensor,
+    horizon: int,
+    gamma: float,
+    r_low: float,
+) -> torch.Tensor:
+    """A lower bound of ``V*_K(s_tp1)``, the optimal ``K``-step value of each transition's next
+    state, from the data's own continuation (its logged episode after ``t``): (N,) float64.
+
+    With the ``L = min(K, n)`` logged rewards after ``t`` (``n`` rows follow ``t`` in its
+    episode): ``G_t = sum_{k<L} gamma^k r_{t+1+k}``, summed as the rollouts sum (``G += g r``,
+    ``g *= gamma``). That is the exact ``K``-step return of the logged actions where ``L = K``
+    or the episode ended by termination within them (termination is absorbing: nothing after
+    it); where it was cut sooner (a time limit, the data's end: not a terminal) the unseen
+    steps are bounded below by ``min(r_low, 0)`` each (the worst tail: ``r_low`` every step, or
+    termination and 0), ``G_t + sum_{k=L}^{K-1} gamma^k min(r_low, 0)``. In a deterministic
+    problem a realised return of any action sequence is at most the optimal value, so ``G_t <=
+    V*_K(s_tp1)``. ``-inf`` where nothing is known (a terminal row, the last row of a cut
+    episode). On a learned model the bound is of the true value, not of the model's.
+    """
+    n = r_t.shape[0]
+    idx = torch.arange(n)
+    starts = torch.nonzero(episode_start).flatten()
+    ends = torch.cat((starts[1:], torch.tensor([n])))
+    end = ends[torch.searchsorted(starts, idx, right=True) - 1]  # each row's episode end
+    avail = end - (idx + 1)  # logged rows after t in its episode
+    steps = avail.clamp(max=horizon)
+    ended = terminal_t[(end - 1).clamp(min=0)] & (avail <= horizon)  # its termination seen
+    low = min(float(r_low), 0.0)
+    g_all = torch.zeros(n, dtype=torch.float64)
+    discount = 1.0
+    for k in range(horizon):
+        seen = k < steps
+        if not bool(seen.any()) and (bool(ended.all()) or low == 0.0):
+            break
+        r = torch.where(seen, r_t[(idx + 1 + k).clamp(max=n - 1)], 0.0)
+        r = torch.where(~seen & ~ended, low, r)  # an unseen step of a cut episode: its worst
+        g_all = g_all + discount * r
+        discount *= gamma
+    known = ~terminal_t & (avail > 0)
+    return torch.where(known, g_all, -math.inf)
 
 
 def running_max(m_prev: torch.Tensor | None, v_tp1: torch.Tensor) -> torch.Tensor:
