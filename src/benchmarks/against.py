@@ -126,6 +126,11 @@ def learned_phases(ls: dict, env, rollouts, roll) -> dict:
     _, t["l_survival"] = timed(
         lambda: survival(env, model, net, ls["starts"], ls["survival_steps"], "numba")
     )
+    try:  # the digest that tells a repeated policy (checkouts that reuse its work)
+        digest = _module("qmax.loop.reuse").policy_digest
+        _, t["digest"] = timed(lambda: digest(net))
+    except ImportError:
+        t["digest"] = None
     return t
 
 
@@ -171,6 +176,7 @@ def learned_state(data) -> dict:
         "probe_next": probe.s_tp1[p_live].clone(), "probe_floor": last.m_probe[p_live].clone(),
         "starts": data.s_t[episode_starts(data)].clone(), "survival_steps": s.eval.steps,
         "fit_epochs": float(sum(st.fit.epochs for st in states) / len(states)),
+        "patience": s.fit.patience,
     }  # fmt: skip
     path.parent.mkdir(parents=True, exist_ok=True)
     torch.save(out, path)
@@ -208,6 +214,9 @@ def bench_against(other: Path, rounds: int = 2, with_learned: bool = False) -> d
                                      check=True, cwd=code_dir)  # fmt: skip
                 times[label].append(json.loads(out.stdout.strip().splitlines()[-1]))
     best = {k: {p: min(r[p] for r in v) for p in phases} for k, v in times.items()}
+    for k, v in times.items():  # the policy digest: only where the checkout has one
+        digests = [r["digest"] for r in v if r.get("digest") is not None]
+        best[k]["digest"] = min(digests) if digests else None
     rev = subprocess.run(["git", "-C", str(other), "rev-parse", "--short", "HEAD"],
                          capture_output=True, text=True).stdout.strip()  # fmt: skip
     print(f"\n===== this checkout against {other} ({rev or 'not a git checkout'}) =====")
@@ -248,4 +257,19 @@ def learned_iteration_table(best: dict, ls: dict) -> dict:
     o, t = iteration["other"], iteration["this"]
     print(f"{'a learned max-mode iteration':34s} {o:9.4f} {t:9.4f} {o / t:10.2f}x"
           f"   (with policy_value_true, evaluation, {epochs:.0f} fit epochs)")  # fmt: skip
-    return {"iteration": iteration, "ratio": o / t, "fit_epochs": epochs}
+    # an iteration whose policy is the previous one to the bit (a fit that kept its warm start:
+    # it stops after `patience` epochs): where the checkout reuses that policy's work
+    # (qmax.loop.reuse), only the fit and the policy's digest remain
+    patience = ls.get("patience", 50)
+    repeat = {
+        side: (best[side]["fit_epoch"] * patience + best[side]["digest"])
+        if best[side].get("digest") is not None
+        else iteration[side] - epochs * best[side]["fit_epoch"] + patience * best[side]["fit_epoch"]
+        for side in ("other", "this")
+    }
+    ro, rt = repeat["other"], repeat["this"]
+    print(f"{'... its policy repeated':34s} {ro:9.4f} {rt:9.4f} {ro / rt:10.2f}x"
+          f"   ({patience} fit epochs; the work of an unchanged policy reused where the checkout "
+          "does)")  # fmt: skip
+    return {"iteration": iteration, "ratio": o / t, "fit_epochs": epochs,
+            "repeated": repeat, "repeated_ratio": ro / rt}  # fmt: skip
