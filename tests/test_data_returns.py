@@ -88,3 +88,23 @@ def test_data_returns_need_max_modes_pointwise_rule():
         with pytest.raises(ConfigError, match="targets.data_returns=true is invalid"):
             typed_config(*bad, "targets.data_returns=true")
     assert typed_config("mode=max", "targets.data_returns=true").targets.data_returns
+
+
+def test_a_cloned_policy_joins_the_running_max(small_data):
+    """targets.cloned_policy: a classifier fitted to the logged actions, rolled out once; its
+    values lift iteration 0's targets (the same Q_0: the run's own stream is not drawn from)."""
+    extra = ("rollout.horizon=40", "eval.episodes=20", "eval.steps=200", "eval.probe_points=51",
+             "iterations=2", "mode=max")  # fmt: skip
+    plain = cartpole_loop(small_data, *extra)
+    cloned = cartpole_loop(small_data, *extra, "targets.cloned_policy=true")
+    assert cloned[0].metrics["policy_value"] == plain[0].metrics["policy_value"]
+    assert all(torch.equal(cloned[0].q_state[k], plain[0].q_state[k]) for k in plain[0].q_state)
+    assert cloned[0].metrics["target_mean"] >= plain[0].metrics["target_mean"]
+    assert math.isfinite(cloned[0].metrics["cloned_policy_value"])
+    assert "cloned_policy_value" not in cloned[1].metrics
+    both = cartpole_loop(
+        small_data, *extra, "targets.cloned_policy=true", "targets.data_returns=true"
+    )
+    assert both[0].metrics["target_mean"] >= cloned[0].metrics["target_mean"]
+    with pytest.raises(ConfigError, match="targets.cloned_policy=true is invalid"):
+        typed_config("mode=fqi", "targets.cloned_policy=true")

@@ -67,6 +67,11 @@ METRICS: dict[str, tuple[str, str]] = {
         "share of the transitions with a logged return whose running max `m_i` is that return "
         "(no rollout of `pi_0 .. pi_i` has exceeded what the data did)",
     ),
+    "cloned_policy_value": (
+        "with `targets.cloned_policy=true`, at iteration 0",
+        "`policy_value` of the policy cloned from the logged actions, whose rollouts joined the "
+        "running max",
+    ),
     "model_survival_starts": (
         "with `model_survival` and `eval.survival_starts`",
         "how many of the dataset's episode starts `model_survival` ran from (the first "

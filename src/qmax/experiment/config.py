@@ -50,6 +50,7 @@ ADDED_KEYS = (
     "dataset.controller", "dataset.epsilon", "dataset.random_part",
     "eval.probe_every", "eval.survival_every", "eval.survival_starts", "dynamics.angles",
     "dynamics.weight_decay", "dynamics.elites", "targets.data_returns",
+    "targets.cloned_policy",
 )  # fmt: skip
 
 
@@ -161,6 +162,9 @@ class TargetsConfig:
     # mode=max, targets.max=pointwise: the data's own logged K-step returns join the running max
     # as one more lower bound (qmax.method.targets.logged_returns); None: false
     data_returns: bool | None = None
+    # mode=max, targets.max=pointwise: the rollouts of a policy cloned from the logged actions
+    # join the running max from iteration 0 (None: false)
+    cloned_policy: bool | None = None
 
 
 @dataclass
@@ -387,12 +391,13 @@ def _policy_problems(cfg: DictConfig) -> list[str]:
     """The max-mode target rules and the distilled policy: where they apply."""
     sel = lambda key: OmegaConf.select(cfg, key)  # noqa: E731
     problems = []
-    if sel("targets.data_returns") and (sel("mode") != "max" or sel("targets.max") != "pointwise"):
-        problems.append(
-            f"targets.data_returns=true is invalid with mode={sel('mode')} "
-            f"targets.max={sel('targets.max')}: the logged returns join max mode's point-wise "
-            "running max (mode=max targets.max=pointwise)"
-        )
+    for key, what in (("data_returns", "the logged returns"), ("cloned_policy", "its rollouts")):
+        if sel(f"targets.{key}") and (sel("mode") != "max" or sel("targets.max") != "pointwise"):
+            problems.append(
+                f"targets.{key}=true is invalid with mode={sel('mode')} "
+                f"targets.max={sel('targets.max')}: {what} join max mode's point-wise "
+                "running max (mode=max targets.max=pointwise)"
+            )
     rule = sel("targets.max")
     if rule != "pointwise" and sel("mode") != "max":
         problems.append(

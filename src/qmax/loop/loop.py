@@ -35,6 +35,7 @@ from qmax.loop.rows import fit_rows, probe_transitions
 from qmax.loop.settings import Settings
 from qmax.loop.state import LoopState
 from qmax.method import backends, distill, targets
+from qmax.method.networks import QNetwork
 from qmax.method.rollout import RolloutModel
 
 log = logging.getLogger("qmax.loop")
@@ -49,6 +50,9 @@ class IterationResult:
     q_state: dict[str, torch.Tensor]  # state_dict of Q_i
     probe_targets: torch.Tensor | None  # (A, P) float64: y_i of (probe state, action a); None
     # where the probe was not computed (baseline mode outside probe_iterations, eval.probe_all=false)
+
+
+CLONE_STREAM = 7_919  # the cloned policy's random stream: seed + this (apart from the run's)
 
 
 def scheduled(iterations: int, every: int) -> set[int]:
@@ -88,6 +92,7 @@ def run_loop(
         bound = g if logged is None else torch.full((len(rows),), -math.inf, dtype=torch.float64)
         if logged is not None:
             bound[logged] = g
+    data_bound = bound  # the data's part of the bound (data_return_active)
     learner = Learner(s, fr, env.state_dim, n_a, generator)
     ev = s.eval
     starts = (
@@ -106,6 +111,24 @@ def run_loop(
         model, net, tr, s.horizon, s.gamma, s.backend, floor
     )
     walked = reuse.Walked()  # the previous iteration's policy and what depended on it alone
+    # targets.cloned_policy: a policy cloned from the logged actions, rolled out once from every
+    # fitted row; its values join the bound (a lower bound of the optimal value on the model)
+    cloned_value = None  # its policy_value (iteration 0's metric)
+    if s.cloned_policy and resume is None:
+        clone_stream = torch.Generator().manual_seed(s.seed + CLONE_STREAM)
+        cloned = QNetwork(generator=clone_stream, **learner.shape)
+        cloned.normalizer = fr.normalizer
+        per = n_a if s.all_actions else 1  # rows per state: a part's first rows are its states
+        distill.clone_logged_actions(
+            cloned, data.s_t, data.a_t, fr.train[: len(fr.train) // per],
+            fr.val[: len(fr.val) // per], n_a, lr=s.fit.lr, betas=s.fit.betas, eps=s.fit.eps,
+            batch_size=s.fit.batch_size, patience=s.policy.patience, max_epochs=s.fit.max_epochs,
+            generator=clone_stream,
+        )  # fmt: skip
+        v_clone = values(rows, cloned)
+        bound = v_clone if bound is None else torch.maximum(bound, v_clone)
+        v_logged = v_clone if logged is None else v_clone[logged]
+        cloned_value = targets.policy_value(data.r_t, v_logged, data.terminal_t, s.gamma)
 
     if resume is None:
         fit_result, fit_seconds = learner.fit_to(rows.r_t)  # Q_0: the immediate rewards
@@ -114,7 +137,7 @@ def run_loop(
             learner.fit_policy(rows.r_t) if s.policy.distill else (None, 0.0)
         )
         m_data = m_probe = greedy_prev = None  # the mode's running state (max: m_i)
-        m_data = bound  # the data's returns before any rollout (None without them)
+        m_data = bound  # the lower bounds before any rollout (None without them)
         y_prev = rows.r_t if s.all_actions else None  # what Q_i was fitted to (agreement)
         best_value = None  # the highest policy_value so far
         first = 0
@@ -244,9 +267,13 @@ def run_loop(
             y_prev = y if s.all_actions else None
         if survival is not None and ev.survival_starts is not None:
             metrics["model_survival_starts"] = float(survival_starts.shape[0])
-        if bound is not None:  # where the running max is the data's return
-            known = torch.isfinite(bound)
-            metrics["data_return_active"] = float((m_data[known] == bound[known]).double().mean())
+        if data_bound is not None:  # where the running max is the data's return
+            known = torch.isfinite(data_bound)
+            metrics["data_return_active"] = float(
+                (m_data[known] == data_bound[known]).double().mean()
+            )
+        if cloned_value is not None and i == 0:
+            metrics["cloned_policy_value"] = cloned_value
         metrics["time_iteration_s"] = time.perf_counter() - t_start
         metrics.update(checks)
         log.info("%s", diagnostics.summary_line(i, s.iterations, metrics))

@@ -88,6 +88,7 @@ class Settings:
     gamma: float
     all_actions: bool  # targets.actions=all: a target for every action of every dataset state
     data_returns: bool  # targets.data_returns: the logged K-step returns in max mode's running max
+    cloned_policy: bool  # targets.cloned_policy: a cloned behaviour policy's rollouts in it too
     network: NetworkSettings
     fit: FitSettings
     fqi: FqiSettings
@@ -108,6 +109,7 @@ class Settings:
             gamma=cfg.rollout.gamma,
             all_actions=str(cfg.targets.actions) == "all",
             data_returns=bool(cfg.targets.data_returns),
+            cloned_policy=bool(cfg.targets.cloned_policy),
             network=NetworkSettings(
                 tuple(n.hidden), str(n.activation), str(n.head), n.normalize, n.average
             ),

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import torch
 
 from qmax.choices import ACTION_INPUT
-from qmax.method.networks import QNetwork, greedy_actions
+from qmax.method.networks import QNetwork, greedy_actions, inputs
 from qmax.method.optim import Adam, early_stopping
 
 
@@ -85,6 +85,27 @@ def gradient(
     else:  # every output's gradient: the backward scatters d into the outputs 0 .. A-1
         acts[-2] = torch.arange(n_a).expand(b, n_a)
         net.backward(acts, d, grad_w, grad_b)
+
+
+def clone_logged_actions(
+    net: QNetwork,
+    s_t: torch.Tensor,
+    a_t: torch.Tensor,
+    train_states: torch.Tensor,
+    val_states: torch.Tensor,
+    n_actions: int,
+    **fit,
+) -> DistillResult:
+    """Behaviour cloning: ``net`` fitted in place as the classifier of :func:`fit_classifier`
+    to the logged actions ``a_t`` of the states ``s_t`` (N, d), on the given split of the
+    states; ``fit``: :func:`fit_classifier`'s settings. Its greedy policy ``argmax_a C(s, a)``
+    imitates the data's most frequent action in each region of the states."""
+    x = torch.stack([inputs(s_t, torch.full_like(a_t, a)) for a in range(n_actions)])  # (A, N, .)
+    if net.normalizer is not None:
+        x = net.normalizer.inputs(x)
+    return fit_classifier(
+        net, x[:, train_states], a_t[train_states], x[:, val_states], a_t[val_states], **fit
+    )
 
 
 def fit_classifier(
