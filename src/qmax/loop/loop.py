@@ -136,8 +136,9 @@ def run_loop(
         distilled, distill_seconds = (
             learner.fit_policy(rows.r_t) if s.policy.distill else (None, 0.0)
         )
-        m_data = m_probe = greedy_prev = None  # the mode's running state (max: m_i)
-        m_data = bound  # the lower bounds before any rollout (None without them)
+        # the mode's running state (max: m_i), from the lower bounds known before any rollout
+        # (None without them: the paper's m_{-1} = -inf)
+        m_data, m_probe, greedy_prev = bound, None, None
         y_prev = rows.r_t if s.all_actions else None  # what Q_i was fitted to (agreement)
         best_value = None  # the highest policy_value so far
         first = 0
