@@ -112,10 +112,8 @@ def test_sigterm_inside_a_kernel_ends_the_run_killed_and_the_next_launch_finishe
 
 # --- long compiled calls stop within a step of a signal (qmax.compiled.interrupt) ------------
 
-MC_ROWS, MC_STEPS = (
-    20_000,
-    5_000,
-)  # mountain car under a random Q-network: every row runs to the end
+# mountain car under a random Q-network: every row runs to the end (minutes uninterrupted)
+MC_ROWS, MC_STEPS = 20_000, 20_000
 
 
 def _mountaincar_net():
@@ -175,7 +173,7 @@ def mountaincar_learned():
 def test_a_sigterm_stops_a_long_kernel_call_within_a_fraction_of_a_second(
     what, dynamics, mountaincar_learned
 ):
-    """Rollouts and episodes of 5,000 steps from 20,000 states (minutes uninterrupted) raise
+    """Rollouts and episodes of 20,000 steps from 20,000 states (minutes uninterrupted) raise
     the SIGTERM's interruption within 0.5 s of it, and the next call computes what it computed
     before (the flag belongs to one call)."""
     from qmax.envs import mountaincar

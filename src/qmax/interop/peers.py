@@ -96,8 +96,9 @@ def dataset_params(plain: Mapping) -> dict[str, str]:
 
 
 def eval_params(plain: Mapping) -> dict[str, str]:
-    """The ``eval.*`` params of a run of ``plain``, as strings."""
-    return {k: str(v) for k, v in flatten(dict(plain)).items() if k.startswith(EVAL_PREFIX)}
+    """The ``eval.*`` params of a run of ``plain``, as strings, as the run logs them (an added
+    key left unset is not logged)."""
+    return {k: str(v) for k, v in run_params_of(dict(plain)).items() if k.startswith(EVAL_PREFIX)}
 
 
 def _atomic_write(path: Path, write: Callable[[Path], None]) -> None:
