@@ -53,16 +53,18 @@ def measure(c, k_steps: tuple[int, ...], cost_rows: int, cost_steps: int) -> dic
     var = angles.wrapped_change(held.s_t, held.s_tp1, p).var(0)
     for j, name in enumerate(env.state_names):
         out[f"nmse1_{name}"] = float(err[:, j].square().mean() / var[j])
-    for k in k_steps:
+
+    def random_actions():
+        """Random actions from a fresh seeded stream: every k-step error sees the same ones."""
         g = torch.Generator().manual_seed(0)
-        act = lambda s, g=g: torch.randint(env.n_actions, (s.shape[0],), generator=g)  # noqa: E731
-        rmse, counted = open_loop_errors(model.mean, env, held.s_t, k, act, p)
+        return lambda s: torch.randint(env.n_actions, (s.shape[0],), generator=g)
+
+    for k in k_steps:
+        rmse, counted = open_loop_errors(model.mean, env, held.s_t, k, random_actions(), p)
         for j, name in enumerate(env.state_names):
             out[f"rmse{k}_{name}"] = float(rmse[j])
         out[f"counted{k}"] = counted
-        g = torch.Generator().manual_seed(0)
-        act = lambda s, g=g: torch.randint(env.n_actions, (s.shape[0],), generator=g)  # noqa: E731
-        raw, _ = open_loop_errors(model.mean, env, held.s_t, k, act)
+        raw, _ = open_loop_errors(model.mean, env, held.s_t, k, random_actions())
         out[f"rmse{k}_{env.state_names[0]}_unwrapped"] = float(raw[0])
     net = QNetwork((64,), "relu", torch.Generator().manual_seed(0), state_dim=env.state_dim,
                    n_actions=env.n_actions)  # fmt: skip

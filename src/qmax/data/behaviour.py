@@ -44,7 +44,7 @@ import numpy as np
 import torch
 
 from qmax.data import Transitions, cache, episode_starts
-from qmax.data.transitions import read_cached, save_arrays
+from qmax.data.transitions import collected, read_cached, save_arrays
 from qmax.data.user_data import DatasetError
 from qmax.envs import Env
 
@@ -244,15 +244,7 @@ def collect(
             if t + 1 < size:
                 start[t + 1] = True
     gym_env.close()
-    s_t_t, a_t_t, s_tp1_t = torch.from_numpy(s_t), torch.from_numpy(a_t), torch.from_numpy(s_tp1)
-    return Transitions(
-        s_t=s_t_t,
-        a_t=a_t_t,
-        r_t=env.reward(s_t_t, a_t_t, s_tp1_t),
-        s_tp1=s_tp1_t,
-        terminal_t=torch.from_numpy(terminal_t),
-        episode_start=torch.from_numpy(start),
-    )
+    return collected(env, s_t, a_t, s_tp1, terminal_t, start)
 
 
 def cache_metadata(

@@ -90,6 +90,19 @@ def collect(env: Env, size: int, seed: int) -> Transitions:
         if terminated or truncated:
             gym_env.reset()
     gym_env.close()
+    return collected(env, s_t, a_t, s_tp1, terminal_t)
+
+
+def collected(
+    env: Env,
+    s_t: np.ndarray,
+    a_t: np.ndarray,
+    s_tp1: np.ndarray,
+    terminal_t: np.ndarray,
+    episode_start: np.ndarray | None = None,
+) -> Transitions:
+    """Transitions from the arrays a collection filled, with our reward ``env.reward(s_t, a_t,
+    s_tp1)`` (not Gymnasium's)."""
     s_t_t, a_t_t, s_tp1_t = torch.from_numpy(s_t), torch.from_numpy(a_t), torch.from_numpy(s_tp1)
     return Transitions(
         s_t=s_t_t,
@@ -97,6 +110,7 @@ def collect(env: Env, size: int, seed: int) -> Transitions:
         r_t=env.reward(s_t_t, a_t_t, s_tp1_t),
         s_tp1=s_tp1_t,
         terminal_t=torch.from_numpy(terminal_t),
+        episode_start=None if episode_start is None else torch.from_numpy(episode_start),
     )
 
 

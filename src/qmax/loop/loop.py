@@ -83,10 +83,11 @@ def run_loop(
     rows, logged, n_a = fr.rows, fr.logged, env.n_actions
     # targets.data_returns: the data's own K-step returns, a lower bound in max mode's running
     # max from the start (on the logged rows; -inf elsewhere)
+    starts_mask = episode_starts(data)  # (N,) bool: the logged resets
     bound = None
     if s.data_returns:
         g = targets.logged_returns(
-            data.r_t, data.terminal_t, episode_starts(data), s.horizon, s.gamma,
+            data.r_t, data.terminal_t, starts_mask, s.horizon, s.gamma,
             float(data.r_t.min()),
         )  # fmt: skip
         bound = g if logged is None else torch.full((len(rows),), -math.inf, dtype=torch.float64)
@@ -105,7 +106,7 @@ def run_loop(
     if ev.probe_every is not None:  # the user's schedule, in every mode (0: no probe)
         probed = scheduled(s.iterations, ev.probe_every)
     surveyed = scheduled(s.iterations, ev.survival_every or 1) if ev.survival else set()
-    starts_data = data.s_t[episode_starts(data)]  # (E_data, d): the logged resets
+    starts_data = data.s_t[starts_mask]  # (E_data, d): the logged resets
     survival_starts = starts_data[: ev.survival_starts]  # the first ones (None: all)
     values = lambda tr, net, floor=None: backends.next_state_values(  # noqa: E731
         model, net, tr, s.horizon, s.gamma, s.backend, floor
