@@ -89,19 +89,42 @@ class Learner:
         if not self.s.fit.warm_start:
             self.classifier = self.new_network()
         t0 = time.perf_counter()
-        f, fr, n_a = self.s.fit, self.fr, self.shape["n_actions"]
+        fr, n_a = self.fr, self.shape["n_actions"]
         labels = distill.best_actions(y, n_a)  # (N,)
         x_train = fr.x_train.view(n_a, -1, fr.x_train.shape[1])  # (A, train states, d + 1)
         x_val = fr.x_val.view(n_a, -1, fr.x_val.shape[1])
-        # the first action's rows of a part are its states' indices (rows.state_rows)
-        train_states, val_states = fr.train[: x_train.shape[1]], fr.val[: x_val.shape[1]]
+        train_states, val_states = self.split_states()
         result = distill.fit_classifier(
             self.classifier, x_train, labels[train_states], x_val, labels[val_states],
-            lr=f.lr, betas=f.betas, eps=f.eps, batch_size=f.batch_size,
-            patience=self.s.policy.patience, max_epochs=f.max_epochs, generator=self.generator,
+            **self._classifier_fit(self.generator),
         )  # fmt: skip
         self._remember(self.classifier)
         return result, time.perf_counter() - t0
+
+    def cloned_policy(self, s_t: torch.Tensor, a_t: torch.Tensor, stream: torch.Generator):
+        """``targets.cloned_policy``: a classifier of Q's shape fitted to the logged actions
+        ``a_t`` of the dataset's states ``s_t`` on the fit's split, with the distilled policy's
+        settings; its initialisation and mini-batches from ``stream`` (not the run's)."""
+        net = QNetwork(generator=stream, **self.shape)
+        net.normalizer = self.fr.normalizer
+        train_states, val_states = self.split_states()
+        distill.clone_logged_actions(
+            net, s_t, a_t, train_states, val_states, self.shape["n_actions"],
+            **self._classifier_fit(stream),
+        )  # fmt: skip
+        return net
+
+    def split_states(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """The fit's split as dataset states: its rows, or with all-action rows the first action's
+        rows of each part, which are its states' indices (:func:`qmax.loop.rows.state_rows`)."""
+        per = self.shape["n_actions"] if self.s.all_actions else 1
+        return self.fr.train[: len(self.fr.train) // per], self.fr.val[: len(self.fr.val) // per]
+
+    def _classifier_fit(self, generator: torch.Generator) -> dict:
+        """The fit settings of a classifier (:func:`qmax.method.distill.fit_classifier`)."""
+        f = self.s.fit
+        return dict(lr=f.lr, betas=f.betas, eps=f.eps, batch_size=f.batch_size,
+                    patience=self.s.policy.patience, max_epochs=f.max_epochs, generator=generator)  # fmt: skip
 
     def _remember(self, acting: QNetwork) -> None:
         """Keep the acting network's parameters for ``network.average``."""

@@ -35,7 +35,6 @@ from qmax.loop.rows import fit_rows, probe_transitions
 from qmax.loop.settings import Settings
 from qmax.loop.state import LoopState
 from qmax.method import backends, distill, targets
-from qmax.method.networks import QNetwork
 from qmax.method.rollout import RolloutModel
 
 log = logging.getLogger("qmax.loop")
@@ -116,17 +115,8 @@ def run_loop(
     # fitted row; its values join the bound (a lower bound of the optimal value on the model)
     cloned_value = None  # its policy_value (iteration 0's metric)
     if s.cloned_policy and resume is None:
-        clone_stream = torch.Generator().manual_seed(s.seed + CLONE_STREAM)
-        cloned = QNetwork(generator=clone_stream, **learner.shape)
-        cloned.normalizer = fr.normalizer
-        per = n_a if s.all_actions else 1  # rows per state: a part's first rows are its states
-        distill.clone_logged_actions(
-            cloned, data.s_t, data.a_t, fr.train[: len(fr.train) // per],
-            fr.val[: len(fr.val) // per], n_a, lr=s.fit.lr, betas=s.fit.betas, eps=s.fit.eps,
-            batch_size=s.fit.batch_size, patience=s.policy.patience, max_epochs=s.fit.max_epochs,
-            generator=clone_stream,
-        )  # fmt: skip
-        v_clone = values(rows, cloned)
+        stream = torch.Generator().manual_seed(s.seed + CLONE_STREAM)
+        v_clone = values(rows, learner.cloned_policy(data.s_t, data.a_t, stream))
         bound = v_clone if bound is None else torch.maximum(bound, v_clone)
         v_logged = v_clone if logged is None else v_clone[logged]
         cloned_value = targets.policy_value(data.r_t, v_logged, data.terminal_t, s.gamma)
