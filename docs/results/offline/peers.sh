@@ -27,6 +27,7 @@ out=data/peers/$env-$regime${SIZE:+-n$SIZE}
 experiment=qmax-offline
 export_args=(dataset="$regime")
 [[ $env = cartpole ]] || { experiment+=-$env; export_args+=(env="$env"); }
+experiment=${EXPERIMENT:-$experiment}  # another study's experiment (docs/results/preset/study.sh)
 [[ -z ${SIZE:-} ]] || export_args+=(dataset.size="$SIZE")
 [[ -f $out/dataset.json ]] || $py src/peers.py export "${export_args[@]}" --out "$out"
 for seed in $seeds; do
