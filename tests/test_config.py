@@ -283,7 +283,13 @@ def test_env_group_sets_the_environment_and_its_protocol(hydra_conf):
         compose(config_name="config", overrides=["env=pendulum"])
     with pytest.raises(Exception, match="env.name=pendulum") as err:  # nor a value of the enum
         compose(config_name="config", overrides=["env.name=pendulum"])
-    assert "expected one of [cartpole, acrobot, mountaincar, none]" in error_text(err.value)
+    assert "expected one of [cartpole, acrobot, mountaincar, lunarlander, none]" in error_text(
+        err.value
+    )
+    lander = compose(config_name="config", overrides=["env=lunarlander"])
+    validate(lander)  # its env group chooses the learned model, reward and termination
+    assert lander.dynamics.name == "learned" and lander.dynamics.reward == "learned"
+    assert lander.eval.steps == 1000 and lander.tracking.experiment == "qmax-lunarlander"
 
 
 def test_run_names_leave_out_where_results_go():

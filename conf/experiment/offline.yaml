@@ -11,9 +11,9 @@ iterations: 30  # the offline studies' length: the selected and final iterations
 dynamics:
   angles: sincos  # no effect where the problem has no periodic variable
 targets:
-  actions: all
-  data_returns: true
+  actions: all  # a target for every action of every dataset state
+  data_returns: true  # the data's own returns join the running max as lower bounds
 policy:
-  distill: true
+  distill: true  # the acting policy follows the targets' best action
 eval:
-  select_gamma: 1.0
+  select_gamma: 1.0  # undiscounted model returns where a selection looks past the horizon

@@ -15,8 +15,11 @@ PROJECT_ROOT = Path(__file__).resolve().parents[2]  # the checkout: conf/, src/,
 # -- what the config can choose ----------------------------------------------------------------
 MODES = ("baseline", "max", "fqi")  # target modes, in the figures' order (qmax.loop.modes)
 ENVS = ("cartpole", "acrobot", "mountaincar")  # environments with equations (qmax.envs)
+# environments known only through Gymnasium (no equations here): the learned model only, scored
+# by running Gymnasium itself (qmax.envs.lunarlander; the box2d extra)
+OBSERVED_ENVS = ("lunarlander",)
 NO_ENV = "none"  # env=none: a user's dataset without equations (qmax.envs.logged)
-ENV_NAMES = (*ENVS, NO_ENV)  # the `env` config group's options
+ENV_NAMES = (*ENVS, *OBSERVED_ENVS, NO_ENV)  # the `env` config group's options
 DYNAMICS = ("equations", "learned")  # rollout models
 ACTIVATIONS = ("relu", "tanh")  # the Q-network's hidden activation (qmax.method.networks)
 ACTION_INPUT, PER_ACTION = "action_input", "per_action"

@@ -26,7 +26,13 @@ METRICS: dict[str, tuple[str, str]] = {
         "with a simulator (not `eval=none`)",
         "fraction of `eval.episodes` episodes from the environment's reset distribution (seeded, "
         "the same every iteration) that succeed: cart-pole: `pi_i` keeps it non-terminal for "
-        "`eval.steps` steps; acrobot, mountain car: `pi_i` reaches the goal within `eval.steps`",
+        "`eval.steps` steps; acrobot, mountain car: `pi_i` reaches the goal within `eval.steps`; "
+        "lunar lander: the episode's return in Gymnasium itself (reset seeds `eval.seed`, "
+        "`eval.seed + 1`, ..) reaches 200",
+    ),
+    "mean_return": (
+        "where the episodes run in Gymnasium itself (lunar lander)",
+        "the evaluation episodes' mean return (Gymnasium's reward)",
     ),
     "mean_episode_length": (
         "with a simulator",

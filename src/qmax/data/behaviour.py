@@ -44,7 +44,7 @@ import numpy as np
 import torch
 
 from qmax.data import Transitions, cache, episode_starts
-from qmax.data.transitions import collected, read_cached, save_arrays
+from qmax.data.transitions import collected, read_cached, save_arrays, state_now
 from qmax.data.user_data import DatasetError
 from qmax.envs import Env
 
@@ -79,11 +79,35 @@ def _push(obs: np.ndarray) -> np.ndarray:
     return np.where(obs[:, 1] > 0, 2, 0).astype(np.int64)
 
 
+def _heuristic(obs: np.ndarray) -> np.ndarray:
+    """Lunar lander: Gymnasium's own ``heuristic`` lander (``gymnasium.envs.box2d.
+    lunar_lander.heuristic``, discrete branch), row by row of a batch. It steers the angle
+    toward the pad, ``angle_todo = (clip(0.5 x + vx, +-0.4) - angle) / 2 - angular velocity``,
+    and holds a height proportional to the offset, ``hover_todo = (0.55 |x| - y) / 2 - vy / 2``
+    (after a leg's contact only ``-vy / 2``); then the main engine (2) where ``hover_todo >
+    |angle_todo|`` and ``> 0.05``, else the right engine (3) below an ``angle_todo`` of -0.05,
+    the left one (1) above 0.05, nothing (0) between."""
+    o = obs.astype(np.float64)
+    x, y, vx, vy, angle, omega, left, right = o.T
+    angle_targ = np.clip(x * 0.5 + vx * 1.0, -0.4, 0.4)
+    hover_targ = 0.55 * np.abs(x)
+    angle_todo = (angle_targ - angle) * 0.5 - omega * 1.0
+    hover_todo = (hover_targ - y) * 0.5 - vy * 0.5
+    contact = (left != 0) | (right != 0)
+    angle_todo = np.where(contact, 0.0, angle_todo)
+    hover_todo = np.where(contact, -vy * 0.5, hover_todo)
+    main = (hover_todo > np.abs(angle_todo)) & (hover_todo > 0.05)
+    return np.select([main, angle_todo < -0.05, angle_todo > 0.05], [2, 3, 1], default=0).astype(
+        np.int64
+    )
+
+
 # env name -> built-in controller name -> (B, obs_dim) float32 observations -> (B,) int64
 BUILTIN: dict[str, dict[str, Callable[[np.ndarray], np.ndarray]]] = {
     "cartpole": {"balance": _balance},
     "acrobot": {"swing_up": _swing_up},
     "mountaincar": {"push": _push},
+    "lunarlander": {"heuristic": _heuristic},
 }
 
 
@@ -222,6 +246,7 @@ def collect(
     s_t = np.empty((size, d), dtype=np.float64)
     s_tp1 = np.empty((size, d), dtype=np.float64)
     a_t = np.empty(size, dtype=np.int64)
+    r_t = np.empty(size, dtype=np.float64)  # Gymnasium's (used for an observed problem)
     terminal_t = np.empty(size, dtype=bool)
     start = np.zeros(size, dtype=bool)
     start[0] = True
@@ -229,22 +254,22 @@ def collect(
         if t == n_random and t > 0 and not start[t]:  # the mixed regime: the controller's part
             obs, _ = gym_env.reset()
             start[t] = True
-        s_t[t] = env.get_state(gym_env.unwrapped)
+        s_t[t] = state_now(env, gym_env, obs)
         if t < n_random or coin.random() < epsilon:
             a = int(gym_env.action_space.sample())
         else:
             o = np.asarray(obs, dtype=np.float32)[None]
             a = int(checked_actions(ctrl, o, env, f"the observation of step {t}")[0])
-        obs, _, terminated, truncated, _ = gym_env.step(a)
+        obs, r_t[t], terminated, truncated, _ = gym_env.step(a)
         a_t[t] = a
-        s_tp1[t] = env.get_state(gym_env.unwrapped)
+        s_tp1[t] = state_now(env, gym_env, obs)
         terminal_t[t] = terminated
         if terminated or truncated:
             obs, _ = gym_env.reset()
             if t + 1 < size:
                 start[t + 1] = True
     gym_env.close()
-    return collected(env, s_t, a_t, s_tp1, terminal_t, start)
+    return collected(env, s_t, a_t, s_tp1, terminal_t, start, gym_rewards=r_t)
 
 
 def cache_metadata(

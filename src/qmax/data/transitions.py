@@ -70,27 +70,36 @@ def collect(env: Env, size: int, seed: int) -> Transitions:
     float64 internal state (``env.get_state``; observations may be a float32 copy or another
     representation), so the dataset agrees with :mod:`qmax.envs` exactly; the reward is ours
     (``env.reward``: the paper's shaped reward for cart-pole), and ``terminal_t`` is Gymnasium's
-    ``terminated`` (never set by truncation).
+    ``terminated`` (never set by truncation). A problem known only through Gymnasium
+    (``env.observed``) gives its observations as the states and its own rewards.
     """
     gym_env = gymnasium.make(env.gym_id)
     gym_env.action_space.seed(seed)
-    gym_env.reset(seed=seed)
+    obs, _ = gym_env.reset(seed=seed)
     d = env.state_dim
     s_t = np.empty((size, d), dtype=np.float64)
     s_tp1 = np.empty((size, d), dtype=np.float64)
     a_t = np.empty(size, dtype=np.int64)
+    r_t = np.empty(size, dtype=np.float64)
     terminal_t = np.empty(size, dtype=bool)
     for t in range(size):
-        s_t[t] = env.get_state(gym_env.unwrapped)
+        s_t[t] = state_now(env, gym_env, obs)
         a = int(gym_env.action_space.sample())
-        _, _, terminated, truncated, _ = gym_env.step(a)
+        obs, r_t[t], terminated, truncated, _ = gym_env.step(a)
         a_t[t] = a
-        s_tp1[t] = env.get_state(gym_env.unwrapped)
+        s_tp1[t] = state_now(env, gym_env, obs)
         terminal_t[t] = terminated
         if terminated or truncated:
-            gym_env.reset()
+            obs, _ = gym_env.reset()
     gym_env.close()
-    return collected(env, s_t, a_t, s_tp1, terminal_t)
+    return collected(env, s_t, a_t, s_tp1, terminal_t, gym_rewards=r_t)
+
+
+def state_now(env: Env, gym_env, obs) -> np.ndarray:
+    """The state a collection logs after a reset or step: the internal state
+    (``env.get_state``), or, for a problem known only through Gymnasium, the observation
+    ``obs``. (d,) float64."""
+    return np.asarray(obs, dtype=np.float64) if env.observed else env.get_state(gym_env.unwrapped)
 
 
 def collected(
@@ -100,14 +109,22 @@ def collected(
     s_tp1: np.ndarray,
     terminal_t: np.ndarray,
     episode_start: np.ndarray | None = None,
+    *,
+    gym_rewards: np.ndarray,
 ) -> Transitions:
     """Transitions from the arrays a collection filled, with our reward ``env.reward(s_t, a_t,
-    s_tp1)`` (not Gymnasium's)."""
+    s_tp1)`` (not Gymnasium's), or Gymnasium's ``gym_rewards`` for a problem known only through
+    Gymnasium (``env.observed``)."""
     s_t_t, a_t_t, s_tp1_t = torch.from_numpy(s_t), torch.from_numpy(a_t), torch.from_numpy(s_tp1)
+    r_t = (
+        torch.from_numpy(gym_rewards.astype(np.float64))
+        if env.observed
+        else env.reward(s_t_t, a_t_t, s_tp1_t)
+    )
     return Transitions(
         s_t=s_t_t,
         a_t=a_t_t,
-        r_t=env.reward(s_t_t, a_t_t, s_tp1_t),
+        r_t=r_t,
         s_tp1=s_tp1_t,
         terminal_t=torch.from_numpy(terminal_t),
         episode_start=None if episode_start is None else torch.from_numpy(episode_start),

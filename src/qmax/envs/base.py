@@ -20,7 +20,9 @@ import torch
 SUCCESS = (
     "survive",
     "goal",
-)  # survive: non-terminal for eval.steps steps; goal: terminal within them
+    "return",
+)  # survive: non-terminal for eval.steps steps; goal: terminal within them; return: the
+# episode's return in Gymnasium itself at least Env.success_return
 
 
 @dataclass(frozen=True)
@@ -85,6 +87,13 @@ class Env:
     # the state variables that are angles wrapped into [-pi, pi] (acrobot's theta1, theta2): a
     # learned model with dynamics.angles=sincos takes them as (sin, cos) and wraps them
     periodic: tuple[int, ...] = ()
+    # True for a problem known only through Gymnasium (LunarLander: a physics engine, no
+    # equations here): its data are Gymnasium's own, the state being the observation (float32
+    # values as float64) and r_t Gymnasium's reward; the rollouts need the learned model (reward
+    # and termination learned too), and success is scored by running Gymnasium itself
+    # (qmax.method.evaluate.in_gymnasium). Implies equations=False
+    observed: bool = False
+    success_return: float | None = None  # success="return": the episode return that succeeds
 
     @property
     def state_dim(self) -> int:
@@ -109,6 +118,10 @@ class Env:
     def __post_init__(self):
         if self.success not in SUCCESS:
             raise ValueError(f"{self.name}: success must be one of {SUCCESS}, got {self.success!r}")
+        if (self.success == "return") != (self.success_return is not None):
+            raise ValueError(f"{self.name}: success='return' and success_return go together")
+        if self.observed and self.equations:
+            raise ValueError(f"{self.name}: an observed environment has no equations")
 
 
 def state_of(env) -> np.ndarray:

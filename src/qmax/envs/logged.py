@@ -23,14 +23,21 @@ class NoEquationsError(RuntimeError):
     """Something asked env=none for equations it does not have."""
 
 
-def _no(what: str):
+def missing(env_name: str, what: str, needs: str):
+    """A stand-in for an equation ``env_name`` does not have: it raises
+    :class:`NoEquationsError` naming ``what`` is missing and what the run ``needs`` instead."""
+
     def fail(*args, **kwargs):
-        raise NoEquationsError(
-            f"env=none has no {what}: the run needs dynamics=learned with "
-            "dynamics.reward=learned and dynamics.termination=learned, and eval=none"
-        )
+        raise NoEquationsError(f"env={env_name} has no {what}: the run needs {needs}")
 
     return fail
+
+
+def _no(what: str):
+    return missing(
+        NAME, what,
+        "dynamics=learned with dynamics.reward=learned and dynamics.termination=learned, and eval=none",
+    )  # fmt: skip
 
 
 def from_data(s_t: torch.Tensor, n_actions: int) -> Env:

@@ -482,6 +482,24 @@ def _data_problems(cfg: DictConfig) -> list[str]:
                     )
         if sel("eval.simulator"):
             problems.append(f"eval.simulator=true is invalid with env=none: {why} to simulate")
+    if sel("env.name") in choices.OBSERVED_ENVS:
+        name = sel("env.name")
+        why = f"env={name} has no equations here (it is known only through Gymnasium)"
+        if sel("dynamics.name") != "learned":
+            problems.append(f"dynamics={sel('dynamics.name')} is invalid with env={name}: {why} "
+                            "(use dynamics=learned)")  # fmt: skip
+        else:
+            for key in ("reward", "termination"):
+                if sel(f"dynamics.{key}") == "known":
+                    problems.append(
+                        f"dynamics.{key}=known is invalid with env={name}: {why} "
+                        f"(use dynamics.{key}=learned)"
+                    )
+        if sel("eval.survival"):
+            problems.append(
+                f"eval.survival=true is invalid with env={name}: its success is an episode's "
+                "return in Gymnasium, which model_survival (a state criterion) cannot count"
+            )
     if sel("eval.simulator"):
         for key in ("episodes", "seed"):
             if sel(f"eval.{key}") is None:

@@ -48,7 +48,7 @@ from qmax.experiment import tracking
 from qmax.experiment.config import QmaxConfig, flatten, is_identity_key, run_name
 from qmax.experiment.config import params as run_params_of
 from qmax.experiment.identity import code_version, identity_tags
-from qmax.method.evaluate import EvalResult, evaluate
+from qmax.method.evaluate import EvalResult, evaluate, in_gymnasium
 from qmax.models import EquationsModel
 
 log = logging.getLogger(__name__)
@@ -295,6 +295,9 @@ def score_policy(module, env: envs.Env, c: QmaxConfig) -> EvalResult:
     """Success rate and mean episode length of a peer's policy: qmax's evaluator
     (:func:`qmax.method.evaluate.evaluate`) on ``env``'s equations from :func:`start_states`, for
     ``eval.steps`` steps, by the environment's success criterion."""
+    if env.observed:  # a problem known only through Gymnasium: qmax's evaluation of it there
+        seeds = torch.arange(c.eval.seed, c.eval.seed + c.eval.episodes, dtype=torch.int64)
+        return in_gymnasium(as_policy(module), env.gym_id, seeds, c.eval.steps, env.success_return)
     return evaluate(
         as_policy(module), EquationsModel(env), start_states(env, c), c.eval.steps,
         success=env.success,
@@ -431,7 +434,8 @@ def score(
         rows.append(
             (cp.step, {"success_rate": res.success_rate, "mean_episode_length":
                        res.mean_episode_length, "time_eval_s": t_eval,
-                       "time_train_s": cp.train_seconds})
+                       "time_train_s": cp.train_seconds,
+                       **({} if res.mean_return is None else {"mean_return": res.mean_return})})
         )  # fmt: skip
         say(
             f"{m['mode']} seed {m['seed']} step {cp.step}: success {res.success_rate:.3f}, mean "

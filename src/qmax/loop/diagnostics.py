@@ -74,6 +74,8 @@ def iteration_metrics(
     if evaluation is not None:
         metrics["success_rate"] = evaluation.success_rate
         metrics["mean_episode_length"] = evaluation.mean_episode_length
+        if evaluation.mean_return is not None:  # run in Gymnasium itself
+            metrics["mean_return"] = evaluation.mean_return
         metrics["time_eval_s"] = eval_seconds
     if all_actions is not None:
         aa = all_actions

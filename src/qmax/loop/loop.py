@@ -95,8 +95,10 @@ def run_loop(
     data_bound = bound  # the data's part of the bound (data_return_active)
     learner = Learner(s, fr, env.state_dim, n_a, generator)
     ev = s.eval
-    starts = (
-        env.reset_states(ev.episodes, torch.Generator().manual_seed(ev.seed)) if ev.simulator else None
+    starts = (  # the evaluation's start states, or Gymnasium's reset seeds (env.observed)
+        None if not ev.simulator
+        else torch.arange(ev.seed, ev.seed + ev.episodes, dtype=torch.int64) if env.observed
+        else env.reset_states(ev.episodes, torch.Generator().manual_seed(ev.seed))
     )  # fmt: skip
     probe_tr = probe_transitions(model, env.probe.states(ev.probe_points), n_a)
     probed = (

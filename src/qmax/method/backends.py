@@ -25,6 +25,7 @@ import torch
 from qmax.choices import ACTION_INPUT, BACKENDS
 from qmax.data import Transitions
 from qmax.envs import Env
+from qmax.method import evaluate as evaluate_mod
 from qmax.method import targets
 from qmax.method.evaluate import EvalResult, episode_lengths, summarise
 from qmax.method.networks import QNetwork
@@ -115,7 +116,12 @@ def episodes(
 
 
 def evaluate(env: Env, net: QNetwork, starts: torch.Tensor, steps: int, backend: str) -> EvalResult:
-    """Success rate and mean episode length of ``greedy(net)`` on ``env``'s equations."""
+    """Success rate and mean episode length of ``greedy(net)`` on ``env``'s equations from the
+    start states ``starts`` (E, d); for a problem known only through Gymnasium
+    (``env.observed``), in Gymnasium itself from the reset seeds ``starts`` (E,) int64
+    (:func:`qmax.method.evaluate.in_gymnasium`, on torch: no kernels there)."""
+    if env.observed:
+        return evaluate_mod.in_gymnasium(net.greedy, env.gym_id, starts, steps, env.success_return)
     return summarise(*episodes(EquationsModel(env), net, starts, steps, backend), env.success)
 
 

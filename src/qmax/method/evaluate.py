@@ -6,6 +6,10 @@ An episode starts from the environment's reset distribution and runs for up to `
 * ``survive`` (cart-pole): the policy keeps the system non-terminal for all ``steps`` steps;
 * ``goal`` (acrobot, mountain car): the policy reaches the goal (a terminal state) within them.
 
+A problem known only through Gymnasium (lunar lander) has no equations to run: its episodes run
+in Gymnasium itself (:func:`in_gymnasium`), from its own seeded resets, and succeed when their
+return reaches the environment's threshold (``return``).
+
 All episodes run as one batch; episodes that ended are dropped from it, and the loop stops when
 none is left.
 """
@@ -24,6 +28,7 @@ class EvalResult:
     success_rate: float  # fraction of successful episodes
     mean_episode_length: float  # mean number of steps until termination, capped at `steps`
     lengths: torch.Tensor  # (episodes,) int64
+    mean_return: float | None = None  # the episodes' mean return (where run in Gymnasium)
 
 
 def summarise(lengths: torch.Tensor, terminated: torch.Tensor, success: str) -> EvalResult:
@@ -69,3 +74,44 @@ def evaluate(
 ) -> EvalResult:
     """Success rate and mean episode length of ``policy`` (see the module docstring)."""
     return summarise(*episode_lengths(policy, model, start_states, steps), success)
+
+
+def in_gymnasium(
+    policy: Policy, gym_id: str, seeds: torch.Tensor, steps: int, threshold: float, batch: int = 100
+) -> EvalResult:
+    """Episodes of ``policy`` in ``gymnasium.make(gym_id)`` itself, one per reset seed of
+    ``seeds`` (E,), each of up to ``steps`` steps (the time limit set to ``steps``), ``batch``
+    environments in lockstep (the policy called once per step on their observations, as float64
+    (B, d)). Success: the episode's return (the sum of Gymnasium's rewards) is at least
+    ``threshold``. Deterministic given the seeds (Gymnasium's resets and a deterministic
+    policy)."""
+    import gymnasium  # only here: a problem without equations is run where it lives
+    import numpy as np
+
+    n = int(seeds.numel())
+    lengths = torch.zeros(n, dtype=torch.int64)
+    returns = torch.zeros(n, dtype=torch.float64)
+    for lo in range(0, n, batch):
+        idx = list(range(lo, min(lo + batch, n)))
+        gyms = [gymnasium.make(gym_id, max_episode_steps=steps) for _ in idx]
+        obs = np.stack([g.reset(seed=int(seeds[k]))[0] for g, k in zip(gyms, idx, strict=True)])
+        alive = list(range(len(idx)))
+        while alive:
+            a = policy(torch.from_numpy(obs[alive].astype(np.float64)))
+            still = []
+            for j, action in zip(alive, a.tolist(), strict=True):
+                o, r, terminated, truncated, _ = gyms[j].step(int(action))
+                obs[j] = o
+                returns[idx[j]] += float(r)
+                lengths[idx[j]] += 1
+                if not (terminated or truncated):
+                    still.append(j)
+            alive = still
+        for g in gyms:
+            g.close()
+    return EvalResult(
+        success_rate=float((returns >= threshold).double().mean()),
+        mean_episode_length=float(lengths.double().mean()),
+        lengths=lengths,
+        mean_return=float(returns.mean()),
+    )
