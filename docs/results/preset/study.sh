@@ -23,14 +23,15 @@ where=(tracking.uri=sqlite:///$STORE/mlflow.db dataset.cache_dir=$STORE/data/cac
 cells=${CELLS:-"acrobot:random:10-14 acrobot:expert:10-14 acrobot:mixed:10-14
   mountaincar:expert:10-14 mountaincar:mixed:10-14 mountaincar:medium:10-14
   cartpole:random:10-19 cartpole:expert:10-14 cartpole:mixed:10-14 cartpole:medium:10-14"}
-phase=${1:?usage: study.sh qmax|peers|report}
+phase=${1:?usage: study.sh qmax|peers|report [OVERRIDES...]}
+shift  # the rest: more overrides of every sweep of the phase (e.g. hydra/launcher=basic)
 case $phase in
   qmax)
     for cell in $cells; do
       IFS=: read -r env regime seeds <<<"$cell"
       $py src/main.py -m experiment=offline env=$env dataset=$regime \
         "seed=range(${seeds%-*},$((${seeds#*-} + 1)))" tracking.experiment=qmax-preset-$env \
-        "${where[@]}" hydra.sweep.dir=$sweeps/preset-$env-$regime
+        "${where[@]}" hydra.sweep.dir=$sweeps/preset-$env-$regime "$@"
     done ;;
   # the peers on the cells whose transitions they have not run on in the offline study (there:
   # cart-pole's four regimes and acrobot's random and expert data, seeds 0-4), 5 seeds each
