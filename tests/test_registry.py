@@ -173,6 +173,26 @@ def test_load_by_alias_in_a_fresh_process_acts_like_the_export(store):
 
 
 @pytest.mark.slow
+def test_each_version_has_its_onnx_flavour_acting_as_the_torchscript_one(store):
+    import mlflow.onnx
+    import onnxruntime
+
+    client = MlflowClient(tracking_uri=store["uri"])
+    obs = np.random.default_rng(5).uniform(-0.2, 0.2, (2000, 4)).astype(np.float32)
+    for v in _versions(client):
+        iteration = int(v.tags["iteration"])
+        assert v.tags["onnx_model"] == f"runs:/{v.run_id}/controller_onnx/iter_{iteration:03d}"
+        local = client.download_artifacts(
+            v.run_id, f"controller_onnx/iter_{iteration:03d}", str(store["tmp"])
+        )
+        model = mlflow.onnx.load_model(local)
+        session = onnxruntime.InferenceSession(model.SerializeToString())
+        (actions,) = session.run(["action"], {"observation": obs})
+        exported = _exported_actions(store["uri"], v.run_id, iteration, obs, store["tmp"])
+        assert actions.tolist() == exported
+
+
+@pytest.mark.slow
 def test_env_none_run_without_success_rate(tmp_path, monkeypatch):
     """A user's dataset (env=none, eval=none): no success_rate, sizes from the run's tags; the
     analysis registers it with no selected_success tag, and the registered controller is

@@ -319,6 +319,80 @@ class Controller(torch.nn.Module):
         return torch.argmax(self.q_values(self.states(obs)), dim=1)
 
 
+class OnnxGraph(torch.nn.Module):
+    """What an ONNX controller computes: observations (B, obs_dim) float32 -> the greedy actions
+    (B,) int64 and the Q-values (B, A) float32 of :class:`Controller`, by its own
+    :meth:`Controller.q_values`. One difference: acrobot's angles ``atan2(sin, cos)`` are taken in
+    float32 (ONNX Runtime has no float64 ``Atan``), so they may differ from the TorchScript
+    controller's by an ulp of float32."""
+
+    def __init__(self, controller: Controller):
+        super().__init__()
+        self.controller = controller
+
+    def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        c = self.controller
+        o = obs.to(torch.float32)
+        if c.observation == "acrobot":
+            theta1 = torch.atan2(o[:, 1], o[:, 0])
+            theta2 = torch.atan2(o[:, 3], o[:, 2])
+            o = torch.stack([theta1, theta2, o[:, 4], o[:, 5]], dim=1)
+        q = c.q_values(o)
+        return torch.argmax(q, dim=1), q
+
+
+ONNX_INPUT, ONNX_OUTPUTS = "observation", ("action", "q_values")  # the ONNX graph's names
+
+
+def onnx_model(controller: Controller, meta: Mapping):
+    """The ONNX model (an ``onnx.ModelProto``) of ``controller``: input ``observation`` (B,
+    obs_dim) float32, outputs ``action`` (B,) int64 and ``q_values`` (B, A) float32 (a dynamic
+    batch), exported by PyTorch's ONNX exporter (``torch.onnx.export(dynamo=True)``; needs the
+    ``onnx`` extra), with ``meta`` as the model's metadata ``qmax.json``."""
+    import io
+
+    import onnx
+
+    graph = OnnxGraph(controller.eval()).eval()
+    example = torch.zeros(2, controller.obs_dim, dtype=torch.float32)
+    buf = io.BytesIO()
+    program = torch.onnx.export(
+        graph, (example,), input_names=[ONNX_INPUT], output_names=list(ONNX_OUTPUTS),
+        dynamic_shapes=({0: torch.export.Dim("batch")},), dynamo=True, verbose=False,
+    )  # fmt: skip
+    program.save(buf)
+    model = onnx.load_from_string(buf.getvalue())
+    entry = model.metadata_props.add()
+    entry.key, entry.value = METADATA_FILE, json.dumps(dict(meta), indent=2, sort_keys=True)
+    return model
+
+
+def save_onnx(controller: Controller, path: Path | str, meta: Mapping) -> Path:
+    """:func:`onnx_model` written to ``path`` (a temporary file beside it first, then renamed, so
+    that an interrupted save leaves no half file); returns the path."""
+    import onnx
+
+    model = onnx_model(controller, meta)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.NamedTemporaryFile(dir=path.parent, suffix=".tmp", delete=False) as fh:
+        tmp = Path(fh.name)
+    try:
+        onnx.save(model, str(tmp))
+        tmp.replace(path)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return path
+
+
+def onnx_metadata(path: Path | str) -> dict:
+    """The ``qmax.json`` of a saved ONNX controller (its metadata property)."""
+    import onnx
+
+    props = {p.key: p.value for p in onnx.load(str(path)).metadata_props}
+    return json.loads(props[METADATA_FILE])
+
+
 def metadata_of(module: Controller) -> dict:
     """The metadata a controller was built with (:func:`metadata` of its info)."""
     return json.loads(module.qmax_json)

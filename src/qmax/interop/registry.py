@@ -10,7 +10,11 @@ the output int64 ``(-1,)``, so that
     mlflow.pytorch.load_model("models:/qmax-cartpole-controller@selected")(obs)   # (B,) actions
     mlflow.pyfunc.load_model("models:/qmax-cartpole-controller@selected").predict(obs_np)
 
-act on a batch of Gymnasium observations. Version tags: ``mode``, ``seed``, ``iteration``,
+act on a batch of Gymnasium observations. Where the ``onnx`` extra is installed, the same
+controller is logged beside it as an MLflow ONNX model at ``controller_onnx/iter_NNN``
+(:data:`ONNX_ARTIFACT`, ``mlflow.onnx``: input ``observation``, outputs ``action`` and
+``q_values``; :func:`qmax.interop.export.onnx_model`) and the version's tag ``onnx_model`` is
+its ``runs:/`` URI. Version tags: ``mode``, ``seed``, ``iteration``,
 ``selected_by`` and that metric's value (e.g. ``policy_value``), ``selected_success`` (only when
 the run logged success rates), ``env``, ``run_key``, ``sweep``.
 
@@ -39,6 +43,7 @@ from qmax.interop import export
 
 ALIAS = "selected"
 ARTIFACT = "controller/iter_{:03d}"  # the MLflow model of a run's iteration, in its artifacts
+ONNX_ARTIFACT = "controller_onnx/iter_{:03d}"  # its ONNX flavour beside it (the onnx extra)
 
 
 def model_name(experiment: str) -> str:
@@ -157,6 +162,29 @@ def log_controller(client, module: export.Controller, meta: Mapping) -> str:
     return f"runs:/{module.run_id}/{path}"
 
 
+def onnx_available() -> bool:
+    """Whether the ``onnx`` extra (onnx and onnxscript, for PyTorch's exporter) is installed."""
+    import importlib.util
+
+    return all(importlib.util.find_spec(m) is not None for m in ("onnx", "onnxscript"))
+
+
+def log_onnx_controller(client, module: export.Controller, meta: Mapping) -> str:
+    """``module`` as an MLflow ONNX model (:func:`qmax.interop.export.onnx_model`) in its run's
+    artifacts at ``controller_onnx/iter_NNN``; returns the ``runs:/`` URI."""
+    import mlflow.onnx
+
+    path = ONNX_ARTIFACT.format(module.iteration)
+    with tempfile.TemporaryDirectory() as tmp:
+        local = Path(tmp) / "model"
+        mlflow.onnx.save_model(
+            export.onnx_model(module, meta), str(local), metadata={"qmax": dict(meta)},
+            pip_requirements=["onnxruntime"],
+        )  # fmt: skip
+        client.log_artifacts(module.run_id, str(local), path)
+    return f"runs:/{module.run_id}/{path}"
+
+
 def ensure_registered_model(client, name: str, experiment: str) -> None:
     from mlflow.exceptions import MlflowException
 
@@ -211,8 +239,11 @@ def register(
         existing = find_version(client, name, pick.run_id, pick.iteration)
         if existing is None:
             module = export.from_run(client, pick.run_id, pick.iteration, selection=rule)
-            source = log_controller(client, module, export.metadata_of(module))
+            meta = export.metadata_of(module)
+            source = log_controller(client, module, meta)
             tags.update(env=module.env, run_key=module.run_key)
+            if onnx_available():
+                tags["onnx_model"] = log_onnx_controller(client, module, meta)
             mv = client.create_model_version(name, source, run_id=pick.run_id, tags=tags)
             version = str(mv.version)
             created.append(version)
