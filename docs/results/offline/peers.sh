@@ -7,6 +7,8 @@
 # Another data size of a regime (the size curve): SIZE=2000 ALGOS=discrete_cql peers.sh random 0 1 2
 # Another environment's data (scored into its own experiment, qmax-offline-<env>):
 #   ENV=acrobot peers.sh expert 0 1 2 3 4
+# Into another study's experiment and store:
+#   EXPERIMENT=qmax-preset-acrobot SCORE_ARGS=tracking.uri=sqlite:////abs/mlflow.db ENV=acrobot peers.sh mixed
 # A variant of d3rlpy's defaults (its own policy folders and mode tags):
 #   VARIANT=lr1e3_tu100 PARAMS="learning_rate=0.001 target_update_interval=100" \
 #     ALGOS="dqn double_dqn discrete_cql discrete_bcq" peers.sh random 0
@@ -15,7 +17,7 @@ cd "$(dirname "$0")/../../.."
 regime=${1:?usage: peers.sh REGIME [SEEDS...]}
 shift
 seeds=${*:-0 1 2 3 4}
-py=.venv/bin/python
+py=${PY:-.venv/bin/python}
 algos=${ALGOS:-dqn double_dqn discrete_cql discrete_bcq discrete_bc}
 extra=()
 if [[ -n ${VARIANT:-} ]]; then
@@ -39,4 +41,6 @@ for seed in $seeds; do
     $py src/peers.py train "$out" --algorithm "$algo" --seed "$seed" "${extra[@]}"
   done
 done
-$py src/peers.py score "$out" tracking.experiment="$experiment"
+# SCORE_ARGS: more overrides of the scoring (e.g. tracking.uri=... of another study's store)
+# shellcheck disable=SC2086
+$py src/peers.py score "$out" tracking.experiment="$experiment" ${SCORE_ARGS:-}

@@ -38,7 +38,8 @@ case $phase in
   peers)
     for cell in ${PEER_CELLS:-acrobot:mixed mountaincar:expert mountaincar:mixed mountaincar:medium}; do
       IFS=: read -r env regime <<<"$cell"
-      ENV=$env EXPERIMENT=qmax-preset-$env docs/results/offline/peers.sh "$regime" 0 1 2 3 4
+      ENV=$env EXPERIMENT=qmax-preset-$env SCORE_ARGS="${where[*]}" \
+        docs/results/offline/peers.sh "$regime" 0 1 2 3 4
     done ;;
   report)
     for cell in $cells; do
