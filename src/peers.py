@@ -6,6 +6,7 @@ python src/peers.py export dataset.seed=1 env=acrobot --out peers/acrobot1
 python src/peers.py train peers/random0 --algorithm dqn --seed 0 1 2   # in .venv-peers
 python src/peers.py score peers/random0                            # every policy folder there
 python src/peers.py score peers/random0/policies/dqn_seed0 eval.episodes=100
+python src/peers.py judge peers/random0 dynamics=learned           # offline: qmax's metric
 
 export: the Hydra overrides compose a qmax config (as src/main.py does); its transitions, obtained
 as a run of that config obtains them (any dataset source), go to OUT/transitions.npz with their
@@ -19,6 +20,11 @@ and tracking.*, not the data), one MLflow run per policy folder in the qmax runs
 (tag mode=d3rlpy-<algorithm>, step = gradient steps). A folder already scored with the same
 evaluation is skipped, and so is (with a note) an export's folder whose training has not
 finished. Then src/analyze.py lists the peers beside the qmax runs on the same data.
+judge: every checkpoint of the scored folders scored offline, as qmax scores its iterations:
+policy_value (Eq. 4 from every logged s_tp1 on the learned model that a qmax run of the config
+fits: pass dynamics=learned and the qmax runs' dynamics.* and rollout.*) and model_survival,
+logged into each folder's scored run at the checkpoints' steps; the analysis then reports the
+checkpoint that qmax's model picks beside the final one and the best in hindsight.
 Exit status 2 with a message when the config, the data, a policy folder or the store is unusable.
 """
 
@@ -84,6 +90,17 @@ def parser() -> argparse.ArgumentParser:
         "overrides", nargs="*", metavar="KEY=VALUE",
         help="Hydra overrides on top of the export's (eval.*, tracking.*, threads)",
     )  # fmt: skip
+    j = sub.add_parser(
+        "judge",
+        help="score scored policy folders offline: policy_value and model_survival on the "
+        "learned model of their data, logged into their runs",
+    )
+    j.add_argument("path", type=Path, metavar="PATH", help="an export folder or a policy folder")
+    j.add_argument(
+        "overrides", nargs="*", metavar="KEY=VALUE",
+        help="Hydra overrides on top of the export's: dynamics=learned and the qmax runs' model "
+        "settings (dynamics.*, rollout.*), and the scoring's eval.* and tracking.*",
+    )  # fmt: skip
     return p
 
 
@@ -132,6 +149,9 @@ def main(argv: list[str] | None = None) -> int:
                 continue
             overrides = [*pf.identity.get("overrides", []), *args.overrides]
             c, plain = typed_config(overrides)
+            if args.command == "judge":
+                peers.judge(pf, c, plain, say=print)
+                continue
             done = peers.score(pf, c, plain, args.overrides, say=print)
             if not done.skipped:
                 best = max(done.results.items(), key=lambda kv: (kv[1].success_rate, -kv[0]))

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import gymnasium
 import numpy as np
+import pandas as pd
 import pytest
 import torch
 
@@ -326,3 +327,87 @@ def test_the_main_suite_does_not_collect_the_peers_tests():
     cfg = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["pytest"]["ini_options"]
     assert cfg["testpaths"] == ["tests"]
     assert (ROOT / "tests_peers").is_dir()
+
+
+@pytest.mark.slow
+def test_judge_logs_qmaxs_offline_metric_into_the_scored_runs(export_dir, tmp_path):
+    """`src/peers.py judge`: policy_value and model_survival of every checkpoint on the learned
+    model of the data, the numbers of qmax.interop.judge on that model, logged into the scored
+    run at the checkpoints' steps; judged again: skipped; the analysis picks by them."""
+    from mlflow.tracking import MlflowClient
+
+    from qmax.interop.judge import judge
+    from qmax.models import builders
+
+    folder = write_policy_folder(
+        export_dir / "policies" / "judged_seed0", export_dir, mode="d3rlpy-judged"
+    )
+    uri = uri_of(tmp_path)
+    where = [f"tracking.uri={uri}", f"dataset.cache_dir={tmp_path}/cache"]
+    evaluation = [f"eval.episodes={EPISODES}", f"eval.steps={STEPS}"]
+    assert peers_cli.main(["score", str(folder), *where, *evaluation]) == 0
+    model_args = ["dynamics=learned", "dynamics.max_epochs=30", "rollout.horizon=50"]
+    assert peers_cli.main(["judge", str(folder), *where, *evaluation]) == 2  # needs the model
+    assert peers_cli.main(["judge", str(folder), *where, *evaluation, *model_args]) == 0
+    client = MlflowClient(uri)
+    (run,) = [
+        r
+        for r in client.search_runs([client.get_experiment_by_name("qmax-cartpole").experiment_id])
+        if r.data.tags.get("mode") == "d3rlpy-judged"
+    ]
+    values = {m.step: m.value for m in client.get_metric_history(run.info.run_id, "policy_value")}
+    survival = {
+        m.step: m.value for m in client.get_metric_history(run.info.run_id, "model_survival")
+    }
+    assert sorted(values) == sorted(survival) == sorted(WEIGHTS)
+    assert json.loads(run.data.tags[peers.JUDGE_TAG])["horizon"] == 50
+
+    # the same numbers from the judge on the same model, policy by policy
+    c = typed(compose_config("experiment=smoke", *where, *evaluation, *model_args))
+    d = data.collect(cartpole.ENV, 1000, 0)
+    model = builders.build(c.dynamics, cartpole.ENV, d, c.dataset.cache_dir, c.seed)
+    for step in WEIGHTS:
+        module = peers.load_policy(folder / d3rlpy_side.POLICY_FILE.format(step), 4, 2)
+        j = judge(peers.as_policy(module), model, d, cartpole.ENV, 50, c.rollout.gamma, STEPS)
+        assert values[step] == pytest.approx(j.policy_value, rel=1e-12, abs=1e-12)
+        assert survival[step] == pytest.approx(j.model_survival, abs=1e-12)
+    assert values[200] != values[100]  # two policies, two values: the test can tell them apart
+
+    before = len(client.get_metric_history(run.info.run_id, "policy_value"))
+    assert peers_cli.main(["judge", str(folder), *where, *evaluation, *model_args]) == 0
+    assert len(client.get_metric_history(run.info.run_id, "policy_value")) == before  # skipped
+
+
+def test_the_judge_picks_a_peers_checkpoint_as_qmax_picks_its_iterations():
+    """peer_selection: the checkpoint of highest policy_value (ties to the earliest), its
+    success, and each offline score's rank correlation with the success over the checkpoints;
+    the comparison reports the picked checkpoint only where every run was judged."""
+    rows = []
+    for run, values in (("a", [1.0, 3.0, 3.0, 2.0]), ("b", [None] * 4)):
+        for k, (step, success) in enumerate(
+            zip((10, 20, 30, 40), (0.1, 0.9, 0.5, 0.2), strict=True)
+        ):
+            rows.append({
+                "run_id": run, "run_name": run, "mode": "d3rlpy-x", "seed": "0",
+                "algorithm": "X", "n_steps": "40", "step": step, "success_rate": success,
+                "mean_episode_length": 100.0 + k, "time_train_s": 1.0,
+                "policy_value": values[k], "model_survival": None if values[k] is None else success,
+            })  # fmt: skip
+    sel = analysis.peer_selection(pd.DataFrame(rows)).set_index("run_id")
+    assert sel.loc["a", "picked_step"] == 20 and sel.loc["a", "picked_success"] == 0.9
+    assert sel.loc["a", "final_step"] == 40 and sel.loc["a", "best_step"] == 20
+    # ranks of policy_value (1, 3.5, 3.5, 2) against those of success (1, 4, 3, 2)
+    want = pd.Series([1, 3.5, 3.5, 2]).corr(pd.Series([1, 4, 3, 2]))
+    assert sel.loc["a", "rank_r_policy_value"] == pytest.approx(want)
+    assert sel.loc["a", "rank_r_model_survival"] == pytest.approx(1.0)
+    assert np.isnan(sel.loc["b", "picked_success"]) and np.isnan(
+        sel.loc["b", "rank_r_policy_value"]
+    )
+    table = pd.DataFrame({"run_id": [], "iteration": [], "mean_episode_length": []})
+    cols = ["mode", "selected_by", "iterations", "run_id"]
+    cols += [f"{w}_{k}" for w in ("selected", "final", "best") for k in ("iteration", "success")]
+    empty = pd.DataFrame(columns=cols)  # no qmax series: the peers' rows alone
+    judged = analysis.comparison(table, empty, sel.reset_index().iloc[:1])
+    assert analysis.PEER_PICKED in set(judged["reported"])
+    both = analysis.comparison(table, empty, sel.reset_index())
+    assert analysis.PEER_PICKED not in set(both["reported"])  # run b was not judged

@@ -19,6 +19,7 @@ from qmax.analysis.stats import (
     MODEL_KSTEP_RANDOM,
     MODEL_ONE_STEP,
     PEER_BEST,
+    PEER_PICKED,
     QMAX_BEST,
     RELIABLE,
     SELECTED_WITHIN,
@@ -378,7 +379,11 @@ def _peers_section(report_data: dict, gb: list[str]) -> list[str]:
         "scored by the same evaluator (start states, steps, success criterion). A peer has no "
         "offline selection metric: its final checkpoint is what a user gets; its best checkpoint "
         f"and the method's best iteration are chosen by the success rate itself ('{PEER_BEST}', "
-        f"'{QMAX_BEST}'), which no offline user can do. Works: runs whose reported policy "
+        f"'{QMAX_BEST}'), which no offline user can do; where the peers' checkpoints were "
+        "judged offline (`python src/peers.py judge`), the one with the highest `policy_value` "
+        f"on qmax's learned model is reported too ('{PEER_PICKED}'), and per run the rank "
+        "correlation of each offline score with the success rate over the checkpoints. "
+        "Works: runs whose reported policy "
         f"succeeds in at least {RELIABLE} of the episodes. Mean ± sample std (ddof=1) over runs "
         "(seeds)."
     )
@@ -402,6 +407,8 @@ def _peers_section(report_data: dict, gb: list[str]) -> list[str]:
     lines += ["", "Peers per run:", ""]
     cols = [*gb, "mode", "seed", "final_step", "final_success", "best_step", "best_success",
             "final_mean_episode_length", "train_seconds"]  # fmt: skip
+    if peers["picked_success"].notna().any():  # judged offline (src/peers.py judge)
+        cols += ["picked_step", "picked_success", "rank_r_policy_value", "rank_r_model_survival"]
     lines.append(_md_table(peers[cols], floatfmt=".3f"))
     elsewhere = report_data.get("peers_elsewhere", 0)
     if elsewhere:

@@ -357,6 +357,7 @@ def convergence(
 # -- the peers beside the method ------------------------------------------------------------------
 PEER_FINAL = "final checkpoint"
 PEER_BEST = "best checkpoint in hindsight (upper bound)"
+PEER_PICKED = "checkpoint picked by policy_value on qmax's model"
 QMAX_FINAL = "final iteration"
 QMAX_BEST = "best iteration in hindsight (upper bound)"
 
@@ -365,7 +366,11 @@ def peer_selection(peers: pd.DataFrame, group_by: Sequence[str] = ()) -> pd.Data
     """Per peer run (rows of :func:`qmax.analysis.store.peer_table`): its final checkpoint (the
     most gradient steps) and its best checkpoint in hindsight (the highest success rate, ties to
     the earliest: an upper bound, since no offline metric picks it), their success rates and
-    mean episode lengths, the share of checkpoints whose policy works and the training seconds."""
+    mean episode lengths, the share of checkpoints whose policy works and the training seconds;
+    where the offline judge scored the checkpoints (``policy_value`` on qmax's learned model,
+    ``src/peers.py judge``), the checkpoint it picks (the highest ``policy_value``, ties to the
+    earliest: qmax's own selection rule) and the rank correlation (Spearman) of each offline
+    score with the success rate over the checkpoints (NaN without a judgement)."""
     rows = []
     for run_id, run in peers.groupby("run_id", sort=False):
         run = run.sort_values("step")
@@ -373,6 +378,15 @@ def peer_selection(peers: pd.DataFrame, group_by: Sequence[str] = ()) -> pd.Data
         final = run.iloc[-1]
         best = succ.loc[succ["success_rate"].idxmax()] if len(succ) else final
         first = run.iloc[0]
+        judged = succ.dropna(subset=["policy_value"]) if "policy_value" in succ else succ.iloc[:0]
+        picked = judged.loc[judged["policy_value"].idxmax()] if len(judged) else None
+
+        def rank_r(col: str, judged=judged) -> float:
+            j = judged.dropna(subset=[col]) if col in judged else judged.iloc[:0]
+            if len(j) < 3 or j[col].nunique() < 2 or j["success_rate"].nunique() < 2:
+                return np.nan
+            return float(j[col].rank().corr(j["success_rate"].rank()))
+
         rows.append(
             {
                 "run_id": run_id,
@@ -392,6 +406,13 @@ def peer_selection(peers: pd.DataFrame, group_by: Sequence[str] = ()) -> pd.Data
                 if len(succ)
                 else np.nan,
                 "train_seconds": float(final["time_train_s"]),
+                "picked_step": np.nan if picked is None else int(picked["step"]),
+                "picked_success": np.nan if picked is None else float(picked["success_rate"]),
+                "picked_mean_episode_length": np.nan
+                if picked is None
+                else float(picked["mean_episode_length"]),
+                "rank_r_policy_value": rank_r("policy_value"),
+                "rank_r_model_survival": rank_r("model_survival"),
             }
         )
     return pd.DataFrame(rows)
@@ -441,7 +462,10 @@ def comparison(
         for _, combo, sub in _iter_series(peers, group_by):
             steps = sorted({int(s) for s in sub["final_step"]})
             budget = " / ".join(str(s) for s in steps) + " gradient steps"
-            for reported, col in ((PEER_FINAL, "final"), (PEER_BEST, "best")):
+            reported_cols = [(PEER_FINAL, "final"), (PEER_BEST, "best")]
+            if sub["picked_success"].notna().all():  # every run judged offline
+                reported_cols.insert(0, (PEER_PICKED, "picked"))
+            for reported, col in reported_cols:
                 rows.append(
                     row(combo, reported, sub[f"{col}_success"],
                         sub[f"{col}_mean_episode_length"], budget)

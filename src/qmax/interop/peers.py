@@ -467,3 +467,81 @@ def score(
         f"{pf.folder}: MLflow run {run_log.run_id} ({tracking.ui_url(uri, experiment_id, run_log.run_id)})"
     )
     return Scored(pf.folder, run_log.run_id, False, results)
+
+
+# -- the offline judge -------------------------------------------------------------------------------
+JUDGE_TAG = "judge"  # the judge's model and scale (JSON), on a judged peer run
+
+
+def judge_settings(c: QmaxConfig, plain: Mapping) -> str:
+    """What a judgement depends on besides the policies and the data: the learned model's
+    settings, the rollout horizon and discount (``policy_value``'s scale) and ``eval.steps``
+    (``model_survival``'s), as JSON (the tag :data:`JUDGE_TAG`)."""
+    what = {
+        "dynamics": {k: v for k, v in dict(plain["dynamics"]).items() if v is not None},
+        "horizon": c.rollout.horizon, "gamma": c.rollout.gamma, "steps": c.eval.steps,
+    }  # fmt: skip
+    return json.dumps(what, sort_keys=True, default=str)
+
+
+def judge(
+    pf: PolicyFolder, c: QmaxConfig, plain: Mapping, *, say: Callable[[str], None] = log.info
+) -> str:
+    """The offline judge on a scored peer run (:mod:`qmax.interop.judge`): every checkpoint of
+    ``pf`` scored by ``policy_value`` and ``model_survival`` on the learned model of ``c``
+    (``dynamics=learned``: the model a qmax run of ``c`` fits, from the cache where it has), and
+    logged into the policy folder's scored run (found as :func:`score` finds it: the same
+    evaluation) at the checkpoints' steps, with ``time_judge_s`` and the tag :data:`JUDGE_TAG`.
+    A run judged with the same settings is skipped; returns the run id."""
+    from qmax.interop.judge import judge as judge_policy
+    from qmax.models import builders
+
+    check_config(pf, c, plain)
+    if c.dynamics.name != "learned":
+        raise PeerError(
+            f"{pf.folder}: the judge needs dynamics=learned (the model a qmax run fits on these "
+            f"data), the config has dynamics={c.dynamics.name}"
+        )
+    torch.set_num_threads(c.threads)
+    uri = tracking.resolve_uri(c.tracking.uri, PROJECT_ROOT)
+    client, experiment_id = tracking.connect(uri, c.tracking.experiment)
+    found = tracking.find_run(client, experiment_id, run_key(pf, plain, code_version()))
+    if found is None or found.info.status != tracking.FINISHED:
+        raise PeerError(
+            f"{pf.folder}: no finished scoring of it in experiment {c.tracking.experiment!r} of "
+            f"{uri} under this evaluation and code version: run `python src/peers.py score` "
+            "with the same overrides first"
+        )
+    run_id, settings = found.info.run_id, judge_settings(c, plain)
+    if found.data.tags.get(JUDGE_TAG) == settings:
+        say(f"{pf.folder}: already judged with these settings (MLflow run {run_id}), skipped")
+        return run_id
+    prep = sources.prepare(sources.Request.of(c))
+    data, env = prep.load(), prep.env
+    if transitions_sha256(data) != pf.identity.get("transitions_sha256"):
+        raise PeerError(
+            f"{pf.folder}: the config's transitions are not those the peer was trained on"
+        )
+    model = builders.build(c.dynamics, env, data, c.dataset.cache_dir, c.seed)
+    rows = []
+    for cp in pf.checkpoints:
+        module = load_policy(cp.path, env.state_dim, env.n_actions)
+        t0 = time.perf_counter()
+        j = judge_policy(
+            as_policy(module), model, data, env, c.rollout.horizon, c.rollout.gamma, c.eval.steps
+        )
+        seconds = time.perf_counter() - t0
+        metrics = {"policy_value": j.policy_value, "time_judge_s": seconds}
+        if j.model_survival is not None:
+            metrics["model_survival"] = j.model_survival
+        rows.append((cp.step, metrics))
+        survival = "" if j.model_survival is None else f", model_survival {j.model_survival:.3f}"
+        say(
+            f"{pf.manifest['mode']} seed {pf.manifest['seed']} step {cp.step}: policy_value "
+            f"{j.policy_value:.3f}{survival} ({seconds:.1f} s)"
+        )
+    for step, metrics in rows:  # nothing is logged before every checkpoint is judged
+        for name, value in metrics.items():
+            client.log_metric(run_id, name, value, step=step)
+    client.set_tag(run_id, JUDGE_TAG, settings)
+    return run_id
