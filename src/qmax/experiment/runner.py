@@ -40,6 +40,7 @@ def run_tags(c: QmaxConfig, job: JobInfo, prep: sources.Prepared, key: str, vers
         "sweep": job.sweep_dir,
         "job": str(job.job_num),
         **({"variant": c.variant} if c.variant else {}),
+        **dict(job.tags),
     }
 
 

@@ -601,6 +601,7 @@ class JobInfo:
     hydra_dir: Path | None = None  # the job's .hydra folder, logged as an artifact
     log_file: Path | None = None  # the job's log file, logged as the artifact logs/ at the end
     command: str = ""  # the command that runs this job alone (said when it is interrupted)
+    tags: tuple[tuple[str, str], ...] = ()  # more tags of its run (a search's study and trial)
 
 
 @dataclass(frozen=True)
