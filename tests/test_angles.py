@@ -146,3 +146,46 @@ def test_elites_keep_the_members_of_lowest_held_out_error_and_weight_decay_moves
     )
     with pytest.raises(ConfigError, match="dynamics.elites=9 is invalid"):
         typed_config("dynamics=learned", "dynamics.elites=9")
+
+
+def test_probabilistic_members_fit_a_mean_and_a_variance_and_roll_out_their_means(acrobot_data):
+    """dynamics.loss=gaussian_nll: members with a mean and a soft-bounded log-variance per
+    output, fitted by the Gaussian NLL, stopped by the held-out MSE of their means; the kept
+    ensemble is the mean head (the shape of an MSE ensemble, so the kernels take it), and the
+    cache key changes only with the option."""
+    from qmax.models.learned import fit as fit_mod
+
+    base = learned.EnsembleSettings(**FIT, termination="known")
+    nll = learned.EnsembleSettings(**FIT, termination="known", loss="gaussian_nll")
+    ens, report, val_idx, _ = learned.fit_ensemble(acrobot_data, base)
+    prob, rep_p, val_p, _ = learned.fit_ensemble(acrobot_data, nll)
+    assert [w.shape for w in prob.weights] == [w.shape for w in ens.weights]
+    assert torch.equal(val_idx, val_p)  # the same split
+    assert not torch.equal(prob.weights[0], ens.weights[0])  # another loss, another fit
+    # the report's validation numbers are the MSE of the means (comparable with MSE members')
+    d = acrobot_data
+    x = torch.cat((d.s_t, d.a_t.double().unsqueeze(-1)), dim=-1)[val_p]
+    y = fit_mod._targets(d, "known")[val_p]
+    z_x = ((x - prob.norm.x_mean) / prob.norm.x_std).to(torch.float32)
+    z_y = ((y - prob.norm.y_mean) / prob.norm.y_std).to(torch.float32)
+    mse = fit_mod._mse(prob.forward(z_x), z_y.expand(prob.members, *z_y.shape))
+    assert torch.allclose(mse, torch.tensor(rep_p.val_mse), rtol=1e-5)
+    # the bounds of the log-variance and the loss's value at a known point
+    raw = torch.tensor([-100.0, 0.0, 100.0])
+    lv = fit_mod.bounded_logvar(raw)
+    assert fit_mod.MIN_LOGVAR - 1e-3 < lv[0] and lv[2] < fit_mod.MAX_LOGVAR + 1e-3  # soft bounds
+    assert lv[0] < lv[1] < lv[2]
+    pred = torch.zeros(1, 1, 2)  # mu = 0, raw lv = 0
+    target = torch.ones(1, 1, 1)
+    lv0 = float(fit_mod.bounded_logvar(torch.zeros(1)))
+    want = 0.5 * (math.exp(-lv0) + lv0)
+    assert float(fit_mod._gaussian_nll(pred, target)) == pytest.approx(want, rel=1e-6)
+    # in the cache key only when set
+    assert "loss" not in learned.fit.cache_metadata(d, base)["settings"]
+    assert learned.fit.cache_metadata(d, nll)["settings"]["loss"] == "gaussian_nll"
+    with pytest.raises(ConfigError, match="dynamics.loss='laplace' is invalid"):
+        typed_config("dynamics=learned", "dynamics.loss=laplace")
+    assert (
+        typed_config("dynamics=learned", "dynamics.loss=gaussian_nll").dynamics.loss
+        == "gaussian_nll"
+    )

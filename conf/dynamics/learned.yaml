@@ -37,3 +37,8 @@ error_horizon: 20  # K of the open-loop K-step model error metrics (random and g
 angles: null
 weight_decay: null  # L2 on the members' weights, w * W added to each weight's gradient (mbrl-lib: 5e-5); null: none
 elites: null  # keep the members of lowest held-out MSE (mbrl-lib, MBPO: 5 of 7); null: every member
+# gaussian_nll: probabilistic members (mbrl-lib, PETS, MBPO): each predicts a mean and a
+# log-variance (soft-bounded to [-10, 0.5]) per output, fitted by the Gaussian negative
+# log-likelihood, stopped and ranked by the held-out MSE of the mean; rollouts use the means.
+# null: mse (deterministic members)
+loss: null

@@ -43,6 +43,7 @@ MODEL_ANGLES = (
     "sincos",
 )  # dynamics.angles: the env's periodic state variables as numbers / angles
 MEMBERS_USE = ("mean", "random_step", "random_rollout")
+MODEL_LOSSES = ("mse", "gaussian_nll")  # dynamics.loss: deterministic or probabilistic members
 PESSIMISM = ("none", "min_members", "penalty")
 
 # -- what a run writes and the analysis reads --------------------------------------------------

@@ -49,7 +49,7 @@ NON_IDENTITY_KEYS = ("tracking", "resume", "dataset.cache_dir")
 ADDED_KEYS = (
     "dataset.controller", "dataset.epsilon", "dataset.random_part",
     "eval.probe_every", "eval.survival_every", "eval.survival_starts", "dynamics.angles",
-    "dynamics.weight_decay", "dynamics.elites", "targets.data_returns",
+    "dynamics.weight_decay", "dynamics.elites", "dynamics.loss", "targets.data_returns",
     "targets.cloned_policy",
 )  # fmt: skip
 
@@ -84,6 +84,7 @@ class DynamicsConfig:
     angles: ModelAngles | None = None
     weight_decay: float | None = None  # L2 on the members' weights (None: 0)
     elites: int | None = None  # keep this many members of lowest held-out error (None: all)
+    loss: str | None = None  # mse | gaussian_nll: the members' training loss (None: mse)
 
 
 @dataclass
@@ -287,6 +288,11 @@ _RULES: list[tuple[str, Any, str]] = [
     ("eval.survival_starts", lambda v: v is None or v >= 1, "an integer >= 1 (or null: all)"),
     ("dynamics.weight_decay", lambda v: v is None or v >= 0, "a number >= 0 (or null: 0)"),
     ("dynamics.elites", lambda v: v is None or v >= 1, "an integer >= 1 (or null: all)"),
+    (
+        "dynamics.loss",
+        lambda v: v is None or v in choices.MODEL_LOSSES,
+        f"one of {list(choices.MODEL_LOSSES)} (or null: mse)",
+    ),
     ("eval.select_gamma", lambda v: v is None or 0 < v <= 1, "a number in (0, 1] (or null)"),
 ]
 # The fqi remedies with the values that make them plain fqi: any other value needs mode=fqi.

@@ -46,6 +46,32 @@ def _mse(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     return (pred - target).square().mean(dim=(1, 2))
 
 
+# the soft bounds of a probabilistic member's log-variance (mbrl-lib's defaults, fixed)
+MIN_LOGVAR, MAX_LOGVAR = -10.0, 0.5
+
+
+def bounded_logvar(raw: torch.Tensor) -> torch.Tensor:
+    """A member's raw log-variance output softly bounded into ``[MIN_LOGVAR, MAX_LOGVAR]``:
+    ``lv = MAX - softplus(MAX - raw)``, then ``MIN + softplus(lv - MIN)`` (PETS, mbrl-lib)."""
+    sp = torch.nn.functional.softplus
+    lv = MAX_LOGVAR - sp(MAX_LOGVAR - raw)
+    return MIN_LOGVAR + sp(lv - MIN_LOGVAR)
+
+
+def _gaussian_nll(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Each member's mean Gaussian negative log-likelihood (without the constant) of standardised
+    targets under its predicted mean ``mu`` and log-variance ``lv`` (``pred`` = [mu, raw lv]):
+    ``mean 0.5 ((y - mu)^2 exp(-lv) + lv)``: (E, n, 2 out), (E, n, out) -> (E,)."""
+    out = target.shape[-1]
+    mu, lv = pred[..., :out], bounded_logvar(pred[..., out:])
+    return (0.5 * ((target - mu).square() * torch.exp(-lv) + lv)).mean(dim=(1, 2))
+
+
+def _mean_mse(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """:func:`_mse` of the predicted means of probabilistic members (``pred`` = [mu, raw lv])."""
+    return _mse(pred[..., : target.shape[-1]], target)
+
+
 def _bce(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     """Each member's mean binary cross-entropy of ``sigmoid(logits)`` against 0/1 targets: (E,)."""
     loss = torch.nn.functional.binary_cross_entropy_with_logits(logits, target, reduction="none")
@@ -61,12 +87,14 @@ def _train(
     fit: EnsembleSettings,
     generator: torch.Generator,
     loss_fn: Callable[[torch.Tensor, torch.Tensor], torch.Tensor],
+    val_fn: Callable[[torch.Tensor, torch.Tensor], torch.Tensor] | None = None,
 ) -> tuple[Ensemble, torch.Tensor, torch.Tensor, int]:
     """Adam on ``sum_e loss_fn(member e)`` over mini-batches, every member in its own order; a
     member stops when its validation loss has not improved for ``patience`` epochs (its best
     parameters are kept); the fit ends when all have stopped (:func:`qmax.method.optim.early_stopping`).
     Adam is :class:`qmax.method.optim.Adam` with ``torch.optim.Adam``'s default betas and eps. Returns
-    the best members, their validation losses (E,), best epochs (E,) and the epochs run."""
+    the best members, their validation losses (E,), best epochs (E,) and the epochs run.
+    ``val_fn`` (default ``loss_fn``): the validation loss that stops a member and ranks it."""
     params = [*ens.weights, *ens.biases]
     for p in params:
         p.requires_grad_(True)
@@ -76,7 +104,7 @@ def _train(
 
     def val_loss() -> torch.Tensor:
         with torch.no_grad():
-            return loss_fn(ens.forward(zx_val), zy_val.expand(e, *zy_val.shape))  # (E,)
+            return (val_fn or loss_fn)(ens.forward(zx_val), zy_val.expand(e, *zy_val.shape))
 
     def epoch() -> None:
         perm = torch.rand((e, n), generator=generator).argsort(dim=1)  # (E, n): own order each
@@ -132,12 +160,24 @@ def fit_ensemble(
     zx_tr, zy_tr, zx_val, zy_val = z_x[train_idx], z_y[train_idx], z_x[val_idx], z_y[val_idx]
 
     e = fit.members
-    sizes = (x.shape[1], *fit.hidden, y.shape[1])
+    out = y.shape[1]
+    # gaussian_nll: probabilistic members, a mean and a log-variance per output, fitted by the
+    # Gaussian NLL and stopped (and ranked as elites) by the held-out MSE of their means; the
+    # rollouts then use the means (the kept ensemble is the mean head: the same shape as MSE's)
+    nll = fit.loss == "gaussian_nll"
+    sizes = (x.shape[1], *fit.hidden, 2 * out if nll else out)
     weights, biases = Ensemble.init(e, sizes, generator)
     ens = Ensemble(weights, biases, fit.activation, norm, p)
+    loss_fn, val_fn = (_gaussian_nll, _mean_mse) if nll else (_mse, None)
     fitted, best_val, best_epoch, epoch = _train(
-        ens, zx_tr, zy_tr, zx_val, zy_val, fit, generator, _mse
+        ens, zx_tr, zy_tr, zx_val, zy_val, fit, generator, loss_fn, val_fn
     )
+    if nll:  # the mean head for rollouts and the kernels
+        fitted = Ensemble(
+            fitted.weights[:-1] + [fitted.weights[-1][..., :out].contiguous()],
+            fitted.biases[:-1] + [fitted.biases[-1][..., :out].contiguous()],
+            fitted.activation, fitted.norm, fitted.periodic,
+        )  # fmt: skip
     if fit.elites is not None and fit.elites < e:  # the members of lowest held-out error
         keep = sorted(torch.argsort(best_val, stable=True)[: fit.elites].tolist())
         fitted = Ensemble(
@@ -201,7 +241,7 @@ def dataset_digest(data: Transitions) -> str:
     return user_data.digest(data, user_data.REQUIRED, named=False)
 
 
-LATER_SETTINGS = {"periodic": (), "weight_decay": 0.0, "elites": None}  # and their defaults
+LATER_SETTINGS = {"periodic": (), "weight_decay": 0.0, "elites": None, "loss": "mse"}  # defaults
 
 
 def cache_metadata(data: Transitions, fit: EnsembleSettings) -> dict:

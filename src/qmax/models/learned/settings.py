@@ -42,6 +42,7 @@ class EnsembleSettings:
     periodic: tuple[int, ...] = ()  # state columns taken as angles (dynamics.angles=sincos)
     weight_decay: float = 0.0  # L2 on the members' weights: w * W added to each weight's gradient
     elites: int | None = None  # keep the members with the lowest held-out error (None: all)
+    loss: str = "mse"  # mse | gaussian_nll: the members' training loss (fit.py)
 
 
 @dataclass(frozen=True)
@@ -75,6 +76,7 @@ def settings(d, periodic: tuple[int, ...] = ()) -> tuple[EnsembleSettings, UseSe
         periodic=tuple(periodic) if d.angles == "sincos" else (),
         weight_decay=0.0 if d.weight_decay is None else float(d.weight_decay),
         elites=d.elites,
+        loss="mse" if d.loss is None else str(d.loss),
     )
     use = UseSettings(
         members_use=str(d.members_use),
