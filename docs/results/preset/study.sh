@@ -35,11 +35,12 @@ case $phase in
     done ;;
   # the peers on the cells whose transitions they have not run on in the offline study (there:
   # cart-pole's four regimes and acrobot's random and expert data, seeds 0-4), 5 seeds each
+  # (PEER_SEEDS: fewer first, e.g. "0 1 2" on every cell, then "3 4")
   peers)
     for cell in ${PEER_CELLS:-acrobot:mixed mountaincar:expert mountaincar:mixed mountaincar:medium}; do
       IFS=: read -r env regime <<<"$cell"
       ENV=$env EXPERIMENT=qmax-preset-$env SCORE_ARGS="${where[*]}" \
-        docs/results/offline/peers.sh "$regime" 0 1 2 3 4
+        docs/results/offline/peers.sh "$regime" ${PEER_SEEDS:-0 1 2 3 4}
     done ;;
   report)
     for cell in $cells; do
