@@ -147,7 +147,8 @@ def test_a_q_network_is_scored_in_gymnasium_through_the_backend():
         (("dynamics=equations",), "dynamics=equations is invalid with env=lunarlander"),
         (("dynamics=learned", "dynamics.reward=known"), "dynamics.reward=known is invalid with env=lunarlander"),
         (("dynamics=learned", "dynamics.termination=known"), "dynamics.termination=known is invalid"),
-        (("dynamics=learned", "eval.survival=true"), "eval.survival=true is invalid with env=lunarlander"),
+        (("dynamics=learned", "eval.survival=true"), "eval.survival=True is invalid with env=lunarlander"),
+        (("eval.survival=null",), "eval.survival=None is invalid with env=lunarlander"),
     ],
 )  # fmt: skip
 def test_a_run_without_the_learned_model_is_refused_before_any_work(overrides, problem):

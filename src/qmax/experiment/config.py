@@ -501,10 +501,11 @@ def _data_problems(cfg: DictConfig) -> list[str]:
                         f"dynamics.{key}=known is invalid with env={name}: {why} "
                         f"(use dynamics.{key}=learned)"
                     )
-        if sel("eval.survival"):
+        if sel("eval.survival") is not False:  # null would log it with a learned model
             problems.append(
-                f"eval.survival=true is invalid with env={name}: its success is an episode's "
-                "return in Gymnasium, which model_survival (a state criterion) cannot count"
+                f"eval.survival={sel('eval.survival')!r} is invalid with env={name}: its success "
+                "is an episode's return in Gymnasium, which model_survival (a state criterion) "
+                "cannot count (eval.survival=false)"
             )
     if sel("eval.simulator"):
         for key in ("episodes", "seed"):
