@@ -173,7 +173,7 @@ def test_probabilistic_members_fit_a_mean_and_a_variance_and_roll_out_their_mean
     # the bounds of the log-variance and the loss's value at a known point
     raw = torch.tensor([-100.0, 0.0, 100.0])
     lv = fit_mod.bounded_logvar(raw)
-    assert fit_mod.MIN_LOGVAR - 1e-3 < lv[0] and lv[2] < fit_mod.MAX_LOGVAR + 1e-3  # soft bounds
+    assert lv[0] > fit_mod.MIN_LOGVAR - 1e-3 and lv[2] < fit_mod.MAX_LOGVAR + 1e-3  # soft bounds
     assert lv[0] < lv[1] < lv[2]
     pred = torch.zeros(1, 1, 2)  # mu = 0, raw lv = 0
     target = torch.ones(1, 1, 1)
