@@ -186,23 +186,22 @@ def test_a_learned_run_logs_gymnasiums_success_and_return(tmp_path):
     assert again.mean_return == pytest.approx(last, rel=1e-12)
 
 
-class Linear(torch.nn.Module):
-    """A peer's exported policy as d3rlpy's save_policy gives it: float32 observations -> actions."""
+def traced_policy() -> torch.jit.ScriptModule:
+    """A peer's exported policy as d3rlpy's save_policy gives one (a traced function): float32
+    observations (B, 8) -> the argmax of a fixed linear map's four values."""
+    weight = torch.randn(8, 4, generator=torch.Generator().manual_seed(1))
 
-    def __init__(self):
-        super().__init__()
-        self.layer = torch.nn.Linear(8, 4)
+    def greedy(x: torch.Tensor) -> torch.Tensor:
+        return torch.argmax(x @ weight, dim=1)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.layer(x).argmax(dim=1)
+    return torch.jit.trace(greedy, torch.rand(1, 8))
 
 
 def test_a_peers_policy_is_scored_in_gymnasium_too():
     from conftest import typed_config
     from qmax.interop import peers
 
-    torch.manual_seed(1)
-    module = torch.jit.script(Linear())
+    module = traced_policy()
     c = typed_config("env=lunarlander", "eval.episodes=3", "eval.steps=150", "eval.seed=7")
     got = peers.score_policy(module, ENV, c)
     want = evaluate.in_gymnasium(
