@@ -193,6 +193,27 @@ def test_each_version_has_its_onnx_flavour_acting_as_the_torchscript_one(store):
 
 
 @pytest.mark.slow
+def test_a_failing_onnx_export_leaves_the_registration_whole(tmp_path, monkeypatch, caplog):
+    """The ONNX flavour is optional: where its export fails, the version is registered with its
+    TorchScript controller and no onnx_model tag, and the log says why."""
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("exporter broke")
+
+    monkeypatch.setattr(export, "onnx_model", broken)
+    uri = f"sqlite:///{tmp_path}/mlflow.db"
+    small_run(uri, tmp_path, "mode=max")
+    with caplog.at_level("WARNING", logger="qmax.interop.registry"):
+        printed = _analyze(uri, tmp_path / "report", "--no-log")
+    assert "1 new version(s)" in printed
+    [version] = MlflowClient(tracking_uri=uri).search_model_versions(f"name = '{NAME}'")
+    assert "onnx_model" not in version.tags and version.source.endswith(
+        "controller/iter_00" + version.tags["iteration"]
+    )
+    assert "no ONNX flavour" in caplog.text and "exporter broke" in caplog.text
+
+
+@pytest.mark.slow
 def test_env_none_run_without_success_rate(tmp_path, monkeypatch):
     """A user's dataset (env=none, eval=none): no success_rate, sizes from the run's tags; the
     analysis registers it with no selected_success tag, and the registered controller is

@@ -41,6 +41,8 @@ import pandas as pd
 
 from qmax.interop import export
 
+log = logging.getLogger(__name__)
+
 ALIAS = "selected"
 ARTIFACT = "controller/iter_{:03d}"  # the MLflow model of a run's iteration, in its artifacts
 ONNX_ARTIFACT = "controller_onnx/iter_{:03d}"  # its ONNX flavour beside it (the onnx extra)
@@ -242,8 +244,14 @@ def register(
             meta = export.metadata_of(module)
             source = log_controller(client, module, meta)
             tags.update(env=module.env, run_key=module.run_key)
-            if onnx_available():
-                tags["onnx_model"] = log_onnx_controller(client, module, meta)
+            if onnx_available():  # an optional flavour: its failure never fails the analysis
+                try:
+                    tags["onnx_model"] = log_onnx_controller(client, module, meta)
+                except Exception as err:  # noqa: BLE001 (the exporter raises many kinds)
+                    log.warning(
+                        "registry: no ONNX flavour for run %s iteration %d: %s: %s",
+                        pick.run_id, pick.iteration, type(err).__name__, err,
+                    )  # fmt: skip
             mv = client.create_model_version(name, source, run_id=pick.run_id, tags=tags)
             version = str(mv.version)
             created.append(version)
