@@ -348,6 +348,14 @@ def test_judge_logs_qmaxs_offline_metric_into_the_scored_runs(export_dir, tmp_pa
     assert peers_cli.main(["score", str(folder), *where, *evaluation]) == 0
     model_args = ["dynamics=learned", "dynamics.max_epochs=30", "rollout.horizon=50"]
     assert peers_cli.main(["judge", str(folder), *where, *evaluation]) == 2  # needs the model
+    # a scoring by another code version is found too (its key under its own version)
+    pf = peers.read_policy_folder(folder)
+    plain = as_plain(compose_config(*pf.identity["overrides"], *where, *evaluation))
+    scorer = MlflowClient(uri)
+    exp_id = scorer.get_experiment_by_name("qmax-cartpole").experiment_id
+    scored = peers.scored_run(scorer, exp_id, pf, plain)
+    scorer.set_tag(scored.info.run_id, "code_version", "0ld")
+    scorer.set_tag(scored.info.run_id, "run_key", peers.run_key(pf, plain, "0ld"))
     assert peers_cli.main(["judge", str(folder), *where, *evaluation, *model_args]) == 0
     client = MlflowClient(uri)
     (run,) = [

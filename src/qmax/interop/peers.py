@@ -484,14 +484,31 @@ def judge_settings(c: QmaxConfig, plain: Mapping) -> str:
     return json.dumps(what, sort_keys=True, default=str)
 
 
+def scored_run(client, experiment_id: str, pf: PolicyFolder, plain: Mapping):
+    """The FINISHED scoring of ``pf`` under the evaluation of ``plain``, by whatever code
+    version it was scored (its key recomputed with the run's own ``code_version`` tag): the run
+    whose policies, training, transitions and evaluation are these; None if there is none."""
+    folder = str(pf.folder.resolve()).replace("'", "\\'")
+    runs = client.search_runs(
+        [experiment_id], filter_string=f"tags.peer_folder = '{folder}'", max_results=1000
+    )
+    for run in runs:
+        version = run.data.tags.get("code_version", "")
+        if run.info.status == tracking.FINISHED and run.data.tags.get("run_key") == run_key(
+            pf, plain, version
+        ):
+            return run
+    return None
+
+
 def judge(
     pf: PolicyFolder, c: QmaxConfig, plain: Mapping, *, say: Callable[[str], None] = log.info
 ) -> str:
     """The offline judge on a scored peer run (:mod:`qmax.interop.judge`): every checkpoint of
     ``pf`` scored by ``policy_value`` and ``model_survival`` on the learned model of ``c``
     (``dynamics=learned``: the model a qmax run of ``c`` fits, from the cache where it has), and
-    logged into the policy folder's scored run (found as :func:`score` finds it: the same
-    evaluation) at the checkpoints' steps, with ``time_judge_s`` and the tag :data:`JUDGE_TAG`.
+    logged into the policy folder's scored run (:func:`scored_run`: the same policies and
+    evaluation, scored by any code version) at the checkpoints' steps, with ``time_judge_s`` and the tag :data:`JUDGE_TAG`.
     A run judged with the same settings is skipped; returns the run id."""
     from qmax.interop.judge import judge as judge_policy
     from qmax.models import builders
@@ -505,12 +522,12 @@ def judge(
     torch.set_num_threads(c.threads)
     uri = tracking.resolve_uri(c.tracking.uri, PROJECT_ROOT)
     client, experiment_id = tracking.connect(uri, c.tracking.experiment)
-    found = tracking.find_run(client, experiment_id, run_key(pf, plain, code_version()))
-    if found is None or found.info.status != tracking.FINISHED:
+    found = scored_run(client, experiment_id, pf, plain)
+    if found is None:
         raise PeerError(
             f"{pf.folder}: no finished scoring of it in experiment {c.tracking.experiment!r} of "
-            f"{uri} under this evaluation and code version: run `python src/peers.py score` "
-            "with the same overrides first"
+            f"{uri} under this evaluation: run `python src/peers.py score` with the same "
+            "overrides first"
         )
     run_id, settings = found.info.run_id, judge_settings(c, plain)
     if found.data.tags.get(JUDGE_TAG) == settings:
