@@ -133,3 +133,17 @@ def test_a_search_stopped_mid_trial_continues_that_trials_run(tmp_path):
     (again,) = [t for t in study.trials if t.user_attrs.get("requeued_from") is not None]
     (first,) = [t for t in study.trials if t.number == again.user_attrs["requeued_from"]]
     assert again.params == first.params and again.user_attrs["run_id"] == killed
+
+
+def test_a_trial_a_kill_left_running_is_failed_and_asked_again_once(tmp_path):
+    study = optuna.create_study(storage=storage(tmp_path), study_name="k")
+    trial = study.ask()
+    trial.suggest_float("optimizer.lr", 0.001, 0.01)  # its process was SIGKILLed: RUNNING
+    assert search.requeue_stale(study) == [0]
+    states = [t.state.name for t in study.trials]
+    assert states == ["FAIL", "WAITING"]  # failed, and its values first in line
+    assert (
+        study.trials[1].params == {}
+        and study.trials[1].system_attrs["fixed_params"] == trial.params
+    )
+    assert search.requeue_stale(study) == []  # once

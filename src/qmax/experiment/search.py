@@ -104,7 +104,10 @@ def _split_choices(text: str) -> list[str]:
     """``[32],[64, 64],x`` -> ``['[32]', '[64, 64]', 'x']``: commas outside brackets."""
     out, depth, cur = [], 0, ""
     for ch in text:
-        depth += ch in "[{(" and 1 or (-1 if ch in "]})" else 0)
+        if ch in "[{(":
+            depth += 1
+        elif ch in "]})":
+            depth -= 1
         if ch == "," and depth == 0:
             out.append(cur.strip())
             cur = ""
@@ -195,8 +198,8 @@ def requeue_stale(study) -> list[int]:
         and t.number not in requeued
     ]  # fmt: skip
     for t in stale:
-        if t.state == states.RUNNING:
-            study._storage.set_trial_state_values(t._trial_id, states.FAIL)
+        if t.state == states.RUNNING:  # its process is gone: fail it
+            study.tell(t.number, state=states.FAIL)
         study.enqueue_trial(t.params, user_attrs={"requeued_from": t.number}, skip_if_exists=False)
     return [t.number for t in stale]
 
