@@ -428,6 +428,20 @@ def _policy_problems(cfg: DictConfig) -> list[str]:
 COLLECTED = ("random_policy", "controller")  # the dataset sources that collect from the env
 
 
+def _learned_only_problems(cfg: DictConfig, env: str, why: str) -> list[str]:
+    """What an environment without equations (``env``, for the reason ``why``) refuses: another
+    model than ``dynamics=learned``, and with it a known reward or termination."""
+    sel = lambda key: OmegaConf.select(cfg, key)  # noqa: E731
+    if sel("dynamics.name") != "learned":
+        return [f"dynamics={sel('dynamics.name')} is invalid with env={env}: {why} "
+                "(use dynamics=learned)"]  # fmt: skip
+    return [
+        f"dynamics.{key}=known is invalid with env={env}: {why} (use dynamics.{key}=learned)"
+        for key in ("reward", "termination")
+        if sel(f"dynamics.{key}") == "known"
+    ]
+
+
 def _data_problems(cfg: DictConfig) -> list[str]:
     """What a dataset source needs, and what a run without equations (env=none) or without a
     simulator (eval=none) must give up."""
@@ -476,31 +490,13 @@ def _data_problems(cfg: DictConfig) -> list[str]:
         )
     if sel("env.name") == NO_ENV:
         why = "env=none has no equations"
-        if sel("dynamics.name") != "learned":
-            problems.append(f"dynamics={sel('dynamics.name')} is invalid with env=none: {why} "
-                            "(use dynamics=learned)")  # fmt: skip
-        else:
-            for key in ("reward", "termination"):
-                if sel(f"dynamics.{key}") == "known":
-                    problems.append(
-                        f"dynamics.{key}=known is invalid with env=none: {why} "
-                        f"(use dynamics.{key}=learned)"
-                    )
+        problems += _learned_only_problems(cfg, "none", why)
         if sel("eval.simulator"):
             problems.append(f"eval.simulator=true is invalid with env=none: {why} to simulate")
     if sel("env.name") in choices.OBSERVED_ENVS:
         name = sel("env.name")
         why = f"env={name} has no equations here (it is known only through Gymnasium)"
-        if sel("dynamics.name") != "learned":
-            problems.append(f"dynamics={sel('dynamics.name')} is invalid with env={name}: {why} "
-                            "(use dynamics=learned)")  # fmt: skip
-        else:
-            for key in ("reward", "termination"):
-                if sel(f"dynamics.{key}") == "known":
-                    problems.append(
-                        f"dynamics.{key}=known is invalid with env={name}: {why} "
-                        f"(use dynamics.{key}=learned)"
-                    )
+        problems += _learned_only_problems(cfg, name, why)
         if sel("eval.survival") is not False:  # null would log it with a learned model
             problems.append(
                 f"eval.survival={sel('eval.survival')!r} is invalid with env={name}: its success "

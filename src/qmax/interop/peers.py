@@ -391,6 +391,21 @@ class Scored:
     results: dict[int, EvalResult]  # step -> result (empty when skipped)
 
 
+def trained_data(pf: PolicyFolder, c: QmaxConfig):
+    """``(prepared source, transitions, env)`` of ``c``, obtained as a run obtains them, which
+    must be the transitions ``pf``'s peer was trained on (:class:`PeerError` otherwise)."""
+    prep = sources.prepare(sources.Request.of(c))
+    data, env = prep.load(), prep.env
+    got = transitions_sha256(data)
+    if got != pf.identity.get("transitions_sha256"):
+        raise PeerError(
+            f"{pf.folder}: the config's transitions (SHA-256 {got[:12]}) are not those the peer "
+            f"was trained on ({str(pf.identity.get('transitions_sha256'))[:12]}); export and "
+            "train again"
+        )
+    return prep, data, env
+
+
 def score(
     pf: PolicyFolder,
     c: QmaxConfig,
@@ -414,15 +429,7 @@ def score(
         say(f"{pf.folder}: already scored (MLflow run {found.info.run_id}), skipped")
         return Scored(pf.folder, found.info.run_id, True, {})
 
-    prep = sources.prepare(sources.Request.of(c))
-    data, env = prep.load(), prep.env
-    got = transitions_sha256(data)
-    if got != pf.identity.get("transitions_sha256"):
-        raise PeerError(
-            f"{pf.folder}: the config's transitions (SHA-256 {got[:12]}) are not those the peer "
-            f"was trained on ({str(pf.identity.get('transitions_sha256'))[:12]}); export and "
-            "train again"
-        )
+    prep, data, env = trained_data(pf, c)
     m = pf.manifest
     results, rows = {}, []
     for cp in pf.checkpoints:
@@ -533,12 +540,7 @@ def judge(
     if found.data.tags.get(JUDGE_TAG) == settings:
         say(f"{pf.folder}: already judged with these settings (MLflow run {run_id}), skipped")
         return run_id
-    prep = sources.prepare(sources.Request.of(c))
-    data, env = prep.load(), prep.env
-    if transitions_sha256(data) != pf.identity.get("transitions_sha256"):
-        raise PeerError(
-            f"{pf.folder}: the config's transitions are not those the peer was trained on"
-        )
+    _, data, env = trained_data(pf, c)
     model = builders.build(c.dynamics, env, data, c.dataset.cache_dir, c.seed)
     rows = []
     for cp in pf.checkpoints:
