@@ -21,8 +21,10 @@ SUCCESS = (
     "survive",
     "goal",
     "return",
+    "upright",
 )  # survive: non-terminal for eval.steps steps; goal: terminal within them; return: the
-# episode's return in Gymnasium itself at least Env.success_return
+# episode's return in Gymnasium itself at least Env.success_return; upright: the pendulum's, upright
+# and still over the episode's last steps (qmax.envs.pendulum.success; no evaluator scores it yet)
 
 
 @dataclass(frozen=True)
@@ -50,7 +52,7 @@ class Env:
     name: str  # the `env` config group's option
     gym_id: str  # gymnasium.make id: data collection and verification
     state_names: tuple[str, ...]  # internal state variables, in order
-    action_names: tuple[str, ...]  # action a is action_names[a]
+    action_names: tuple[str, ...]  # action a is action_names[a]; continuous: the dimension's name
     success: str  # one of SUCCESS
     reward_definition: str  # the reward in words (dataset cache metadata, docs)
     step: Callable[[torch.Tensor, torch.Tensor], torch.Tensor]  # (N, d), (N,) -> (N, d)
@@ -94,13 +96,28 @@ class Env:
     # (qmax.method.evaluate.in_gymnasium). Implies equations=False
     observed: bool = False
     success_return: float | None = None  # success="return": the episode return that succeeds
+    # a continuous (box) action: the interval [low, high] of its one dimension (None: discrete,
+    # n_actions of them). Its step takes a float action a_t (...), action_names holds the
+    # dimension's name, and n_actions raises (no discrete code may count it as one action)
+    action_bounds: tuple[float, float] | None = None
 
     @property
     def state_dim(self) -> int:
         return len(self.state_names)
 
     @property
+    def continuous(self) -> bool:
+        """Whether the action is a float in :attr:`action_bounds` rather than an index."""
+        return self.action_bounds is not None
+
+    @property
     def n_actions(self) -> int:
+        if self.continuous:
+            low, high = self.action_bounds
+            raise ValueError(
+                f"{self.name}: the action is continuous (a {self.action_names[0]} in [{low}, "
+                f"{high}]), so it has no number of actions: this code needs a discrete env"
+            )
         return len(self.action_names)
 
     def probe_grid(self, points: int) -> dict[str, np.ndarray]:
@@ -122,6 +139,18 @@ class Env:
             raise ValueError(f"{self.name}: success='return' and success_return go together")
         if self.observed and self.equations:
             raise ValueError(f"{self.name}: an observed environment has no equations")
+        if self.continuous:
+            bounds = self.action_bounds
+            if len(bounds) != 2 or not all(np.isfinite(bounds)) or not bounds[0] < bounds[1]:
+                raise ValueError(
+                    f"{self.name}: action_bounds must be finite (low, high) with low < high, "
+                    f"got {bounds!r}"
+                )
+            if len(self.action_names) != 1:
+                raise ValueError(
+                    f"{self.name}: a continuous action has one dimension, so one name in "
+                    f"action_names, got {self.action_names!r}"
+                )
 
 
 def state_of(env) -> np.ndarray:
