@@ -322,17 +322,22 @@ def test_interface_matches_gymnasium(name):
     assert probe.shape == (11, 2) and bool(torch.isfinite(env.step(probe, torch.zeros(11))).all())
 
 
-def test_registered_apart_from_the_runnable_envs():
-    assert set(CONTINUOUS) == {"pendulum", "mountaincar_continuous"}
-    assert not set(CONTINUOUS) & (set(envs.ENVS) | set(envs.OBSERVED) | set(envs.NAMES))
-    assert not {p.stem for p in (ROOT / "conf" / "env").glob("*.yaml")} & set(CONTINUOUS)
+def test_registered_as_their_grid_views():
+    """The box definitions stay apart (CONTINUOUS); the method, the configs and ``get`` see each
+    one's grid view (GRIDDED: a discrete env of 21 candidate actions)."""
+    assert set(CONTINUOUS) == {"pendulum", "mountaincar_continuous"} == set(envs.GRIDDED)
+    assert not set(CONTINUOUS) & (set(envs.ENVS) | set(envs.OBSERVED))
+    assert set(CONTINUOUS) <= set(envs.NAMES)
+    assert set(CONTINUOUS) <= {p.stem for p in (ROOT / "conf" / "env").glob("*.yaml")}
     for name in envs.ENVS:
         env = envs.get(name)
-        assert not env.continuous and env.action_bounds is None
+        assert not env.continuous and env.action_bounds is None and env.action_values is None
         assert env.n_actions == len(env.action_names)
     for name in CONTINUOUS:
-        with pytest.raises(ValueError, match="continuous action"):
-            envs.get(name)
+        view = envs.get(name)
+        assert view is envs.GRIDDED[name] and not view.continuous and view.n_actions == 21
+        assert view.action_values[0] == CONTINUOUS[name].action_bounds[0]
+        assert view.action_values[-1] == CONTINUOUS[name].action_bounds[1]
     assert CONTINUOUS["pendulum"].reward_max == 0.0
     assert CONTINUOUS["mountaincar_continuous"].reward_max == 100.0
 

@@ -18,8 +18,10 @@ ENVS = ("cartpole", "acrobot", "mountaincar")  # environments with equations (qm
 # environments known only through Gymnasium (no equations here): the learned model only, scored
 # by running Gymnasium itself (qmax.envs.lunarlander; the box2d extra)
 OBSERVED_ENVS = ("lunarlander",)
+# a continuous action, run on a grid of candidate actions (qmax.envs.GRIDDED)
+GRIDDED_ENVS = ("pendulum", "mountaincar_continuous")
 NO_ENV = "none"  # env=none: a user's dataset without equations (qmax.envs.logged)
-ENV_NAMES = (*ENVS, *OBSERVED_ENVS, NO_ENV)  # the `env` config group's options
+ENV_NAMES = (*ENVS, *OBSERVED_ENVS, *GRIDDED_ENVS, NO_ENV)  # the `env` config group's options
 DYNAMICS = ("equations", "learned")  # rollout models
 ACTIVATIONS = ("relu", "tanh")  # the Q-network's hidden activation (qmax.method.networks)
 ACTION_INPUT, PER_ACTION = "action_input", "per_action"

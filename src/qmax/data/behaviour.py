@@ -44,9 +44,9 @@ import numpy as np
 import torch
 
 from qmax.data import Transitions, cache, episode_starts
-from qmax.data.transitions import collected, read_cached, save_arrays, state_now
+from qmax.data.transitions import collected, random_actions, read_cached, save_arrays, state_now
 from qmax.data.user_data import DatasetError
-from qmax.envs import Env
+from qmax.envs import Env, grid, mountaincar_continuous, pendulum  # the continuous controllers
 
 log = logging.getLogger(__name__)
 
@@ -102,12 +102,21 @@ def _heuristic(obs: np.ndarray) -> np.ndarray:
     )
 
 
+def _on_grid(module) -> Callable[[np.ndarray], np.ndarray]:
+    """A continuous env module's ``controller`` as the grid index of the nearest grid action
+    (:func:`qmax.envs.grid.nearest`: the action logged, and sent, is the grid's)."""
+    return lambda obs: grid.nearest(module.GRID, module.controller(obs)[..., 0])
+
+
 # env name -> built-in controller name -> (B, obs_dim) float32 observations -> (B,) int64
 BUILTIN: dict[str, dict[str, Callable[[np.ndarray], np.ndarray]]] = {
     "cartpole": {"balance": _balance},
     "acrobot": {"swing_up": _swing_up},
     "mountaincar": {"push": _push},
     "lunarlander": {"heuristic": _heuristic},
+    # the continuous envs' controllers (their modules: energy shaping then LQR; energy pumping)
+    "pendulum": {"swing_up": _on_grid(pendulum)},
+    "mountaincar_continuous": {"push": _on_grid(mountaincar_continuous)},
 }
 
 
@@ -250,17 +259,18 @@ def collect(
     terminal_t = np.empty(size, dtype=bool)
     start = np.zeros(size, dtype=bool)
     start[0] = True
+    draw = random_actions(env, gym_env, seed)
     for t in range(size):
         if t == n_random and t > 0 and not start[t]:  # the mixed regime: the controller's part
             obs, _ = gym_env.reset()
             start[t] = True
         s_t[t] = state_now(env, gym_env, obs)
         if t < n_random or coin.random() < epsilon:
-            a = int(gym_env.action_space.sample())
+            a = draw()
         else:
             o = np.asarray(obs, dtype=np.float32)[None]
             a = int(checked_actions(ctrl, o, env, f"the observation of step {t}")[0])
-        obs, r_t[t], terminated, truncated, _ = gym_env.step(a)
+        obs, r_t[t], terminated, truncated, _ = gym_env.step(env.gym_action(a))
         a_t[t] = a
         s_tp1[t] = state_now(env, gym_env, obs)
         terminal_t[t] = terminated

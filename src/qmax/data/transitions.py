@@ -82,10 +82,11 @@ def collect(env: Env, size: int, seed: int) -> Transitions:
     a_t = np.empty(size, dtype=np.int64)
     r_t = np.empty(size, dtype=np.float64)
     terminal_t = np.empty(size, dtype=bool)
+    draw = random_actions(env, gym_env, seed)
     for t in range(size):
         s_t[t] = state_now(env, gym_env, obs)
-        a = int(gym_env.action_space.sample())
-        obs, r_t[t], terminated, truncated, _ = gym_env.step(a)
+        a = draw()
+        obs, r_t[t], terminated, truncated, _ = gym_env.step(env.gym_action(a))
         a_t[t] = a
         s_tp1[t] = state_now(env, gym_env, obs)
         terminal_t[t] = terminated
@@ -93,6 +94,17 @@ def collect(env: Env, size: int, seed: int) -> Transitions:
             obs, _ = gym_env.reset()
     gym_env.close()
     return collected(env, s_t, a_t, s_tp1, terminal_t, gym_rewards=r_t)
+
+
+def random_actions(env: Env, gym_env, seed: int):
+    """The uniformly random policy's next action, ``draw() -> int``: Gymnasium's action space's
+    own ``sample()`` (seeded by the caller), or for the grid view of a continuous action
+    (``env.action_values``) a uniform grid index from a generator seeded by ``seed``."""
+    if env.action_values is None:
+        return lambda: int(gym_env.action_space.sample())
+    rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(2,)))
+    g = len(env.action_values)
+    return lambda: int(rng.integers(g))
 
 
 def state_now(env: Env, gym_env, obs) -> np.ndarray:

@@ -24,7 +24,7 @@ SUCCESS = (
     "upright",
 )  # survive: non-terminal for eval.steps steps; goal: terminal within them; return: the
 # episode's return in Gymnasium itself at least Env.success_return; upright: the pendulum's, upright
-# and still over the episode's last steps (qmax.envs.pendulum.success; no evaluator scores it yet)
+# and still in each of the episode's last Env.settle_steps states (Env.settled)
 
 
 @dataclass(frozen=True)
@@ -100,6 +100,13 @@ class Env:
     # n_actions of them). Its step takes a float action a_t (...), action_names holds the
     # dimension's name, and n_actions raises (no discrete code may count it as one action)
     action_bounds: tuple[float, float] | None = None
+    # the grid view of a continuous env (qmax.envs.grid): discrete action a is the box action
+    # action_values[a] (a float32 value), which is what Gymnasium is sent for it; None otherwise
+    action_values: tuple[float, ...] | None = None
+    # success="upright": settled(s) (N, d) -> (N,) bool, whether a state is settled (the
+    # pendulum: upright and still), and an episode succeeds when its last settle_steps states are
+    settled: Callable[[torch.Tensor], torch.Tensor] | None = None
+    settle_steps: int = 0
 
     @property
     def state_dim(self) -> int:
@@ -120,6 +127,13 @@ class Env:
             )
         return len(self.action_names)
 
+    def gym_action(self, a: int):
+        """What Gymnasium is sent for action ``a``: the index, or for a grid view the box
+        action ``np.array([action_values[a]], float32)``."""
+        if self.action_values is None:
+            return int(a)
+        return np.array([self.action_values[int(a)]], dtype=np.float32)
+
     def probe_grid(self, points: int) -> dict[str, np.ndarray]:
         """What a run logs of Figure 1's probe (``probe/grid.npz``): the ``points`` swept values,
         the variable, its axis label, the actions and their names."""
@@ -137,6 +151,10 @@ class Env:
             raise ValueError(f"{self.name}: success must be one of {SUCCESS}, got {self.success!r}")
         if (self.success == "return") != (self.success_return is not None):
             raise ValueError(f"{self.name}: success='return' and success_return go together")
+        if (self.success == "upright") != (self.settled is not None and self.settle_steps > 0):
+            raise ValueError(f"{self.name}: success='upright' needs settled and settle_steps > 0")
+        if self.action_values is not None and len(self.action_values) != len(self.action_names):
+            raise ValueError(f"{self.name}: one action value per action name")
         if self.observed and self.equations:
             raise ValueError(f"{self.name}: an observed environment has no equations")
         if self.continuous:

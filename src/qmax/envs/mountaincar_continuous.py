@@ -57,6 +57,7 @@ import numpy as np
 import torch
 from numba import njit
 
+from qmax.envs import grid
 from qmax.envs.base import Env, Probe, state_of
 
 MIN_ACTION = -1.0
@@ -259,4 +260,25 @@ ENV = Env(
     jit_terminal=terminal_nb,
     reward_max=GOAL_REWARD,  # the goal step with no force
     action_bounds=(MIN_ACTION, MAX_ACTION),
+)
+
+
+# -- the method's view: a grid of forces (qmax.envs.grid) -----------------------------------------
+GRID = grid.values(ENV.action_bounds)  # 21 forces -1.0, -0.9, .., 1.0 (as float32)
+
+
+@njit(cache=True, nogil=True, fastmath=False)
+def grid_step_nb(position, velocity, a):
+    """:func:`step_nb` at the grid force ``GRID[a]``."""
+    return step_nb(position, velocity, GRID[a])
+
+
+@njit(cache=True, nogil=True, fastmath=False)
+def grid_reward_nb(position, velocity, a, position_next, velocity_next):
+    """:func:`reward_nb` at the grid force ``GRID[a]``."""
+    return reward_nb(position, velocity, GRID[a], position_next, velocity_next)
+
+
+ON_GRID = grid.view(
+    ENV, GRID, jit_step=grid_step_nb, jit_reward=grid_reward_nb, jit_terminal=terminal_nb
 )

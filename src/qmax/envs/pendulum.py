@@ -63,6 +63,7 @@ import numpy as np
 import torch
 from numba import njit
 
+from qmax.envs import grid
 from qmax.envs.base import Env, Probe, set_state_of, state_of
 
 G = 10.0  # Pendulum-v1's default g
@@ -262,4 +263,57 @@ ENV = Env(
     # such conversion in qmax.interop.export yet
     observation="pendulum",
     action_bounds=(-MAX_TORQUE, MAX_TORQUE),
+    settled=lambda s: settled(s),
+    settle_steps=SETTLE_STEPS,
+)
+
+
+# -- the method's view: a grid of torques (qmax.envs.grid) ----------------------------------------
+# The grid view wraps the angle into [-pi, pi) after every step (Gymnasium's angle_normalize): the
+# physics is unchanged (the step and the cost see th only through sin th and normalize(th), both
+# 2 pi-periodic), and the method's state stays on one chart, so a Q-network sees one upright
+# angle and the learned model takes th as an angle (periodic). The next state then agrees with
+# Gymnasium's to the rounding of th - 2 pi k, not bit for bit.
+GRID = grid.values(ENV.action_bounds)  # 21 torques -2.0, -1.8, .., 2.0 (as float32)
+
+
+def grid_step(s_t: torch.Tensor, a_t: torch.Tensor) -> torch.Tensor:
+    """:func:`step` at the grid torque ``GRID[a]``, the angle wrapped into ``[-pi, pi)``."""
+    s = step(s_t, torch.from_numpy(GRID)[a_t.long()])
+    return torch.stack((angle_normalize(s[..., 0]), s[..., 1]), dim=-1)
+
+
+def settled(s: torch.Tensor) -> torch.Tensor:
+    """Upright and still: ``|normalize(th)| < 0.1`` and ``|thdot| < 0.5``. (..., 2) -> (...)."""
+    return (angle_normalize(s[..., 0]).abs() < ANGLE_TOL) & (s[..., 1].abs() < VELOCITY_TOL)
+
+
+def wrapped_state_of(env) -> np.ndarray:
+    """Gymnasium's pendulum state with the angle wrapped into ``[-pi, pi)``: (2,) float64."""
+    th, thdot = state_of(env)
+    return np.array([((th + math.pi) % TWO_PI) - math.pi, thdot])
+
+
+@njit(cache=True, nogil=True, fastmath=False)
+def grid_step_nb(th, thdot, a):
+    """:func:`grid_step` for one state."""
+    th_next, thdot_next = step_nb(th, thdot, GRID[a])
+    return ((th_next + math.pi) % TWO_PI) - math.pi, thdot_next
+
+
+@njit(cache=True, nogil=True, fastmath=False)
+def grid_reward_nb(th, thdot, a, th_next, thdot_next):
+    """:func:`reward_nb` at the grid torque ``GRID[a]``."""
+    return reward_nb(th, thdot, GRID[a], th_next, thdot_next)
+
+
+ON_GRID = grid.view(
+    ENV,
+    GRID,
+    step=grid_step,
+    jit_step=grid_step_nb,
+    jit_reward=grid_reward_nb,
+    jit_terminal=terminal_nb,
+    get_state=wrapped_state_of,
+    periodic=(0,),
 )

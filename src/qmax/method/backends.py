@@ -122,6 +122,10 @@ def evaluate(env: Env, net: QNetwork, starts: torch.Tensor, steps: int, backend:
     (:func:`qmax.method.evaluate.in_gymnasium`, on torch: no kernels there)."""
     if env.observed:
         return evaluate_mod.in_gymnasium(net.greedy, env.gym_id, starts, steps, env.success_return)
+    if env.success == "upright":  # torch: the kernels count lengths, not settled states
+        return evaluate_mod.settled_episodes(
+            net.greedy, EquationsModel(env).mean, starts, steps, env.settled, env.settle_steps
+        )
     return summarise(*episodes(EquationsModel(env), net, starts, steps, backend), env.success)
 
 
@@ -133,4 +137,8 @@ def survival(
     steps, an offline stand-in for the success rate: the episodes of :func:`episodes` (the
     model's point prediction steps, so the metric draws nothing from the model's random
     stream)."""
+    if env.success == "upright":
+        return evaluate_mod.settled_episodes(
+            net.greedy, model.mean, starts, steps, env.settled, env.settle_steps
+        ).success_rate
     return summarise(*episodes(model, net, starts, steps, backend), env.success).success_rate

@@ -4,7 +4,9 @@ An episode starts from the environment's reset distribution and runs for up to `
 (no Gymnasium time limit). What success means is the environment's:
 
 * ``survive`` (cart-pole): the policy keeps the system non-terminal for all ``steps`` steps;
-* ``goal`` (acrobot, mountain car): the policy reaches the goal (a terminal state) within them.
+* ``goal`` (acrobot, mountain car): the policy reaches the goal (a terminal state) within them;
+* ``upright`` (the pendulum): the episode's last ``settle_steps`` states are all settled
+  (``Env.settled``: upright and still); it has no terminal state (:func:`settled_episodes`).
 
 A problem known only through Gymnasium (lunar lander) has no equations to run: its episodes run
 in Gymnasium itself (:func:`in_gymnasium`), from its own seeded resets, and succeed when their
@@ -32,7 +34,10 @@ class EvalResult:
 
 
 def summarise(lengths: torch.Tensor, terminated: torch.Tensor, success: str) -> EvalResult:
-    """Success rate and mean length from per-episode lengths (E,) and termination flags (E,)."""
+    """Success rate and mean length from per-episode lengths (E,) and termination flags (E,)
+    (``survive`` or ``goal``: the other kinds are not a matter of termination)."""
+    if success not in ("survive", "goal"):
+        raise ValueError(f"success {success!r} is not counted from episode lengths")
     ok = terminated if success == "goal" else ~terminated
     return EvalResult(
         success_rate=float(ok.double().mean()),
@@ -74,6 +79,31 @@ def evaluate(
 ) -> EvalResult:
     """Success rate and mean episode length of ``policy`` (see the module docstring)."""
     return summarise(*episode_lengths(policy, model, start_states, steps), success)
+
+
+def settled_episodes(
+    policy: Policy, model: Model, start_states: torch.Tensor, steps: int, settled, settle_steps: int
+) -> EvalResult:
+    """Success ``upright``: run ``policy`` from each of ``start_states`` (E, d) for ``steps``
+    steps on ``model``; an episode succeeds when its last ``settle_steps`` states (the states
+    after steps ``steps - settle_steps + 1 .. steps``) are all ``settled`` (N, d) -> (N,) bool.
+    A run of settled states is counted per episode (``streak``: reset to 0 by an unsettled
+    state), so success is ``streak >= settle_steps`` at the end. Termination, where the model
+    has any, ends nothing (the episode's length is ``steps``)."""
+    if steps < settle_steps:
+        raise ValueError(f"an upright success needs episodes of at least {settle_steps} steps")
+    n = start_states.shape[0]
+    streak = torch.zeros(n, dtype=torch.int64)
+    s = start_states
+    for _ in range(steps):
+        s = model(s, policy(s)).s_tp1
+        streak = torch.where(settled(s), streak + 1, 0)
+    lengths = torch.full((n,), steps, dtype=torch.int64)
+    return EvalResult(
+        success_rate=float((streak >= settle_steps).double().mean()),
+        mean_episode_length=float(steps),
+        lengths=lengths,
+    )
 
 
 def in_gymnasium(

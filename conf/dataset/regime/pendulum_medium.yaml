@@ -1,0 +1,4 @@
+# @package dataset
+# The medium regime: the built-in controller, half of its actions replaced by random grid actions.
+controller: builtin:swing_up  # qmax.data.behaviour.BUILTIN
+epsilon: 0.5
