@@ -279,13 +279,18 @@ def test_env_group_sets_the_environment_and_its_protocol(hydra_conf):
     assert smoke.rollout.horizon == 30 and smoke.eval.steps == 200
     mine = compose(config_name="config", overrides=["env=acrobot", "rollout.horizon=77"])
     assert mine.rollout.horizon == 77
-    with pytest.raises(Exception, match="pendulum"):  # not an option of the group: Hydra says so
-        compose(config_name="config", overrides=["env=pendulum"])
-    with pytest.raises(Exception, match="env.name=pendulum") as err:  # nor a value of the enum
-        compose(config_name="config", overrides=["env.name=pendulum"])
-    assert "expected one of [cartpole, acrobot, mountaincar, lunarlander, none]" in error_text(
-        err.value
+    with pytest.raises(Exception, match="cartpole2"):  # not an option of the group: Hydra says so
+        compose(config_name="config", overrides=["env=cartpole2"])
+    with pytest.raises(Exception, match="env.name=cartpole2") as err:  # nor a value of the enum
+        compose(config_name="config", overrides=["env.name=cartpole2"])
+    assert (
+        "expected one of [cartpole, acrobot, mountaincar, lunarlander, pendulum, "
+        "mountaincar_continuous, none]" in error_text(err.value)
     )
+    pend = compose(config_name="config", overrides=["env=pendulum"])
+    validate(pend)  # a continuous torque, over its grid of candidates
+    assert pend.rollout.horizon == 200 and pend.eval.steps == 200
+    assert pend.tracking.experiment == "qmax-pendulum"
     lander = compose(config_name="config", overrides=["env=lunarlander"])
     validate(lander)  # its env group chooses the learned model, reward and termination
     assert lander.dynamics.name == "learned" and lander.dynamics.reward == "learned"

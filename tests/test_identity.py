@@ -210,6 +210,7 @@ def test_the_implementing_tables_name_exactly_the_choices():
     assert tuple(modes.MODES) == choices.MODES
     assert tuple(envs.ENVS) == choices.ENVS and envs.NAMES == choices.ENV_NAMES
     assert tuple(envs.OBSERVED) == choices.OBSERVED_ENVS
+    assert tuple(envs.GRIDDED) == choices.GRIDDED_ENVS
     assert tuple(networks.ACTIVATIONS) == choices.ACTIVATIONS
     assert tuple(learned.ACTIVATIONS) == choices.MODEL_ACTIVATIONS
     assert set(activations.KERNEL) == set(choices.ACTIVATIONS)
@@ -221,7 +222,7 @@ def test_the_implementing_tables_name_exactly_the_choices():
         stems = {p.stem for p in (ROOT / "conf" / group).glob("*.yaml")}
         assert stems == set(names), group
     # every regime but random (the paper's source) for every env that collects from Gymnasium
-    collecting = (*choices.ENVS, *choices.OBSERVED_ENVS)
+    collecting = (*choices.ENVS, *choices.OBSERVED_ENVS, *choices.GRIDDED_ENVS)
     regimes = {f"{e}_{r}" for e in collecting for r in choices.DATA_REGIMES if r != "random"}
     assert {p.stem for p in (ROOT / "conf" / "dataset" / "regime").glob("*.yaml")} == regimes
     assert set(behaviour.BUILTIN) == set(collecting)

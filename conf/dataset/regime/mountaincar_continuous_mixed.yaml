@@ -1,5 +1,6 @@
 # @package dataset
-# The mixed regime: 10k random transitions, then the expert regime's.
+# The continuous car's mixed regime: 10k random transitions, then the expert regime's. Measured
+# (20k, seed 0): 133 episodes of mean length 149.8, 123 reach the goal; mean return 82.5.
 defaults:
   - mountaincar_continuous_expert
   - _self_
