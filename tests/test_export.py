@@ -236,8 +236,12 @@ def test_info_from_run_sizes_from_tags_or_registry():
     assert (old.env, old.observation, old.state_dim, old.obs_dim, old.n_actions) == (
         "acrobot", "acrobot", 4, 6, 3,
     )  # fmt: skip
-    with pytest.raises(export.ControllerError, match="unknown env 'pendulum'"):
-        export.info_from_run({"env.name": "pendulum", "network.activation": "relu"}, {}, "r")
+    with pytest.raises(export.ControllerError, match="unknown env 'cartpole2'"):
+        export.info_from_run({"env.name": "cartpole2", "network.activation": "relu"}, {}, "r")
+    pend = export.info_from_run({"env.name": "pendulum", "network.activation": "relu"}, {}, "r")
+    assert (pend.observation, pend.obs_dim, pend.n_actions) == ("pendulum", 3, 21)
+    assert pend.action_values[0] == -2.0 and pend.action_values[-1] == 2.0
+    assert export.metadata(pend)["action_values"] == list(pend.action_values)
     with pytest.raises(export.ControllerError, match="network.activation"):
         export.info_from_run({"env.name": "cartpole"}, {}, "r")
 

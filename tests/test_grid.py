@@ -5,6 +5,7 @@ Gymnasium is the reference: a grid action ``i`` is sent to it as the float32 box
 ``action_values[i]`` (``Env.gym_action``), from states written with ``env.set_state``.
 """
 
+import json
 import math
 
 import gymnasium
@@ -18,6 +19,7 @@ from qmax.data import sources
 from qmax.data.behaviour import BUILTIN
 from qmax.envs import CONTINUOUS, GRIDDED, grid, pendulum
 from qmax.method.evaluate import settled_episodes
+from qmax.method.networks import QNetwork
 from qmax.models import EquationsModel
 from small_runs import small_run
 
@@ -203,3 +205,38 @@ def test_a_real_run(tmp_path, name):
     assert run.info.status == "FINISHED"
     assert 0.0 <= run.data.metrics["success_rate"] <= 1.0
     assert run.data.params["env.name"] == name
+    # its controller, exported, plays Gymnasium itself: on Gymnasium's observations it picks the
+    # network's greedy candidate on the internal (for the pendulum, wrapped) state, and the
+    # metadata's action_values are the box actions Gymnasium is sent
+    from qmax import analysis
+    from qmax.interop import export
+
+    client = analysis.open_store(uri)
+    ctrl = export.from_run(client, run_id, 1)
+    meta = json.loads(ctrl.qmax_json)
+    module = export.script(ctrl)
+    view = GRIDDED[name]
+    assert meta["action_values"] == list(view.action_values) and module.n_actions == 21
+    state = export.load_checkpoint(client, run_id, 1)
+    net = QNetwork((state["0.weight"].shape[0],), "relu", torch.Generator(), state_dim=2,
+                   n_actions=21)  # fmt: skip
+    net.load_state_dict(state)
+    genv = gymnasium.make(view.gym_id)
+    obs, _ = genv.reset(seed=0)
+    for _ in range(100):
+        a = module(torch.from_numpy(np.asarray(obs, dtype=np.float32)[None]))
+        s = torch.from_numpy(view.get_state(genv.unwrapped)[None])
+        assert torch.equal(a, net.greedy(s)) or _near_tie(net, s)
+        obs, _, terminated, truncated, _ = genv.step(
+            np.array([meta["action_values"][int(a[0])]], dtype=np.float32)
+        )
+        if terminated or truncated:
+            break
+    genv.close()
+
+
+def _near_tie(net: QNetwork, s: torch.Tensor) -> bool:
+    """Whether the best two candidates' Q-values are within float32 rounding of the state (the
+    exported controller sees the angle through float32 cos and sin)."""
+    top = net.q_values(s).topk(2, dim=1).values[0]
+    return float(top[0] - top[1]) <= 1e-4 * max(1.0, float(top[0].abs()))

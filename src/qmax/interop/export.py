@@ -18,7 +18,13 @@ sizes are read from the tensors' shapes (``network.average`` makes the hidden la
   [atan2(sin t1, cos t1), atan2(sin t2, cos t2), dt1, dt2]`` (:func:`acrobot_state`), computed
   in float64 and rounded to float32 once, as the network rounds a float64 state. Gymnasium's
   observation is float32, so the velocities come out exactly ``float32(dtheta)`` and the angles
-  within about an ulp of ``float32(theta)``.
+  within about an ulp of ``float32(theta)``;
+* ``pendulum``: ``[cos th, sin th, thdot] -> [atan2(sin th, cos th), thdot]`` (:func:`pendulum_state`,
+  the same way): the angle in ``(-pi, pi]``, as the method's pendulum state wraps it.
+
+A continuous action's env is run on a grid of candidate actions (:mod:`qmax.envs.grid`): the
+controller's action ``a`` is the candidate's index, and the metadata's ``action_values[a]`` is the
+box action to send Gymnasium (``np.array([action_values[a]], float32)``).
 
 Layers, in order: pure functions on plain dicts (:func:`info_from_run`,
 :func:`selected_iteration`, :func:`metadata`), the module (:class:`Controller`), saving
@@ -43,8 +49,9 @@ import torch
 from qmax import choices
 from qmax.method.networks import ACTIVATIONS, DTYPE, Normalizer, q_values_of, state_layers
 
-OBSERVATIONS = ("identity", "acrobot")  # the observation -> state conversions of forward()
+OBSERVATIONS = ("identity", "acrobot", "pendulum")  # the observation -> state conversions
 ACROBOT_OBS_DIM = 6  # [cos t1, sin t1, cos t2, sin t2, dt1, dt2]
+PENDULUM_OBS_DIM = 3  # [cos th, sin th, thdot]
 NO_ENV = choices.NO_ENV  # env.name of a user's own dataset: observation = state, sizes from tags
 SELECT_BY = choices.SELECT_BY  # the offline metrics a selection may maximise
 METADATA_FILE = "qmax.json"  # the extra file of a saved controller
@@ -63,6 +70,8 @@ def observation_dim(observation: str, state_dim: int) -> int:
         return state_dim
     if observation == "acrobot":
         return ACROBOT_OBS_DIM
+    if observation == "pendulum":
+        return PENDULUM_OBS_DIM
     raise ControllerError(f"unknown observation conversion {observation!r}: known {OBSERVATIONS}")
 
 
@@ -73,6 +82,13 @@ def acrobot_state(obs: torch.Tensor) -> torch.Tensor:
     theta1 = torch.atan2(o[:, 1], o[:, 0])
     theta2 = torch.atan2(o[:, 3], o[:, 2])
     return torch.stack([theta1, theta2, o[:, 4], o[:, 5]], dim=1)
+
+
+def pendulum_state(obs: torch.Tensor) -> torch.Tensor:
+    """Pendulum-v1's observation (B, 3) -> internal state (B, 2) float64:
+    ``th = atan2(sin th, cos th)`` in ``(-pi, pi]``, the velocity as it is."""
+    o = obs.to(torch.float64)
+    return torch.stack([torch.atan2(o[:, 1], o[:, 0]), o[:, 2]], dim=1)
 
 
 # -- what a run says about its controller ---------------------------------------------------------
@@ -92,6 +108,7 @@ class ControllerInfo:
     selection: str = ""  # how the iteration was chosen, in words
     run_key: str = ""  # tag run_key: the config (+ code version) hash
     code_version: str = ""  # tag code_version
+    action_values: tuple[float, ...] = ()  # a grid view's box action of each index (else empty)
     extra: dict[str, str] = field(default_factory=dict)  # e.g. mode, seed
 
     @property
@@ -133,6 +150,7 @@ def info_from_run(
                 f"state_dim and n_actions; the run has {sorted(tags)}"
             )
         observation, action_names = "identity", tuple(f"a{j}" for j in range(n_actions))
+        action_values = ()
     else:
         try:
             env = envs.get(name)
@@ -142,6 +160,7 @@ def info_from_run(
         n_actions = env.n_actions if n_actions is None else n_actions
         observation = env.observation
         action_names = tuple(env.action_names)
+        action_values = tuple(env.action_values or ())
         if len(action_names) != n_actions:
             action_names = tuple(f"a{j}" for j in range(n_actions))
     activation = params.get("network.activation")
@@ -158,6 +177,7 @@ def info_from_run(
         env=name, observation=observation, state_dim=state_dim, n_actions=n_actions,
         action_names=action_names, activation=activation, run_id=run_id, experiment=experiment,
         run_key=tags.get("run_key", ""), code_version=tags.get("code_version", ""),
+        action_values=action_values if len(action_values) == n_actions else (),
     )  # fmt: skip
 
 
@@ -176,7 +196,10 @@ def metadata(info: ControllerInfo) -> dict:
     d = asdict(info)
     d["action_names"] = list(info.action_names)
     d["obs_dim"] = info.obs_dim
+    d["action_values"] = list(info.action_values)
     d["output"] = "greedy action argmax_a Q(s, a), ties to the lowest index: (B,) int64"
+    if info.action_values:
+        d["output"] += "; send Gymnasium the box action [action_values[a]] (float32)"
     d["input"] = f"Gymnasium observations: (B, {info.obs_dim}) float32"
     return d
 
@@ -296,6 +319,8 @@ class Controller(torch.nn.Module):
             )
         if self.observation == "acrobot":
             return acrobot_state(obs).to(torch.float32)
+        if self.observation == "pendulum":
+            return pendulum_state(obs).to(torch.float32)
         return obs.to(torch.float32)
 
     @torch.jit.export
@@ -337,6 +362,8 @@ class OnnxGraph(torch.nn.Module):
             theta1 = torch.atan2(o[:, 1], o[:, 0])
             theta2 = torch.atan2(o[:, 3], o[:, 2])
             o = torch.stack([theta1, theta2, o[:, 4], o[:, 5]], dim=1)
+        elif c.observation == "pendulum":
+            o = torch.stack([torch.atan2(o[:, 1], o[:, 0]), o[:, 2]], dim=1)
         q = c.q_values(o)
         return torch.argmax(q, dim=1), q
 
