@@ -118,7 +118,10 @@ def policy_value(r_t, v, terminal_t, gamma) -> float:
 def evaluate(env, policy: Policy, starts: torch.Tensor, steps: int,
              on_step: Callable[[int], None] | None = None) -> tuple[float, torch.Tensor]:  # fmt: skip
     """Episodes of ``policy`` on the equations from ``starts`` (E, d): the success rate and
-    each episode's length (``steps`` for one that never terminated)."""
+    each episode's length (``steps`` for one that never terminated). Success by termination
+    only: ``survive`` or ``goal``."""
+    if env.success not in ("survive", "goal"):
+        raise ValueError(f"the reference counts survive or goal, not {env.success!r}")
     s = starts
     alive = torch.ones(len(s), dtype=torch.bool)
     lengths = torch.full((len(s),), steps, dtype=torch.int64)
