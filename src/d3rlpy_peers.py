@@ -1,4 +1,5 @@
-"""The peers' side: d3rlpy's discrete algorithms trained on the transitions a qmax run uses.
+"""The peers' side: d3rlpy's algorithms trained on the transitions a qmax run uses (its
+discrete ones; on a continuous action's export, its continuous ones: CQL, IQL, TD3+BC, BCQ, BC).
 
 Runs in its own environment, .venv-peers (``make peers``: d3rlpy 2.8.1 pins gymnasium 1.0, which
 cannot live beside the project's Gymnasium); it imports d3rlpy, numpy and torch, never qmax.
@@ -76,6 +77,18 @@ ALGORITHMS = {
     "discrete_bc": ("DiscreteBCConfig", "d3rlpy-discrete-bc"),
 }
 DEFAULT_ALGORITHMS = ("dqn", "double_dqn", "discrete_cql", "discrete_bcq", "discrete_bc")
+# A continuous action's export (its dataset.json's env.action_values: qmax ran the action over
+# those candidates, a_t their index): d3rlpy's continuous algorithms on the box actions
+# action_values[a_t], with d3rlpy's defaults and a MinMaxActionScaler to the box (their
+# policies act in [-1, 1]; the saved policy maps back, so it emits box actions (B, 1) float32).
+CONTINUOUS_ALGORITHMS = {
+    "cql": ("CQLConfig", "d3rlpy-cql"),
+    "iql": ("IQLConfig", "d3rlpy-iql"),
+    "td3_plus_bc": ("TD3PlusBCConfig", "d3rlpy-td3-plus-bc"),
+    "bcq": ("BCQConfig", "d3rlpy-bcq"),
+    "bc": ("BCConfig", "d3rlpy-bc"),
+}
+DEFAULT_CONTINUOUS_ALGORITHMS = tuple(CONTINUOUS_ALGORITHMS)
 POLICY_FILE = "policy_step_{:06d}.pt"
 MANIFEST = "manifest.json"
 
@@ -191,17 +204,28 @@ def conversion_counts(arrays: dict[str, np.ndarray]) -> dict[str, int]:
     }
 
 
-def to_mdp_dataset(arrays: dict[str, np.ndarray], n_actions: int):
-    """A d3rlpy ``MDPDataset`` of our transitions (discrete, ``n_actions`` actions), checked to
-    hold exactly ``N`` transitions."""
+def action_values(identity: dict) -> np.ndarray | None:
+    """A continuous action's candidates (the export's ``env.action_values``), else None."""
+    values = identity.get("env", {}).get("action_values")
+    return None if not values else np.asarray(values, dtype=np.float64)
+
+
+def to_mdp_dataset(arrays: dict[str, np.ndarray], n_actions: int, values: np.ndarray | None = None):
+    """A d3rlpy ``MDPDataset`` of our transitions (discrete, ``n_actions`` actions; with
+    ``values``, the continuous box actions ``values[a_t]`` (M, 1) float32), checked to hold
+    exactly ``N`` transitions."""
     from d3rlpy import ActionSpace
     from d3rlpy.dataset import MDPDataset
 
     a = to_arrays(arrays)
+    if values is None:
+        space, size, actions = ActionSpace.DISCRETE, n_actions, a["actions"]
+    else:  # an extra row's action 0 becomes values[0]: never a transition's (see to_arrays)
+        space, size = ActionSpace.CONTINUOUS, 1
+        actions = values[a["actions"]].astype(np.float32)[:, None]
     dataset = MDPDataset(
-        observations=a["observations"], actions=a["actions"], rewards=a["rewards"],
-        terminals=a["terminals"], timeouts=a["timeouts"],
-        action_space=ActionSpace.DISCRETE, action_size=n_actions,
+        observations=a["observations"], actions=actions, rewards=a["rewards"],
+        terminals=a["terminals"], timeouts=a["timeouts"], action_space=space, action_size=size,
     )  # fmt: skip
     n = len(arrays["a_t"])
     if dataset.transition_count != n:  # a broken invariant of the conversion, not a user error
@@ -225,13 +249,27 @@ def parse_params(items: list[str]) -> dict:
     return out
 
 
-def algorithm_config(algorithm: str, params: dict):
-    """d3rlpy's config of ``algorithm``: its defaults, ``params`` replacing some."""
+def algorithm_config(algorithm: str, params: dict, values: np.ndarray | None = None):
+    """d3rlpy's config of ``algorithm``: its defaults, ``params`` replacing some. ``values``: a
+    continuous action's candidates, which need a continuous algorithm (its action scaler the
+    box ``[values[0], values[-1]]`` unless ``params`` set one)."""
     import d3rlpy
 
-    if algorithm not in ALGORITHMS:
-        raise PeerDataError(f"unknown algorithm {algorithm!r}: one of {sorted(ALGORITHMS)}")
-    cls = getattr(d3rlpy.algos, ALGORITHMS[algorithm][0])
+    table = ALGORITHMS if values is None else CONTINUOUS_ALGORITHMS
+    known = {**ALGORITHMS, **CONTINUOUS_ALGORITHMS}
+    if algorithm not in known:
+        raise PeerDataError(f"unknown algorithm {algorithm!r}: one of {sorted(known)}")
+    if algorithm not in table:
+        kind = "a discrete" if values is None else "a continuous action's"
+        raise PeerDataError(
+            f"algorithm {algorithm!r} does not train on {kind} export: one of {sorted(table)}"
+        )
+    cls = getattr(d3rlpy.algos, table[algorithm][0])
+    params = dict(params)
+    if values is not None and "action_scaler" not in params:
+        params["action_scaler"] = d3rlpy.preprocessing.MinMaxActionScaler(
+            minimum=np.array([values[0]]), maximum=np.array([values[-1]])
+        )
     try:
         return cls(**params)
     except TypeError as err:
@@ -266,7 +304,7 @@ def policy_dir(export_dir: Path, algorithm: str, seed: int, variant: str | None 
 def mode_tag(algorithm: str, variant: str | None = None) -> str:
     """The MLflow ``mode`` tag of the peer's runs: e.g. ``d3rlpy-dqn``, ``d3rlpy-dqn-lr1e3_tu100``
     (a variant is its own series in the analysis)."""
-    base = ALGORITHMS[algorithm][1]
+    base = {**ALGORITHMS, **CONTINUOUS_ALGORITHMS}[algorithm][1]
     return base if variant is None else f"{base}-{variant}"
 
 
@@ -299,7 +337,8 @@ def train(
     check_variant(variant)
     params = dict(params or {})
     arrays, identity = read_export(export_dir)
-    config = algorithm_config(algorithm, params)
+    values = action_values(identity)
+    config = algorithm_config(algorithm, params, values)
     out = Path(out) if out is not None else policy_dir(export_dir, algorithm, seed, variant)
     out.mkdir(parents=True, exist_ok=True)
     # a retrain replaces the folder: no manifest until its first checkpoint, no old policies
@@ -308,7 +347,7 @@ def train(
         old.unlink()
     torch.set_num_threads(threads)
     d3rlpy.seed(seed)
-    dataset = to_mdp_dataset(arrays, int(identity["env"]["n_actions"]))
+    dataset = to_mdp_dataset(arrays, int(identity["env"]["n_actions"]), values)
     algo = config.create(device=False)
     manifest = {
         "format": MANIFEST_FORMAT,
@@ -329,7 +368,10 @@ def train(
         "conversion": conversion_counts(arrays),
         "policy": {
             "input": f"states (B, {identity['env']['state_dim']}) float32, as s_t of the export",
-            "output": "greedy actions (B,) int64 (d3rlpy save_policy, TorchScript)",
+            "output": "greedy actions (B,) int64 (d3rlpy save_policy, TorchScript)"
+            if values is None
+            else f"box actions (B, 1) float32 in [{values[0]}, {values[-1]}] (d3rlpy "
+            "save_policy, TorchScript)",
         },
         "checkpoints": [],
         "finished": False,
@@ -376,8 +418,10 @@ def parser() -> argparse.ArgumentParser:
     t = sub.add_parser("train", help="train peers on an export, saving policy checkpoints")
     t.add_argument("export_dir", type=Path, metavar="EXPORT_DIR")
     t.add_argument(
-        "--algorithm", action="append", choices=sorted(ALGORITHMS), default=None,
-        help=f"repeatable (default: {' '.join(DEFAULT_ALGORITHMS)})",
+        "--algorithm", action="append", choices=sorted({**ALGORITHMS, **CONTINUOUS_ALGORITHMS}),
+        default=None,
+        help=f"repeatable (default: {' '.join(DEFAULT_ALGORITHMS)}; on a continuous action's "
+        f"export {' '.join(DEFAULT_CONTINUOUS_ALGORITHMS)})",
     )  # fmt: skip
     t.add_argument("--seed", type=int, nargs="+", default=[0], help="one run per seed (default 0)")
     t.add_argument("--n-steps", type=int, default=N_STEPS, help=f"gradient steps ({N_STEPS})")
@@ -404,11 +448,13 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.command == "check":
             arrays, identity = read_export(args.export_dir)
-            to_mdp_dataset(arrays, int(identity["env"]["n_actions"]))
+            to_mdp_dataset(arrays, int(identity["env"]["n_actions"]), action_values(identity))
             print(json.dumps(conversion_counts(arrays), indent=2))
             return 0
         params = parse_params(args.param)
-        for algorithm in args.algorithm or DEFAULT_ALGORITHMS:
+        continuous = action_values(read_export(args.export_dir)[1]) is not None
+        defaults = DEFAULT_CONTINUOUS_ALGORITHMS if continuous else DEFAULT_ALGORITHMS
+        for algorithm in args.algorithm or defaults:
             for seed in args.seed:
                 out = train(
                     args.export_dir, algorithm, seed, n_steps=args.n_steps,

@@ -419,3 +419,77 @@ def test_the_judge_picks_a_peers_checkpoint_as_qmax_picks_its_iterations():
     assert analysis.PEER_PICKED in set(judged["reported"])
     both = analysis.comparison(table, empty, sel.reset_index())
     assert analysis.PEER_PICKED not in set(both["reported"])  # run b was not judged
+
+
+def traced_swing_up(path: Path, scale: float = 1.0) -> Path:
+    """A continuous algorithm's policy file (as d3rlpy's ``save_policy`` writes one): the
+    pendulum's swing-up controller (energy shaping, then the LQR) on the internal state
+    ``(th, thdot)``, box torques (B, 1) float32; ``scale`` multiplies its torque (0: none)."""
+    k = torch.tensor([19.69321655, 5.26250008])
+
+    def act(x: torch.Tensor) -> torch.Tensor:
+        th, thdot = x[:, 0], x[:, 1]
+        energy = 0.5 * thdot * thdot + 15.0 * (torch.cos(th) - 1.0)
+        pump = -energy * torch.where(thdot >= 0, 1.0, -1.0)
+        lqr = -(k[0] * th + k[1] * thdot)
+        u = torch.where(th.abs() < 0.4, lqr, pump).clamp(-2.0, 2.0) * scale
+        return u.unsqueeze(1)
+
+    torch.jit.trace(act, torch.rand(1, 2)).save(str(path))
+    return path
+
+
+def test_a_continuous_peer_is_scored_on_the_box(tmp_path):
+    """A continuous action's export carries its candidates; a continuous algorithm's policy
+    (box torques) is checked for the box, stepped by the equations at its own torque (the
+    view's angle wrapping kept) and scored by the pendulum's upright success, and logged; the
+    judge refuses it (the learned model takes the candidates' index)."""
+    from qmax.envs import GRIDDED
+
+    out = tmp_path / "export"
+    argv = ["export", "experiment=smoke", "env=pendulum", "dataset=expert", "dataset.size=400",
+            f"dataset.cache_dir={tmp_path}/cache", f"tracking.uri={uri_of(tmp_path)}",
+            "--out", str(out)]  # fmt: skip
+    assert peers_cli.main(argv) == 0
+    identity = json.loads((out / peers.DATASET_FILE).read_text())
+    env = GRIDDED["pendulum"]
+    assert identity["env"]["action_values"] == list(env.action_values)
+    assert peers.box_bounds(identity) == (-2.0, 2.0)
+    # the box model at a candidate's torque is the grid view's step
+    s = env.reset_states(64, torch.Generator().manual_seed(0))
+    a = torch.arange(64) % 21
+    u = torch.tensor(env.action_values, dtype=torch.float64)[a]
+    assert torch.equal(peers.box_model(env)(s, u).s_tp1, env.step(s, a))
+
+    folder = tmp_path / "policies" / "swing_seed0"
+    folder.mkdir(parents=True)
+    traced_swing_up(folder / d3rlpy_side.POLICY_FILE.format(10))
+    traced_swing_up(folder / d3rlpy_side.POLICY_FILE.format(20), scale=0.0)
+    with np.load(out / peers.TRANSITIONS_FILE) as f:
+        counts = d3rlpy_side.conversion_counts({k: f[k] for k in f.files})
+    manifest = {
+        "format": d3rlpy_side.MANIFEST_FORMAT, "library": "d3rlpy", "d3rlpy_version": "2.8.1",
+        "algorithm": "swing", "algorithm_class": "Controller", "mode": "d3rlpy-swing", "seed": 0,
+        "n_steps": 20, "checkpoint_every": 10, "threads": 1, "params": {}, "config": {},
+        "dataset": identity, "conversion": counts, "finished": True,
+        "checkpoints": [{"step": 10, "file": d3rlpy_side.POLICY_FILE.format(10),
+                         "train_seconds": 1.0},
+                        {"step": 20, "file": d3rlpy_side.POLICY_FILE.format(20),
+                         "train_seconds": 2.0}],
+    }  # fmt: skip
+    (folder / peers.MANIFEST_FILE).write_text(json.dumps(manifest))
+    assert peers_cli.main(["score", str(folder), "eval.episodes=50"]) == 0
+    client = analysis.open_store(uri_of(tmp_path))
+    exp = client.get_experiment_by_name("qmax-pendulum")
+    (run,) = client.search_runs([exp.experiment_id], "tags.mode = 'd3rlpy-swing'")
+    success = {m.step: m.value for m in client.get_metric_history(run.info.run_id, "success_rate")}
+    assert success[10] >= 0.98 and success[20] == 0.0  # the controller; no torque at all
+    # a policy that leaves the box is refused before any scoring
+    bad = tmp_path / "bad.pt"
+    torch.jit.trace(lambda x: x[:, :1] * 0 + 3.0, torch.rand(1, 2)).save(str(bad))
+    with pytest.raises(peers.PeerError, match=r"not box actions in \[-2.0, 2.0\]"):
+        peers.load_policy(bad, 2, 21, (-2.0, 2.0))
+    with pytest.raises(peers.PeerError, match="not integers"):
+        peers.load_policy(folder / d3rlpy_side.POLICY_FILE.format(10), 2, 21)
+    judge_argv = ["judge", str(folder), "dynamics=learned", "eval.episodes=50"]
+    assert peers_cli.main(judge_argv) != 0

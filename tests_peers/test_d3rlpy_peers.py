@@ -240,3 +240,38 @@ def test_a_bad_export_is_a_clear_error(tmp_path):
         )
     with pytest.raises(dp.PeerDataError, match="unknown algorithm"):
         dp.algorithm_config("ppo", {})
+
+
+@pytest.mark.parametrize("algorithm", sorted(dp.CONTINUOUS_ALGORITHMS))
+def test_a_continuous_export_trains_the_continuous_algorithms(tmp_path, algorithm):
+    """An export of a continuous action (its candidates in ``env.action_values``, ``a_t`` their
+    index): the MDPDataset holds the box actions ``values[a_t]``, a continuous algorithm trains
+    on it and its saved policy emits box actions (B, 1) inside the box; a discrete algorithm on
+    it, or a continuous one on a discrete export, is a clear error."""
+    arrays = synthetic()
+    values = np.linspace(-2.0, 2.0, 21).astype(np.float32).astype(np.float64)
+    arrays["a_t"] = np.arange(len(arrays["a_t"])) % 21
+    export = write_export(tmp_path / "export", arrays, n_actions=21)
+    identity = json.loads((export / "dataset.json").read_text())
+    identity["env"]["action_values"] = values.tolist()
+    (export / "dataset.json").write_text(json.dumps(identity))
+    dataset = dp.to_mdp_dataset(arrays, 21, dp.action_values(identity))
+    first = dataset.episodes[0]
+    assert first.actions.dtype == np.float32 and first.actions.shape[1] == 1
+    assert np.array_equal(first.actions[:3, 0], values[arrays["a_t"][:3]].astype(np.float32))
+    folder = dp.train(export, algorithm, 0, n_steps=10, checkpoint_every=10,
+                      params={"batch_size": 4}, log=lambda s: None)  # fmt: skip
+    manifest = json.loads((folder / "manifest.json").read_text())
+    assert manifest["mode"] == dp.CONTINUOUS_ALGORITHMS[algorithm][1]
+    assert manifest["config"]["action_scaler"]["type"] == "min_max"
+    import torch
+
+    policy = torch.jit.load(str(folder / manifest["checkpoints"][-1]["file"]))
+    out = policy(torch.randn((50, 4)) * 3)
+    assert out.shape == (50, 1) and out.dtype == torch.float32
+    assert float(out.min()) >= -2.0 - 1e-5 and float(out.max()) <= 2.0 + 1e-5
+    with pytest.raises(dp.PeerDataError, match="does not train on a continuous action's export"):
+        dp.train(export, "dqn", 0, n_steps=10, checkpoint_every=10, log=lambda s: None)
+    discrete = write_export(tmp_path / "discrete", synthetic())
+    with pytest.raises(dp.PeerDataError, match="does not train on a discrete export"):
+        dp.train(discrete, algorithm, 0, n_steps=10, checkpoint_every=10, log=lambda s: None)

@@ -18,7 +18,10 @@ regime=${1:?usage: peers.sh REGIME [SEEDS...]}
 shift
 seeds=${*:-0 1 2 3 4}
 py=${PY:-.venv/bin/python}
-algos=${ALGOS:-dqn double_dqn discrete_cql discrete_bcq discrete_bc}
+case ${ENV:-cartpole} in  # a continuous action's env: d3rlpy's continuous algorithms
+  pendulum|mountaincar_continuous) algos=${ALGOS:-cql iql td3_plus_bc bcq bc} ;;
+  *) algos=${ALGOS:-dqn double_dqn discrete_cql discrete_bcq discrete_bc} ;;
+esac
 extra=()
 if [[ -n ${VARIANT:-} ]]; then
   extra+=(--variant "$VARIANT")

@@ -48,8 +48,10 @@ from qmax.experiment import tracking
 from qmax.experiment.config import QmaxConfig, flatten, is_identity_key, run_name
 from qmax.experiment.config import params as run_params_of
 from qmax.experiment.identity import code_version, identity_tags
-from qmax.method.evaluate import EvalResult, evaluate, in_gymnasium
+from qmax.method.evaluate import EvalResult, evaluate, in_gymnasium, settled_episodes
+from qmax.method.rollout import Transition
 from qmax.models import EquationsModel
+from qmax.models.learned.angles import wrap_columns
 
 log = logging.getLogger(__name__)
 
@@ -141,6 +143,9 @@ def export(c: QmaxConfig, plain: Mapping, overrides: Sequence[str], out_dir: Pat
             "state_names": list(env.state_names),
             "action_names": list(env.action_names),
             "success": env.success,
+            # a continuous action's candidates (qmax.envs.grid): the peers train on the box
+            # actions action_values[a_t] (continuous algorithms), scored on the box
+            **({"action_values": list(env.action_values)} if env.action_values else {}),
         },  # fmt: skip
         "params": dataset_params(plain),
         "tags": {
@@ -197,9 +202,13 @@ def policy_folders(path: Path) -> list[Path]:
     return found
 
 
-def load_policy(path: Path, state_dim: int, n_actions: int) -> torch.jit.ScriptModule:
+def load_policy(
+    path: Path, state_dim: int, n_actions: int, bounds: tuple[float, float] | None = None
+) -> torch.jit.ScriptModule:
     """The TorchScript policy at ``path``, checked on a batch of states: ``(B, state_dim)``
-    float32 in, ``(B,)`` integer actions in ``[0, n_actions)`` out."""
+    float32 in, ``(B,)`` integer actions in ``[0, n_actions)`` out; with ``bounds`` (a
+    continuous algorithm's policy on a continuous action), box actions ``(B,)`` or ``(B, 1)``
+    in ``[low, high]`` out."""
     if not path.is_file():
         raise PeerError(f"{path}: no such policy file (listed in its folder's manifest.json)")
     try:
@@ -220,6 +229,17 @@ def load_policy(path: Path, state_dim: int, n_actions: int) -> torch.jit.ScriptM
     if not isinstance(out, torch.Tensor) or out.reshape(-1).shape != (3,):
         shape = tuple(out.shape) if isinstance(out, torch.Tensor) else type(out).__name__
         raise PeerError(f"{path}: 3 states gave {shape}, not 3 actions (a greedy policy)")
+    if bounds is not None:
+        low, high = bounds
+        slack = 1e-5 * (high - low)  # the action scaler's float32 rounding
+        if not out.is_floating_point() or bool(
+            ((out < low - slack) | (out > high + slack) | ~torch.isfinite(out)).any()
+        ):
+            raise PeerError(
+                f"{path}: the policy's actions {out.reshape(-1).tolist()} ({out.dtype}) are not "
+                f"box actions in [{low}, {high}]"
+            )
+        return module
     if out.is_floating_point() or bool(((out < 0) | (out >= n_actions)).any()):
         raise PeerError(
             f"{path}: the policy's actions {out.reshape(-1).tolist()} ({out.dtype}) are not "
@@ -269,8 +289,15 @@ def read_policy_folder(folder: Path) -> PolicyFolder:
     if not checkpoints:
         raise PeerError(f"{mpath}: no checkpoints")
     for cp in checkpoints:
-        load_policy(cp.path, state_dim, n_actions)
+        load_policy(cp.path, state_dim, n_actions, box_bounds(ident))
     return PolicyFolder(folder, manifest, checkpoints)
+
+
+def box_bounds(identity: Mapping) -> tuple[float, float] | None:
+    """The box ``[low, high]`` of an export of a continuous action (its candidates' first and
+    last), else None."""
+    values = identity.get("env", {}).get("action_values")
+    return (float(values[0]), float(values[-1])) if values else None
 
 
 # -- scoring ---------------------------------------------------------------------------------------
@@ -285,16 +312,49 @@ def as_policy(module: torch.jit.ScriptModule) -> Callable[[torch.Tensor], torch.
     return policy
 
 
+def as_box_policy(module: torch.jit.ScriptModule) -> Callable[[torch.Tensor], torch.Tensor]:
+    """A continuous algorithm's policy: internal states (E, d) float64 -> box actions (E,)
+    float64 (the states rounded to float32 once; the action is sent as float32, as Gymnasium
+    would be)."""
+
+    def policy(s: torch.Tensor) -> torch.Tensor:
+        with torch.inference_mode():
+            return module(s.to(torch.float32)).reshape(-1).to(torch.float64)
+
+    return policy
+
+
+def box_model(env: envs.Env) -> Callable:
+    """The equations of a continuous action's env at any box action ``u``, on the grid view's
+    state (``env``: its periodic variables wrapped as the view wraps them): ``(s (N, d), u (N,))
+    -> Transition``, for scoring a continuous algorithm's policy."""
+    box = envs.CONTINUOUS[env.name]
+
+    def model(s: torch.Tensor, u: torch.Tensor) -> Transition:
+        s_tp1 = wrap_columns(box.step(s, u), env.periodic)
+        return Transition(s_tp1=s_tp1, r_t=box.reward(s, u, s_tp1), terminal_t=env.terminal(s_tp1))
+
+    return model
+
+
 def start_states(env: envs.Env, c: QmaxConfig) -> torch.Tensor:
     """The evaluation's start states, those of every qmax run of ``c``: ``eval.episodes`` draws
     from the reset distribution with ``eval.seed`` (:func:`qmax.loop.run_loop`'s)."""
     return env.reset_states(c.eval.episodes, torch.Generator().manual_seed(c.eval.seed))
 
 
-def score_policy(module, env: envs.Env, c: QmaxConfig) -> EvalResult:
+def score_policy(module, env: envs.Env, c: QmaxConfig, box: bool = False) -> EvalResult:
     """Success rate and mean episode length of a peer's policy: qmax's evaluator
     (:func:`qmax.method.evaluate.evaluate`) on ``env``'s equations from :func:`start_states`, for
-    ``eval.steps`` steps, by the environment's success criterion."""
+    ``eval.steps`` steps, by the environment's success criterion. ``box``: a continuous
+    algorithm's policy, its box actions stepped by :func:`box_model`."""
+    if box:
+        policy, model, starts = as_box_policy(module), box_model(env), start_states(env, c)
+        if env.success == "upright":
+            return settled_episodes(
+                policy, model, starts, c.eval.steps, env.settled, env.settle_steps
+            )
+        return evaluate(policy, model, starts, c.eval.steps, success=env.success)
     if env.observed:  # a problem known only through Gymnasium: qmax's evaluation of it there
         seeds = torch.arange(c.eval.seed, c.eval.seed + c.eval.episodes, dtype=torch.int64)
         return in_gymnasium(as_policy(module), env.gym_id, seeds, c.eval.steps, env.success_return)
@@ -432,10 +492,11 @@ def score(
     prep, data, env = trained_data(pf, c)
     m = pf.manifest
     results, rows = {}, []
+    bounds = box_bounds(pf.identity)
     for cp in pf.checkpoints:
-        module = load_policy(cp.path, env.state_dim, env.n_actions)
+        module = load_policy(cp.path, env.state_dim, env.n_actions, bounds)
         t0 = time.perf_counter()
-        res = score_policy(module, env, c)
+        res = score_policy(module, env, c, box=bounds is not None)
         t_eval = time.perf_counter() - t0
         results[cp.step] = res
         rows.append(
@@ -540,6 +601,11 @@ def judge(
     if found.data.tags.get(JUDGE_TAG) == settings:
         say(f"{pf.folder}: already judged with these settings (MLflow run {run_id}), skipped")
         return run_id
+    if box_bounds(pf.identity) is not None:
+        raise PeerError(
+            f"{pf.folder}: a continuous algorithm's policy (box actions): the judge scores "
+            "discrete peers only (the learned model takes the candidates' index)"
+        )
     _, data, env = trained_data(pf, c)
     model = builders.build(c.dynamics, env, data, c.dataset.cache_dir, c.seed)
     rows = []
