@@ -19,7 +19,7 @@ from qmax.data import sources
 from qmax.data.behaviour import BUILTIN
 from qmax.envs import CONTINUOUS, GRIDDED, grid, pendulum
 from qmax.method.evaluate import settled_episodes
-from qmax.method.networks import QNetwork
+from qmax.method.networks import QNetwork, action_gap
 from qmax.models import EquationsModel
 from small_runs import small_run
 
@@ -238,5 +238,5 @@ def test_a_real_run(tmp_path, name):
 def _near_tie(net: QNetwork, s: torch.Tensor) -> bool:
     """Whether the best two candidates' Q-values are within float32 rounding of the state (the
     exported controller sees the angle through float32 cos and sin)."""
-    top = net.q_values(s).topk(2, dim=1).values[0]
-    return float(top[0] - top[1]) <= 1e-4 * max(1.0, float(top[0].abs()))
+    q = net.q_values(s)
+    return float(action_gap(q)[0]) <= 1e-4 * max(1.0, float(q.amax().abs()))
