@@ -2,11 +2,13 @@
 environment with ONNX Runtime.
 
 Needs only onnxruntime, numpy and gymnasium (neither torch nor qmax): the model maps observations
-"observation" (B, obs_dim) float32 to the greedy actions "action" (B,) int64 (and their
-"q_values" (B, A)). Prints each episode's length and return, how many ended by termination (a
+"observation" (B, obs_dim) float32 to the greedy actions "action" (B,) int64, or for a continuous
+action's environment (Pendulum-v1, MountainCarContinuous-v0) the box actions (B, 1) float32 (and
+their "q_values" (B, A)). Prints each episode's length and return, how many ended by termination (a
 goal reached, or a fall) and how many reached the time limit.
 
     python examples/run_onnx_controller.py controller.onnx --env CartPole-v1 --episodes 20 --max-steps 5000
+    python examples/run_onnx_controller.py pendulum.onnx --env Pendulum-v1 --max-steps 200
 """
 
 from __future__ import annotations
@@ -31,7 +33,8 @@ def run_episodes(
         steps, total, done = 0, 0.0, False
         while not done:
             (action,) = session.run(["action"], {"observation": np.asarray(obs, np.float32)[None]})
-            obs, reward, terminated, truncated, _ = env.step(int(action[0]))
+            a = action[0] if action.dtype == np.float32 else int(action[0])  # a box, or an index
+            obs, reward, terminated, truncated, _ = env.step(a)
             steps, total = steps + 1, total + float(reward)
             done = terminated or truncated
         lengths.append(steps)

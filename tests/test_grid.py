@@ -193,7 +193,7 @@ def test_settled_episodes_counts_the_last_states():
 def test_a_real_run(tmp_path, name):
     """One small run of the method on each grid view (max mode, every action's target, the
     distilled policy): it fits, rolls out over the 21 actions, evaluates by the env's success
-    and logs; the exported policy's actions are grid indices."""
+    and logs; the exported controller emits the candidates' box actions."""
     from mlflow.tracking import MlflowClient
 
     uri = f"sqlite:///{tmp_path}/mlflow.db"
@@ -206,8 +206,8 @@ def test_a_real_run(tmp_path, name):
     assert 0.0 <= run.data.metrics["success_rate"] <= 1.0
     assert run.data.params["env.name"] == name
     # its controller, exported, plays Gymnasium itself: on Gymnasium's observations it picks the
-    # network's greedy candidate on the internal (for the pendulum, wrapped) state, and the
-    # metadata's action_values are the box actions Gymnasium is sent
+    # network's greedy candidate on the internal (for the pendulum, wrapped) state and emits that
+    # candidate's box action, which Gymnasium's step takes as it is
     from qmax import analysis
     from qmax.interop import export
 
@@ -223,16 +223,20 @@ def test_a_real_run(tmp_path, name):
     net.load_state_dict(state)
     genv = gymnasium.make(view.gym_id)
     obs, _ = genv.reset(seed=0)
+    sent = set()
     for _ in range(100):
-        a = module(torch.from_numpy(np.asarray(obs, dtype=np.float32)[None]))
+        o = torch.from_numpy(np.asarray(obs, dtype=np.float32)[None])
+        a, box = module.action_index(o), module(o)
+        assert box.dtype == torch.float32 and box.shape == (1, 1)
+        assert float(box[0, 0]) == view.action_values[int(a[0])] == view.gym_action(int(a[0]))[0]
         s = torch.from_numpy(view.get_state(genv.unwrapped)[None])
         assert torch.equal(a, net.greedy(s)) or _near_tie(net, s)
-        obs, _, terminated, truncated, _ = genv.step(
-            np.array([meta["action_values"][int(a[0])]], dtype=np.float32)
-        )
+        sent.add(float(box[0, 0]))
+        obs, _, terminated, truncated, _ = genv.step(box[0].numpy())
         if terminated or truncated:
             break
     genv.close()
+    assert sent <= set(view.action_values)
 
 
 def _near_tie(net: QNetwork, s: torch.Tensor) -> bool:

@@ -174,3 +174,61 @@ def test_an_exported_runs_onnx_controller_plays_as_its_torchscript_twin(tmp_path
     assert lengths and lengths[0] in proc.stdout  # the same episodes, step for step
     meta = json.loads(json.dumps(export.onnx_metadata(onnx_path)))
     assert meta["selection"].startswith("selected: highest policy_value")
+
+
+def pendulum_controller() -> export.Controller:
+    """A seeded per-action network on the pendulum's grid view (21 candidate torques: every one
+    is some state's best), as a run exports it."""
+    from qmax.envs import GRIDDED
+
+    view = GRIDDED["pendulum"]
+    net = QNetwork(
+        (32,),
+        "relu",
+        torch.Generator().manual_seed(5),
+        state_dim=2,
+        n_actions=21,
+        head="per_action",
+    )
+    info = export.ControllerInfo(
+        env="pendulum", observation="pendulum", state_dim=2, n_actions=21,
+        action_names=tuple(view.action_names), activation="relu", run_id="pend",
+        action_values=tuple(view.action_values),
+    )  # fmt: skip
+    return export.Controller(net.state_dict(), info)
+
+
+@pytest.mark.slow
+def test_a_pendulum_controller_emits_box_torques_in_onnx_and_torchscript(tmp_path):
+    """The continuous action's controller emits the candidate's torque, (B, 1) float32, in ONNX
+    Runtime as in TorchScript, and both play Pendulum-v1 through the examples step for step."""
+    controller = pendulum_controller()
+    meta = export.metadata_of(controller)
+    assert meta["action_values"][0] == -2.0 and meta["action_values"][-1] == 2.0
+    onnx_path = export.save_onnx(controller, tmp_path / "pend.onnx", meta)
+    scripted = export.script(controller)
+    pt_path = export.save(scripted, tmp_path / "pend.pt", meta)
+    rng = np.random.default_rng(1)
+    th, thdot = rng.uniform(-math.pi, math.pi, 10_000), rng.uniform(-8, 8, 10_000)
+    obs = np.stack([np.cos(th), np.sin(th), thdot], axis=1).astype(np.float32)
+    actions, q = session(onnx_path).run(None, {"observation": obs})
+    assert actions.dtype == np.float32 and actions.shape == (10_000, 1)
+    want = scripted(torch.from_numpy(obs)).numpy()
+    index = scripted.action_index(torch.from_numpy(obs)).numpy()
+    assert want.dtype == np.float32 and want.shape == (10_000, 1)
+    np.testing.assert_array_equal(want[:, 0], np.asarray(meta["action_values"], np.float32)[index])
+    assert len(set(index.tolist())) > 3  # several torques occur: the test can tell them apart
+    gap = np.sort(q, axis=1)[:, -1] - np.sort(q, axis=1)[:, -2]
+    clear = gap > 1e-4  # away from a tie that float32 rounding could flip
+    assert clear.mean() > 0.99
+    np.testing.assert_array_equal(actions[clear], want[clear])
+    args = ("--env", "Pendulum-v1", "--episodes", "3", "--max-steps", "200", "--seed", "2")
+    onnx_out = play(onnx_path, *args)
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "examples" / "run_controller.py"), str(pt_path), *args],
+        capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    returns = [line for line in onnx_out.splitlines() if line.startswith("mean return")]
+    assert returns and returns[0] in proc.stdout  # the same torques, step for step
+    assert "episode lengths: [200, 200, 200]" in onnx_out

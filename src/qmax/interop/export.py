@@ -23,8 +23,10 @@ sizes are read from the tensors' shapes (``network.average`` makes the hidden la
   the same way): the angle in ``(-pi, pi]``, as the method's pendulum state wraps it.
 
 A continuous action's env is run on a grid of candidate actions (:mod:`qmax.envs.grid`): the
-controller's action ``a`` is the candidate's index, and the metadata's ``action_values[a]`` is the
-box action to send Gymnasium (``np.array([action_values[a]], float32)``).
+controller emits the box action itself, ``Controller(obs) = action_values[argmax_a Q(state(obs),
+a)]``: (B, obs_dim) float -> (B, 1) float32, what Gymnasium's ``step`` takes
+(``env.step(controller(obs)[0].numpy())``); :meth:`Controller.action_index` gives the candidate's
+index, and the metadata's ``action_values`` list the candidates.
 
 Layers, in order: pure functions on plain dicts (:func:`info_from_run`,
 :func:`selected_iteration`, :func:`metadata`), the module (:class:`Controller`), saving
@@ -199,7 +201,10 @@ def metadata(info: ControllerInfo) -> dict:
     d["action_values"] = list(info.action_values)
     d["output"] = "greedy action argmax_a Q(s, a), ties to the lowest index: (B,) int64"
     if info.action_values:
-        d["output"] += "; send Gymnasium the box action [action_values[a]] (float32)"
+        d["output"] = (
+            "the box action action_values[argmax_a Q(s, a)] (ties to the lowest index): (B, 1) "
+            "float32, what Gymnasium's step takes; action_index(obs): the index a, (B,) int64"
+        )
     d["input"] = f"Gymnasium observations: (B, {info.obs_dim}) float32"
     return d
 
@@ -229,7 +234,8 @@ _INFO_ATTRIBUTES = ("observation", "activation", "state_dim", "obs_dim", "n_acti
 
 
 class Controller(torch.nn.Module):
-    """``forward(obs) = argmax_a Q(states(obs), a)``: (B, obs_dim) -> (B,) int64 (ties: lowest).
+    """``forward(obs) = argmax_a Q(states(obs), a)``: (B, obs_dim) -> (B,) int64 (ties: lowest);
+    a continuous action's env: ``action_values[argmax_a Q(states(obs), a)]``, (B, 1) float32.
 
     ``q_values(s)`` is ``QNetwork.q_values``: the same function,
     :func:`qmax.method.networks.q_values_of`, on the checkpoint's layers (:func:`layer_tensors`) and
@@ -256,6 +262,7 @@ class Controller(torch.nn.Module):
     run_key: str
     code_version: str
     action_names: list[str]
+    continuous: bool  # the env's actions are boxes: forward emits action_values[a]
     qmax_json: str
     one: float  # 1.0, an attribute (not a constant): see qmax.method.networks.q_values_of
 
@@ -305,6 +312,8 @@ class Controller(torch.nn.Module):
         for name in _INFO_ATTRIBUTES:  # observation, activation, ... env, run_id, ...
             setattr(self, name, getattr(info, name))
         self.action_names = list(info.action_names)
+        self.continuous = bool(info.action_values)
+        self.register_buffer("action_values", torch.tensor(info.action_values, dtype=DTYPE))
         self.qmax_json = json.dumps(metadata(info), sort_keys=True)
 
     @torch.jit.export
@@ -339,14 +348,24 @@ class Controller(torch.nn.Module):
             self.n_actions, shift, scale, self.out_scale, self.one,
         )  # fmt: skip
 
-    def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        """Greedy actions on observations: (B, obs_dim) -> (B,) int64."""
+    @torch.jit.export
+    def action_index(self, obs: torch.Tensor) -> torch.Tensor:
+        """The greedy action's index on observations: (B, obs_dim) -> (B,) int64."""
         return torch.argmax(self.q_values(self.states(obs)), dim=1)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        """Greedy actions on observations: (B, obs_dim) -> (B,) int64 (the index); a continuous
+        action's env: the box action ``action_values[index]``, (B, 1) float32."""
+        a = self.action_index(obs)
+        if self.continuous:
+            return self.action_values[a].unsqueeze(1)
+        return a
 
 
 class OnnxGraph(torch.nn.Module):
     """What an ONNX controller computes: observations (B, obs_dim) float32 -> the greedy actions
-    (B,) int64 and the Q-values (B, A) float32 of :class:`Controller`, by its own
+    (B,) int64 (a continuous action's env: the box actions (B, 1) float32) and the Q-values (B, A)
+    float32 of :class:`Controller`, by its own
     :meth:`Controller.q_values`. One difference: acrobot's angles ``atan2(sin, cos)`` are taken in
     float32 (ONNX Runtime has no float64 ``Atan``), so they may differ from the TorchScript
     controller's by an ulp of float32."""
@@ -365,7 +384,10 @@ class OnnxGraph(torch.nn.Module):
         elif c.observation == "pendulum":
             o = torch.stack([torch.atan2(o[:, 1], o[:, 0]), o[:, 2]], dim=1)
         q = c.q_values(o)
-        return torch.argmax(q, dim=1), q
+        a = torch.argmax(q, dim=1)
+        if c.continuous:
+            return c.action_values[a].unsqueeze(1), q
+        return a, q
 
 
 ONNX_INPUT, ONNX_OUTPUTS = "observation", ("action", "q_values")  # the ONNX graph's names
@@ -373,7 +395,8 @@ ONNX_INPUT, ONNX_OUTPUTS = "observation", ("action", "q_values")  # the ONNX gra
 
 def onnx_model(controller: Controller, meta: Mapping):
     """The ONNX model (an ``onnx.ModelProto``) of ``controller``: input ``observation`` (B,
-    obs_dim) float32, outputs ``action`` (B,) int64 and ``q_values`` (B, A) float32 (a dynamic
+    obs_dim) float32, outputs ``action`` (B,) int64 (a continuous action's env: (B, 1) float32,
+    the box action) and ``q_values`` (B, A) float32 (a dynamic
     batch), exported by PyTorch's ONNX exporter (``torch.onnx.export(dynamo=True)``; needs the
     ``onnx`` extra), with ``meta`` as the model's metadata ``qmax.json``."""
     import io
