@@ -10,6 +10,7 @@ cannot live beside the project's Gymnasium); it imports d3rlpy, numpy and torch,
 .venv-peers/bin/python src/d3rlpy_peers.py train EXPORT_DIR --algorithm dqn --seed 0 \
     --param learning_rate=0.001 --param target_update_interval=100 --variant lr1e3_tu100
 .venv-peers/bin/python src/d3rlpy_peers.py check EXPORT_DIR     # the conversion's counts
+.venv-peers/bin/python src/d3rlpy_peers.py fqe EXPORT_DIR/policies/dqn_seed0   # d3rlpy's FQE
 
 EXPORT_DIR is what ``python src/peers.py export`` wrote: ``transitions.npz`` (``s_t (N, d)``,
 ``a_t (N,)``, ``r_t (N,)``, ``s_tp1 (N, d)``, ``terminal_t (N,)``, ``episode_start (N,)``) and
@@ -21,6 +22,12 @@ checkpoint (d3rlpy's ``save_policy``: a traced TorchScript function of the greed
 states ``(B, d)`` float32 -> actions ``(B,)`` int64) and ``manifest.json`` (algorithm, d3rlpy's
 full config, seed, budget, the dataset's identity, the conversion's counts, the checkpoints with
 their training seconds). ``python src/peers.py score`` scores them with qmax's evaluator.
+
+``fqe POLICY_DIR...`` is d3rlpy's own answer to choosing a checkpoint offline: fitted Q evaluation
+(``d3rlpy.ope.DiscreteFQE`` with ``FQEConfig``'s defaults, :func:`fqe`) of every checkpoint's
+policy on the same transitions, its estimate the mean ``Q_FQE(s_0, pi(s_0))`` over the data's
+episode starts (d3rlpy's ``InitialStateValueEstimationEvaluator``), written to ``fqe.json`` in the
+policy folder; ``python src/peers.py fqe`` logs it beside the scoring.
 
 The conversion (:func:`to_arrays`) keeps every one of our transitions, and only ours:
 
@@ -91,6 +98,11 @@ CONTINUOUS_ALGORITHMS = {
 DEFAULT_CONTINUOUS_ALGORITHMS = tuple(CONTINUOUS_ALGORITHMS)
 POLICY_FILE = "policy_step_{:06d}.pt"
 MANIFEST = "manifest.json"
+# Fitted Q evaluation of a policy folder's checkpoints (d3rlpy's DiscreteFQE): its gradient steps
+# per checkpoint (d3rlpy's offline policy selection tutorial fits 10,000) and its results' file
+FQE_STEPS = 10_000
+FQE_FILE = "fqe.json"
+FQE_FORMAT = 1
 
 
 class PeerDataError(ValueError):
@@ -407,6 +419,110 @@ def train(
     return out
 
 
+# -- fitted Q evaluation ----------------------------------------------------------------------------
+class _SavedPolicy:
+    """What ``DiscreteFQE`` asks of the algorithm it evaluates, from a saved policy (a
+    checkpoint's TorchScript, states (B, d) float32 -> actions (B,) int64): its ``impl``'s
+    ``predict_best_action`` on a batch of next states (the FQE target's action) and ``predict``
+    on an array."""
+
+    def __init__(self, module):
+        self.module = module
+        self.impl = self
+
+    def predict_best_action(self, x):
+        return self.module(x.float()).long()
+
+    def predict(self, x: np.ndarray) -> np.ndarray:
+        import torch
+
+        with torch.no_grad():
+            return self.module(torch.as_tensor(np.asarray(x, np.float32))).numpy()
+
+
+def fqe_settings(n_steps: int, seed: int) -> dict:
+    """What an FQE estimate depends on besides the policy and the data (``fqe.json``'s
+    ``settings``; a folder estimated with other settings is estimated again)."""
+    from d3rlpy.ope import FQEConfig
+
+    return {
+        "format": FQE_FORMAT, "n_steps": n_steps, "seed": seed,
+        "config": json.loads(FQEConfig().serialize()),  # d3rlpy's defaults, all of them
+        "estimate": "mean Q_FQE(s_0, pi(s_0)) over the data's episode starts",
+    }  # fmt: skip
+
+
+def fqe(
+    folder: Path, *, n_steps: int = FQE_STEPS, seed: int = 0, threads: int = 1, log=print
+) -> Path:
+    """Fitted Q evaluation (``d3rlpy.ope.DiscreteFQE``, ``FQEConfig``'s defaults, ``n_steps``
+    gradient steps, ``d3rlpy.seed(seed)`` before each) of every checkpoint of a finished policy
+    folder, on the transitions it was trained on; each estimate is ``mean_i Q_FQE(s_0^i,
+    pi(s_0^i))`` over the data's episode starts ``s_0^i``. Written to ``folder/fqe.json`` after
+    each checkpoint (``settings``, ``checkpoints``: step, file, estimate, seconds); a checkpoint
+    already estimated with the same settings is kept, so an interrupted run goes on. Returns the
+    file's path."""
+    import d3rlpy
+    import torch
+    from d3rlpy.logging import NoopAdapterFactory
+    from d3rlpy.ope import DiscreteFQE, FQEConfig
+
+    folder = Path(folder)
+    manifest_path = folder / MANIFEST
+    if not manifest_path.is_file():
+        raise PeerDataError(f"{folder}: no {MANIFEST} (not a policy folder of `train`)")
+    manifest = json.loads(manifest_path.read_text())
+    if not manifest.get("finished"):
+        raise PeerDataError(f"{folder}: its training has not finished ({MANIFEST}: finished false)")
+    if n_steps <= 0:
+        raise PeerDataError(f"--n-steps must be positive, got {n_steps}")
+    export_dir = folder.parent.parent  # EXPORT_DIR/policies/<name>
+    arrays, identity = read_export(export_dir)
+    if identity != manifest["dataset"]:
+        raise PeerDataError(
+            f"{folder}: trained on other data than {export_dir / 'dataset.json'} describes"
+        )
+    if action_values(identity) is not None:
+        raise PeerDataError(
+            f"{folder}: a continuous action's peer; fqe estimates discrete peers only (DiscreteFQE)"
+        )
+    settings = fqe_settings(n_steps, seed)
+    out = folder / FQE_FILE
+    done = {}
+    if out.is_file():
+        old = json.loads(out.read_text())
+        if old.get("settings") == settings:
+            done = {c["step"]: c for c in old.get("checkpoints", [])}
+    torch.set_num_threads(threads)
+    dataset = to_mdp_dataset(arrays, int(identity["env"]["n_actions"]))
+    starts = np.asarray(arrays["s_t"][np.asarray(arrays["episode_start"], bool)], np.float32)
+    result = {"settings": settings, "checkpoints": []}
+    for cp in manifest["checkpoints"]:
+        if cp["step"] in done:
+            result["checkpoints"].append(done[cp["step"]])
+            continue
+        module = torch.jit.load(str(folder / cp["file"]), map_location="cpu")
+        policy = _SavedPolicy(module)
+        d3rlpy.seed(seed)
+        t0 = time.perf_counter()
+        estimator = DiscreteFQE(algo=policy, config=FQEConfig(), device=False)
+        estimator.fit(
+            dataset, n_steps=n_steps, n_steps_per_epoch=n_steps,
+            logger_adapter=NoopAdapterFactory(), show_progress=False, with_timestamp=False,
+            experiment_name=f"fqe_{folder.name}",
+        )  # fmt: skip
+        value = float(np.mean(estimator.predict_value(starts, policy.predict(starts))))
+        seconds = time.perf_counter() - t0
+        result["checkpoints"].append(
+            {"step": cp["step"], "file": cp["file"], "estimate": value,
+             "seconds": round(seconds, 3)}
+        )  # fmt: skip
+        _write_json(out, result)
+        log(f"{folder.name} step {cp['step']}: FQE estimate {value:.4g} ({seconds:.1f} s)")
+    _write_json(out, result)
+    return out
+
+
 # -- command line ---------------------------------------------------------------------------------
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
@@ -440,6 +556,11 @@ def parser() -> argparse.ArgumentParser:
     t.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     c = sub.add_parser("check", help="print the conversion's counts of an export")
     c.add_argument("export_dir", type=Path, metavar="EXPORT_DIR")
+    f = sub.add_parser("fqe", help="d3rlpy's fitted Q evaluation of a policy folder's checkpoints")
+    f.add_argument("folders", type=Path, nargs="+", metavar="POLICY_DIR")
+    f.add_argument("--n-steps", type=int, default=FQE_STEPS, help=f"per checkpoint ({FQE_STEPS})")
+    f.add_argument("--seed", type=int, default=0, help="d3rlpy.seed before each fit (default 0)")
+    f.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     return p
 
 
@@ -450,6 +571,11 @@ def main(argv: list[str] | None = None) -> int:
             arrays, identity = read_export(args.export_dir)
             to_mdp_dataset(arrays, int(identity["env"]["n_actions"]), action_values(identity))
             print(json.dumps(conversion_counts(arrays), indent=2))
+            return 0
+        if args.command == "fqe":
+            for folder in args.folders:
+                out = fqe(folder, n_steps=args.n_steps, seed=args.seed, threads=args.threads)
+                print(f"fqe: {out}")
             return 0
         params = parse_params(args.param)
         continuous = action_values(read_export(args.export_dir)[1]) is not None

@@ -7,6 +7,7 @@ python src/peers.py train peers/random0 --algorithm dqn --seed 0 1 2   # in .ven
 python src/peers.py score peers/random0                            # every policy folder there
 python src/peers.py score peers/random0/policies/dqn_seed0 eval.episodes=100
 python src/peers.py judge peers/random0 dynamics=learned           # offline: qmax's metric
+python src/peers.py fqe peers/random0                              # offline: d3rlpy's FQE
 
 export: the Hydra overrides compose a qmax config (as src/main.py does); its transitions, obtained
 as a run of that config obtains them (any dataset source), go to OUT/transitions.npz with their
@@ -25,6 +26,11 @@ policy_value (Eq. 4 from every logged s_tp1 on the learned model that a qmax run
 fits: pass dynamics=learned and the qmax runs' dynamics.* and rollout.*) and model_survival,
 logged into each folder's scored run at the checkpoints' steps; the analysis then reports the
 checkpoint that qmax's model picks beside the final one and the best in hindsight.
+fqe: d3rlpy's own offline judge, fitted Q evaluation (DiscreteFQE with FQEConfig's defaults,
+--n-steps gradient steps per checkpoint), of every checkpoint of the scored folders, in
+.venv-peers (src/d3rlpy_peers.py fqe: fqe.json in each folder; an estimate already made with the
+same settings is kept), then logged into each folder's scored run as fqe_estimate; the analysis
+reports the checkpoint FQE picks beside qmax's pick.
 Exit status 2 with a message when the config, the data, a policy folder or the store is unusable.
 """
 
@@ -101,7 +107,37 @@ def parser() -> argparse.ArgumentParser:
         help="Hydra overrides on top of the export's: dynamics=learned and the qmax runs' model "
         "settings (dynamics.*, rollout.*), and the scoring's eval.* and tracking.*",
     )  # fmt: skip
+    f = sub.add_parser(
+        "fqe",
+        help="d3rlpy's fitted Q evaluation of scored policy folders (in .venv-peers), logged "
+        "into their runs",
+    )
+    f.add_argument("path", type=Path, metavar="PATH", help="an export folder or a policy folder")
+    f.add_argument(
+        "overrides", nargs="*", metavar="KEY=VALUE",
+        help="Hydra overrides on top of the export's: the scoring's eval.* and tracking.*",
+    )  # fmt: skip
+    f.add_argument("--n-steps", type=int, default=None, help="FQE's gradient steps per checkpoint")
+    f.add_argument("--seed", type=int, default=None, help="d3rlpy.seed before each fit")
+    f.add_argument("--threads", type=int, default=None, help="torch threads of FQE")
     return p
+
+
+def _missing_peers_env() -> bool:
+    if PEERS_PYTHON.is_file():
+        return False
+    print(
+        f"peers: error: {PEERS_PYTHON} is missing: run `make peers` (d3rlpy's own "
+        "environment) first",
+        file=sys.stderr,
+    )
+    return True
+
+
+def _in_peers_env(*args: str) -> int:
+    """``src/d3rlpy_peers.py ARGS`` in .venv-peers; its exit status."""
+    cmd = [str(PEERS_PYTHON), str(PEERS_SCRIPT), *args]
+    return subprocess.run(cmd, env={**os.environ, "PYTHONNOUSERSITE": "1"}).returncode
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -110,15 +146,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.command != "train" and rest:
         parser().error(f"unrecognized arguments: {' '.join(rest)}")
     if args.command == "train":
-        if not PEERS_PYTHON.is_file():
-            print(
-                f"peers: error: {PEERS_PYTHON} is missing: run `make peers` (d3rlpy's own "
-                "environment) first",
-                file=sys.stderr,
-            )
+        if _missing_peers_env():
             return 2
-        cmd = [str(PEERS_PYTHON), str(PEERS_SCRIPT), "train", str(args.export_dir), *rest]
-        return subprocess.run(cmd, env={**os.environ, "PYTHONNOUSERSITE": "1"}).returncode
+        return _in_peers_env("train", str(args.export_dir), *rest)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
 
     from hydra.errors import HydraException
@@ -151,6 +181,26 @@ def main(argv: list[str] | None = None) -> int:
             c, plain = typed_config(overrides)
             if args.command == "judge":
                 peers.judge(pf, c, plain, say=print)
+                continue
+            if args.command == "fqe":
+                if peers.scored_run_of(pf, c, plain)[1] is None:  # before the hours of FQE
+                    raise peers.PeerError(
+                        f"{pf.folder}: not scored in experiment {c.tracking.experiment!r} under "
+                        "this evaluation: run `python src/peers.py score` with the same "
+                        "overrides first"
+                    )
+                options = [
+                    f"--{k.replace('_', '-')}={v}"
+                    for k, v in (("n_steps", args.n_steps), ("seed", args.seed),
+                                 ("threads", args.threads))
+                    if v is not None
+                ]  # fmt: skip
+                if _missing_peers_env():
+                    return 2
+                rc = _in_peers_env("fqe", str(pf.folder), *options)
+                if rc != 0:
+                    return rc
+                peers.log_fqe(pf, c, plain, say=print)
                 continue
             done = peers.score(pf, c, plain, args.overrides, say=print)
             if not done.skipped:

@@ -21,6 +21,7 @@ import torch
 
 from conftest import ROOT, compose_config
 from qmax import analysis, data
+from qmax.analysis.store import Peers
 from qmax.data import user_data
 from qmax.envs import cartpole
 from qmax.experiment.config import as_plain, typed
@@ -411,6 +412,14 @@ def test_the_judge_picks_a_peers_checkpoint_as_qmax_picks_its_iterations():
     assert np.isnan(sel.loc["b", "picked_success"]) and np.isnan(
         sel.loc["b", "rank_r_policy_value"]
     )
+    # d3rlpy's FQE estimates pick the same way: run a's estimates rank the checkpoints 3 > 1 > 4 > 2
+    frame = pd.DataFrame(rows)
+    frame["fqe_estimate"] = [0.2, 0.1, 0.9, 0.15, None, None, None, None]
+    fqe = analysis.peer_selection(frame).set_index("run_id")
+    assert fqe.loc["a", "fqe_picked_step"] == 30 and fqe.loc["a", "fqe_picked_success"] == 0.5
+    want_fqe = pd.Series([3, 1, 4, 2]).corr(pd.Series([1, 4, 3, 2]))
+    assert fqe.loc["a", "rank_r_fqe"] == pytest.approx(want_fqe)
+    assert np.isnan(fqe.loc["b", "fqe_picked_success"])
     table = pd.DataFrame({"run_id": [], "iteration": [], "mean_episode_length": []})
     cols = ["mode", "selected_by", "iterations", "run_id"]
     cols += [f"{w}_{k}" for w in ("selected", "final", "best") for k in ("iteration", "success")]
@@ -419,6 +428,65 @@ def test_the_judge_picks_a_peers_checkpoint_as_qmax_picks_its_iterations():
     assert analysis.PEER_PICKED in set(judged["reported"])
     both = analysis.comparison(table, empty, sel.reset_index())
     assert analysis.PEER_PICKED not in set(both["reported"])  # run b was not judged
+    estimated = analysis.comparison(table, empty, fqe.reset_index().iloc[:1])
+    row = estimated.set_index("reported").loc[analysis.PEER_FQE_PICKED]
+    assert row["success_mean"] == 0.5 and row["works"] == 0
+    assert analysis.PEER_FQE_PICKED not in set(both["reported"])
+
+
+def test_fqe_estimates_are_logged_into_the_scored_run(export_dir, tmp_path, monkeypatch, capsys):
+    """`src/peers.py fqe`'s main-environment half: the estimates of a folder's ``fqe.json`` (as
+    src/d3rlpy_peers.py fqe writes it) logged into its scored run as fqe_estimate at the
+    checkpoints' steps with the tag fqe; logged again: skipped; an estimate file that misses a
+    checkpoint, or an unscored folder, is a clear error before any work."""
+    from mlflow.tracking import MlflowClient
+
+    folder = write_policy_folder(
+        export_dir / "policies" / "fqe_seed0", export_dir, mode="d3rlpy-fqe"
+    )
+    uri = uri_of(tmp_path)
+    where = [f"tracking.uri={uri}", f"dataset.cache_dir={tmp_path}/cache"]
+    evaluation = [f"eval.episodes={EPISODES}", f"eval.steps={STEPS}"]
+    monkeypatch.setattr(peers_cli, "PEERS_PYTHON", tmp_path / "no-venv" / "python")
+    assert peers_cli.main(["fqe", str(folder), *where, *evaluation]) == 2
+    assert "not scored in experiment" in capsys.readouterr().err  # before d3rlpy is asked
+    assert peers_cli.main(["score", str(folder), *where, *evaluation]) == 0
+    assert peers_cli.main(["fqe", str(folder), *where, *evaluation]) == 2
+    assert "make peers" in capsys.readouterr().err  # the peers' environment is missing
+    pf = peers.read_policy_folder(folder)
+    c = typed(compose_config(*pf.identity["overrides"], *where, *evaluation))
+    plain = as_plain(compose_config(*pf.identity["overrides"], *where, *evaluation))
+    with pytest.raises(peers.PeerError, match="no fqe.json"):
+        peers.log_fqe(pf, c, plain)
+    settings = {"format": 1, "n_steps": 10000, "seed": 0, "config": {"gamma": 0.99}}
+    estimates = {100: 3.5, 200: 7.25}
+    fqe_file = folder / peers.FQE_FILE
+    fqe_file.write_text(json.dumps({"settings": settings, "checkpoints": [
+        {"step": 100, "file": "x", "estimate": 3.5, "seconds": 1.0}]}))  # fmt: skip
+    with pytest.raises(peers.PeerError, match=r"estimates for steps \[100\]"):
+        peers.log_fqe(pf, c, plain)
+    fqe_file.write_text(
+        json.dumps(
+            {
+                "settings": settings,
+                "checkpoints": [
+                    {"step": k, "file": "x", "estimate": v, "seconds": 1.0}
+                    for k, v in estimates.items()
+                ],
+            }
+        )
+    )
+    run_id = peers.log_fqe(pf, c, plain, say=lambda s: None)
+    client = MlflowClient(uri)
+    got = {m.step: m.value for m in client.get_metric_history(run_id, peers.FQE_METRIC)}
+    assert got == estimates
+    assert json.loads(client.get_run(run_id).data.tags[peers.FQE_TAG]) == settings
+    said = []
+    peers.log_fqe(pf, c, plain, say=said.append)
+    assert "already logged" in said[0]
+    assert len(client.get_metric_history(run_id, peers.FQE_METRIC)) == 2  # skipped
+    table = analysis.peer_table(client, Peers((client.get_run(run_id),), 0))
+    assert table.set_index("step")["fqe_estimate"].to_dict() == estimates
 
 
 def traced_swing_up(path: Path, scale: float = 1.0) -> Path:

@@ -275,3 +275,117 @@ def test_a_continuous_export_trains_the_continuous_algorithms(tmp_path, algorith
     discrete = write_export(tmp_path / "discrete", synthetic())
     with pytest.raises(dp.PeerDataError, match="does not train on a discrete export"):
         dp.train(discrete, algorithm, 0, n_steps=10, checkpoint_every=10, log=lambda s: None)
+
+
+def constant_policy_folder(export: Path, action: int, name: str) -> Path:
+    """A finished policy folder whose two checkpoints both always take ``action`` (traced
+    TorchScript, states (B, d) float32 -> actions (B,) int64, as ``save_policy`` writes)."""
+    import torch
+
+    folder = export / "policies" / name
+    folder.mkdir(parents=True)
+    identity = json.loads((export / "dataset.json").read_text())
+
+    def act(x: torch.Tensor) -> torch.Tensor:
+        return torch.full((x.shape[0],), action, dtype=torch.int64) + 0 * x[:, 0].long()
+
+    checkpoints = []
+    for step in (10, 20):
+        file = dp.POLICY_FILE.format(step)
+        torch.jit.trace(act, torch.zeros(1, 4)).save(str(folder / file))
+        checkpoints.append({"step": step, "file": file, "train_seconds": 0.0})
+    manifest = {"format": dp.MANIFEST_FORMAT, "mode": f"d3rlpy-{name}", "seed": 0,
+                "dataset": identity, "checkpoints": checkpoints, "finished": True}  # fmt: skip
+    (folder / "manifest.json").write_text(json.dumps(manifest))
+    return folder
+
+
+def one_step_bandit(n: int = 2000) -> dict[str, np.ndarray]:
+    """Episodes of one transition each (every one terminal: FQE's target is the reward), reward
+    1 for action 1 and 0 for action 0: a policy's value is exactly its action."""
+    rng = np.random.default_rng(0)
+    a = rng.integers(0, 2, size=n)
+    s = rng.normal(size=(n, 4))
+    return {
+        "s_t": s, "s_tp1": rng.normal(size=(n, 4)), "a_t": a, "r_t": a.astype(np.float64),
+        "terminal_t": np.ones(n, dtype=bool), "episode_start": np.ones(n, dtype=bool),
+    }  # fmt: skip
+
+
+def test_fqe_estimates_each_checkpoint_s_value(tmp_path):
+    """``fqe``: d3rlpy's DiscreteFQE (FQEConfig's defaults) per checkpoint, its estimate the mean
+    Q_FQE(s_0, pi(s_0)) over the episode starts: on a one-step problem whose values are known
+    (1 for the policy of action 1, 0 for action 0) it estimates them; the file keeps the settings
+    and an estimate already made with them is not made again; other settings estimate again."""
+    export = write_export(tmp_path / "export", one_step_bandit())
+    ones = constant_policy_folder(export, 1, "ones_seed0")
+    zeros = constant_policy_folder(export, 0, "zeros_seed0")
+    est = {}
+    for folder in (ones, zeros):
+        out = dp.fqe(folder, n_steps=1500, log=lambda s: None)
+        found = json.loads(out.read_text())
+        assert found["settings"]["n_steps"] == 1500 and found["settings"]["config"]["gamma"] == 0.99
+        assert [c["step"] for c in found["checkpoints"]] == [10, 20]
+        est[folder.name] = [c["estimate"] for c in found["checkpoints"]]
+    assert all(abs(v - 1.0) < 0.15 for v in est["ones_seed0"]), est
+    assert all(abs(v) < 0.15 for v in est["zeros_seed0"]), est
+    before = (ones / dp.FQE_FILE).read_text()
+    dp.fqe(ones, n_steps=1500, log=lambda s: pytest.fail(f"estimated again: {s}"))
+    assert (ones / dp.FQE_FILE).read_text() == before  # kept: the same settings
+    lines = []
+    dp.fqe(ones, n_steps=20, log=lines.append)
+    assert len(lines) == 2  # other settings: both checkpoints estimated again
+    assert json.loads((ones / dp.FQE_FILE).read_text())["settings"]["n_steps"] == 20
+
+
+def test_fqe_refuses_what_it_cannot_estimate(tmp_path):
+    export = write_export(tmp_path / "export", one_step_bandit(50))
+    folder = constant_policy_folder(export, 1, "ones_seed0")
+    manifest = json.loads((folder / "manifest.json").read_text())
+    (folder / "manifest.json").write_text(json.dumps({**manifest, "finished": False}))
+    with pytest.raises(dp.PeerDataError, match="has not finished"):
+        dp.fqe(folder, n_steps=5)
+    with pytest.raises(dp.PeerDataError, match="no manifest.json"):
+        dp.fqe(tmp_path, n_steps=5)
+    (folder / "manifest.json").write_text(json.dumps(manifest))
+    identity = json.loads((export / "dataset.json").read_text())
+    identity["env"]["action_values"] = [-1.0, 1.0]
+    (export / "dataset.json").write_text(json.dumps(identity))
+    (folder / "manifest.json").write_text(json.dumps({**manifest, "dataset": identity}))
+    with pytest.raises(dp.PeerDataError, match="continuous action's peer"):
+        dp.fqe(folder, n_steps=5)
+    assert not (folder / dp.FQE_FILE).exists()  # refused before any work
+
+
+def test_fqe_through_both_environments(tmp_path):
+    """``python src/peers.py fqe`` (the project's environment) on a real export's scored policy
+    folder: it runs ``fqe`` here in .venv-peers, then logs each checkpoint's estimate into the
+    folder's scored run in the MLflow store, at the checkpoints' steps."""
+    out, store = tmp_path / "export", tmp_path / "store"
+    env = {**os.environ, "PYTHONPATH": str(ROOT / "src")}
+    where = [f"dataset.cache_dir={tmp_path / 'cache'}", f"tracking.uri=sqlite:///{store}/mlflow.db"]
+    qmax = [str(QMAX_PYTHON), str(ROOT / "src" / "peers.py")]
+    run = dict(check=True, cwd=ROOT, env=env, capture_output=True, text=True)
+    store.mkdir()
+    subprocess.run([*qmax, "export", "experiment=smoke", *where, "--out", str(out)], **run)
+    folder = dp.train(out, "dqn", 0, n_steps=20, checkpoint_every=10, params={"batch_size": 8},
+                      log=lambda s: None)  # fmt: skip
+    evaluation = ["eval.episodes=5", "eval.steps=50"]
+    subprocess.run([*qmax, "score", str(folder), *where, *evaluation], **run)
+    done = subprocess.run(
+        [*qmax, "fqe", str(folder), *where, *evaluation, "--n-steps", "30"], **run
+    )
+    assert "FQE estimates of 2 checkpoints logged" in done.stdout, done.stdout + done.stderr
+    found = json.loads((folder / dp.FQE_FILE).read_text())
+    assert found["settings"]["n_steps"] == 30
+    read = (
+        "import json, sys; from mlflow.tracking import MlflowClient; "
+        f"c = MlflowClient('sqlite:///{store}/mlflow.db'); "
+        "runs = [r for e in c.search_experiments() for r in c.search_runs([e.experiment_id]) "
+        "if r.data.tags.get('mode') == 'd3rlpy-dqn']; "
+        "print(json.dumps({m.step: m.value for m in "
+        "c.get_metric_history(runs[0].info.run_id, 'fqe_estimate')}))"
+    )
+    logged = json.loads(subprocess.run([str(QMAX_PYTHON), "-c", read], **run).stdout)
+    want = {str(c["step"]): c["estimate"] for c in found["checkpoints"]}
+    assert logged == pytest.approx(want) and sorted(logged) == ["10", "20"]

@@ -19,6 +19,7 @@ from qmax.analysis.stats import (
     MODEL_KSTEP_RANDOM,
     MODEL_ONE_STEP,
     PEER_BEST,
+    PEER_FQE_PICKED,
     PEER_PICKED,
     QMAX_BEST,
     RELIABLE,
@@ -381,7 +382,9 @@ def _peers_section(report_data: dict, gb: list[str]) -> list[str]:
         f"and the method's best iteration are chosen by the success rate itself ('{PEER_BEST}', "
         f"'{QMAX_BEST}'), which no offline user can do; where the peers' checkpoints were "
         "judged offline (`python src/peers.py judge`), the one with the highest `policy_value` "
-        f"on qmax's learned model is reported too ('{PEER_PICKED}'), and per run the rank "
+        f"on qmax's learned model is reported too ('{PEER_PICKED}'); where d3rlpy's fitted Q "
+        "evaluation estimated them (`python src/peers.py fqe`), the one with the highest "
+        f"estimate ('{PEER_FQE_PICKED}'); and per run the rank "
         "correlation of each offline score with the success rate over the checkpoints. "
         "Works: runs whose reported policy "
         f"succeeds in at least {RELIABLE} of the episodes. Mean ± sample std (ddof=1) over runs "
@@ -409,6 +412,8 @@ def _peers_section(report_data: dict, gb: list[str]) -> list[str]:
             "final_mean_episode_length", "train_seconds"]  # fmt: skip
     if peers["picked_success"].notna().any():  # judged offline (src/peers.py judge)
         cols += ["picked_step", "picked_success", "rank_r_policy_value", "rank_r_model_survival"]
+    if peers["fqe_picked_success"].notna().any():  # d3rlpy's FQE (src/peers.py fqe)
+        cols += ["fqe_picked_step", "fqe_picked_success", "rank_r_fqe"]
     lines.append(_md_table(peers[cols], floatfmt=".3f"))
     elsewhere = report_data.get("peers_elsewhere", 0)
     if elsewhere:

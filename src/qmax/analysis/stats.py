@@ -358,6 +358,7 @@ def convergence(
 PEER_FINAL = "final checkpoint"
 PEER_BEST = "best checkpoint in hindsight (upper bound)"
 PEER_PICKED = "checkpoint picked by policy_value on qmax's model"
+PEER_FQE_PICKED = "checkpoint picked by d3rlpy's FQE"
 QMAX_FINAL = "final iteration"
 QMAX_BEST = "best iteration in hindsight (upper bound)"
 
@@ -369,8 +370,10 @@ def peer_selection(peers: pd.DataFrame, group_by: Sequence[str] = ()) -> pd.Data
     mean episode lengths, the share of checkpoints whose policy works and the training seconds;
     where the offline judge scored the checkpoints (``policy_value`` on qmax's learned model,
     ``src/peers.py judge``), the checkpoint it picks (the highest ``policy_value``, ties to the
-    earliest: qmax's own selection rule) and the rank correlation (Spearman) of each offline
-    score with the success rate over the checkpoints (NaN without a judgement)."""
+    earliest: qmax's own selection rule); where d3rlpy's FQE estimated them (``fqe_estimate``,
+    ``src/peers.py fqe``), the checkpoint FQE picks by the same rule; and the rank correlation
+    (Spearman) of each offline score with the success rate over the checkpoints (NaN without
+    it)."""
     rows = []
     for run_id, run in peers.groupby("run_id", sort=False):
         run = run.sort_values("step")
@@ -378,14 +381,19 @@ def peer_selection(peers: pd.DataFrame, group_by: Sequence[str] = ()) -> pd.Data
         final = run.iloc[-1]
         best = succ.loc[succ["success_rate"].idxmax()] if len(succ) else final
         first = run.iloc[0]
-        judged = succ.dropna(subset=["policy_value"]) if "policy_value" in succ else succ.iloc[:0]
-        picked = judged.loc[judged["policy_value"].idxmax()] if len(judged) else None
 
-        def rank_r(col: str, judged=judged) -> float:
-            j = judged.dropna(subset=[col]) if col in judged else judged.iloc[:0]
+        def pick(col: str, succ=succ):
+            """The checkpoint with the highest ``col`` (ties to the earliest), or None."""
+            scored = succ.dropna(subset=[col]) if col in succ else succ.iloc[:0]
+            return scored.loc[scored[col].idxmax()] if len(scored) else None
+
+        def rank_r(col: str, succ=succ) -> float:
+            j = succ.dropna(subset=[col]) if col in succ else succ.iloc[:0]
             if len(j) < 3 or j[col].nunique() < 2 or j["success_rate"].nunique() < 2:
                 return np.nan
             return float(j[col].rank().corr(j["success_rate"].rank()))
+
+        picked, fqe_picked = pick("policy_value"), pick("fqe_estimate")
 
         rows.append(
             {
@@ -413,6 +421,14 @@ def peer_selection(peers: pd.DataFrame, group_by: Sequence[str] = ()) -> pd.Data
                 else float(picked["mean_episode_length"]),
                 "rank_r_policy_value": rank_r("policy_value"),
                 "rank_r_model_survival": rank_r("model_survival"),
+                "fqe_picked_step": np.nan if fqe_picked is None else int(fqe_picked["step"]),
+                "fqe_picked_success": np.nan
+                if fqe_picked is None
+                else float(fqe_picked["success_rate"]),
+                "fqe_picked_mean_episode_length": np.nan
+                if fqe_picked is None
+                else float(fqe_picked["mean_episode_length"]),
+                "rank_r_fqe": rank_r("fqe_estimate"),
             }
         )
     return pd.DataFrame(rows)
@@ -463,6 +479,8 @@ def comparison(
             steps = sorted({int(s) for s in sub["final_step"]})
             budget = " / ".join(str(s) for s in steps) + " gradient steps"
             reported_cols = [(PEER_FINAL, "final"), (PEER_BEST, "best")]
+            if sub["fqe_picked_success"].notna().all():  # every run estimated by d3rlpy's FQE
+                reported_cols.insert(0, (PEER_FQE_PICKED, "fqe_picked"))
             if sub["picked_success"].notna().all():  # every run judged offline
                 reported_cols.insert(0, (PEER_PICKED, "picked"))
             for reported, col in reported_cols:

@@ -687,11 +687,13 @@ def peer_runs(client, selection: Selection) -> Peers:
 def peer_table(client, peers: Peers, group_by: Sequence[str] = ()) -> pd.DataFrame:
     """One row per peer run and checkpoint: ``run_id, run_name, mode, seed, algorithm, n_steps,
     <group-by params>, step`` (gradient steps) and the metrics ``success_rate``,
-    ``mean_episode_length``, ``time_train_s``, and where the offline judge scored it
-    (``src/peers.py judge``) ``policy_value`` and ``model_survival`` (NaN where missing)."""
+    ``mean_episode_length``, ``time_train_s``, where the offline judge scored it
+    (``src/peers.py judge``) ``policy_value`` and ``model_survival``, and where d3rlpy's FQE
+    estimated it (``src/peers.py fqe``) ``fqe_estimate`` (NaN where missing)."""
     rows = []
     metrics = (
         "success_rate", "mean_episode_length", "time_train_s", "policy_value", "model_survival",
+        "fqe_estimate",
     )  # fmt: skip
     for run in peers.runs:
         base = {

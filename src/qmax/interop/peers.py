@@ -569,6 +569,14 @@ def scored_run(client, experiment_id: str, pf: PolicyFolder, plain: Mapping):
     return None
 
 
+def scored_run_of(pf: PolicyFolder, c: QmaxConfig, plain: Mapping):
+    """``(client, run)``: :func:`scored_run` of ``pf`` in the store and experiment of ``c``
+    (``run`` None where it was not scored under this evaluation)."""
+    uri = tracking.resolve_uri(c.tracking.uri, PROJECT_ROOT)
+    client, experiment_id = tracking.connect(uri, c.tracking.experiment)
+    return client, scored_run(client, experiment_id, pf, plain)
+
+
 def judge(
     pf: PolicyFolder, c: QmaxConfig, plain: Mapping, *, say: Callable[[str], None] = log.info
 ) -> str:
@@ -629,4 +637,66 @@ def judge(
         for name, value in metrics.items():
             client.log_metric(run_id, name, value, step=step)
     client.set_tag(run_id, JUDGE_TAG, settings)
+    return run_id
+
+
+# -- d3rlpy's own judge: fitted Q evaluation ------------------------------------------------------
+FQE_FILE = "fqe.json"  # written into a policy folder by src/d3rlpy_peers.py fqe
+FQE_TAG = "fqe"  # the FQE settings (JSON), on a peer run whose estimates are logged
+FQE_METRIC = "fqe_estimate"  # d3rlpy's estimate of the checkpoint's value, at its step
+
+
+def read_fqe(pf: PolicyFolder) -> dict:
+    """``pf``'s ``fqe.json`` (d3rlpy's ``DiscreteFQE`` estimates, ``src/d3rlpy_peers.py fqe``),
+    checked to cover exactly the folder's checkpoints; :class:`PeerError` naming what is wrong."""
+    path = pf.folder / FQE_FILE
+    if not path.is_file():
+        raise PeerError(
+            f"{pf.folder}: no {FQE_FILE} (run `python src/peers.py fqe` on it: d3rlpy's FQE in "
+            ".venv-peers)"
+        )
+    try:
+        found = json.loads(path.read_text())
+        steps = [int(cp["step"]) for cp in found["checkpoints"]]
+        estimates = [float(cp["estimate"]) for cp in found["checkpoints"]]
+        settings = found["settings"]
+    except (ValueError, KeyError, TypeError) as err:
+        raise PeerError(f"{path}: unreadable ({err!r})") from None
+    want = [cp.step for cp in pf.checkpoints]
+    if sorted(steps) != want:
+        raise PeerError(
+            f"{path}: estimates for steps {sorted(steps)}, the folder's checkpoints are at {want} "
+            "(an interrupted estimate: run `python src/peers.py fqe` again)"
+        )
+    if not all(np.isfinite(estimates)):
+        raise PeerError(f"{path}: a non-finite estimate: {estimates}")
+    return {"settings": settings, "estimates": dict(zip(steps, estimates, strict=True))}
+
+
+def log_fqe(
+    pf: PolicyFolder, c: QmaxConfig, plain: Mapping, *, say: Callable[[str], None] = log.info
+) -> str:
+    """d3rlpy's FQE estimates of ``pf``'s checkpoints (:func:`read_fqe`) logged into its scored
+    run (:func:`scored_run`) as ``fqe_estimate`` at the checkpoints' steps, with the tag
+    :data:`FQE_TAG`; a run with the same settings logged is skipped. Returns the run id."""
+    check_config(pf, c, plain)
+    fqe = read_fqe(pf)
+    client, found = scored_run_of(pf, c, plain)
+    if found is None:
+        raise PeerError(
+            f"{pf.folder}: no finished scoring of it in experiment {c.tracking.experiment!r} of "
+            f"{client.tracking_uri} under this evaluation: run `python src/peers.py score` with "
+            "the same overrides first"
+        )
+    run_id, settings = found.info.run_id, json.dumps(fqe["settings"], sort_keys=True)
+    if found.data.tags.get(FQE_TAG) == settings:
+        say(f"{pf.folder}: FQE estimates already logged (MLflow run {run_id}), skipped")
+        return run_id
+    for step, value in sorted(fqe["estimates"].items()):
+        client.log_metric(run_id, FQE_METRIC, value, step=step)
+    client.set_tag(run_id, FQE_TAG, settings)
+    say(
+        f"{pf.manifest['mode']} seed {pf.manifest['seed']}: FQE estimates of "
+        f"{len(fqe['estimates'])} checkpoints logged (MLflow run {run_id})"
+    )
     return run_id
