@@ -147,6 +147,20 @@ def play(path, *args: str) -> str:
     return proc.stdout
 
 
+def play_both(onnx_path, pt_path, *args: str, line: str) -> str:
+    """Both files through their examples (the ONNX one without torch or qmax) on the same
+    episodes: the printed ``line`` (e.g. "episode lengths") is the same; the ONNX output."""
+    onnx_out = play(onnx_path, *args)
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "examples" / "run_controller.py"), str(pt_path), *args],
+        capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    found = [x for x in onnx_out.splitlines() if x.startswith(line)]
+    assert found and found[0] in proc.stdout  # the same episodes, step for step
+    return onnx_out
+
+
 @pytest.mark.slow
 def test_an_onnx_controller_balances_in_gymnasium_without_torch_or_qmax(tmp_path):
     path = export.save_onnx(balancing_controller(), tmp_path / "balance.onnx", {"run_id": "b"})
@@ -164,14 +178,7 @@ def test_an_exported_runs_onnx_controller_plays_as_its_torchscript_twin(tmp_path
     assert cli("export").main([*common, "--format", "onnx", "--out", str(onnx_path)]) == 0
     assert cli("export").main([*common, "--out", str(pt_path)]) == 0
     args = ("--env", "CartPole-v1", "--episodes", "6", "--max-steps", "300", "--seed", "4")
-    onnx_out = play(onnx_path, *args)
-    proc = subprocess.run(
-        [sys.executable, str(ROOT / "examples" / "run_controller.py"), str(pt_path), *args],
-        capture_output=True, text=True, timeout=300,
-    )  # fmt: skip
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    lengths = [line for line in onnx_out.splitlines() if line.startswith("episode lengths")]
-    assert lengths and lengths[0] in proc.stdout  # the same episodes, step for step
+    play_both(onnx_path, pt_path, *args, line="episode lengths")
     meta = json.loads(json.dumps(export.onnx_metadata(onnx_path)))
     assert meta["selection"].startswith("selected: highest policy_value")
 
@@ -223,12 +230,5 @@ def test_a_pendulum_controller_emits_box_torques_in_onnx_and_torchscript(tmp_pat
     assert clear.mean() > 0.99
     np.testing.assert_array_equal(actions[clear], want[clear])
     args = ("--env", "Pendulum-v1", "--episodes", "3", "--max-steps", "200", "--seed", "2")
-    onnx_out = play(onnx_path, *args)
-    proc = subprocess.run(
-        [sys.executable, str(ROOT / "examples" / "run_controller.py"), str(pt_path), *args],
-        capture_output=True, text=True, timeout=300,
-    )  # fmt: skip
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    returns = [line for line in onnx_out.splitlines() if line.startswith("mean return")]
-    assert returns and returns[0] in proc.stdout  # the same torques, step for step
+    onnx_out = play_both(onnx_path, pt_path, *args, line="mean return")  # the same torques
     assert "episode lengths: [200, 200, 200]" in onnx_out
