@@ -199,12 +199,13 @@ def metadata(info: ControllerInfo) -> dict:
     d["action_names"] = list(info.action_names)
     d["obs_dim"] = info.obs_dim
     d["action_values"] = list(info.action_values)
-    d["output"] = "greedy action argmax_a Q(s, a), ties to the lowest index: (B,) int64"
     if info.action_values:
         d["output"] = (
             "the box action action_values[argmax_a Q(s, a)] (ties to the lowest index): (B, 1) "
             "float32, what Gymnasium's step takes; action_index(obs): the index a, (B,) int64"
         )
+    else:
+        d["output"] = "greedy action argmax_a Q(s, a), ties to the lowest index: (B,) int64"
     d["input"] = f"Gymnasium observations: (B, {info.obs_dim}) float32"
     return d
 
