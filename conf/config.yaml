@@ -44,4 +44,4 @@ hydra:
     sweep_summary:  # a sweep ends with a table of its runs, the MLflow UI's address and the analysis command
       _target_: qmax.analysis.sweep_table.SweepSummary  # reads the store, never fails a sweep
     slurm_requeue:  # submitit launchers: a job Slurm requeues after a node failure is waited for, not counted failed
-      _target_: qmax.experiment.requeue.RequeueAware  # NODE_FAIL is final only after 2 minutes of polls
+      _target_: qmax.experiment.requeue.RequeueAware  # an ended state but COMPLETED is final only after 2 minutes of polls

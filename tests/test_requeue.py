@@ -1,8 +1,9 @@
 """``qmax.experiment.requeue``: submitit's real Slurm watcher, polling a scripted ``sacct`` (an
 executable on ``PATH`` that answers the state written to a file, as Slurm's accounting answers
-after a node failure: ``NODE_FAIL`` for a moment, then the requeued record), waits through a
-``NODE_FAIL`` that turns into a requeue and ends at one that lasts the grace period. The node
-failure itself on a real cluster: ``tests/test_nodeloss.py``."""
+after a node failure or a requeue: ``NODE_FAIL`` or ``FAILED`` for a moment, then the requeued
+record), waits through an ended state that turns into a requeue and ends at one that lasts the
+grace period; ``COMPLETED`` ends at once. The node failure and the requeue themselves on real
+clusters: ``tests/test_nodeloss.py``, ``tests/test_slurm.py``."""
 
 from __future__ import annotations
 
@@ -60,23 +61,27 @@ def test_a_node_fail_followed_by_the_requeued_record_is_waited_through(sacct):
     assert not _poll(watcher, "RUNNING", sacct)  # on another node
     assert not _poll(watcher, "NODE_FAIL", sacct)  # that node fails too: a new grace period
     assert not _poll(watcher, "RUNNING", sacct)
+    assert not _poll(watcher, "FAILED", sacct)  # scontrol requeue: the stopped step's record
+    assert not _poll(watcher, "REQUEUED", sacct)
+    assert not _poll(watcher, "RUNNING", sacct)
     assert _poll(watcher, "COMPLETED", sacct)
 
 
-def test_other_final_states_stay_final_at_once(sacct):
+def test_completed_is_final_at_once(sacct):
     watcher = _watcher()
-    assert _poll(watcher, "FAILED", sacct)
+    assert _poll(watcher, "COMPLETED", sacct)
     assert JOB in watcher._finished
 
 
-def test_a_node_fail_that_lasts_the_grace_period_is_final(sacct, monkeypatch):
+@pytest.mark.parametrize("state", ["NODE_FAIL", "FAILED", "CANCELLED by 0", "OUT_OF_MEMORY"])
+def test_an_ended_state_that_lasts_the_grace_period_is_final(sacct, monkeypatch, state):
     monkeypatch.setattr(requeue, "NODE_FAIL_GRACE_S", 0.5)
     watcher = _watcher()
-    assert not _poll(watcher, "NODE_FAIL", sacct)
+    assert not _poll(watcher, state, sacct)
     time.sleep(0.2)
-    assert not _poll(watcher, "NODE_FAIL", sacct)  # 0.2 s of the 0.5
+    assert not _poll(watcher, state, sacct)  # 0.2 s of the 0.5
     time.sleep(0.4)
-    assert _poll(watcher, "NODE_FAIL", sacct)  # not requeued: the sweep reports the job failed
+    assert _poll(watcher, state, sacct)  # not requeued: the sweep reports the job failed
     assert JOB in watcher._finished
 
 

@@ -1,15 +1,19 @@
-"""A Slurm job requeued after its node failed, as the ``submitit_slurm`` launcher sees it.
+"""A Slurm job requeued, as the ``submitit_slurm`` launcher sees it.
 
-With ``JobRequeue=1`` Slurm requeues a job whose node stopped responding, and the run continues
-on another node from its checkpoint (``resume=wait``). The launcher (submitit) polls ``sacct`` and
-counts ``NODE_FAIL`` as a final state; but for about 2 s after the failure ``sacct`` shows the job
-as ``NODE_FAIL`` before its requeued record (``PENDING``, then ``RUNNING``) appears. A poll that
-lands in that window ended the whole sweep with ``UncompletedJobError ... (state: NODE_FAIL)``
-while Slurm still ran the job.
+Slurm requeues a job whose node stopped responding (``JobRequeue=1``), and ``scontrol requeue``
+requeues one on request; the run continues from its checkpoint (``resume=wait``). The launcher
+(submitit) polls ``sacct`` and counts every state but a few (``PENDING``, ``RUNNING``,
+``REQUEUED``, ..) as final. But for a moment after the job's processes stop, ``sacct`` shows the
+stopped record (``NODE_FAIL`` after a node failure; ``FAILED``, exit code 130, after a requeue
+on request) before the requeued one (``PENDING``, then ``RUNNING``) appears. A poll that lands in
+that window ended the whole sweep with ``UncompletedJobError ... (state: NODE_FAIL)`` (or
+``FAILED``) while Slurm still ran the job.
 
-:func:`install` makes the launcher wait instead: ``NODE_FAIL`` counts as final only once the
-polls have shown it for :data:`NODE_FAIL_GRACE_S` (a job Slurm does not requeue ends the sweep
-that much later; one it does is followed to its end). :class:`RequeueAware` (a Hydra callback,
+:func:`install` makes the launcher wait instead: a job that has not written its result counts as
+ended in such a state only once the polls have shown it for :data:`NODE_FAIL_GRACE_S`. A job whose
+Python code raised has written its result (the exception) and is reported at once, as before; a
+job Slurm does not requeue (killed, cancelled, out of memory) ends the sweep that much later; one
+it does is followed to its end. :class:`RequeueAware` (a Hydra callback,
 ``hydra.callbacks`` in ``conf/config.yaml``) installs it in the sweep's process before the launcher
 starts, for the submitit launchers only.
 """
@@ -21,17 +25,20 @@ from typing import Any
 from hydra.experimental.callback import Callback
 
 NODE_FAIL_GRACE_S = 120.0  # >> the ~2 s before sacct shows the requeued record; two slow polls
+FINAL_AT_ONCE = ("COMPLETED",)  # the one final state that no requeue follows
 
 
 def node_fail_is_final(first_seen: float, polled: float, grace_s: float) -> bool:
-    """Whether a ``NODE_FAIL`` first seen at the poll of time ``first_seen`` is final at the poll
-    of time ``polled``: it has lasted ``polled - first_seen >= grace_s``."""
+    """Whether an ended state (``NODE_FAIL``, ``FAILED``, ..) first seen at the poll of time
+    ``first_seen`` is final at the poll of time ``polled``: it has lasted ``polled - first_seen
+    >= grace_s``."""
     return polled - first_seen >= grace_s
 
 
 def install() -> None:
-    """Make submitit's Slurm watcher hold ``NODE_FAIL`` as not final for the grace period
-    (idempotent)."""
+    """Make submitit's Slurm watcher hold an ended state other than ``COMPLETED`` as not final for
+    the grace period (idempotent). A job with a result is done before the watcher is asked
+    (``Job.done`` looks for the result file first)."""
     try:
         from submitit.slurm.slurm import SlurmInfoWatcher
     except ImportError:  # the slurm extra is not installed: no launcher to mend
@@ -44,7 +51,7 @@ def install() -> None:
         if not is_done(self, job_id, mode=mode):
             getattr(self, "_qmax_node_fail", {}).pop(job_id, None)  # requeued: a new window
             return False
-        if self.get_state(job_id, mode="cache").upper() != "NODE_FAIL":
+        if self.get_state(job_id, mode="cache").upper().startswith(FINAL_AT_ONCE):
             return True
         seen = self.__dict__.setdefault("_qmax_node_fail", {})
         polled = self._last_status_check  # the time of the sacct answer that said NODE_FAIL
