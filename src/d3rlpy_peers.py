@@ -519,7 +519,6 @@ def fqe(
         )  # fmt: skip
         _write_json(out, result)
         log(f"{folder.name} step {cp['step']}: FQE estimate {value:.4g} ({seconds:.1f} s)")
-    _write_json(out, result)
     return out
 
 

@@ -90,33 +90,33 @@ def parser() -> argparse.ArgumentParser:
         "train", help="train peers in .venv-peers (src/d3rlpy_peers.py train; options pass on)"
     )
     t.add_argument("export_dir", type=Path, metavar="DIR")
-    s = sub.add_parser("score", help="score policy folders with our evaluator, log to MLflow")
-    s.add_argument("path", type=Path, metavar="PATH", help="an export folder or a policy folder")
-    s.add_argument(
-        "overrides", nargs="*", metavar="KEY=VALUE",
-        help="Hydra overrides on top of the export's (eval.*, tracking.*, threads)",
+
+    def on_folders(name: str, help: str, overrides: str) -> argparse.ArgumentParser:
+        """A command on an export's policy folders (or one of them) and Hydra overrides."""
+        c = sub.add_parser(name, help=help)
+        c.add_argument(
+            "path", type=Path, metavar="PATH", help="an export folder or a policy folder"
+        )
+        c.add_argument("overrides", nargs="*", metavar="KEY=VALUE", help=overrides)
+        return c
+
+    on_folders(
+        "score", "score policy folders with our evaluator, log to MLflow",
+        "Hydra overrides on top of the export's (eval.*, tracking.*, threads)",
     )  # fmt: skip
-    j = sub.add_parser(
+    on_folders(
         "judge",
-        help="score scored policy folders offline: policy_value and model_survival on the "
-        "learned model of their data, logged into their runs",
-    )
-    j.add_argument("path", type=Path, metavar="PATH", help="an export folder or a policy folder")
-    j.add_argument(
-        "overrides", nargs="*", metavar="KEY=VALUE",
-        help="Hydra overrides on top of the export's: dynamics=learned and the qmax runs' model "
+        "score scored policy folders offline: policy_value and model_survival on the learned "
+        "model of their data, logged into their runs",
+        "Hydra overrides on top of the export's: dynamics=learned and the qmax runs' model "
         "settings (dynamics.*, rollout.*), and the scoring's eval.* and tracking.*",
-    )  # fmt: skip
-    f = sub.add_parser(
-        "fqe",
-        help="d3rlpy's fitted Q evaluation of scored policy folders (in .venv-peers), logged "
-        "into their runs",
     )
-    f.add_argument("path", type=Path, metavar="PATH", help="an export folder or a policy folder")
-    f.add_argument(
-        "overrides", nargs="*", metavar="KEY=VALUE",
-        help="Hydra overrides on top of the export's: the scoring's eval.* and tracking.*",
-    )  # fmt: skip
+    f = on_folders(
+        "fqe",
+        "d3rlpy's fitted Q evaluation of scored policy folders (in .venv-peers), logged into "
+        "their runs",
+        "Hydra overrides on top of the export's: the scoring's eval.* and tracking.*",
+    )
     f.add_argument("--n-steps", type=int, default=None, help="FQE's gradient steps per checkpoint")
     f.add_argument("--seed", type=int, default=None, help="d3rlpy.seed before each fit")
     f.add_argument("--threads", type=int, default=None, help="torch threads of FQE")
@@ -183,12 +183,7 @@ def main(argv: list[str] | None = None) -> int:
                 peers.judge(pf, c, plain, say=print)
                 continue
             if args.command == "fqe":
-                if peers.scored_run_of(pf, c, plain)[1] is None:  # before the hours of FQE
-                    raise peers.PeerError(
-                        f"{pf.folder}: not scored in experiment {c.tracking.experiment!r} under "
-                        "this evaluation: run `python src/peers.py score` with the same "
-                        "overrides first"
-                    )
+                peers.scored_run_of(pf, c, plain)  # scored, or an error before the hours of FQE
                 options = [
                     f"--{k.replace('_', '-')}={v}"
                     for k, v in (("n_steps", args.n_steps), ("seed", args.seed),

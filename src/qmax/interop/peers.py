@@ -570,11 +570,19 @@ def scored_run(client, experiment_id: str, pf: PolicyFolder, plain: Mapping):
 
 
 def scored_run_of(pf: PolicyFolder, c: QmaxConfig, plain: Mapping):
-    """``(client, run)``: :func:`scored_run` of ``pf`` in the store and experiment of ``c``
-    (``run`` None where it was not scored under this evaluation)."""
+    """``(client, run)``: :func:`scored_run` of ``pf`` in the store and experiment of ``c``;
+    :class:`PeerError` where it was not scored under this evaluation (what the judge and the FQE
+    estimates are logged into)."""
     uri = tracking.resolve_uri(c.tracking.uri, PROJECT_ROOT)
     client, experiment_id = tracking.connect(uri, c.tracking.experiment)
-    return client, scored_run(client, experiment_id, pf, plain)
+    found = scored_run(client, experiment_id, pf, plain)
+    if found is None:
+        raise PeerError(
+            f"{pf.folder}: not scored in experiment {c.tracking.experiment!r} of {uri} under "
+            "this evaluation (no finished scoring of it): run `python src/peers.py score` with "
+            "the same overrides first"
+        )
+    return client, found
 
 
 def judge(
@@ -596,15 +604,7 @@ def judge(
             f"data), the config has dynamics={c.dynamics.name}"
         )
     torch.set_num_threads(c.threads)
-    uri = tracking.resolve_uri(c.tracking.uri, PROJECT_ROOT)
-    client, experiment_id = tracking.connect(uri, c.tracking.experiment)
-    found = scored_run(client, experiment_id, pf, plain)
-    if found is None:
-        raise PeerError(
-            f"{pf.folder}: no finished scoring of it in experiment {c.tracking.experiment!r} of "
-            f"{uri} under this evaluation: run `python src/peers.py score` with the same "
-            "overrides first"
-        )
+    client, found = scored_run_of(pf, c, plain)
     run_id, settings = found.info.run_id, judge_settings(c, plain)
     if found.data.tags.get(JUDGE_TAG) == settings:
         say(f"{pf.folder}: already judged with these settings (MLflow run {run_id}), skipped")
@@ -682,12 +682,6 @@ def log_fqe(
     check_config(pf, c, plain)
     fqe = read_fqe(pf)
     client, found = scored_run_of(pf, c, plain)
-    if found is None:
-        raise PeerError(
-            f"{pf.folder}: no finished scoring of it in experiment {c.tracking.experiment!r} of "
-            f"{client.tracking_uri} under this evaluation: run `python src/peers.py score` with "
-            "the same overrides first"
-        )
     run_id, settings = found.info.run_id, json.dumps(fqe["settings"], sort_keys=True)
     if found.data.tags.get(FQE_TAG) == settings:
         say(f"{pf.folder}: FQE estimates already logged (MLflow run {run_id}), skipped")
