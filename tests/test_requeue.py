@@ -1,7 +1,6 @@
 """``qmax.experiment.requeue``: submitit's real Slurm watcher, polling a scripted ``sacct`` (an
 executable on ``PATH`` that answers the state written to a file, as Slurm's accounting answers
-after a node failure or a requeue: ``NODE_FAIL`` or ``FAILED`` for a moment, then the requeued
-record), waits through an ended state that turns into a requeue and ends at one that lasts the
+after a node failure: ``NODE_FAIL`` for a moment, then the requeued record), waits through an ended state that turns into a requeue and ends at one that lasts the
 grace period; ``COMPLETED`` ends at once. The node failure and the requeue themselves on real
 clusters: ``tests/test_nodeloss.py``, ``tests/test_slurm.py``."""
 
@@ -61,7 +60,7 @@ def test_a_node_fail_followed_by_the_requeued_record_is_waited_through(sacct):
     assert not _poll(watcher, "RUNNING", sacct)  # on another node
     assert not _poll(watcher, "NODE_FAIL", sacct)  # that node fails too: a new grace period
     assert not _poll(watcher, "RUNNING", sacct)
-    assert not _poll(watcher, "FAILED", sacct)  # scontrol requeue: the stopped step's record
+    assert not _poll(watcher, "FAILED", sacct)  # any ended state is held the same way
     assert not _poll(watcher, "REQUEUED", sacct)
     assert not _poll(watcher, "RUNNING", sacct)
     assert _poll(watcher, "COMPLETED", sacct)

@@ -75,15 +75,25 @@ def _wait_for_log(folder: Path, task: str, text: str, proc, timeout: float) -> t
     raise AssertionError(f"no {text!r} in task {task}'s log after {timeout:.0f}s")
 
 
+HOLD_S = 3  # > the 1 s resolution of Slurm's credential revocation
+
+
 def _start_now(job_id: str, timeout: float = 60) -> None:
-    """Slurm holds a requeued job back for 2 minutes (its BeginTime); let it start at once."""
+    """Slurm holds a requeued job back for 2 minutes (its BeginTime); let it start in ``HOLD_S``.
+
+    Not at once: the requeue revokes the stopped instance's job credential, by the second, and a
+    launch whose credential dates from that same second is refused on the node ("Killing
+    non-startable batch JobId=..: Job credential revoked" in slurmctld's log), which ends the job
+    ``FAILED`` (exit code 1) for good. ``starttime=now`` right after the requeue did that in CI."""
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         state = subprocess.run(
             ["squeue", "-h", "-j", job_id, "-o", "%T"], capture_output=True, text=True, timeout=30
         ).stdout.strip()
         if state == "PENDING":
-            subprocess.run(["scontrol", "update", f"jobid={job_id}", "starttime=now"], timeout=30)
+            subprocess.run(
+                ["scontrol", "update", f"jobid={job_id}", f"starttime=now+{HOLD_S}"], timeout=30
+            )
             return
         time.sleep(0.2)
     raise AssertionError(f"job {job_id} did not return to PENDING after the requeue ({state!r})")

@@ -3,11 +3,15 @@
 Slurm requeues a job whose node stopped responding (``JobRequeue=1``), and ``scontrol requeue``
 requeues one on request; the run continues from its checkpoint (``resume=wait``). The launcher
 (submitit) polls ``sacct`` and counts every state but a few (``PENDING``, ``RUNNING``,
-``REQUEUED``, ..) as final. But for a moment after the job's processes stop, ``sacct`` shows the
-stopped record (``NODE_FAIL`` after a node failure; ``FAILED``, exit code 130, after a requeue
-on request) before the requeued one (``PENDING``, then ``RUNNING``) appears. A poll that lands in
-that window ended the whole sweep with ``UncompletedJobError ... (state: NODE_FAIL)`` (or
-``FAILED``) while Slurm still ran the job.
+``REQUEUED``, ..) as final. But for a moment after a node failure, ``sacct`` shows the stopped
+record (``NODE_FAIL``) before the requeued one (``PENDING``, then ``RUNNING``) appears. A poll
+that lands in that window ended the whole sweep with ``UncompletedJobError ... (state:
+NODE_FAIL)`` while Slurm still ran the job (seen in CI in ``tests/test_nodeloss.py``). Other ended
+states are held the same way, since nothing in ``sacct`` says whether a requeued record follows.
+
+(A ``FAILED`` job, exit code 1, seen after ``scontrol requeue`` in ``tests/test_slurm.py`` was no
+such window: the test restarted the job within the second of the requeue, Slurm refused its
+revoked credential and the job ended for good. The test now waits a few seconds.)
 
 :func:`install` makes the launcher wait instead: a job that has not written its result counts as
 ended in such a state only once the polls have shown it for :data:`NODE_FAIL_GRACE_S`. A job whose
