@@ -95,13 +95,16 @@ METRICS: dict[str, tuple[str, str]] = {
     "policy_target_agreement": (
         "with `policy.distill=true`",
         "fraction of dataset states where the acting policy `pi_i` (the distilled classifier "
-        "`C_i`) picks `argmax_a y_{i-1}(s_t, a)`, the best action of the targets it was fitted to "
+        "`C_i`; with `policy.actor=true` the candidate nearest to the actor's index) picks "
+        "`argmax_a y_{i-1}(s_t, a)`, the best action of the targets it was fitted to "
         "(`target_greedy_agreement` is then `Q_i`'s)",
     ),
     "distill_train_loss": (
         "with `policy.distill=true`",
         "the classifier `C_i`'s cross-entropy `mean_t (logsumexp_a C_i(s_t, a) - "
-        "C_i(s_t, argmax_a y_{i-1}(s_t, a)))` on the fit's training states (nats)",
+        "C_i(s_t, argmax_a y_{i-1}(s_t, a)))` on the fit's training states (nats); with "
+        "`policy.actor=true` the actor's squared error `mean_t (u_i(s_t) - argmax_a "
+        "y_{i-1}(s_t, a))^2` in candidate indices squared",
     ),
     "distill_val_loss": ("the same", "the same on the validation states"),
     "distill_epochs": ("the same", "epochs the classifier's fit ran"),

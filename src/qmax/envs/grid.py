@@ -73,7 +73,7 @@ def view(
     table = torch.from_numpy(grid.copy())
 
     def at(a_t: torch.Tensor) -> torch.Tensor:
-        return table[a_t.long()]
+        return at_index(table, a_t)
 
     def grid_step(s_t: torch.Tensor, a_t: torch.Tensor) -> torch.Tensor:
         return env.step(s_t, at(a_t))
@@ -93,6 +93,23 @@ def view(
         action_values=tuple(float(u) for u in grid),
         **changes,
     )
+
+
+def at_index(table: torch.Tensor, a_t: torch.Tensor) -> torch.Tensor:
+    """The box action of candidate index ``a_t`` on the grid ``table`` (G,) float64: a whole
+    index (an integer tensor) is ``table[a]``; a real index ``a`` in ``[0, G - 1]`` (a float
+    tensor: an actor's, :mod:`qmax.method.actor`) is interpolated between its neighbours,
+
+        u(a) = table[k] + (a - k) (table[k + 1] - table[k]),   k = min(floor(a), G - 2),
+
+    which is ``table[a]`` exactly at a whole ``a`` (the difference of neighbouring grid values is
+    exact in float64) and rises with ``a``. Indices outside ``[0, G - 1]`` are clamped into it.
+    (...) -> (...) float64."""
+    if not a_t.is_floating_point():
+        return table[a_t.long()]
+    a = a_t.to(torch.float64).clamp(0.0, len(table) - 1.0)
+    k = a.floor().clamp(max=len(table) - 2).long()
+    return table[k] + (a - k) * (table[k + 1] - table[k])
 
 
 def nearest(grid: np.ndarray, u: np.ndarray) -> np.ndarray:

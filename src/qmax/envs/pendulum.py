@@ -278,8 +278,9 @@ GRID = grid.values(ENV.action_bounds)  # 21 torques -2.0, -1.8, .., 2.0 (as floa
 
 
 def grid_step(s_t: torch.Tensor, a_t: torch.Tensor) -> torch.Tensor:
-    """:func:`step` at the grid torque ``GRID[a]``, the angle wrapped into ``[-pi, pi)``."""
-    s = step(s_t, torch.from_numpy(GRID)[a_t.long()])
+    """:func:`step` at the grid torque ``GRID[a]`` (a real index: interpolated,
+    :func:`qmax.envs.grid.at_index`), the angle wrapped into ``[-pi, pi)``."""
+    s = step(s_t, grid.at_index(torch.from_numpy(GRID), a_t))
     return torch.stack((angle_normalize(s[..., 0]), s[..., 1]), dim=-1)
 
 

@@ -50,7 +50,7 @@ ADDED_KEYS = (
     "dataset.controller", "dataset.epsilon", "dataset.random_part",
     "eval.probe_every", "eval.survival_every", "eval.survival_starts", "dynamics.angles",
     "dynamics.weight_decay", "dynamics.elites", "dynamics.loss", "targets.data_returns",
-    "targets.cloned_policy",
+    "targets.cloned_policy", "policy.actor",
 )  # fmt: skip
 
 
@@ -172,6 +172,9 @@ class TargetsConfig:
 class PolicyConfig:
     distill: bool = MISSING
     patience: int = MISSING  # policy.distill=true only
+    # policy.distill=true on a continuous action: the distilled policy is a deterministic actor
+    # (None: false, the classifier)
+    actor: bool | None = None
 
 
 @dataclass
@@ -421,6 +424,29 @@ def _policy_problems(cfg: DictConfig) -> list[str]:
             problems.append(
                 "policy.distill=true is invalid with mode=fqi: it is the acting policy of the "
                 "rollout modes (baseline, max); fqi bootstraps from Q itself"
+            )
+    if sel("policy.actor"):
+        from qmax.envs import GRIDDED
+
+        if not sel("policy.distill"):
+            problems.append(
+                "policy.actor=true needs policy.distill=true: the actor is the distilled policy, "
+                "regressed onto argmax_a y(s, a)"
+            )
+        if sel("env.name") not in GRIDDED:
+            problems.append(
+                f"policy.actor=true is invalid with env={sel('env.name')}: an actor emits a "
+                f"continuous action (env one of {sorted(GRIDDED)})"
+            )
+        if sel("dynamics.name") != "equations":
+            problems.append(
+                f"policy.actor=true is invalid with dynamics={sel('dynamics.name')}: so far the "
+                "actor runs on the equations only (dynamics=equations)"
+            )
+        if (sel("network.average") or 1) > 1:
+            problems.append(
+                "policy.actor=true is invalid with network.average > 1: the mean of actors is "
+                "not an actor of the same shape"
             )
     return problems
 

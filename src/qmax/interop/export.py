@@ -49,6 +49,7 @@ from pathlib import Path
 import torch
 
 from qmax import choices
+from qmax.method.actor import HALF_KEY, SCALE_KEY, SHIFT_KEY
 from qmax.method.networks import ACTIVATIONS, DTYPE, Normalizer, q_values_of, state_layers
 
 OBSERVATIONS = ("identity", "acrobot", "pendulum")  # the observation -> state conversions
@@ -229,6 +230,17 @@ def layer_tensors(state: Mapping[str, torch.Tensor]) -> list[tuple[torch.Tensor,
         raise ControllerError(str(err)) from None
 
 
+def _actor_as_per_action(state: Mapping[str, torch.Tensor], info: ControllerInfo) -> dict:
+    """An actor's checkpoint in a per-action head's terms: its layers, and its standardisation
+    (d,) as a normalizer's (d + 1,) (the action's entry unused) with ``out_scale`` 1."""
+    out = {k: v for k, v in state.items() if not k.startswith("actor.")}
+    pad = lambda t, v: torch.cat((t.to(DTYPE), torch.tensor([v], dtype=DTYPE)))  # noqa: E731
+    shift, scale, out_scale = Normalizer.KEYS
+    out[shift], out[scale] = pad(state[SHIFT_KEY], 0.0), pad(state[SCALE_KEY], 1.0)
+    out[out_scale] = torch.tensor(1.0)
+    return out
+
+
 # the ControllerInfo fields a Controller carries as attributes (besides action_names, a list)
 _INFO_ATTRIBUTES = ("observation", "activation", "state_dim", "obs_dim", "n_actions", "env",
                     "run_id", "experiment", "iteration", "selection", "run_key", "code_version")  # fmt: skip
@@ -245,6 +257,13 @@ class Controller(torch.nn.Module):
     head (``network.head=per_action``: ``W_0`` (d, H), the last layer A outputs) is an MLP on the
     (normalised) state whose outputs are the actions' values. Scripted by :func:`script`; the
     metadata are attributes too (``env``, ``run_id``, ``iteration``, ``action_names``, ...).
+
+    An actor's checkpoint (``policy.actor``: :mod:`qmax.method.actor`, its
+    :data:`~qmax.method.actor.HALF_KEY`) is the MLP ``f`` on the standardised state with one
+    output, computed by the same function as a per-action head's; ``forward`` emits the box
+    action at its real candidate index ``u = half (1 + tanh f)``, interpolated between the
+    neighbouring candidates (:func:`qmax.envs.grid.at_index`, in float32), and
+    ``action_index`` the nearest candidate (halves to even).
     """
 
     observation: str
@@ -264,6 +283,8 @@ class Controller(torch.nn.Module):
     code_version: str
     action_names: list[str]
     continuous: bool  # the env's actions are boxes: forward emits action_values[a]
+    actor: bool  # an actor's checkpoint: forward emits the box action at u(s)
+    half: float  # an actor's (G - 1) / 2 (0 otherwise)
     qmax_json: str
     one: float  # 1.0, an attribute (not a constant): see qmax.method.networks.q_values_of
 
@@ -274,7 +295,21 @@ class Controller(torch.nn.Module):
         w0, b0 = layers[0]
         # the head, from the shapes: [s, a] -> 1 (action_input) or s -> A (per_action)
         n_out = layers[-1][0].shape[1]
-        self.per_action = w0.shape[0] == info.state_dim and n_out > 1
+        self.actor = HALF_KEY in state
+        self.half = float(state[HALF_KEY]) if self.actor else 0.0
+        self.per_action = (w0.shape[0] == info.state_dim and n_out > 1) or self.actor
+        if self.actor:
+            state = _actor_as_per_action(state, info)
+        if self.actor and (w0.shape[0] != info.state_dim or n_out != 1):
+            raise ControllerError(
+                f"run {info.run_id}: an actor's checkpoint needs {info.state_dim} inputs and 1 "
+                f"output, it has {w0.shape[0]} and {n_out}"
+            )
+        if self.actor and not info.action_values:
+            raise ControllerError(
+                f"run {info.run_id}: an actor's checkpoint, but env {info.env!r} has no "
+                "continuous action"
+            )
         if not self.per_action and n_out != 1:
             raise ControllerError(
                 f"run {info.run_id}: the checkpoint's last layer has {n_out} outputs and its "
@@ -286,7 +321,7 @@ class Controller(torch.nn.Module):
                 f"env {info.env!r} has state_dim {info.state_dim} (+1 for the action with "
                 f"network.head=action_input)"
             )
-        if self.per_action and layers[-1][0].shape[1] != info.n_actions:
+        if self.per_action and not self.actor and layers[-1][0].shape[1] != info.n_actions:
             raise ControllerError(
                 f"run {info.run_id}: the checkpoint's last layer has {layers[-1][0].shape[1]} "
                 f"outputs, but env {info.env!r} has {info.n_actions} actions"
@@ -350,13 +385,36 @@ class Controller(torch.nn.Module):
         )  # fmt: skip
 
     @torch.jit.export
+    def actor_index(self, s: torch.Tensor) -> torch.Tensor:
+        """An actor's real candidate index ``u = half (1 + tanh f(s))``: internal states (B, d)
+        -> (B,) float32."""
+        return self.half * (1.0 + torch.tanh(self.q_values(s)[:, 0]))
+
+    @torch.jit.export
+    def box_at(self, u: torch.Tensor) -> torch.Tensor:
+        """The box action at real candidate indices ``u`` (B,): the neighbouring candidates
+        interpolated (:func:`qmax.envs.grid.at_index`), (B, 1) float32."""
+        top = self.action_values.size(0) - 1
+        a = torch.clamp(u, 0.0, float(top))
+        k = torch.clamp(torch.floor(a), max=float(top - 1)).to(torch.int64)
+        low, high = self.action_values[k], self.action_values[k + 1]
+        return (low + (a - k.to(torch.float32)) * (high - low)).unsqueeze(1)
+
+    @torch.jit.export
     def action_index(self, obs: torch.Tensor) -> torch.Tensor:
-        """The greedy action's index on observations: (B, obs_dim) -> (B,) int64."""
-        return torch.argmax(self.q_values(self.states(obs)), dim=1)
+        """The greedy action's index on observations: (B, obs_dim) -> (B,) int64 (an actor's:
+        the candidate nearest to its real index)."""
+        s = self.states(obs)
+        if self.actor:
+            return torch.round(self.actor_index(s)).to(torch.int64)
+        return torch.argmax(self.q_values(s), dim=1)
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         """Greedy actions on observations: (B, obs_dim) -> (B,) int64 (the index); a continuous
-        action's env: the box action ``action_values[index]``, (B, 1) float32."""
+        action's env: the box action ``action_values[index]``, (B, 1) float32; an actor's: the
+        box action at its real index."""
+        if self.actor:
+            return self.box_at(self.actor_index(self.states(obs)))
         a = self.action_index(obs)
         if self.continuous:
             return self.action_values[a].unsqueeze(1)
@@ -385,6 +443,9 @@ class OnnxGraph(torch.nn.Module):
         elif c.observation == "pendulum":
             o = torch.stack([torch.atan2(o[:, 1], o[:, 0]), o[:, 2]], dim=1)
         q = c.q_values(o)
+        if c.actor:  # the box action, and the real candidate index (B, 1) as its second output
+            u = c.half * (1.0 + torch.tanh(q[:, 0]))
+            return c.box_at(u), u.unsqueeze(1)
         a = torch.argmax(q, dim=1)
         if c.continuous:
             return c.action_values[a].unsqueeze(1), q

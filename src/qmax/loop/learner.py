@@ -1,6 +1,6 @@
 """The Q-networks of one run and their fits: ``Q_i`` (and ``Q^B`` with ``fqi.double``), the target
-networks ``Q^-`` (``fqi.target_every > 1``), the distilled classifier ``C_i`` (``policy.distill``),
-and the last fitted networks whose mean is the policy (``network.average``: Q's, or the
+networks ``Q^-`` (``fqi.target_every > 1``), the distilled classifier ``C_i`` (``policy.distill``;
+with ``policy.actor`` an actor, :mod:`qmax.method.actor`), and the last fitted networks whose mean is the policy (``network.average``: Q's, or the
 classifier's when it is the policy). The loop holds one :class:`Learner`; this is its state."""
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ from qmax.loop.modes import Bootstrap
 from qmax.loop.rows import FitRows
 from qmax.loop.settings import Settings
 from qmax.loop.state import LoopState
-from qmax.method import distill, targets
+from qmax.method import actor, distill, targets
 from qmax.method.fit import FitResult, fit
 from qmax.method.networks import QNetwork, average
 
@@ -34,7 +34,10 @@ class Learner:
         self.net = self.new_network()
         self.net_b = self.new_network() if self.double else None  # Q^B: its own initialisation
         self.distilled = s.policy.distill
-        self.classifier = self.new_network() if self.distilled else None  # C: its own init
+        self.actor = bool(s.policy.actor)  # the distilled policy is an actor (continuous action)
+        self.classifier = (  # C (or the actor): its own init
+            (self.new_actor() if self.actor else self.new_network()) if self.distilled else None
+        )
         # Q^-: Q_i itself unless delayed; a delayed copy is overwritten at iteration 0, so its
         # initialisation draws nothing from the run's generator
         self.boot_a = self.spare() if self.delayed else None
@@ -46,6 +49,14 @@ class Learner:
         q = QNetwork(generator=self.generator, **self.shape)
         q.normalizer = self.fr.normalizer
         return q
+
+    def new_actor(self) -> actor.Actor:
+        """An actor of Q's hidden layers and activation on Q's standardised states."""
+        sh = self.shape
+        return actor.Actor(
+            sh["hidden"], sh["activation"], self.generator, state_dim=sh["state_dim"],
+            n_actions=sh["n_actions"], normalizer=self.fr.normalizer,
+        )  # fmt: skip
 
     def spare(self) -> QNetwork:
         """A network whose parameters are copied in (its initialisation draws nothing)."""
@@ -84,16 +95,23 @@ class Learner:
         return result, time.perf_counter() - t0
 
     def fit_policy(self, y: torch.Tensor) -> tuple[distill.DistillResult, float]:
-        """``policy.distill``: fit the classifier to the best actions of the all-action targets
-        ``y`` (A N,) on the fit's split; the result and its wall seconds."""
+        """``policy.distill``: fit the classifier (or the actor) to the best actions of the
+        all-action targets ``y`` (A N,) on the fit's split; the result and its wall seconds."""
         if not self.s.fit.warm_start:
-            self.classifier = self.new_network()
+            self.classifier = self.new_actor() if self.actor else self.new_network()
         t0 = time.perf_counter()
         fr, n_a = self.fr, self.shape["n_actions"]
         labels = distill.best_actions(y, n_a)  # (N,)
         x_train = fr.x_train.view(n_a, -1, fr.x_train.shape[1])  # (A, train states, d + 1)
         x_val = fr.x_val.view(n_a, -1, fr.x_val.shape[1])
         train_states, val_states = self.split_states()
+        if self.actor:  # the states as Q sees them (normalised where Q is): the first action's
+            d = self.shape["state_dim"]
+            result = actor.fit_actor(
+                self.classifier, x_train[0, :, :d], labels[train_states], x_val[0, :, :d],
+                labels[val_states], **self._classifier_fit(self.generator),
+            )  # fmt: skip
+            return result, time.perf_counter() - t0
         result = distill.fit_classifier(
             self.classifier, x_train, labels[train_states], x_val, labels[val_states],
             **self._classifier_fit(self.generator),

@@ -233,7 +233,7 @@ def run_loop(
             evaluation=evaluation, eval_seconds=t_eval, survival=survival,
             survival_seconds=t_survival,
             all_actions=diagnostics.AllActionTargets(y, logged, y_prev, n_a) if s.all_actions else None,
-            acting=pnet.greedy(data.s_t) if s.policy.distill else None,
+            acting=(pnet.nearest if s.policy.actor else pnet.greedy)(data.s_t) if s.policy.distill else None,
             distilled=distilled, distill_seconds=distill_seconds,
             select_value=select_value, select_seconds=t_select,
         )  # fmt: skip

@@ -70,10 +70,12 @@ class MaxRuleSettings:
 
 @dataclass(frozen=True)
 class PolicySettings:
-    """The acting policy: greedy on Q, or a distilled classifier (``policy.distill``)."""
+    """The acting policy: greedy on Q, or a distilled classifier (``policy.distill``), or with
+    ``policy.actor`` a deterministic actor (a continuous action's grid view)."""
 
     distill: bool
-    patience: int  # the classifier's early stopping
+    patience: int  # the classifier's (the actor's) early stopping
+    actor: bool = False
 
 
 @dataclass(frozen=True)
@@ -139,7 +141,7 @@ class Settings:
                 select_gamma=cfg.rollout.gamma if e.select_gamma is None else e.select_gamma,
             ),
             max_rule=MaxRuleSettings(str(cfg.targets.max), cfg.targets.window, cfg.targets.decay),
-            policy=PolicySettings(cfg.policy.distill, cfg.policy.patience),
+            policy=PolicySettings(cfg.policy.distill, cfg.policy.patience, bool(cfg.policy.actor)),
         )
 
 

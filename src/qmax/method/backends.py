@@ -1,7 +1,8 @@
 """The one place that chooses the compiled (numba) or the torch path for a policy's rollouts,
 episodes, evaluation and model survival.
 
-The rule: ``backend="numba"``, a Q-network with one hidden layer, and a rollout model that
+The rule: ``backend="numba"``, a Q-network's greedy policy (not an actor's,
+:mod:`qmax.method.actor`: its policy runs on torch) with one hidden layer, and a rollout model that
 declares compiled kernels: ``model.kernels`` for its rollouts (an environment's equations do; a
 learned ensemble does in every use, a random member per step as torch's loop and draws around a
 compiled step, :attr:`qmax.models.learned.LearnedModel.kernels`), which then run through the model's own
@@ -41,14 +42,21 @@ def _check(backend: str) -> None:
 def compiled_rollouts(net: QNetwork, model: RolloutModel, backend: str) -> bool:
     """Whether ``greedy(net)``'s rollouts and episodes on ``model`` run in the compiled kernels."""
     _check(backend)
-    return backend == "numba" and len(net.hidden) == 1 and model.kernels
+    return (
+        backend == "numba" and isinstance(net, QNetwork) and len(net.hidden) == 1 and model.kernels
+    )
 
 
 def compiled_episodes(net: QNetwork, model: RolloutModel, backend: str) -> bool:
     """Whether ``greedy(net)``'s episodes on ``model`` (the evaluator, ``model_survival``) run in
     the compiled kernels: the same rule with ``model.episode_kernels``."""
     _check(backend)
-    return backend == "numba" and len(net.hidden) == 1 and model.episode_kernels
+    return (
+        backend == "numba"
+        and isinstance(net, QNetwork)
+        and len(net.hidden) == 1
+        and model.episode_kernels
+    )
 
 
 def compiled_fit(net: QNetwork, backend: str, cql_alpha: float) -> bool:

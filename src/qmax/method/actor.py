@@ -1,0 +1,190 @@
+"""The distilled policy as a deterministic actor (``policy.actor``), for a continuous action.
+
+On a grid view of ``G`` candidate actions (:mod:`qmax.envs.grid`) the targets for every
+candidate give each dataset state its best candidate, ``a*(s_t) = argmax_a y(s_t, a)`` (ties to
+the lowest), as for the distilled classifier (:mod:`qmax.method.distill`). The actor is a real
+valued candidate index
+
+    u(s) = (G - 1) / 2 (1 + tanh f(x(s)))          in (0, G - 1)
+
+with ``f`` an MLP of Q's hidden layers and activation and one output, and ``x(s)`` the states
+as Q sees them (standardised by the run's normaliser where ``network.normalize``). It is
+fitted by the mean squared error in index units,
+
+    L = mean_t (u(s_t) - a*(s_t))^2,
+
+by mini-batch Adam over the fit's training states (``fit.batch_size`` a step; gradients by
+autograd) with early stopping on the validation states' ``L``, restoring the best parameters.
+Its action is the box action at the real index, which the grid view interpolates between the
+neighbouring candidates (:func:`qmax.envs.grid.at_index`): a whole index is that candidate
+exactly, so the actor can act between the candidates (an offset the grid's spacing hides) and
+the rollouts take one actor pass per step instead of one Q pass per candidate. Its episodes
+and rollouts run on torch (the compiled kernels take a Q-network's greedy policy:
+:mod:`qmax.method.backends`).
+"""
+
+from __future__ import annotations
+
+import torch
+
+from qmax.method import activations
+from qmax.method.distill import DistillResult
+from qmax.method.networks import (
+    DTYPE,
+    Normalizer,
+    layer_keys,
+    layer_views,
+    linear_init,
+    state_layers,
+)  # fmt: skip
+from qmax.method.optim import Adam, early_stopping
+
+HALF_KEY = "actor.half"  # (G - 1) / 2 in a state_dict: marks an actor's checkpoint
+SHIFT_KEY, SCALE_KEY = "actor.shift", "actor.scale"  # its input standardisation (d,)
+
+
+class Actor:
+    """``u(s) = half (1 + tanh f(x(s)))``, ``half = (G - 1) / 2`` (module docstring), on one
+    flat float32 parameter vector laid out as the Q-network's (:func:`layer_views`), initialised
+    as ``nn.Linear`` from ``generator``."""
+
+    def __init__(
+        self,
+        hidden,
+        activation: str,
+        generator: torch.Generator,
+        *,
+        state_dim: int,
+        n_actions: int,
+        normalizer: Normalizer | None = None,
+    ):
+        if n_actions < 2:
+            raise ValueError(f"an actor needs at least 2 candidate actions, got {n_actions}")
+        if activation not in activations.Q_NETWORK:
+            raise ValueError(f"unknown activation {activation!r}")
+        self.hidden = tuple(int(h) for h in hidden)
+        self.activation = str(activation)
+        self.state_dim, self.n_actions = int(state_dim), int(n_actions)
+        self.half = (self.n_actions - 1) / 2.0
+        self.sizes = (self.state_dim, *self.hidden, 1)
+        n = sum(i * o + o for i, o in zip(self.sizes[:-1], self.sizes[1:], strict=True))
+        self.flat = torch.empty(n, dtype=DTYPE)
+        self.weights, self.biases = layer_views(self.sizes, self.flat)
+        for w, b in zip(self.weights, self.biases, strict=True):
+            w.copy_(linear_init(w.shape, w.shape[0], generator))
+            b.copy_(linear_init(b.shape, w.shape[0], generator))
+        d = self.state_dim
+        self.shift = torch.zeros(d, dtype=DTYPE) if normalizer is None else normalizer.shift[:d]
+        self.scale = torch.ones(d, dtype=DTYPE) if normalizer is None else normalizer.scale[:d]
+
+    def inputs(self, s: torch.Tensor) -> torch.Tensor:
+        """``x(s) = (s - shift) scale``: (N, d) -> (N, d) float32."""
+        return (s.to(DTYPE) - self.shift) * self.scale
+
+    def index_of(self, x: torch.Tensor, flat: torch.Tensor | None = None) -> torch.Tensor:
+        """``u`` on standardised inputs ``x`` (N, d) float32 -> (N,) float32, with the
+        parameters ``flat`` (default: the actor's; autograd flows through them)."""
+        weights, biases = (
+            (self.weights, self.biases) if flat is None else layer_views(self.sizes, flat)
+        )
+        h = x
+        last = len(weights) - 1
+        for layer, (w, b) in enumerate(zip(weights, biases, strict=True)):
+            h = torch.addmm(b, h, w)
+            if layer < last:
+                h = activations.apply(h, self.activation)
+        return self.half * (1.0 + torch.tanh(h.squeeze(-1)))
+
+    def greedy(self, s: torch.Tensor) -> torch.Tensor:
+        """The policy's action: the real candidate index ``u(s)``, (N, d) -> (N,) float64 (the
+        grid view's step takes it as the interpolated box action)."""
+        with torch.no_grad():
+            return self.index_of(self.inputs(s)).to(torch.float64)
+
+    def nearest(self, s: torch.Tensor) -> torch.Tensor:
+        """The candidate nearest to ``u(s)`` (halves to even): (N, d) -> (N,) int64."""
+        return torch.round(self.greedy(s)).to(torch.int64)
+
+    def state_dict(self) -> dict[str, torch.Tensor]:
+        """The layers as an ``nn.Sequential``'s (:func:`layer_keys`), and :data:`HALF_KEY`,
+        :data:`SHIFT_KEY`, :data:`SCALE_KEY`: the whole function."""
+        out = {}
+        for layer, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
+            w_key, b_key = layer_keys(layer)
+            out[w_key], out[b_key] = w.T.clone(), b.clone()
+        out[HALF_KEY] = torch.tensor(self.half)
+        out[SHIFT_KEY], out[SCALE_KEY] = self.shift.clone(), self.scale.clone()
+        return out
+
+
+def from_state(state, activation: str) -> Actor:
+    """The actor of a checkpoint (:meth:`Actor.state_dict`; ``activation``: the run's
+    ``network.activation``)."""
+    layers = state_layers(state)
+    hidden = [w.shape[1] for w, _ in layers[:-1]]
+    n_actions = round(2 * float(state[HALF_KEY])) + 1
+    actor = Actor(hidden, activation, torch.Generator(), state_dim=layers[0][0].shape[0],
+                  n_actions=n_actions)  # fmt: skip
+    for w, b, (w_s, b_s) in zip(actor.weights, actor.biases, layers, strict=True):
+        w.copy_(w_s)
+        b.copy_(b_s)
+    actor.shift = state[SHIFT_KEY].to(DTYPE).clone()
+    actor.scale = state[SCALE_KEY].to(DTYPE).clone()
+    return actor
+
+
+def mse(actor: Actor, flat: torch.Tensor, x: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
+    """``L = mean_t (u(x_t) - labels_t)^2``; x (B, d) standardised, labels (B,) float32."""
+    return ((actor.index_of(x, flat) - labels) ** 2).mean()
+
+
+def fit_actor(
+    actor: Actor,
+    x_train: torch.Tensor,
+    labels_train: torch.Tensor,
+    x_val: torch.Tensor,
+    labels_val: torch.Tensor,
+    *,
+    lr: float,
+    betas: tuple[float, float],
+    eps: float,
+    batch_size: int,
+    patience: int,
+    max_epochs: int,
+    generator: torch.Generator,
+) -> DistillResult:
+    """Fit ``actor`` in place by Adam on :func:`mse` with early stopping on the validation loss,
+    restoring the best parameters. x_*: (B, d) standardised float32 states; labels_*: (B,) the
+    best candidates' indices. Mini-batch order from ``generator``; losses in index units^2."""
+    flat = actor.flat
+    adam = Adam([flat], lr=lr, betas=betas, eps=eps)
+    n = x_train.shape[0]
+    y_train, y_val = labels_train.to(DTYPE), labels_val.to(DTYPE)
+
+    def loss(x: torch.Tensor, labels: torch.Tensor) -> float:
+        with torch.no_grad():
+            return float(mse(actor, flat, x, labels))
+
+    def epoch() -> None:
+        perm = torch.randperm(n, generator=generator)
+        xs, ls = x_train[perm], y_train[perm]
+        for j in range(0, n, batch_size):
+            p = flat.detach().requires_grad_(True)
+            (grad,) = torch.autograd.grad(
+                mse(actor, p, xs[j : j + batch_size], ls[j : j + batch_size]), p
+            )
+            adam.step([grad])
+
+    stopped = early_stopping(
+        [flat.unsqueeze(0)],
+        epoch,
+        lambda: [loss(x_val, y_val)],
+        patience=patience,
+        max_epochs=max_epochs,
+    )
+    return DistillResult(
+        train_loss=loss(x_train, y_train),
+        val_loss=loss(x_val, y_val),
+        epochs=stopped.epochs,
+        best_epoch=int(stopped.best_epoch[0]),
+    )
