@@ -145,6 +145,7 @@ def test_a_real_actor_run_and_its_controller_in_gymnasium(tmp_path):
     m = run.data.metrics
     assert run.info.status == "FINISHED" and 0.0 <= m["success_rate"] <= 1.0
     assert m["distill_val_loss"] >= 0 and 0.0 <= m["policy_target_agreement"] <= 1.0
+    assert m["actor_val_mse"] >= 0 and m["actor_epochs"] >= 1
     client = analysis.open_store(uri)
     state = export.load_checkpoint(client, run_id, 2)
     assert HALF_KEY in state
@@ -192,3 +193,33 @@ def _near_half(actor: Actor, s: torch.Tensor) -> bool:
     angle through float32 cos and sin, so its nearest candidate may round the other way)."""
     u = float(actor.greedy(s)[0])
     return abs(u - math.floor(u) - 0.5) < 1e-3
+
+
+def test_same_config_same_numbers_and_resume_is_exact(tmp_path):
+    """An actor's run, twice and resumed from its state after iteration 1: the same numbers and
+    checkpoints, to the bit (its parameters and fit travel in the resume state)."""
+    from conftest import untimed
+    from qmax import data, loop
+
+    d = data.load_or_collect(PENDULUM, tmp_path, 600, 0)
+    small = (
+        "env=pendulum", "mode=max", "targets.actions=all", "policy.distill=true",
+        "policy.actor=true", "fit.patience=3", "fit.max_epochs=20", "rollout.horizon=20",
+        "eval.episodes=10", "eval.steps=60", "eval.probe_points=11", "iterations=4",
+        "policy.patience=3",
+    )  # fmt: skip
+
+    def run(on_iteration=None, resume=None):
+        s = loop.Settings.of(typed_config(*small))
+        model = EquationsModel(PENDULUM)
+        return loop.run_loop(d, s, env=PENDULUM, model=model, on_iteration=on_iteration,
+                             resume=resume)  # fmt: skip
+
+    full = run()
+    states = []
+    again = run(on_iteration=lambda r, s: states.append(s))
+    resumed = run(resume=states[1])
+    for a, b in [*zip(full, again, strict=True), *zip(full[2:], resumed, strict=True)]:
+        assert a.iteration == b.iteration and untimed(a.metrics) == untimed(b.metrics)
+        assert all(torch.equal(a.q_state[k], b.q_state[k]) for k in a.q_state)
+    assert HALF_KEY in full[-1].q_state and "actor_val_mse" in full[-1].metrics

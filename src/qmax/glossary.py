@@ -102,13 +102,19 @@ METRICS: dict[str, tuple[str, str]] = {
     "distill_train_loss": (
         "with `policy.distill=true`",
         "the classifier `C_i`'s cross-entropy `mean_t (logsumexp_a C_i(s_t, a) - "
-        "C_i(s_t, argmax_a y_{i-1}(s_t, a)))` on the fit's training states (nats); with "
-        "`policy.actor=true` the actor's squared error `mean_t (u_i(s_t) - argmax_a "
-        "y_{i-1}(s_t, a))^2` in candidate indices squared",
+        "C_i(s_t, argmax_a y_{i-1}(s_t, a)))` on the fit's training states (nats)",
     ),
     "distill_val_loss": ("the same", "the same on the validation states"),
     "distill_epochs": ("the same", "epochs the classifier's fit ran"),
     "distill_best_epoch": ("the same", "the epoch whose parameters it kept (0: the starting ones)"),
+    "actor_train_mse": (
+        "with `policy.actor=true`",
+        "the actor `u_i`'s squared error `mean_t (u_i(s_t) - argmax_a C_i(s_t, a))^2` against the "
+        "classifier's choices on the fit's training states (candidate indices squared)",
+    ),
+    "actor_val_mse": ("the same", "the same on the validation states"),
+    "actor_epochs": ("the same", "epochs the actor's fit ran"),
+    "actor_best_epoch": ("the same", "the epoch whose parameters it kept (0: the starting ones)"),
     "policy_value_select": (
         "with `eval.select_horizon` set",
         "`mean_s V_MB^{pi_i}(s)` at horizon `eval.select_horizon` and discount "

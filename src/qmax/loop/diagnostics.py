@@ -45,6 +45,7 @@ def iteration_metrics(
     acting: torch.Tensor | None = None,
     distilled: DistillResult | None = None,
     distill_seconds: float = 0.0,
+    actor_fit: DistillResult | None = None,
     select_value: float | None = None,
     select_seconds: float = 0.0,
 ) -> tuple[dict[str, float], torch.Tensor]:
@@ -52,7 +53,7 @@ def iteration_metrics(
 
     ``q``: ``Q_i(s_t, .)`` on the dataset's states (N, A); ``acting``: the acting policy's
     actions there when it is not ``greedy(q)`` (a distilled classifier's, whose fit is
-    ``distilled``); ``greedy_prev``: ``pi_{i-1}``'s actions there (None at iteration 0);
+    ``distilled``; an actor's nearest candidates, its fit ``actor_fit``); ``greedy_prev``: ``pi_{i-1}``'s actions there (None at iteration 0);
     ``evaluation``: the simulator's (None without one); ``survival``: ``model_survival`` where it
     is logged; ``select_value``: ``policy_value_select`` where it is logged."""
     greedy = greedy_actions(q)
@@ -91,6 +92,11 @@ def iteration_metrics(
         metrics["distill_epochs"] = float(distilled.epochs)
         metrics["distill_best_epoch"] = float(distilled.best_epoch)
         metrics["time_distill_s"] = distill_seconds
+    if actor_fit is not None:  # policy.actor: its squared error in candidate indices squared
+        metrics["actor_train_mse"] = actor_fit.train_loss
+        metrics["actor_val_mse"] = actor_fit.val_loss
+        metrics["actor_epochs"] = float(actor_fit.epochs)
+        metrics["actor_best_epoch"] = float(actor_fit.best_epoch)
     if select_value is not None:
         metrics["policy_value_select"] = select_value
         metrics["time_select_s"] = select_seconds

@@ -34,10 +34,10 @@ class Learner:
         self.net = self.new_network()
         self.net_b = self.new_network() if self.double else None  # Q^B: its own initialisation
         self.distilled = s.policy.distill
-        self.actor = bool(s.policy.actor)  # the distilled policy is an actor (continuous action)
-        self.classifier = (  # C (or the actor): its own init
-            (self.new_actor() if self.actor else self.new_network()) if self.distilled else None
-        )
+        self.classifier = self.new_network() if self.distilled else None  # C: its own init
+        # policy.actor: an actor regressed onto C's choices acts (its init after C's)
+        self.actor = self.new_actor() if s.policy.actor else None
+        self.actor_fit: distill.DistillResult | None = None  # the actor's last fit
         # Q^-: Q_i itself unless delayed; a delayed copy is overwritten at iteration 0, so its
         # initialisation draws nothing from the run's generator
         self.boot_a = self.spare() if self.delayed else None
@@ -95,27 +95,31 @@ class Learner:
         return result, time.perf_counter() - t0
 
     def fit_policy(self, y: torch.Tensor) -> tuple[distill.DistillResult, float]:
-        """``policy.distill``: fit the classifier (or the actor) to the best actions of the
-        all-action targets ``y`` (A N,) on the fit's split; the result and its wall seconds."""
+        """``policy.distill``: fit the classifier to the best actions of the all-action targets
+        ``y`` (A N,) on the fit's split, and with ``policy.actor`` the actor to the classifier's
+        choices there (:attr:`actor_fit`); the classifier's result and the wall seconds."""
         if not self.s.fit.warm_start:
-            self.classifier = self.new_actor() if self.actor else self.new_network()
+            self.classifier = self.new_network()
+            self.actor = self.new_actor() if self.actor is not None else None
         t0 = time.perf_counter()
         fr, n_a = self.fr, self.shape["n_actions"]
         labels = distill.best_actions(y, n_a)  # (N,)
         x_train = fr.x_train.view(n_a, -1, fr.x_train.shape[1])  # (A, train states, d + 1)
         x_val = fr.x_val.view(n_a, -1, fr.x_val.shape[1])
         train_states, val_states = self.split_states()
-        if self.actor:  # the states as Q sees them (normalised where Q is): the first action's
-            d = self.shape["state_dim"]
-            result = actor.fit_actor(
-                self.classifier, x_train[0, :, :d], labels[train_states], x_val[0, :, :d],
-                labels[val_states], **self._classifier_fit(self.generator),
-            )  # fmt: skip
-            return result, time.perf_counter() - t0
         result = distill.fit_classifier(
             self.classifier, x_train, labels[train_states], x_val, labels[val_states],
             **self._classifier_fit(self.generator),
         )  # fmt: skip
+        if self.actor is not None:  # on the states as Q sees them (normalised where Q is)
+            flat, d = self.classifier.flat, self.shape["state_dim"]
+            with torch.no_grad():
+                chosen_train = distill.logits(self.classifier, flat, x_train).argmax(1)
+                chosen_val = distill.logits(self.classifier, flat, x_val).argmax(1)
+            self.actor_fit = actor.fit_actor(
+                self.actor, x_train[0, :, :d], chosen_train, x_val[0, :, :d], chosen_val,
+                **self._classifier_fit(self.generator),
+            )  # fmt: skip
         self._remember(self.classifier)
         return result, time.perf_counter() - t0
 
@@ -152,8 +156,10 @@ class Learner:
 
     # -- the policy and the bootstrap -----------------------------------------------------------
     def policy(self) -> QNetwork:
-        """pi_i's network: Q_i (or the classifier C_i with ``policy.distill``), or the mean of
-        the last n of them (``network.average = n``)."""
+        """pi_i's network: Q_i (or the classifier C_i with ``policy.distill``; with
+        ``policy.actor`` the actor), or the mean of the last n of them (``network.average = n``)."""
+        if self.actor is not None:
+            return self.actor
         if self.s.network.average == 1:
             return self.classifier if self.distilled else self.net
         members = []
@@ -188,6 +194,9 @@ class Learner:
                 self.boot_b.flat.copy_(state.boot_b_flat)
         if self.classifier is not None:
             self.classifier.flat.copy_(state.policy_flat)
+        if self.actor is not None:
+            self.actor.flat.copy_(state.actor_flat)
+            self.actor_fit = distill.DistillResult(**state.actor_fit)
         self.history = list(state.history or [])
 
     def saved(self) -> dict:
@@ -199,4 +208,6 @@ class Learner:
             "boot_b_flat": self.boot_b.flat.clone() if self.delayed and self.double else None,
             "history": list(self.history) if self.s.network.average > 1 else None,
             "policy_flat": None if self.classifier is None else self.classifier.flat.clone(),
+            "actor_flat": None if self.actor is None else self.actor.flat.clone(),
+            "actor_fit": None if self.actor_fit is None else dataclasses.asdict(self.actor_fit),
         }

@@ -234,7 +234,7 @@ def run_loop(
             survival_seconds=t_survival,
             all_actions=diagnostics.AllActionTargets(y, logged, y_prev, n_a) if s.all_actions else None,
             acting=(pnet.nearest if s.policy.actor else pnet.greedy)(data.s_t) if s.policy.distill else None,
-            distilled=distilled, distill_seconds=distill_seconds,
+            distilled=distilled, distill_seconds=distill_seconds, actor_fit=learner.actor_fit,
             select_value=select_value, select_seconds=t_select,
         )  # fmt: skip
         # the model's own checks of pi_i (a learned model against the true equations)

@@ -35,6 +35,8 @@ class LoopState:
     )
     distill_seconds: float = 0.0  # ... and its wall seconds
     best_value: float | None = None  # the highest policy_value so far (targets.max=best_policy)
+    actor_flat: torch.Tensor | None = None  # policy.actor: the actor u_{next_iteration}
+    actor_fit: dict | None = None  # ... and its fit (DistillResult's fields)
 
     def to_dict(self) -> dict:
         """The state as plain tensors and numbers."""

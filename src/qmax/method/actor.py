@@ -1,20 +1,27 @@
-"""The distilled policy as a deterministic actor (``policy.actor``), for a continuous action.
+"""The acting policy as a deterministic actor (``policy.actor``), for a continuous action.
 
-On a grid view of ``G`` candidate actions (:mod:`qmax.envs.grid`) the targets for every
-candidate give each dataset state its best candidate, ``a*(s_t) = argmax_a y(s_t, a)`` (ties to
-the lowest), as for the distilled classifier (:mod:`qmax.method.distill`). The actor is a real
-valued candidate index
+On a grid view of ``G`` candidate actions (:mod:`qmax.envs.grid`) the distilled classifier
+``C_i`` (:mod:`qmax.method.distill`) is fitted to the targets' best candidate of every dataset
+state, ``argmax_a y(s_t, a)``. The actor is a real valued candidate index
 
     u(s) = (G - 1) / 2 (1 + tanh f(x(s)))          in (0, G - 1)
 
 with ``f`` an MLP of Q's hidden layers and activation and one output, and ``x(s)`` the states
 as Q sees them (standardised by the run's normaliser where ``network.normalize``). It is
-fitted by the mean squared error in index units,
+regressed onto the classifier's choices, ``c_t = argmax_a C_i(s_t, a)``, by the squared error
+in index units,
 
-    L = mean_t (u(s_t) - a*(s_t))^2,
+    L = mean_t (u(s_t) - c_t)^2,
 
 by mini-batch Adam over the fit's training states (``fit.batch_size`` a step; gradients by
 autograd) with early stopping on the validation states' ``L``, restoring the best parameters.
+Not onto the targets' best candidates themselves: where neighbouring states' best candidates
+scatter (a random policy's data, a bang-bang optimum), their squared error is minimised by their
+mean, a torque no state asked for; the classifier takes the most frequent one, and the actor
+then fits a function of the state (measured on the pendulum's random data, seed 4: regressed
+onto the targets, the actor stalled at iteration 5 with ``policy_value`` -636 against -528 at
+iteration 0 and never swung up).
+
 Its action is the box action at the real index, which the grid view interpolates between the
 neighbouring candidates (:func:`qmax.envs.grid.at_index`): a whole index is that candidate
 exactly, so the actor can act between the candidates (an offset the grid's spacing hides) and
@@ -155,7 +162,7 @@ def fit_actor(
 ) -> DistillResult:
     """Fit ``actor`` in place by Adam on :func:`mse` with early stopping on the validation loss,
     restoring the best parameters. x_*: (B, d) standardised float32 states; labels_*: (B,) the
-    best candidates' indices. Mini-batch order from ``generator``; losses in index units^2."""
+    candidates' indices it is regressed onto (the classifier's choices). Mini-batch order from ``generator``; losses in index units^2."""
     flat = actor.flat
     adam = Adam([flat], lr=lr, betas=betas, eps=eps)
     n = x_train.shape[0]
