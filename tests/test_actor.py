@@ -79,20 +79,31 @@ def test_the_actor_regresses_onto_its_labels_deterministically():
     assert float(state[HALF_KEY]) == 10.0 and len(state_layers(state)) == 2
 
 
-def test_an_actor_runs_on_the_torch_path():
-    actor = Actor((8,), "tanh", torch.Generator().manual_seed(0), state_dim=2, n_actions=21)
-    model = EquationsModel(PENDULUM)
-    assert not backends.compiled_rollouts(actor, model, "numba")
+@pytest.mark.parametrize("name", ["pendulum", "mountaincar_continuous"])
+def test_an_actors_rollouts_compiled_and_on_torch(name):
+    """The torch path is the definition (checked by hand); the compiled kernel gives the same
+    values to float32 rounding of the actor's sums."""
+    env = GRIDDED[name]
+    actor = Actor((16,), "tanh", torch.Generator().manual_seed(0), state_dim=2, n_actions=21)
+    model = EquationsModel(env)
+    assert not backends.compiled_rollouts(actor, model, "numba")  # not the Q-network kernels
     assert not backends.compiled_episodes(actor, model, "numba")
-    s0 = PENDULUM.reset_states(50, torch.Generator().manual_seed(0))
-    v = backends.rollout_values(model, actor, s0, 20, 0.99, "numba")
-    # the torch rollout by hand: the grid view's equations at the actor's interpolated torque
-    value, s, discount = torch.zeros(50, dtype=torch.float64), s0, 1.0
-    for _ in range(20):
-        s_next = PENDULUM.step(s, actor.greedy(s))
-        value += discount * PENDULUM.reward(s, actor.greedy(s), s_next)
+    assert backends.compiled_actor_rollouts(actor, model, "numba")
+    assert not backends.compiled_actor_rollouts(actor, model, "torch")
+    s0 = env.reset_states(300, torch.Generator().manual_seed(0))
+    v = backends.rollout_values(model, actor, s0, 40, 0.99, "torch")
+    # by hand: the grid view's equations at the actor's interpolated box action
+    value, s, discount = torch.zeros(300, dtype=torch.float64), s0, 1.0
+    alive = torch.ones(300, dtype=torch.bool)
+    for _ in range(40):
+        s_next = env.step(s, actor.greedy(s))
+        value += torch.where(alive, discount * env.reward(s, actor.greedy(s), s_next), 0.0)
+        alive &= ~env.terminal(s_next)
         s, discount = s_next, discount * 0.99
     assert torch.allclose(v, value, rtol=0, atol=1e-9)
+    compiled = backends.rollout_values(model, actor, s0, 40, 0.99, "numba")
+    scale = float(v.abs().max())
+    assert float((compiled - v).abs().max()) <= 1e-5 * scale + 1e-9, (compiled - v).abs().max()
 
 
 @pytest.mark.parametrize(

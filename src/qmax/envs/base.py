@@ -103,6 +103,11 @@ class Env:
     # the grid view of a continuous env (qmax.envs.grid): discrete action a is the box action
     # action_values[a] (a float32 value), which is what Gymnasium is sent for it; None otherwise
     action_values: tuple[float, ...] | None = None
+    # a grid view's compiled twins at a box action u (float64), for an actor's rollouts
+    # (qmax.compiled.actor): jit_box_step(*s, u) -> next state, jit_box_reward(*s, u, *s_next)
+    # (None: none, its actor's rollouts run on torch)
+    jit_box_step: Any = None
+    jit_box_reward: Any = None
     # success="upright": settled(s) (N, d) -> (N,) bool, whether a state is settled (the
     # pendulum: upright and still), and an episode succeeds when its last settle_steps states are
     settled: Callable[[torch.Tensor], torch.Tensor] | None = None

@@ -280,5 +280,11 @@ def grid_reward_nb(position, velocity, a, position_next, velocity_next):
 
 
 ON_GRID = grid.view(
-    ENV, GRID, jit_step=grid_step_nb, jit_reward=grid_reward_nb, jit_terminal=terminal_nb
+    ENV,
+    GRID,
+    jit_step=grid_step_nb,
+    jit_reward=grid_reward_nb,
+    jit_terminal=terminal_nb,
+    jit_box_step=step_nb,
+    jit_box_reward=reward_nb,
 )

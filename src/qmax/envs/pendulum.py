@@ -303,6 +303,13 @@ def grid_step_nb(th, thdot, a):
 
 
 @njit(cache=True, nogil=True, fastmath=False)
+def box_step_nb(th, thdot, u):
+    """:func:`grid_step_nb` at the box torque ``u`` (an actor's interpolated candidate)."""
+    th_next, thdot_next = step_nb(th, thdot, u)
+    return ((th_next + math.pi) % TWO_PI) - math.pi, thdot_next
+
+
+@njit(cache=True, nogil=True, fastmath=False)
 def grid_reward_nb(th, thdot, a, th_next, thdot_next):
     """:func:`reward_nb` at the grid torque ``GRID[a]``."""
     return reward_nb(th, thdot, GRID[a], th_next, thdot_next)
@@ -315,6 +322,8 @@ ON_GRID = grid.view(
     jit_step=grid_step_nb,
     jit_reward=grid_reward_nb,
     jit_terminal=terminal_nb,
+    jit_box_step=box_step_nb,
+    jit_box_reward=reward_nb,
     get_state=wrapped_state_of,
     periodic=(0,),
 )

@@ -9,7 +9,9 @@ compiled step, :attr:`qmax.models.learned.LearnedModel.kernels`), which then run
 ``model.compiled_rollouts``; ``model.episode_kernels`` for the episodes of its point prediction
 and ``model_survival`` (the equations; a learned ensemble's mean), which then run through
 ``model.compiled_episodes``. Everything else goes through the model's
-own torch rollouts (``model.rollout_values``) and the torch evaluator. The torch path is the
+own torch rollouts (``model.rollout_values``) and the torch evaluator. An actor's rollouts on
+the equations run in :mod:`qmax.compiled.actor` (:func:`compiled_actor_rollouts`); its episodes
+on torch. The torch path is the
 definition; the kernels (:mod:`qmax.compiled.kernels`, :mod:`qmax.compiled.learned`) compute the same
 numbers faster. The fit makes the same choice for its epochs (:func:`compiled_fit`).
 
@@ -24,10 +26,12 @@ from __future__ import annotations
 import torch
 
 from qmax.choices import ACTION_INPUT, BACKENDS
+from qmax.compiled import actor as compiled_actor
 from qmax.data import Transitions
 from qmax.envs import Env
 from qmax.method import evaluate as evaluate_mod
 from qmax.method import targets
+from qmax.method.actor import Actor
 from qmax.method.evaluate import EvalResult, episode_lengths, summarise
 from qmax.method.networks import QNetwork
 from qmax.method.rollout import RolloutModel
@@ -59,6 +63,18 @@ def compiled_episodes(net: QNetwork, model: RolloutModel, backend: str) -> bool:
     )
 
 
+def compiled_actor_rollouts(net, model: RolloutModel, backend: str) -> bool:
+    """Whether an actor's rollouts on ``model`` run in :mod:`qmax.compiled.actor`: the
+    ``numba`` backend, the equations (not a learned model) and an actor and env it supports."""
+    _check(backend)
+    return (
+        backend == "numba"
+        and isinstance(net, Actor)
+        and isinstance(model, EquationsModel)
+        and compiled_actor.supported(model.env, net)
+    )
+
+
 def compiled_fit(net: QNetwork, backend: str, cql_alpha: float) -> bool:
     """Whether the fit's epochs run in the compiled kernel (the CQL term: action-input head only)."""
     _check(backend)
@@ -83,6 +99,8 @@ def rollout_values(
     :attr:`qmax.models.learned.LearnedModel.reward_max`)."""
     if compiled_rollouts(net, model, backend):
         return model.compiled_rollouts(net, s_0, horizon, gamma, floor)
+    if compiled_actor_rollouts(net, model, backend):  # exact values: max(floor, v) the same
+        return compiled_actor.rollout_values(model.env, net, s_0, horizon, gamma)
     return model.rollout_values(net.greedy, s_0, horizon, gamma)
 
 
