@@ -186,6 +186,20 @@ def test_a_real_actor_run_and_its_controller_in_gymnasium(tmp_path):
     genv.close()
     assert all(-2.0 <= u <= 2.0 for u in sent)
     assert any(float(u) not in PENDULUM.action_values for u in sent)  # between the candidates
+    # the exported controller as a behaviour policy (dataset=controller): its box actions are
+    # logged as the nearest candidates
+    from qmax.data import behaviour
+    from qmax.envs import grid
+
+    path = export.save(module, tmp_path / "actor.pt", export.metadata_of(ctrl))
+    source = behaviour.load(str(path), PENDULUM)
+    o = np.stack([genv.observation_space.sample() for _ in range(200)]).astype(np.float32)
+    want = grid.nearest(
+        np.asarray(PENDULUM.action_values), module(torch.from_numpy(o)).numpy()[:, 0]
+    )
+    assert np.array_equal(source.act(o), want) and want.dtype == np.int64
+    d = behaviour.load_or_collect(PENDULUM, source, tmp_path / "cache", 400, 0, 0.0, 0.0)
+    assert d.a_t.min() >= 0 and d.a_t.max() <= 20 and len(set(d.a_t.tolist())) > 1
     ort = pytest.importorskip("onnxruntime")
     path = export.save_onnx(ctrl, tmp_path / "actor.onnx", export.metadata_of(ctrl))
     session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])

@@ -8,7 +8,8 @@ The behaviour policy at step ``t``, on Gymnasium's observation ``o_t``::
     a_t = controller(o_t)         otherwise
 
 The controller is a TorchScript file as ``src/export.py`` writes it (``(B, obs_dim)`` float32
-observations -> ``(B,)`` integer actions), or one of the environment's built-in controllers
+observations -> ``(B,)`` integer actions; on a continuous action, ``(B, 1)`` box actions, logged
+as the nearest candidates), or one of the environment's built-in controllers
 (:data:`BUILTIN`, named ``builtin:NAME``). ``random_part`` of the transitions come first from the
 uniformly random policy (epsilon 1), then the environment is reset and the controller takes
 over: the mixed regime.
@@ -141,13 +142,21 @@ def builtin_names(env: Env) -> list[str]:
     return [BUILTIN_PREFIX + n for n in BUILTIN.get(env.name, {})]
 
 
-def _torchscript_act(module) -> Callable[[np.ndarray], np.ndarray]:
+def _torchscript_act(module, env: Env) -> Callable[[np.ndarray], np.ndarray]:
+    """The module's actions on observations; on a continuous action's grid view, a box action
+    per observation ((B, 1) floating, as an exported continuous controller emits) is logged as
+    the nearest candidate (:func:`qmax.envs.grid.nearest`, as the built-in controllers' are)."""
+    grid_values = None if env.action_values is None else np.asarray(env.action_values)
+
     def act(obs: np.ndarray) -> np.ndarray:
         with torch.inference_mode():
             out = module(torch.from_numpy(np.ascontiguousarray(obs, dtype=np.float32)))
         if not isinstance(out, torch.Tensor):
             raise TypeError(f"it returned a {type(out).__name__}, not a tensor of actions")
-        return out.numpy()
+        a = out.numpy()
+        if grid_values is not None and a.ndim == 2 and a.shape[1] == 1 and a.dtype.kind == "f":
+            return grid.nearest(grid_values, a[:, 0])
+        return a
 
     return act
 
@@ -224,7 +233,7 @@ def load(spec: str, env: Env) -> BehaviourController:
                 f"{where}: it was exported from a run on env {meta_env}, this run's env is "
                 f"{env.name}"
             )
-        ctrl = BehaviourController(spec, cache.sha256(path), _torchscript_act(module))
+        ctrl = BehaviourController(spec, cache.sha256(path), _torchscript_act(module, env))
     gym_env = gymnasium.make(env.gym_id)
     obs, _ = gym_env.reset(seed=0)
     gym_env.close()
