@@ -84,13 +84,15 @@ def test_an_actors_rollouts_compiled_and_on_torch(name):
     """The torch path is the definition (checked by hand); the compiled kernel gives the same
     values to float32 rounding of the actor's sums."""
     env = GRIDDED[name]
-    actor = Actor((16,), "tanh", torch.Generator().manual_seed(0), state_dim=2, n_actions=21)
+    s0 = env.reset_states(300, torch.Generator().manual_seed(0))
+    actor = Actor((16,), "tanh", torch.Generator().manual_seed(0), state_dim=2, n_actions=21,
+                  periodic=env.periodic, states=s0)  # fmt: skip
+    assert actor.inputs(s0).shape == (300, 2 + len(env.periodic))  # the pendulum: cos, sin, thdot
     model = EquationsModel(env)
     assert not backends.compiled_rollouts(actor, model, "numba")  # not the Q-network kernels
     assert not backends.compiled_episodes(actor, model, "numba")
     assert backends.compiled_actor_rollouts(actor, model, "numba")
     assert not backends.compiled_actor_rollouts(actor, model, "torch")
-    s0 = env.reset_states(300, torch.Generator().manual_seed(0))
     v = backends.rollout_values(model, actor, s0, 40, 0.99, "torch")
     # by hand: the grid view's equations at the actor's interpolated box action
     value, s, discount = torch.zeros(300, dtype=torch.float64), s0, 1.0

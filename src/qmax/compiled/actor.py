@@ -8,8 +8,8 @@ box action (:func:`qmax.envs.grid.at_index`), Eq. 4 with termination absorbing:
     V(s) = sum_{k<K} gamma^k R(s_k, b(u(s_k)), s_{k+1}),   s_{k+1} = step(s_k, b(u(s_k)))
 
 one row at a time, each stopping at its own termination. The actor (one hidden layer) in
-float32, as torch computes it: ``x_j = (float32(s_j) - shift_j) scale_j``, ``h = act(b_0 + x
-W_0)``, ``f = b_1 + h W_1``, ``u = half (1 + tanh f)``; its sums run in another order than
+float32, as torch computes it: the features ``x(s)`` (:func:`qmax.method.actor.features`),
+``h = act(b_0 + x W_0)``, ``f = b_1 + h W_1``, ``u = half (1 + tanh f)``; its sums run in another order than
 torch's BLAS, so the values agree with the torch path to rounding, not bit for bit (the same
 machine gives the same numbers). The dynamics are the env's compiled twins at a box action
 (:attr:`qmax.envs.Env.jit_box_step`, ``jit_box_reward``, ``jit_terminal``), float64; states of 2
@@ -39,14 +39,32 @@ def supported(env: Env, actor) -> bool:
     return len(actor.hidden) == 1 and env.state_dim == 2 and env.jit_box_step is not None
 
 
+@njit(nogil=True, fastmath=False, cache=True)
+def _features(a, b, periodic, shift, scale, x):
+    """``x(s)`` of :func:`qmax.method.actor.features` for the state ``(a, b)``, in float32, into
+    ``x``; returns it."""
+    i = 0
+    for j in range(2):
+        v = np.float32(a if j == 0 else b)
+        if periodic[j] > 0.5:
+            x[i], x[i + 1] = np.cos(v), np.sin(v)
+            i += 2
+        else:
+            x[i] = (v - shift[j]) * scale[j]
+            i += 1
+    return x
+
+
 @functools.cache
 def _kernel(step, reward, terminal):
     relu = activations.KERNEL["relu"]
 
     @njit(nogil=True, fastmath=False)
-    def rollout(s_0, w0, b0, w1, b1, shift, scale, half, act, table, horizon, gamma, stop):
-        n, n_h, top = s_0.shape[0], b0.shape[0], table.shape[0] - 1
+    def rollout(s_0, w0, b0, w1, b1, periodic, shift, scale, half, act, table, horizon, gamma,
+                stop):  # fmt: skip
+        n, top, n_in, n_h = s_0.shape[0], table.shape[0] - 1, w0.shape[0], b0.shape[0]
         out = np.zeros(n)
+        x = np.empty(n_in, np.float32)
         one, half32 = np.float32(1.0), np.float32(half)
         for i in range(n):
             if stop[0] != 0:
@@ -54,16 +72,17 @@ def _kernel(step, reward, terminal):
             a, b = s_0[i, 0], s_0[i, 1]
             value, discount = 0.0, 1.0
             for _ in range(horizon):
-                x0 = (np.float32(a) - shift[0]) * scale[0]
-                x1 = (np.float32(b) - shift[1]) * scale[1]
+                x = _features(a, b, periodic, shift, scale, x)
                 f = b1[0]
-                for j in range(n_h):
-                    h = b0[j] + x0 * w0[0, j] + x1 * w0[1, j]
+                for k in range(n_h):
+                    z = b0[k]
+                    for j in range(n_in):
+                        z += x[j] * w0[j, k]
                     if act == relu:
-                        h = max(h, np.float32(0.0))
+                        z = max(z, np.float32(0.0))
                     else:
-                        h = np.tanh(h)
-                    f += h * w1[j, 0]
+                        z = np.tanh(z)
+                    f += z * w1[k, 0]
                 u = np.float64(half32 * (one + np.tanh(f)))
                 u = min(max(u, 0.0), float(top))
                 k = min(int(np.floor(u)), top - 1)
@@ -89,9 +108,9 @@ def rollout_values(env: Env, actor, s_0: torch.Tensor, horizon: int, gamma: floa
     (w0, b0), (w1, b1) = zip(actor.weights, actor.biases, strict=True)
     args = (
         np.ascontiguousarray(s_0.numpy()), w0.numpy(), b0.numpy(), w1.numpy(), b1.numpy(),
-        actor.shift.numpy(), actor.scale.numpy(), actor.half,
-        activations.KERNEL[actor.activation], np.asarray(env.action_values, dtype=np.float64),
-        horizon, gamma,
+        actor.periodic.numpy(), actor.shift.numpy(),
+        actor.scale.numpy(), actor.half, activations.KERNEL[actor.activation],
+        np.asarray(env.action_values, dtype=np.float64), horizon, gamma,
     )  # fmt: skip
     (out,) = interrupt.run([lambda stop: kernel(*args, stop)])
     return torch.from_numpy(out)

@@ -49,7 +49,7 @@ from pathlib import Path
 import torch
 
 from qmax import choices
-from qmax.method.actor import HALF_KEY, SCALE_KEY, SHIFT_KEY
+from qmax.method.actor import HALF_KEY, PERIODIC_KEY, SCALE_KEY, SHIFT_KEY
 from qmax.method.networks import ACTIVATIONS, DTYPE, Normalizer, q_values_of, state_layers
 
 OBSERVATIONS = ("identity", "acrobot", "pendulum")  # the observation -> state conversions
@@ -230,17 +230,6 @@ def layer_tensors(state: Mapping[str, torch.Tensor]) -> list[tuple[torch.Tensor,
         raise ControllerError(str(err)) from None
 
 
-def _actor_as_per_action(state: Mapping[str, torch.Tensor], info: ControllerInfo) -> dict:
-    """An actor's checkpoint in a per-action head's terms: its layers, and its standardisation
-    (d,) as a normalizer's (d + 1,) (the action's entry unused) with ``out_scale`` 1."""
-    out = {k: v for k, v in state.items() if not k.startswith("actor.")}
-    pad = lambda t, v: torch.cat((t.to(DTYPE), torch.tensor([v], dtype=DTYPE)))  # noqa: E731
-    shift, scale, out_scale = Normalizer.KEYS
-    out[shift], out[scale] = pad(state[SHIFT_KEY], 0.0), pad(state[SCALE_KEY], 1.0)
-    out[out_scale] = torch.tensor(1.0)
-    return out
-
-
 # the ControllerInfo fields a Controller carries as attributes (besides action_names, a list)
 _INFO_ATTRIBUTES = ("observation", "activation", "state_dim", "obs_dim", "n_actions", "env",
                     "run_id", "experiment", "iteration", "selection", "run_key", "code_version")  # fmt: skip
@@ -259,8 +248,9 @@ class Controller(torch.nn.Module):
     metadata are attributes too (``env``, ``run_id``, ``iteration``, ``action_names``, ...).
 
     An actor's checkpoint (``policy.actor``: :mod:`qmax.method.actor`, its
-    :data:`~qmax.method.actor.HALF_KEY`) is the MLP ``f`` on the standardised state with one
-    output, computed by the same function as a per-action head's; ``forward`` emits the box
+    :data:`~qmax.method.actor.HALF_KEY`) is the MLP ``f`` with one output on the state's
+    features (:func:`qmax.method.actor.features`: an angle's cosine and sine, the other variables
+    standardised), computed by the same function as a per-action head's; ``forward`` emits the box
     action at its real candidate index ``u = half (1 + tanh f)``, interpolated between the
     neighbouring candidates (:func:`qmax.envs.grid.at_index`, in float32), and
     ``action_index`` the nearest candidate (halves to even).
@@ -285,6 +275,7 @@ class Controller(torch.nn.Module):
     continuous: bool  # the env's actions are boxes: forward emits action_values[a]
     actor: bool  # an actor's checkpoint: forward emits the box action at u(s)
     half: float  # an actor's (G - 1) / 2 (0 otherwise)
+    actor_periodic: list[int]  # an actor's periodic state variables (their cosine and sine)
     qmax_json: str
     one: float  # 1.0, an attribute (not a constant): see qmax.method.networks.q_values_of
 
@@ -298,12 +289,16 @@ class Controller(torch.nn.Module):
         self.actor = HALF_KEY in state
         self.half = float(state[HALF_KEY]) if self.actor else 0.0
         self.per_action = (w0.shape[0] == info.state_dim and n_out > 1) or self.actor
-        if self.actor:
-            state = _actor_as_per_action(state, info)
-        if self.actor and (w0.shape[0] != info.state_dim or n_out != 1):
+        d = info.state_dim
+        periodic = state[PERIODIC_KEY] if self.actor else torch.zeros(d)
+        self.actor_periodic = [int(j) for j in torch.nonzero(periodic).flatten()]
+        actor_shift = state[SHIFT_KEY].to(DTYPE) if self.actor else torch.zeros(d, dtype=DTYPE)
+        actor_scale = state[SCALE_KEY].to(DTYPE) if self.actor else torch.ones(d, dtype=DTYPE)
+        n_in = d + len(self.actor_periodic)
+        if self.actor and (w0.shape[0] != n_in or n_out != 1 or periodic.shape != (d,)):
             raise ControllerError(
-                f"run {info.run_id}: an actor's checkpoint needs {info.state_dim} inputs and 1 "
-                f"output, it has {w0.shape[0]} and {n_out}"
+                f"run {info.run_id}: an actor's checkpoint needs {n_in} inputs (the features of "
+                f"{d} state variables) and 1 output, it has {w0.shape[0]} and {n_out}"
             )
         if self.actor and not info.action_values:
             raise ControllerError(
@@ -328,6 +323,8 @@ class Controller(torch.nn.Module):
             )
         self.register_buffer("w0", w0)
         self.register_buffer("b0", b0)
+        self.register_buffer("actor_shift", actor_shift)
+        self.register_buffer("actor_scale", actor_scale)
         self.layers = torch.nn.ModuleList(_Dense(w, b) for w, b in layers[1:])
         norm = Normalizer.from_state(state)
         self.normalized = norm is not None
@@ -385,10 +382,24 @@ class Controller(torch.nn.Module):
         )  # fmt: skip
 
     @torch.jit.export
+    def actor_features(self, s: torch.Tensor) -> torch.Tensor:
+        """An actor's features of internal states (B, d) -> (B, d + p) float32
+        (:func:`qmax.method.actor.features`)."""
+        s32 = s.to(torch.float32)
+        cols: list[torch.Tensor] = []
+        for j in range(self.state_dim):
+            if j in self.actor_periodic:
+                cols.append(torch.cos(s32[:, j]))
+                cols.append(torch.sin(s32[:, j]))
+            else:
+                cols.append((s32[:, j] - self.actor_shift[j]) * self.actor_scale[j])
+        return torch.stack(cols, 1)
+
+    @torch.jit.export
     def actor_index(self, s: torch.Tensor) -> torch.Tensor:
-        """An actor's real candidate index ``u = half (1 + tanh f(s))``: internal states (B, d)
-        -> (B,) float32."""
-        return self.half * (1.0 + torch.tanh(self.q_values(s)[:, 0]))
+        """An actor's real candidate index ``u = half (1 + tanh f(x(s)))``: internal states
+        (B, d) -> (B,) float32."""
+        return self.half * (1.0 + torch.tanh(self.q_values(self.actor_features(s))[:, 0]))
 
     @torch.jit.export
     def box_at(self, u: torch.Tensor) -> torch.Tensor:
@@ -442,10 +453,10 @@ class OnnxGraph(torch.nn.Module):
             o = torch.stack([theta1, theta2, o[:, 4], o[:, 5]], dim=1)
         elif c.observation == "pendulum":
             o = torch.stack([torch.atan2(o[:, 1], o[:, 0]), o[:, 2]], dim=1)
-        q = c.q_values(o)
         if c.actor:  # the box action, and the real candidate index (B, 1) as its second output
-            u = c.half * (1.0 + torch.tanh(q[:, 0]))
+            u = c.actor_index(o)
             return c.box_at(u), u.unsqueeze(1)
+        q = c.q_values(o)
         a = torch.argmax(q, dim=1)
         if c.continuous:
             return c.action_values[a].unsqueeze(1), q

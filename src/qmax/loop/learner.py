@@ -23,8 +23,14 @@ class Learner:
     """The networks of a run, created from the run's ``generator`` in a fixed order (Q, then Q^B,
     then the classifier)."""
 
-    def __init__(self, s: Settings, fr: FitRows, state_dim: int, n_actions: int, generator):
+    def __init__(
+        self, s: Settings, fr: FitRows, state_dim: int, n_actions: int, generator,
+        *, states: torch.Tensor | None = None, periodic: tuple[int, ...] = (),
+    ):  # fmt: skip
+        """``states`` (N, d), ``periodic``: the dataset's states and the env's periodic
+        variables, for ``policy.actor`` (its features and their standardisation)."""
         self.s, self.fr, self.generator = s, fr, generator
+        self.states, self.periodic = states, periodic
         self.shape = {
             "hidden": s.network.hidden, "activation": s.network.activation,
             "state_dim": state_dim, "n_actions": n_actions, "head": s.network.head,
@@ -51,11 +57,12 @@ class Learner:
         return q
 
     def new_actor(self) -> actor.Actor:
-        """An actor of Q's hidden layers and activation on Q's standardised states."""
+        """An actor of Q's hidden layers and activation on the dataset states' features."""
         sh = self.shape
         return actor.Actor(
-            sh["hidden"], sh["activation"], self.generator, state_dim=sh["state_dim"],
-            n_actions=sh["n_actions"], normalizer=self.fr.normalizer,
+            sh["hidden"], sh["activation"], self.generator,
+            state_dim=sh["state_dim"], n_actions=sh["n_actions"], periodic=self.periodic,
+            states=self.states,
         )  # fmt: skip
 
     def spare(self) -> QNetwork:
@@ -111,14 +118,15 @@ class Learner:
             self.classifier, x_train, labels[train_states], x_val, labels[val_states],
             **self._classifier_fit(self.generator),
         )  # fmt: skip
-        if self.actor is not None:  # on the states as Q sees them (normalised where Q is)
-            flat, d = self.classifier.flat, self.shape["state_dim"]
+        if self.actor is not None:  # onto the classifier's choices at the same states
+            flat = self.classifier.flat
             with torch.no_grad():
                 chosen_train = distill.logits(self.classifier, flat, x_train).argmax(1)
                 chosen_val = distill.logits(self.classifier, flat, x_val).argmax(1)
+            features = self.actor.inputs(self.states)
             self.actor_fit = actor.fit_actor(
-                self.actor, x_train[0, :, :d], chosen_train, x_val[0, :, :d], chosen_val,
-                **self._classifier_fit(self.generator),
+                self.actor, features[train_states], chosen_train, features[val_states],
+                chosen_val, **self._classifier_fit(self.generator),
             )  # fmt: skip
         self._remember(self.classifier)
         return result, time.perf_counter() - t0

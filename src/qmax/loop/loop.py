@@ -93,7 +93,7 @@ def run_loop(
         if logged is not None:
             bound[logged] = g
     data_bound = bound  # the data's part of the bound (data_return_active)
-    learner = Learner(s, fr, env.state_dim, n_a, generator)
+    learner = Learner(s, fr, env.state_dim, n_a, generator, states=data.s_t, periodic=env.periodic)
     ev = s.eval
     starts = (  # the evaluation's start states, or Gymnasium's reset seeds (env.observed)
         None if not ev.simulator

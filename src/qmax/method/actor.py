@@ -6,28 +6,32 @@ state, ``argmax_a y(s_t, a)``. The actor is a real valued candidate index
 
     u(s) = (G - 1) / 2 (1 + tanh f(x(s)))          in (0, G - 1)
 
-with ``f`` an MLP of Q's hidden layers and activation and one output, and ``x(s)`` the states
-as Q sees them (standardised by the run's normaliser where ``network.normalize``). It is
-regressed onto the classifier's choices, ``c_t = argmax_a C_i(s_t, a)``, by the squared error
-in index units,
+with ``f`` an MLP of Q's hidden layers and activation and one output, and ``x(s)`` the state's features: ``(cos s_j, sin s_j)`` of a periodic
+variable ``j`` (an angle: :attr:`qmax.envs.Env.periodic`), ``(s_j - mean_j) / std_j`` of any
+other, with the dataset states' mean and standard deviation. It is regressed onto the
+classifier's choices, ``c_t = argmax_a C_i(s_t, a)``, by the squared error in index units,
 
     L = mean_t (u(s_t) - c_t)^2,
 
-by mini-batch Adam over the fit's training states (``fit.batch_size`` a step; gradients by
-autograd) with early stopping on the validation states' ``L``, restoring the best parameters.
-Not onto the targets' best candidates themselves: where neighbouring states' best candidates
-scatter (a random policy's data, a bang-bang optimum), their squared error is minimised by their
-mean, a torque no state asked for; the classifier takes the most frequent one, and the actor
-then fits a function of the state (measured on the pendulum's random data, seed 4: regressed
-onto the targets, the actor stalled at iteration 5 with ``policy_value`` -636 against -528 at
-iteration 0 and never swung up).
+by mini-batch Adam with the fit's settings over the fit's training states (``fit.batch_size``
+a step; gradients by autograd) with early stopping (``policy.patience``) on the validation
+states' ``L``, restoring the best parameters.
+
+Why so, measured on the pendulum's random data (seed 4's classifier at iterations 1, 2 and 4,
+the rollouts' ``policy_value`` of the actor fitted to its choices, against the classifier's own
+-212.6, -158.5, -134.8): one hidden layer on the standardised angle gives -454.3, -294.6,
+-138.9; with the angle's cosine and sine -260.3, -161.1, -138.5 (two hidden layers of 64 and
+the cosine and sine: -234.6, -158.3 at iterations 1 and 2, at about 4 times the cost per
+state-step; not taken). And regressed onto the targets' best
+candidates themselves rather than the classifier's choices, the actor averages neighbouring
+states' scattered choices into torques no state asked for (it stalled at ``policy_value`` -636
+from iteration 5, against -528 at iteration 0).
 
 Its action is the box action at the real index, which the grid view interpolates between the
 neighbouring candidates (:func:`qmax.envs.grid.at_index`): a whole index is that candidate
 exactly, so the actor can act between the candidates (an offset the grid's spacing hides) and
-the rollouts take one actor pass per step instead of one Q pass per candidate. Its episodes
-and rollouts run on torch (the compiled kernels take a Q-network's greedy policy:
-:mod:`qmax.method.backends`).
+the rollouts take one actor pass per step instead of one Q pass per candidate. On the equations
+its rollouts run compiled (:mod:`qmax.compiled.actor`); its episodes on torch.
 """
 
 from __future__ import annotations
@@ -36,24 +40,35 @@ import torch
 
 from qmax.method import activations
 from qmax.method.distill import DistillResult
-from qmax.method.networks import (
-    DTYPE,
-    Normalizer,
-    layer_keys,
-    layer_views,
-    linear_init,
-    state_layers,
-)  # fmt: skip
+from qmax.method.networks import DTYPE, layer_keys, layer_views, linear_init, state_layers
 from qmax.method.optim import Adam, early_stopping
 
 HALF_KEY = "actor.half"  # (G - 1) / 2 in a state_dict: marks an actor's checkpoint
-SHIFT_KEY, SCALE_KEY = "actor.shift", "actor.scale"  # its input standardisation (d,)
+SHIFT_KEY, SCALE_KEY = "actor.shift", "actor.scale"  # the features' standardisation (d,)
+PERIODIC_KEY = "actor.periodic"  # (d,) 1 for a periodic variable (its cosine and sine), else 0
+
+
+def features(
+    s: torch.Tensor, periodic: torch.Tensor, shift: torch.Tensor, scale: torch.Tensor
+) -> torch.Tensor:
+    """``x(s)``: (N, d) -> (N, d + p) float32, in the state's order: ``cos s_j, sin s_j`` for a
+    periodic ``j`` (``periodic[j]`` 1), ``(s_j - shift_j) scale_j`` otherwise (float32 arithmetic
+    on the float32 state, as an exported controller computes it)."""
+    s32 = s.to(DTYPE)
+    cols = []
+    for j in range(s32.shape[1]):
+        if bool(periodic[j]):
+            cols += [torch.cos(s32[:, j]), torch.sin(s32[:, j])]
+        else:
+            cols.append((s32[:, j] - shift[j]) * scale[j])
+    return torch.stack(cols, 1)
 
 
 class Actor:
     """``u(s) = half (1 + tanh f(x(s)))``, ``half = (G - 1) / 2`` (module docstring), on one
     flat float32 parameter vector laid out as the Q-network's (:func:`layer_views`), initialised
-    as ``nn.Linear`` from ``generator``."""
+    as ``nn.Linear`` from ``generator``. ``states``: the dataset's (their mean and standard
+    deviation standardise the non-periodic variables; None: none, 0 and 1)."""
 
     def __init__(
         self,
@@ -63,7 +78,8 @@ class Actor:
         *,
         state_dim: int,
         n_actions: int,
-        normalizer: Normalizer | None = None,
+        periodic: tuple[int, ...] = (),
+        states: torch.Tensor | None = None,
     ):
         if n_actions < 2:
             raise ValueError(f"an actor needs at least 2 candidate actions, got {n_actions}")
@@ -73,24 +89,29 @@ class Actor:
         self.activation = str(activation)
         self.state_dim, self.n_actions = int(state_dim), int(n_actions)
         self.half = (self.n_actions - 1) / 2.0
-        self.sizes = (self.state_dim, *self.hidden, 1)
+        d = self.state_dim
+        self.periodic = torch.zeros(d, dtype=DTYPE)
+        self.periodic[list(periodic)] = 1.0
+        self.sizes = (d + len(periodic), *self.hidden, 1)
         n = sum(i * o + o for i, o in zip(self.sizes[:-1], self.sizes[1:], strict=True))
         self.flat = torch.empty(n, dtype=DTYPE)
         self.weights, self.biases = layer_views(self.sizes, self.flat)
         for w, b in zip(self.weights, self.biases, strict=True):
             w.copy_(linear_init(w.shape, w.shape[0], generator))
             b.copy_(linear_init(b.shape, w.shape[0], generator))
-        d = self.state_dim
-        self.shift = torch.zeros(d, dtype=DTYPE) if normalizer is None else normalizer.shift[:d]
-        self.scale = torch.ones(d, dtype=DTYPE) if normalizer is None else normalizer.scale[:d]
+        if states is None:
+            self.shift, self.scale = torch.zeros(d, dtype=DTYPE), torch.ones(d, dtype=DTYPE)
+        else:
+            self.shift = states.mean(0).to(DTYPE)
+            self.scale = (1.0 / states.std(0).clamp_min(1e-12)).to(DTYPE)
 
     def inputs(self, s: torch.Tensor) -> torch.Tensor:
-        """``x(s) = (s - shift) scale``: (N, d) -> (N, d) float32."""
-        return (s.to(DTYPE) - self.shift) * self.scale
+        """``x(s)`` (:func:`features`): (N, d) -> (N, d + p) float32."""
+        return features(s, self.periodic, self.shift, self.scale)
 
     def index_of(self, x: torch.Tensor, flat: torch.Tensor | None = None) -> torch.Tensor:
-        """``u`` on standardised inputs ``x`` (N, d) float32 -> (N,) float32, with the
-        parameters ``flat`` (default: the actor's; autograd flows through them)."""
+        """``u`` on features ``x`` (N, d + p) float32 -> (N,) float32, with the parameters
+        ``flat`` (default: the actor's; autograd flows through them)."""
         weights, biases = (
             (self.weights, self.biases) if flat is None else layer_views(self.sizes, flat)
         )
@@ -114,13 +135,14 @@ class Actor:
 
     def state_dict(self) -> dict[str, torch.Tensor]:
         """The layers as an ``nn.Sequential``'s (:func:`layer_keys`), and :data:`HALF_KEY`,
-        :data:`SHIFT_KEY`, :data:`SCALE_KEY`: the whole function."""
+        :data:`SHIFT_KEY`, :data:`SCALE_KEY`, :data:`PERIODIC_KEY`: the whole function."""
         out = {}
         for layer, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
             w_key, b_key = layer_keys(layer)
             out[w_key], out[b_key] = w.T.clone(), b.clone()
         out[HALF_KEY] = torch.tensor(self.half)
         out[SHIFT_KEY], out[SCALE_KEY] = self.shift.clone(), self.scale.clone()
+        out[PERIODIC_KEY] = self.periodic.clone()
         return out
 
 
@@ -128,10 +150,11 @@ def from_state(state, activation: str) -> Actor:
     """The actor of a checkpoint (:meth:`Actor.state_dict`; ``activation``: the run's
     ``network.activation``)."""
     layers = state_layers(state)
+    periodic = tuple(int(j) for j in torch.nonzero(state[PERIODIC_KEY]).flatten())
     hidden = [w.shape[1] for w, _ in layers[:-1]]
     n_actions = round(2 * float(state[HALF_KEY])) + 1
-    actor = Actor(hidden, activation, torch.Generator(), state_dim=layers[0][0].shape[0],
-                  n_actions=n_actions)  # fmt: skip
+    actor = Actor(hidden, activation, torch.Generator(), state_dim=len(state[PERIODIC_KEY]),
+                  n_actions=n_actions, periodic=periodic)  # fmt: skip
     for w, b, (w_s, b_s) in zip(actor.weights, actor.biases, layers, strict=True):
         w.copy_(w_s)
         b.copy_(b_s)
@@ -161,7 +184,7 @@ def fit_actor(
     generator: torch.Generator,
 ) -> DistillResult:
     """Fit ``actor`` in place by Adam on :func:`mse` with early stopping on the validation loss,
-    restoring the best parameters. x_*: (B, d) standardised float32 states; labels_*: (B,) the
+    restoring the best parameters. x_*: (B, d + p) float32 features (:func:`features`); labels_*: (B,) the
     candidates' indices it is regressed onto (the classifier's choices). Mini-batch order from ``generator``; losses in index units^2."""
     flat = actor.flat
     adam = Adam([flat], lr=lr, betas=betas, eps=eps)
