@@ -7,14 +7,14 @@ box action (:func:`qmax.envs.grid.at_index`), Eq. 4 with termination absorbing:
 
     V(s) = sum_{k<K} gamma^k R(s_k, b(u(s_k)), s_{k+1}),   s_{k+1} = step(s_k, b(u(s_k)))
 
-one row at a time, each stopping at its own termination. The actor (one hidden layer) in
-float32, as torch computes it: the features ``x(s)`` (:func:`qmax.method.actor.features`),
-``h = act(b_0 + x W_0)``, ``f = b_1 + h W_1``, ``u = half (1 + tanh f)``; its sums run in another order than
-torch's BLAS, so the values agree with the torch path to rounding, not bit for bit (the same
-machine gives the same numbers). The dynamics are the env's compiled twins at a box action
+one row at a time, each stopping at its own termination. The actor (one hidden layer) in float32, as
+torch computes it: the features ``x(s)`` (:func:`qmax.method.actor.features`), ``h = act(b_0 + x
+W_0)``, ``f = b_1 + h W_1``, ``u = half (1 + tanh f)``; its sums run in another order than torch's
+BLAS, so the values agree with the torch path to rounding, not bit for bit (the same machine gives
+the same numbers). The dynamics are the env's compiled twins at a box action
 (:attr:`qmax.envs.Env.jit_box_step`, ``jit_box_reward``, ``jit_terminal``), float64; states of 2
-variables (the continuous problems'). The kernel reads :mod:`qmax.compiled.interrupt`'s flag
-once per row and returns early when it is set (its result then unused).
+variables (the continuous problems'). The kernel reads :mod:`qmax.compiled.interrupt`'s flag once
+per row and returns early when it is set (its result then unused).
 
 A kernel is compiled once per environment and process (a closure over the env's twins: numba
 cannot cache it on disk), in about a second.

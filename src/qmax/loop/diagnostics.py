@@ -53,7 +53,8 @@ def iteration_metrics(
 
     ``q``: ``Q_i(s_t, .)`` on the dataset's states (N, A); ``acting``: the acting policy's
     actions there when it is not ``greedy(q)`` (a distilled classifier's, whose fit is
-    ``distilled``; an actor's nearest candidates, its fit ``actor_fit``); ``greedy_prev``: ``pi_{i-1}``'s actions there (None at iteration 0);
+    ``distilled``; an actor's nearest candidates, its fit ``actor_fit``); ``greedy_prev``:
+    ``pi_{i-1}``'s actions there (None at iteration 0);
     ``evaluation``: the simulator's (None without one); ``survival``: ``model_survival`` where it
     is logged; ``select_value``: ``policy_value_select`` where it is logged."""
     greedy = greedy_actions(q)

@@ -1,7 +1,8 @@
 """The Q-networks of one run and their fits: ``Q_i`` (and ``Q^B`` with ``fqi.double``), the target
-networks ``Q^-`` (``fqi.target_every > 1``), the distilled classifier ``C_i`` (``policy.distill``;
-with ``policy.actor`` an actor, :mod:`qmax.method.actor`), and the last fitted networks whose mean is the policy (``network.average``: Q's, or the
-classifier's when it is the policy). The loop holds one :class:`Learner`; this is its state."""
+networks ``Q^-`` (``fqi.target_every > 1``), the distilled classifier ``C_i`` (``policy.distill``)
+and the actor regressed onto its choices (``policy.actor``: :mod:`qmax.method.actor`), and the
+last fitted networks whose mean is the policy (``network.average``: Q's, or the classifier's when
+it is the policy). The loop holds one :class:`Learner`; this is its state."""
 
 from __future__ import annotations
 
@@ -21,7 +22,7 @@ from qmax.method.networks import QNetwork, average
 
 class Learner:
     """The networks of a run, created from the run's ``generator`` in a fixed order (Q, then Q^B,
-    then the classifier)."""
+    then the classifier, then the actor)."""
 
     def __init__(
         self, s: Settings, fr: FitRows, state_dim: int, n_actions: int, generator,
@@ -165,7 +166,8 @@ class Learner:
     # -- the policy and the bootstrap -----------------------------------------------------------
     def policy(self) -> QNetwork:
         """pi_i's network: Q_i (or the classifier C_i with ``policy.distill``; with
-        ``policy.actor`` the actor), or the mean of the last n of them (``network.average = n``)."""
+        ``policy.actor`` the actor), or the mean of the last n of them
+        (``network.average = n``)."""
         if self.actor is not None:
             return self.actor
         if self.s.network.average == 1:

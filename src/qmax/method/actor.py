@@ -6,10 +6,11 @@ state, ``argmax_a y(s_t, a)``. The actor is a real valued candidate index
 
     u(s) = (G - 1) / 2 (1 + tanh f(x(s)))          in (0, G - 1)
 
-with ``f`` an MLP of Q's hidden layers and activation and one output, and ``x(s)`` the state's features: ``(cos s_j, sin s_j)`` of a periodic
-variable ``j`` (an angle: :attr:`qmax.envs.Env.periodic`), ``(s_j - mean_j) / std_j`` of any
-other, with the dataset states' mean and standard deviation. It is regressed onto the
-classifier's choices, ``c_t = argmax_a C_i(s_t, a)``, by the squared error in index units,
+with ``f`` an MLP of Q's hidden layers and activation and one output, and ``x(s)`` the state's
+features: ``(cos s_j, sin s_j)`` of a periodic variable ``j`` (an angle:
+:attr:`qmax.envs.Env.periodic`), ``(s_j - mean_j) / std_j`` of any other, with the dataset states'
+mean and standard deviation. It is regressed onto the classifier's choices, ``c_t = argmax_a
+C_i(s_t, a)``, by the squared error in index units,
 
     L = mean_t (u(s_t) - c_t)^2,
 
@@ -184,8 +185,9 @@ def fit_actor(
     generator: torch.Generator,
 ) -> DistillResult:
     """Fit ``actor`` in place by Adam on :func:`mse` with early stopping on the validation loss,
-    restoring the best parameters. x_*: (B, d + p) float32 features (:func:`features`); labels_*: (B,) the
-    candidates' indices it is regressed onto (the classifier's choices). Mini-batch order from ``generator``; losses in index units^2."""
+    restoring the best parameters. x_*: (B, d + p) float32 features (:func:`features`);
+    labels_*: (B,) the candidates' indices it is regressed onto (the classifier's choices).
+    Mini-batch order from ``generator``; losses in index units^2."""
     flat = actor.flat
     adam = Adam([flat], lr=lr, betas=betas, eps=eps)
     n = x_train.shape[0]
