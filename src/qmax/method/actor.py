@@ -40,9 +40,8 @@ from __future__ import annotations
 import torch
 
 from qmax.method import activations
-from qmax.method.distill import DistillResult
+from qmax.method.distill import DistillResult, fit_by_minibatches
 from qmax.method.networks import DTYPE, layer_keys, layer_views, linear_init, state_layers
-from qmax.method.optim import Adam, early_stopping
 
 HALF_KEY = "actor.half"  # (G - 1) / 2 in a state_dict: marks an actor's checkpoint
 SHIFT_KEY, SCALE_KEY = "actor.shift", "actor.scale"  # the features' standardisation (d,)
@@ -189,34 +188,18 @@ def fit_actor(
     labels_*: (B,) the candidates' indices it is regressed onto (the classifier's choices).
     Mini-batch order from ``generator``; losses in index units^2."""
     flat = actor.flat
-    adam = Adam([flat], lr=lr, betas=betas, eps=eps)
-    n = x_train.shape[0]
     y_train, y_val = labels_train.to(DTYPE), labels_val.to(DTYPE)
+
+    def batch_gradient(rows: torch.Tensor) -> torch.Tensor:
+        p = flat.detach().requires_grad_(True)
+        return torch.autograd.grad(mse(actor, p, x_train[rows], y_train[rows]), p)[0]
 
     def loss(x: torch.Tensor, labels: torch.Tensor) -> float:
         with torch.no_grad():
             return float(mse(actor, flat, x, labels))
 
-    def epoch() -> None:
-        perm = torch.randperm(n, generator=generator)
-        xs, ls = x_train[perm], y_train[perm]
-        for j in range(0, n, batch_size):
-            p = flat.detach().requires_grad_(True)
-            (grad,) = torch.autograd.grad(
-                mse(actor, p, xs[j : j + batch_size], ls[j : j + batch_size]), p
-            )
-            adam.step([grad])
-
-    stopped = early_stopping(
-        [flat.unsqueeze(0)],
-        epoch,
-        lambda: [loss(x_val, y_val)],
-        patience=patience,
-        max_epochs=max_epochs,
-    )
-    return DistillResult(
-        train_loss=loss(x_train, y_train),
-        val_loss=loss(x_val, y_val),
-        epochs=stopped.epochs,
-        best_epoch=int(stopped.best_epoch[0]),
-    )
+    return fit_by_minibatches(
+        flat, x_train.shape[0], batch_gradient, lambda: loss(x_train, y_train),
+        lambda: loss(x_val, y_val), lr=lr, betas=betas, eps=eps, batch_size=batch_size,
+        patience=patience, max_epochs=max_epochs, generator=generator,
+    )  # fmt: skip

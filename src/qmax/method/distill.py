@@ -19,6 +19,7 @@ computes the MSE's gradient only); a test checks the gradient against autograd.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
@@ -127,33 +128,58 @@ def fit_classifier(
     on the validation loss, restoring the best parameters. x_*: (A, B, d + 1) float32 inputs;
     labels_*: (B,) int64 best actions. Mini-batch order from ``generator``."""
     flat = net.flat
-    adam = Adam([flat], lr=lr, betas=betas, eps=eps)
-    n = x_train.shape[1]
+    grad = torch.zeros_like(flat)
+    grad_w, grad_b = net.views(grad)
+
+    def batch_gradient(rows: torch.Tensor) -> torch.Tensor:
+        gradient(net, x_train[:, rows], labels_train[rows], grad_w, grad_b)
+        return grad
 
     def loss(x: torch.Tensor, labels: torch.Tensor) -> float:
         with torch.no_grad():
             return float(cross_entropy(net, flat, x, labels))
 
-    grad = torch.zeros_like(flat)
-    grad_w, grad_b = net.views(grad)
+    return fit_by_minibatches(
+        flat, x_train.shape[1], batch_gradient, lambda: loss(x_train, labels_train),
+        lambda: loss(x_val, labels_val), lr=lr, betas=betas, eps=eps, batch_size=batch_size,
+        patience=patience, max_epochs=max_epochs, generator=generator,
+    )  # fmt: skip
+
+
+def fit_by_minibatches(
+    flat: torch.Tensor,
+    n: int,
+    batch_gradient: Callable[[torch.Tensor], torch.Tensor],
+    train_loss: Callable[[], float],
+    val_loss: Callable[[], float],
+    *,
+    lr: float,
+    betas: tuple[float, float],
+    eps: float,
+    batch_size: int,
+    patience: int,
+    max_epochs: int,
+    generator: torch.Generator,
+) -> DistillResult:
+    """The policy fits' loop (the classifier's here, the actor's in :mod:`qmax.method.actor`):
+    Adam on the parameters ``flat`` in place, an epoch being the ``n`` training rows in the
+    order of ``torch.randperm(n, generator=generator)``, ``batch_size`` at a time
+    (``batch_gradient(rows)``: the loss's gradient on those rows), with early stopping on
+    ``val_loss()`` (``patience``, ``max_epochs``) restoring the best parameters; the result with
+    ``train_loss()`` and ``val_loss()`` then."""
+    adam = Adam([flat], lr=lr, betas=betas, eps=eps)
 
     def epoch() -> None:
         perm = torch.randperm(n, generator=generator)
-        xs, ls = x_train[:, perm], labels_train[perm]
         for j in range(0, n, batch_size):
-            gradient(net, xs[:, j : j + batch_size], ls[j : j + batch_size], grad_w, grad_b)
-            adam.step([grad])
+            adam.step([batch_gradient(perm[j : j + batch_size])])
 
     stopped = early_stopping(
-        [flat.unsqueeze(0)],
-        epoch,
-        lambda: [loss(x_val, labels_val)],
-        patience=patience,
-        max_epochs=max_epochs,
+        [flat.unsqueeze(0)], epoch, lambda: [val_loss()], patience=patience, max_epochs=max_epochs
     )
     return DistillResult(
-        train_loss=loss(x_train, labels_train),
-        val_loss=loss(x_val, labels_val),
+        train_loss=train_loss(),
+        val_loss=val_loss(),
         epochs=stopped.epochs,
         best_epoch=int(stopped.best_epoch[0]),
     )
