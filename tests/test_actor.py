@@ -115,8 +115,6 @@ def test_an_actors_rollouts_compiled_and_on_torch(name):
          "policy.actor=true needs policy.distill=true"),
         (("env=cartpole", "policy.actor=true", "policy.distill=true", "targets.actions=all"),
          "policy.actor=true is invalid with env=cartpole"),
-        (("env=pendulum", "experiment=offline", "policy.actor=true"),
-         "policy.actor=true is invalid with dynamics=learned"),
         (("env=pendulum", "experiment=offline", "policy.actor=true", "dynamics=equations",
           "dynamics.angles=null", "network.average=3"),
          "policy.actor=true is invalid with network.average > 1"),
@@ -125,6 +123,71 @@ def test_an_actors_rollouts_compiled_and_on_torch(name):
 def test_invalid_actor_settings_are_refused_before_any_work(overrides, message):
     with pytest.raises(config.ConfigError, match=message):
         typed_config(*overrides)
+
+
+def test_the_actor_runs_on_either_dynamics():
+    for dynamics in (("dynamics=learned",), ("dynamics=equations", "dynamics.angles=null")):
+        cfg = typed_config("env=pendulum", "experiment=offline", "policy.actor=true", *dynamics)
+        assert cfg.policy.actor and cfg.dynamics.name == dynamics[0].split("=")[1]
+
+
+LEARNED_FIT = dict(
+    members=3, hidden=(32, 32), activation="silu", lr=3e-3, batch_size=128, max_epochs=5,
+    patience=10, val_fraction=0.2, termination="known", seed=0,
+)  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    ("name", "reward", "members_use", "penalty"),
+    [
+        ("pendulum", "known", "mean", 0.0),
+        ("pendulum", "learned", "random_rollout", 0.0),
+        ("pendulum", "known", "random_step", 0.5),
+        ("mountaincar_continuous", "known", "mean", 0.0),
+        ("mountaincar_continuous", "learned", "mean", 0.0),
+    ],
+)  # fmt: skip
+def test_an_actors_rollouts_on_a_learned_model_compiled_and_on_torch(
+    tmp_path, name, reward, members_use, penalty
+):
+    """On a learned ensemble the actor's index is the members' action input and a known reward
+    is the env's at the interpolated box action: the compiled kernels
+    (qmax.compiled.learned with the actor's policy) give the torch path's values and episodes
+    to float32 rounding, with the same member draws."""
+    from qmax import data
+    from qmax.models import learned
+
+    env = GRIDDED[name]
+    d = data.load_or_collect(env, tmp_path, 2000, 0)
+    fit = learned.EnsembleSettings(**LEARNED_FIT, reward=reward, periodic=env.periodic)
+    ens = learned.fit_ensemble(d, fit)[0]
+    pessimism = "penalty" if penalty else "none"
+    use = learned.UseSettings(members_use=members_use, pessimism=pessimism, penalty=penalty,
+                              error_horizon=10)  # fmt: skip
+    clip = (float(d.r_t.min()), float(d.r_t.max())) if reward == "learned" else None
+
+    def model(seed: int) -> learned.LearnedModel:
+        return learned.LearnedModel(ens, use, env, reward=reward, reward_range=clip,
+                                    generator=torch.Generator().manual_seed(seed))  # fmt: skip
+
+    actor = Actor((16,), "tanh", torch.Generator().manual_seed(0), state_dim=2, n_actions=21,
+                  periodic=env.periodic, states=d.s_t)  # fmt: skip
+    assert backends.compiled_actor_rollouts(actor, model(0), "numba")
+    assert backends.compiled_episodes(actor, model(0), "numba")
+    assert not backends.compiled_rollouts(actor, model(0), "numba")  # not the Q-network's
+    s0 = d.s_t[:600]
+    v = backends.rollout_values(model(1), actor, s0, 40, 0.99, "torch")
+    compiled = backends.rollout_values(model(1), actor, s0, 40, 0.99, "numba")
+    scale = float(v.abs().max())
+    assert scale > 0 and float((compiled - v).abs().max()) <= 1e-5 * scale, (
+        (compiled - v).abs().max()
+    )
+    # the episodes of model_survival: the ensemble mean's, the same lengths (a short horizon)
+    lengths, ended = backends.episodes(model(0), actor, s0[:200], 60, "numba")
+    from qmax.method.evaluate import episode_lengths
+
+    want, want_ended = episode_lengths(actor.greedy, model(0).mean, s0[:200], 60)
+    assert torch.equal(lengths, want) and torch.equal(ended, want_ended)
 
 
 def test_an_unset_actor_keeps_the_run_identity():
@@ -222,23 +285,29 @@ def _near_half(actor: Actor, s: torch.Tensor) -> bool:
     return abs(u - math.floor(u) - 0.5) < 1e-3
 
 
-def test_same_config_same_numbers_and_resume_is_exact(tmp_path):
+@pytest.mark.parametrize("dynamics", ["equations", "learned"])
+def test_same_config_same_numbers_and_resume_is_exact(tmp_path, dynamics):
     """An actor's run, twice and resumed from its state after iteration 1: the same numbers and
-    checkpoints, to the bit (its parameters and fit travel in the resume state)."""
+    checkpoints, to the bit (its parameters and fit travel in the resume state), on the
+    equations and on a learned model (its compiled kernels with the actor's policy)."""
     from conftest import untimed
     from qmax import data, loop
+    from qmax.models import builders
 
     d = data.load_or_collect(PENDULUM, tmp_path, 600, 0)
+    model_args = ("dynamics=learned", "dynamics.max_epochs=5", "dynamics.members=2",
+                  "dynamics.angles=sincos") if dynamics == "learned" else ()  # fmt: skip
     small = (
         "env=pendulum", "mode=max", "targets.actions=all", "policy.distill=true",
         "policy.actor=true", "fit.patience=3", "fit.max_epochs=20", "rollout.horizon=20",
         "eval.episodes=10", "eval.steps=60", "eval.probe_points=11", "iterations=4",
-        "policy.patience=3",
+        "policy.patience=3", *model_args,
     )  # fmt: skip
+    cfg = typed_config(*small)
 
     def run(on_iteration=None, resume=None):
-        s = loop.Settings.of(typed_config(*small))
-        model = EquationsModel(PENDULUM)
+        s = loop.Settings.of(cfg)
+        model = builders.build(cfg.dynamics, PENDULUM, d, str(tmp_path / "models"), cfg.seed)
         return loop.run_loop(d, s, env=PENDULUM, model=model, on_iteration=on_iteration,
                              resume=resume)  # fmt: skip
 
@@ -250,3 +319,5 @@ def test_same_config_same_numbers_and_resume_is_exact(tmp_path):
         assert a.iteration == b.iteration and untimed(a.metrics) == untimed(b.metrics)
         assert all(torch.equal(a.q_state[k], b.q_state[k]) for k in a.q_state)
     assert HALF_KEY in full[-1].q_state and "actor_val_mse" in full[-1].metrics
+    if dynamics == "learned":  # its checks against the equations ran
+        assert "policy_value_true" in full[-1].metrics

@@ -18,17 +18,23 @@ per row and returns early when it is set (its result then unused).
 
 A kernel is compiled once per environment and process (a closure over the env's twins: numba
 cannot cache it on disk), in about a second.
+
+On a learned model the actor's policy is generated into :mod:`qmax.compiled.learned`'s kernels
+instead of the Q-network's greedy argmax: :func:`policy_lines` (the same features and passes,
+several rows at once) and :func:`box_source` (the interpolated box action of a real index, for
+the env's known reward).
 """
 
 from __future__ import annotations
 
 import functools
+from dataclasses import dataclass
 
 import numpy as np
 import torch
 from numba import njit
 
-from qmax.compiled import interrupt
+from qmax.compiled import interrupt, kernels
 from qmax.envs import Env
 from qmax.method import activations
 
@@ -114,3 +120,102 @@ def rollout_values(env: Env, actor, s_0: torch.Tensor, horizon: int, gamma: floa
     )  # fmt: skip
     (out,) = interrupt.run([lambda stop: kernel(*args, stop)])
     return torch.from_numpy(out)
+
+
+# -- the actor inside a learned model's generated kernels (qmax.compiled.learned) -------------
+@dataclass(frozen=True)
+class Shape:
+    """What a generated kernel is specialised to of an actor: its activation's code, hidden
+    units, periodic state variables (each two features: cosine, sine) and candidate count."""
+
+    act: int
+    n_h: int
+    periodic: tuple[int, ...]
+    n_a: int
+
+    def tag(self) -> str:
+        """A readable part of the generated module's name."""
+        angles = "p" + "".join(map(str, self.periodic)) if self.periodic else ""
+        return "_".join(
+            p for p in ("actor", str(self.act), str(self.n_h), str(self.n_a), angles) if p
+        )
+
+
+def shape(actor) -> Shape:
+    """:class:`Shape` of an actor of one hidden layer (:func:`supported_shape` says which)."""
+    periodic = tuple(int(j) for j in torch.nonzero(actor.periodic).flatten())
+    return Shape(activations.KERNEL[actor.activation], actor.hidden[0], periodic, actor.n_actions)
+
+
+def supported_shape(actor) -> bool:
+    """Whether :func:`policy_lines` generates this actor: one hidden layer of an activation the
+    kernels have."""
+    return len(actor.hidden) == 1 and actor.activation in activations.KERNEL
+
+
+def inputs(actor) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The generated kernels' leading arguments for ``actor``: its flat parameters (laid out as
+    :func:`qmax.method.networks.layer_views`: ``W_0`` (in, H) row-major, ``b_0``, ``W_1`` (H,),
+    ``b_1``) and its features' ``shift``, ``scale`` (d,), float32."""
+    return actor.flat.numpy(), actor.shift.numpy(), actor.scale.numpy()
+
+
+def policy_lines(d: int, shape: Shape, lanes: int) -> tuple[list[str], list[str]]:
+    """Source lines of the actor's index ``u(s)`` for ``lanes`` states at once, as
+    :func:`qmax.compiled.kernels.greedy_lines` gives the greedy argmax: ``setup`` once per call,
+    ``step`` sets ``a{l}`` (float64, clamped into ``[0, G - 1]``) from the state ``s{l}_0 ..
+    s{l}_{d-1}`` of each lane ``l``; no indentation. The features ``x(s)`` in float32
+    (:func:`qmax.method.actor.features`: ``cos``, ``sin`` of a periodic variable, else ``(s_j -
+    shift_j) scale_j``), ``f = b_1 + sum_j act(b_0j + sum_c x_c W_0cj) W_1j``, ``u = half (1 +
+    tanh f)``: what :class:`qmax.method.actor.Actor` computes, to rounding (another order of
+    the sums)."""
+    n_in = d + len(shape.periodic)
+    half = (shape.n_a - 1) / 2.0
+    setup = [
+        f"n_h = {shape.n_h}",
+        f"o_b0 = {n_in} * n_h",
+        "o_w1 = o_b0 + n_h",
+        "actor_b1 = flat[o_w1 + n_h]",
+        f"actor_half = np.float32({half!r})",
+        f"actor_top = {float(shape.n_a - 1)!r}",
+    ]
+    step = []
+    for lane in range(lanes):
+        c = 0
+        for k in range(d):
+            v = f"np.float32(s{lane}_{k})"
+            if k in shape.periodic:
+                step += [f"x{lane}_{c} = np.cos({v})", f"x{lane}_{c + 1} = np.sin({v})"]
+                c += 2
+            else:
+                step += [f"x{lane}_{c} = ({v} - shift[{k}]) * scale[{k}]"]
+                c += 1
+        step += [f"f{lane} = actor_b1"]
+    step += ["for j in range(n_h):", "    b = flat[o_b0 + j]"]
+    step += [f"    wa{c} = flat[{c} * n_h + j]" for c in range(n_in)]
+    step += ["    w_out = flat[o_w1 + j]"]
+    for lane in range(lanes):
+        step += ["    z = " + " + ".join(["b", *(f"x{lane}_{c} * wa{c}" for c in range(n_in))])]
+        step += [f"    f{lane} += ({kernels._activation(shape.act, 'z')}) * w_out"]
+    for lane in range(lanes):
+        step += [
+            f"a{lane} = np.float64(actor_half * (np.float32(1.0) + np.tanh(f{lane})))",
+            f"a{lane} = min(max(a{lane}, 0.0), actor_top)",
+        ]
+    return setup, step
+
+
+def box_source(table) -> str:
+    """Module-level source of ``box_at(u)``: the box action at the real candidate index ``u`` on
+    the grid ``table`` (:func:`qmax.envs.grid.at_index`: clamped into ``[0, G - 1]``, interpolated
+    between its neighbours; the table's values written exactly)."""
+    values = ", ".join(repr(float(v)) for v in table)
+    return (
+        f"BOX_TABLE = np.array([{values}], np.float64)\n\n\n"
+        f"{kernels._JIT}\n"
+        "def box_at(u):\n"
+        "    top = BOX_TABLE.shape[0] - 1\n"
+        "    u = min(max(u, 0.0), float(top))\n"
+        "    k = min(int(np.floor(u)), top - 1)\n"
+        "    return BOX_TABLE[k] + (u - k) * (BOX_TABLE[k + 1] - BOX_TABLE[k])\n\n\n"
+    )

@@ -5,7 +5,10 @@ Covered: ``dynamics=learned`` in every use (``members_use=mean``, ``random_rollo
 is not used), with the environment's known reward and termination or learned
 ones (the members' reward output, clipped to the data's range with ``dynamics.reward_clip``; the
 termination classifier), under the greedy policy of a one-hidden-layer Q-network (either head,
-with or without an input normaliser). :attr:`qmax.models.learned.LearnedModel.kernels` says when for
+with or without an input normaliser), or under an actor's policy of one hidden layer on a
+continuous action's grid view (:mod:`qmax.compiled.actor`: its real candidate index is the
+members' action input, ``a_k = u(s_k)`` below, and a known reward the env's box twin at the
+interpolated action, ``R(s_k, b(a_k), s_{k+1})``). :attr:`qmax.models.learned.LearnedModel.kernels` says when for
 rollouts, ``episode_kernels`` for episodes (the ensemble mean's: every use);
 :mod:`qmax.method.backends` then calls :meth:`qmax.models.learned.LearnedModel.compiled_rollouts` and
 :meth:`~qmax.models.learned.LearnedModel.compiled_episodes` (the episodes of ``model_survival``), which
@@ -84,8 +87,10 @@ import torch
 from numba import njit, types
 from numba.extending import intrinsic
 
+from qmax.compiled import actor as actor_kernels
 from qmax.compiled import interrupt, kernels
 from qmax.envs import Env
+from qmax.method.actor import Actor
 from qmax.method.networks import QNetwork
 
 # numba's np.dot calls SciPy's BLAS (scipy.linalg.cython_blas): without SciPy, no kernel here
@@ -237,17 +242,25 @@ def learned_source(
     spec: Spec,
     block: int = BLOCK,
     lanes: int = LANES,
+    actor: actor_kernels.Shape | None = None,
 ) -> str:
     """The source of ``rollout`` and ``episodes`` (module docstring) for a Q-network of shape
     ``(d, n_a, q_act, q_n_h, q_head)`` (``identity``: no input normaliser;
     :func:`qmax.compiled.kernels.greedy_lines`) and the members and sources of ``spec``; it calls the
     names ``reward`` and ``terminal`` (the env's twins, where known), ``discounted_sum`` and
     ``product``. Both kernels take one step of a block's live rows by the same lines
-    (:func:`_step_lines`)."""
+    (:func:`_step_lines`). With ``actor`` (:mod:`qmax.compiled.actor`) the policy is the actor's
+    real candidate index instead of the greedy argmax (``flat, shift, scale`` are the actor's;
+    the ``q_*`` unused): the actions ``A`` are float64, the members take the index as their
+    action input, and a known reward is the env's at the box action ``box_at(A[i])`` (the
+    names ``reward`` and ``box_at``)."""
     sizes = spec.sizes
     layers = len(sizes) - 1
     learned_reward, learned_term = spec.reward == LEARNED, spec.termination == LEARNED
-    setup, greedy = kernels.greedy_lines(d, n_a, q_act, q_n_h, q_head, lanes, identity)
+    if actor is None:
+        setup, greedy = kernels.greedy_lines(d, n_a, q_act, q_n_h, q_head, lanes, identity)
+    else:
+        setup, greedy = actor_kernels.policy_lines(d, actor, lanes)
     params = ", ".join(f"w{i}, b{i}" for i in range(layers))
     t_layers = len(spec.t_sizes) - 1
     t_params = (
@@ -275,7 +288,7 @@ def learned_source(
             *([f"U = np.empty({block}, np.float64)"] if rewards and spec.spread else []),
             f"R = np.empty({block}, np.int64)",
             *([f"D = np.empty({block}, np.int64)"] if drawn else []),
-            f"A = np.empty({block}, np.int64)",
+            f"A = np.empty({block}, np.{'int64' if actor is None else 'float64'})",
             f"X = np.empty(({block}, {sizes[0]}), np.float32)",
             *(f"H{i} = np.empty(({block}, {sizes[i]}), np.float32)" for i in range(1, layers + 1)),
             f"Z = np.empty(({block}, {sizes[-1]}), np.float32)",
@@ -313,7 +326,8 @@ def learned_source(
     # also leaves (flagged) once even the best rewards from here on (bound gamma^(k+1) + .. +
     # bound gamma^(K-1) = bound tail[k + 1]) cannot lift its value above its floor (the margin covers
     # the sums' rounding), as the equations' rollout_above does
-    reward_of = "RW[i]" if learned_reward else f"reward({st('s')}, A[i], {st('n')})"
+    action = "A[i]" if actor is None else "box_at(A[i])"
+    reward_of = "RW[i]" if learned_reward else f"reward({st('s')}, {action}, {st('n')})"
     below = kernels.below_floor("v", "bound", "tail[k + 1]", "floor[R[i]]")
     rollout = [
         *head(
@@ -497,25 +511,39 @@ def _step_lines(
 
 
 @functools.cache
-def for_env(env: Env, q_act: int, q_n_h: int, q_head: int, identity: bool, spec: Spec):
+def for_env(
+    env: Env, q_act: int, q_n_h: int, q_head: int, identity: bool, spec: Spec,
+    actor: actor_kernels.Shape | None = None,
+):  # fmt: skip
     """The compiled ``rollout`` and ``episodes`` (a module) for ``env``'s state and actions, its
     known reward and termination where ``spec`` uses them (generated once per shape, cached on
-    disk by numba)."""
+    disk by numba); with ``actor``, of an actor's policy (the ``q_*`` unused; a known reward is
+    the env's box twin at the interpolated action: :func:`qmax.compiled.actor.box_source`)."""
     fns = {}
     if spec.reward == KNOWN:
-        fns["reward"] = env.jit_reward
+        fns["reward"] = env.jit_reward if actor is None else env.jit_box_reward
     if spec.termination == KNOWN:
         fns["terminal"] = env.jit_terminal
+    box = (
+        "" if actor is None or spec.reward != KNOWN else actor_kernels.box_source(env.action_values)
+    )
     source = (
         kernels._HEADER
         + "from qmax.compiled.kernels import _discounted_sum as discounted_sum, _product as product\n"
         + f"from {__name__} import silu32 as silu\n"
         + "".join(kernels._import_line(f, alias) for alias, f in fns.items())
         + "\n\n"
-        + learned_source(env.state_dim, env.n_actions, q_act, q_n_h, q_head, identity, spec)
+        + box
+        + learned_source(
+            env.state_dim, env.n_actions, q_act, q_n_h, q_head, identity, spec, actor=actor
+        )
     )
     deps = (__name__, *dict.fromkeys(f.py_func.__module__ for f in fns.values()))
-    shape = "_".join(str(x) for x in (q_act, q_n_h, q_head, int(identity)))
+    if actor is None:
+        shape = "_".join(str(x) for x in (q_act, q_n_h, q_head, int(identity)))
+    else:
+        deps += (actor_kernels.__name__,)
+        shape = actor.tag()
     return kernels._generated(f"learned_{env.name}_{shape}_{spec.tag()}", source, deps)
 
 
@@ -601,11 +629,17 @@ def _call(kernel: str, model: KernelModel, spread: bool, env: Env, net: QNetwork
     the rows go in that many ranges of whole blocks to as many threads (the kernels release the
     GIL), each product on one BLAS thread: the same numbers on any thread count. Every range
     runs on a worker thread of :func:`qmax.compiled.interrupt.run` (a signal stops them all)."""
-    _, _, q_act, q_n_h, q_head = kernels._shape(net)
-    module = for_env(env, q_act, q_n_h, q_head, net.normalizer is None, model.spec(spread))
+    if isinstance(net, Actor):  # its index acts (qmax.compiled.actor.policy_lines)
+        if not actor_kernels.supported_shape(net):
+            raise ValueError("a learned model's kernels take an actor of one hidden layer")
+        module = for_env(env, 0, 0, 0, True, model.spec(spread), actor=actor_kernels.shape(net))
+        lead = (*actor_kernels.inputs(net), *model.arrays())
+    else:
+        _, _, q_act, q_n_h, q_head = kernels._shape(net)
+        module = for_env(env, q_act, q_n_h, q_head, net.normalizer is None, model.spec(spread))
+        lead = (net.flat.numpy(), *kernels._input_map(net), *model.arrays())
     fn = getattr(module, kernel)
     s = np.ascontiguousarray(s_0.numpy(), dtype=np.float64)
-    lead = (net.flat.numpy(), *kernels._input_map(net), *model.arrays())
     parts = _parts(s.shape[0], torch.get_num_threads())
     calls = [functools.partial(_part, fn, lead, s[rows], args(rows)) for rows in parts]
     with _blas_threads():

@@ -438,11 +438,6 @@ def _policy_problems(cfg: DictConfig) -> list[str]:
                 f"policy.actor=true is invalid with env={sel('env.name')}: an actor emits a "
                 f"continuous action (env one of {sorted(GRIDDED)})"
             )
-        if sel("dynamics.name") != "equations":
-            problems.append(
-                f"policy.actor=true is invalid with dynamics={sel('dynamics.name')}: so far the "
-                "actor runs on the equations only (dynamics=equations)"
-            )
         if (sel("network.average") or 1) > 1:
             problems.append(
                 "policy.actor=true is invalid with network.average > 1: the mean of actors is "

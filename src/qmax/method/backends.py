@@ -10,8 +10,9 @@ compiled step, :attr:`qmax.models.learned.LearnedModel.kernels`), which then run
 and ``model_survival`` (the equations; a learned ensemble's mean), which then run through
 ``model.compiled_episodes``. Everything else goes through the model's
 own torch rollouts (``model.rollout_values``) and the torch evaluator. An actor's rollouts on
-the equations run in :mod:`qmax.compiled.actor` (:func:`compiled_actor_rollouts`); its episodes
-on torch. The torch path is the
+the equations run in :mod:`qmax.compiled.actor`, on a learned ensemble in its kernels with the
+actor's policy (``model.actor_kernels``; :func:`compiled_actor_rollouts`), and so do its
+episodes there; its episodes on the equations run on torch. The torch path is the
 definition; the kernels (:mod:`qmax.compiled.kernels`, :mod:`qmax.compiled.learned`) compute the same
 numbers faster. The fit makes the same choice for its epochs (:func:`compiled_fit`).
 
@@ -55,6 +56,8 @@ def compiled_episodes(net: QNetwork, model: RolloutModel, backend: str) -> bool:
     """Whether ``greedy(net)``'s episodes on ``model`` (the evaluator, ``model_survival``) run in
     the compiled kernels: the same rule with ``model.episode_kernels``."""
     _check(backend)
+    if isinstance(net, Actor):  # a learned ensemble's kernels with the actor's policy
+        return _learned_actor_kernels(net, model, backend)
     return (
         backend == "numba"
         and isinstance(net, QNetwork)
@@ -63,16 +66,25 @@ def compiled_episodes(net: QNetwork, model: RolloutModel, backend: str) -> bool:
     )
 
 
-def compiled_actor_rollouts(net, model: RolloutModel, backend: str) -> bool:
-    """Whether an actor's rollouts on ``model`` run in :mod:`qmax.compiled.actor`: the
-    ``numba`` backend, the equations (not a learned model) and an actor and env it supports."""
-    _check(backend)
+def _learned_actor_kernels(net: Actor, model: RolloutModel, backend: str) -> bool:
     return (
         backend == "numba"
-        and isinstance(net, Actor)
-        and isinstance(model, EquationsModel)
-        and compiled_actor.supported(model.env, net)
+        and bool(getattr(model, "actor_kernels", False))
+        and compiled_actor.supported_shape(net)
     )
+
+
+def compiled_actor_rollouts(net, model: RolloutModel, backend: str) -> bool:
+    """Whether an actor's rollouts on ``model`` run compiled: the ``numba`` backend and an actor
+    of one hidden layer, on the equations of an env with box twins (:mod:`qmax.compiled.actor`)
+    or on a learned model whose kernels take an actor (``model.actor_kernels``:
+    :mod:`qmax.compiled.learned`)."""
+    _check(backend)
+    if not (backend == "numba" and isinstance(net, Actor)):
+        return False
+    if isinstance(model, EquationsModel):
+        return compiled_actor.supported(model.env, net)
+    return _learned_actor_kernels(net, model, backend)
 
 
 def compiled_fit(net: QNetwork, backend: str, cql_alpha: float) -> bool:
@@ -99,8 +111,10 @@ def rollout_values(
     :attr:`qmax.models.learned.LearnedModel.reward_max`)."""
     if compiled_rollouts(net, model, backend):
         return model.compiled_rollouts(net, s_0, horizon, gamma, floor)
-    if compiled_actor_rollouts(net, model, backend):  # exact values: max(floor, v) the same
-        return compiled_actor.rollout_values(model.env, net, s_0, horizon, gamma)
+    if compiled_actor_rollouts(net, model, backend):
+        if isinstance(model, EquationsModel):  # exact values: max(floor, v) the same
+            return compiled_actor.rollout_values(model.env, net, s_0, horizon, gamma)
+        return model.compiled_rollouts(net, s_0, horizon, gamma, floor)
     return model.rollout_values(net.greedy, s_0, horizon, gamma)
 
 

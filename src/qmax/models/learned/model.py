@@ -152,6 +152,11 @@ class LearnedModel:
         )
         self.episode_kernels = learned_kernels.AVAILABLE and known_ok
         self.kernels = self.episode_kernels
+        # an actor's policy in the same kernels (a continuous action's grid view): a known
+        # reward then needs the env's twin at a box action
+        self.actor_kernels = self.kernels and (
+            reward == "learned" or env.jit_box_reward is not None
+        )
         self._compiled = learned_kernels.KernelModel(ens, classifier, reward)
 
     @property
