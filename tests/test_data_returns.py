@@ -108,3 +108,45 @@ def test_a_cloned_policy_joins_the_running_max(small_data):
     assert both[0].metrics["target_mean"] >= cloned[0].metrics["target_mean"]
     with pytest.raises(ConfigError, match="targets.cloned_policy=true is invalid"):
         typed_config("mode=fqi", "targets.cloned_policy=true")
+
+
+def test_random_rollouts_join_the_running_max(small_data):
+    """targets.random_rollouts: uniformly random actions rolled out once from every fitted row,
+    from their own stream: iteration 0's policy and Q_0 are the plain run's, its targets at least
+    as high; the same seed gives the same numbers. Each value is a realised return of the
+    candidates it drew, which the equations replay (checked by hand on the first rows)."""
+    from qmax.method.rollout import UniformPolicy, rollout_values
+    from qmax.models.equations import EquationsModel
+
+    extra = ("rollout.horizon=40", "eval.episodes=20", "eval.steps=200", "eval.probe_points=51",
+             "iterations=2", "mode=max")  # fmt: skip
+    plain = cartpole_loop(small_data, *extra)
+    rand = cartpole_loop(small_data, *extra, "targets.random_rollouts=true")
+    again = cartpole_loop(small_data, *extra, "targets.random_rollouts=true")
+    assert rand[0].metrics["policy_value"] == plain[0].metrics["policy_value"]
+    assert all(torch.equal(rand[0].q_state[k], plain[0].q_state[k]) for k in plain[0].q_state)
+    assert rand[0].metrics["target_mean"] > plain[0].metrics["target_mean"]
+    value = rand[0].metrics["random_policy_value"]
+    assert math.isfinite(value) and value < plain[0].metrics["policy_value"]  # random: worse
+    assert "random_policy_value" not in rand[1].metrics
+    assert rand[1].metrics["target_mean"] == again[1].metrics["target_mean"]
+    # the policy: fresh draws each call from its stream, every action in range
+    env = cartpole.ENV
+    s0 = small_data.s_t[:50]
+    a = UniformPolicy(2, torch.Generator().manual_seed(3)).greedy(s0)
+    assert a.dtype == torch.int64 and set(a.tolist()) == {0, 1}
+    v = rollout_values(EquationsModel(env), UniformPolicy(2, torch.Generator().manual_seed(3)).greedy,
+                       s0, 30, 0.9)  # fmt: skip
+    g = torch.Generator().manual_seed(3)  # by hand: the same draws, live rows in order
+    s, alive, disc, want = s0, torch.arange(50), 1.0, torch.zeros(50, dtype=torch.float64)
+    for _ in range(30):
+        if alive.numel() == 0:
+            break
+        act = torch.randint(2, (alive.numel(),), generator=g)
+        s2 = env.step(s, act)
+        want[alive] += disc * env.reward(s, act, s2)
+        keep = ~env.terminal(s2)
+        alive, s, disc = alive[keep], s2[keep], disc * 0.9
+    assert torch.allclose(v, want, rtol=0, atol=1e-12)
+    with pytest.raises(ConfigError, match="targets.random_rollouts=true is invalid"):
+        typed_config("mode=baseline", "targets.random_rollouts=true")

@@ -78,6 +78,10 @@ METRICS: dict[str, tuple[str, str]] = {
         "`policy_value` of the policy cloned from the logged actions, whose rollouts joined the "
         "running max",
     ),
+    "random_policy_value": (
+        "with `targets.random_rollouts=true`, at iteration 0",
+        "`policy_value` of uniformly random actions, whose rollouts joined the running max",
+    ),
     "model_survival_starts": (
         "with `model_survival` and `eval.survival_starts`",
         "how many of the dataset's episode starts `model_survival` ran from (the first "

@@ -50,7 +50,7 @@ ADDED_KEYS = (
     "dataset.controller", "dataset.epsilon", "dataset.random_part",
     "eval.probe_every", "eval.survival_every", "eval.survival_starts", "dynamics.angles",
     "dynamics.weight_decay", "dynamics.elites", "dynamics.loss", "targets.data_returns",
-    "targets.cloned_policy", "policy.actor",
+    "targets.cloned_policy", "policy.actor", "targets.random_rollouts",
 )  # fmt: skip
 
 
@@ -166,6 +166,9 @@ class TargetsConfig:
     # mode=max, targets.max=pointwise: the rollouts of a policy cloned from the logged actions
     # join the running max from iteration 0 (None: false)
     cloned_policy: bool | None = None
+    # mode=max, targets.max=pointwise: the rollouts of uniformly random actions join the running
+    # max from iteration 0 (None: false)
+    random_rollouts: bool | None = None
 
 
 @dataclass
@@ -400,7 +403,11 @@ def _policy_problems(cfg: DictConfig) -> list[str]:
     """The max-mode target rules and the distilled policy: where they apply."""
     sel = lambda key: OmegaConf.select(cfg, key)  # noqa: E731
     problems = []
-    for key, what in (("data_returns", "the logged returns"), ("cloned_policy", "its rollouts")):
+    for key, what in (
+        ("data_returns", "the logged returns"),
+        ("cloned_policy", "its rollouts"),
+        ("random_rollouts", "their values"),
+    ):
         if sel(f"targets.{key}") and (sel("mode") != "max" or sel("targets.max") != "pointwise"):
             problems.append(
                 f"targets.{key}=true is invalid with mode={sel('mode')} "

@@ -35,7 +35,7 @@ from qmax.loop.rows import fit_rows, probe_transitions
 from qmax.loop.settings import Settings
 from qmax.loop.state import LoopState
 from qmax.method import backends, distill, targets
-from qmax.method.rollout import RolloutModel
+from qmax.method.rollout import RolloutModel, UniformPolicy
 
 log = logging.getLogger("qmax.loop")
 
@@ -52,6 +52,7 @@ class IterationResult:
 
 
 CLONE_STREAM = 7_919  # the cloned policy's random stream: seed + this (apart from the run's)
+RANDOM_STREAM = 104_729  # targets.random_rollouts' stream: seed + this
 
 
 def scheduled(iterations: int, every: int) -> set[int]:
@@ -122,6 +123,14 @@ def run_loop(
         bound = v_clone if bound is None else torch.maximum(bound, v_clone)
         v_logged = v_clone if logged is None else v_clone[logged]
         cloned_value = targets.policy_value(data.r_t, v_logged, data.terminal_t, s.gamma)
+    # targets.random_rollouts: uniformly random actions rolled out once from every fitted row
+    random_value = None  # their policy_value (iteration 0's metric)
+    if s.random_rollouts and resume is None:
+        stream = torch.Generator().manual_seed(s.seed + RANDOM_STREAM)
+        v_random = values(rows, UniformPolicy(n_a, stream))
+        bound = v_random if bound is None else torch.maximum(bound, v_random)
+        v_logged = v_random if logged is None else v_random[logged]
+        random_value = targets.policy_value(data.r_t, v_logged, data.terminal_t, s.gamma)
 
     if resume is None:
         fit_result, fit_seconds = learner.fit_to(rows.r_t)  # Q_0: the immediate rewards
@@ -268,6 +277,8 @@ def run_loop(
             )
         if cloned_value is not None and i == 0:
             metrics["cloned_policy_value"] = cloned_value
+        if random_value is not None and i == 0:
+            metrics["random_policy_value"] = random_value
         metrics["time_iteration_s"] = time.perf_counter() - t_start
         metrics.update(checks)
         log.info("%s", diagnostics.summary_line(i, s.iterations, metrics))

@@ -91,6 +91,7 @@ class Settings:
     all_actions: bool  # targets.actions=all: a target for every action of every dataset state
     data_returns: bool  # targets.data_returns: the logged K-step returns in max mode's running max
     cloned_policy: bool  # targets.cloned_policy: a cloned behaviour policy's rollouts in it too
+    random_rollouts: bool  # targets.random_rollouts: uniformly random actions' rollouts in it too
     network: NetworkSettings
     fit: FitSettings
     fqi: FqiSettings
@@ -112,6 +113,7 @@ class Settings:
             all_actions=str(cfg.targets.actions) == "all",
             data_returns=bool(cfg.targets.data_returns),
             cloned_policy=bool(cfg.targets.cloned_policy),
+            random_rollouts=bool(cfg.targets.random_rollouts),
             network=NetworkSettings(
                 tuple(n.hidden), str(n.activation), str(n.head), n.normalize, n.average
             ),

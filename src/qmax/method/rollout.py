@@ -73,6 +73,20 @@ class RolloutModel(Protocol):
         ...
 
 
+class UniformPolicy:
+    """Uniformly random actions: ``greedy(s)`` draws one of ``n_actions`` for every row, each call
+    afresh from ``generator`` (a rollout's draws follow its live rows, so the same stream gives the
+    same values). As a rollout policy (:func:`qmax.method.backends.rollout_values`, the torch
+    path) its values are one realised return per row: on a deterministic model a lower bound of
+    the optimal value."""
+
+    def __init__(self, n_actions: int, generator: torch.Generator):
+        self.n_actions, self.generator = int(n_actions), generator
+
+    def greedy(self, s: torch.Tensor) -> torch.Tensor:
+        return torch.randint(self.n_actions, (s.shape[0],), generator=self.generator)
+
+
 def rollout_values(
     model: Model, policy: Policy, s_0: torch.Tensor, horizon: int, gamma: float
 ) -> torch.Tensor:
