@@ -1,8 +1,8 @@
 """The one place that chooses the compiled (numba) or the torch path for a policy's rollouts,
 episodes, evaluation and model survival.
 
-The rule: ``backend="numba"``, a Q-network's greedy policy (not an actor's,
-:mod:`qmax.method.actor`: its policy runs on torch) with one hidden layer, and a rollout model that
+The rule: ``backend="numba"``, a Q-network's greedy policy (an actor's, :mod:`qmax.method.actor`,
+has its own rule: below) with one hidden layer, and a rollout model that
 declares compiled kernels: ``model.kernels`` for its rollouts (an environment's equations do; a
 learned ensemble does in every use, a random member per step as torch's loop and draws around a
 compiled step, :attr:`qmax.models.learned.LearnedModel.kernels`), which then run through the model's own
