@@ -63,6 +63,17 @@ def scheduled(iterations: int, every: int) -> set[int]:
     return {*range(0, iterations, every), iterations - 1}
 
 
+def _joined(
+    bound: torch.Tensor | None, v: torch.Tensor, logged, data: Transitions, gamma: float
+) -> tuple[torch.Tensor, float]:
+    """The bound ``max(bound, v)`` with a policy's rollout values ``v`` from every fitted row
+    joined (None: ``v``), and that policy's ``policy_value`` on the logged rows (``logged``:
+    their rows among the fitted ones; None: all of them)."""
+    joined = v if bound is None else torch.maximum(bound, v)
+    v_logged = v if logged is None else v[logged]
+    return joined, targets.policy_value(data.r_t, v_logged, data.terminal_t, gamma)
+
+
 def run_loop(
     data: Transitions,
     s: Settings,
@@ -114,23 +125,17 @@ def run_loop(
         model, net, tr, s.horizon, s.gamma, s.backend, floor
     )
     walked = reuse.Walked()  # the previous iteration's policy and what depended on it alone
-    # targets.cloned_policy: a policy cloned from the logged actions, rolled out once from every
-    # fitted row; its values join the bound (a lower bound of the optimal value on the model)
-    cloned_value = None  # its policy_value (iteration 0's metric)
-    if s.cloned_policy and resume is None:
+    # more policies' rollouts from every fitted row join the bound (any policy's value is a
+    # lower bound of the optimal one on the model); their policy_value: iteration 0's metric
+    cloned_value = random_value = None
+    if s.cloned_policy and resume is None:  # a policy cloned from the logged actions
         stream = torch.Generator().manual_seed(s.seed + CLONE_STREAM)
         v_clone = values(rows, learner.cloned_policy(data.s_t, data.a_t, stream))
-        bound = v_clone if bound is None else torch.maximum(bound, v_clone)
-        v_logged = v_clone if logged is None else v_clone[logged]
-        cloned_value = targets.policy_value(data.r_t, v_logged, data.terminal_t, s.gamma)
-    # targets.random_rollouts: uniformly random actions rolled out once from every fitted row
-    random_value = None  # their policy_value (iteration 0's metric)
-    if s.random_rollouts and resume is None:
+        bound, cloned_value = _joined(bound, v_clone, logged, data, s.gamma)
+    if s.random_rollouts and resume is None:  # uniformly random actions
         stream = torch.Generator().manual_seed(s.seed + RANDOM_STREAM)
         v_random = values(rows, UniformPolicy(n_a, stream))
-        bound = v_random if bound is None else torch.maximum(bound, v_random)
-        v_logged = v_random if logged is None else v_random[logged]
-        random_value = targets.policy_value(data.r_t, v_logged, data.terminal_t, s.gamma)
+        bound, random_value = _joined(bound, v_random, logged, data, s.gamma)
 
     if resume is None:
         fit_result, fit_seconds = learner.fit_to(rows.r_t)  # Q_0: the immediate rewards
