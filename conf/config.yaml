@@ -39,6 +39,7 @@ policy:  # the acting policy pi_i: its rollouts, evaluation and checkpoints
   distill: false  # false: pi_i = greedy(Q_i) (the paper); true: a classifier of Q's shape (its outputs as logits), fitted by cross-entropy to argmax_a y_{i-1}(s, a) on the fit's split (needs targets.actions=all; rollouts and evaluation through the same kernels: pi_i = argmax of its outputs)
   patience: 10  # policy.distill=true: the classifier's early stopping on the validation cross-entropy (batch size, Adam and epoch cap: the fit's)
   actor: null  # policy.distill=true on a continuous action (pendulum, mountaincar_continuous; either dynamics): true: a deterministic actor u(s) = (G-1)/2 (1 + tanh f(s)) acts, a real candidate index regressed (MSE) onto the classifier's choices argmax_a C_i(s, a), acting between the candidates (rollouts compiled; the evaluation on torch); null: false
+  acting_states: null  # policy.distill=true: M (an integer): each iteration, M states where pi_i acts (the state after k ~ U[0, K) of its steps from M dataset states on the model's point prediction, the same draws every iteration) join the distilled policy's (and the actor's) training part, labelled with pi_i's one-step improvement argmax_a [R(s, a, s') + gamma V_MB^{pi_i}(s')], s' the point prediction; null: none (the dataset's states only)
 variant: null  # a study's name for this run's settings (param and tag `variant`; analyse with --group-by variant)
 threads: 1  # torch intra-op threads per job (1: the tiny network gains nothing from more; run jobs in parallel instead)
 hydra:

@@ -119,6 +119,11 @@ METRICS: dict[str, tuple[str, str]] = {
     "actor_val_mse": ("the same", "the same on the validation states"),
     "actor_epochs": ("the same", "epochs the actor's fit ran"),
     "actor_best_epoch": ("the same", "the epoch whose parameters it kept (0: the starting ones)"),
+    "acting_changed": (
+        "with `policy.acting_states`, every iteration but the last",
+        "share of the states where `pi_i` acts whose one-step improvement's candidate is not "
+        "`pi_i`'s own (0: `pi_i` is greedy on its own values there); they join `C_{i+1}`'s fit",
+    ),
     "policy_value_select": (
         "with `eval.select_horizon` set",
         "`mean_s V_MB^{pi_i}(s)` at horizon `eval.select_horizon` and discount "
@@ -193,6 +198,10 @@ METRICS: dict[str, tuple[str, str]] = {
     ),
     "time_survival_s": ("with `model_survival`", "wall seconds of `model_survival`"),
     "time_distill_s": ("with `policy.distill=true`", "wall seconds of the classifier's fit"),
+    "time_acting_s": (
+        "with `policy.acting_states`",
+        "wall seconds of the acting states' walk and labels",
+    ),
     "time_select_s": ("with `policy_value_select`", "wall seconds of `policy_value_select`"),
     "time_iteration_s": ("always", "wall seconds of the whole iteration"),
     "time_model_check_s": ("with `policy_value_true`", "wall seconds of the learned-model checks"),

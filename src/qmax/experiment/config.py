@@ -50,7 +50,7 @@ ADDED_KEYS = (
     "dataset.controller", "dataset.epsilon", "dataset.random_part",
     "eval.probe_every", "eval.survival_every", "eval.survival_starts", "dynamics.angles",
     "dynamics.weight_decay", "dynamics.elites", "dynamics.loss", "targets.data_returns",
-    "targets.cloned_policy", "policy.actor", "targets.random_rollouts",
+    "targets.cloned_policy", "policy.actor", "targets.random_rollouts", "policy.acting_states",
 )  # fmt: skip
 
 
@@ -178,6 +178,9 @@ class PolicyConfig:
     # policy.distill=true on a continuous action: the distilled policy is a deterministic actor
     # (None: false, the classifier)
     actor: bool | None = None
+    # policy.distill=true: M states where the policy acts, labelled with its one-step
+    # improvement, join the policy's fit each iteration (None: none)
+    acting_states: int | None = None
 
 
 @dataclass
@@ -288,6 +291,7 @@ _RULES: list[tuple[str, Any, str]] = [
     ("targets.window", lambda v: v >= 1, "an integer >= 1"),
     ("targets.decay", lambda v: 0 <= v < 1, "a number in [0, 1)"),
     ("policy.patience", lambda v: v >= 1, "an integer >= 1"),
+    ("policy.acting_states", lambda v: v is None or v >= 1, "an integer >= 1 (or null: none)"),
     ("eval.select_horizon", lambda v: v is None or v >= 1, "an integer >= 1 (or null)"),
     ("eval.probe_every", lambda v: v is None or v >= 0, "an integer >= 0 (0: no probe; or null)"),
     ("eval.survival_every", lambda v: v is None or v >= 1, "an integer >= 1 (or null)"),
@@ -432,6 +436,11 @@ def _policy_problems(cfg: DictConfig) -> list[str]:
                 "policy.distill=true is invalid with mode=fqi: it is the acting policy of the "
                 "rollout modes (baseline, max); fqi bootstraps from Q itself"
             )
+    if sel("policy.acting_states") and not sel("policy.distill"):
+        problems.append(
+            "policy.acting_states is invalid without policy.distill=true: the states join the "
+            "distilled policy's fit"
+        )
     if sel("policy.actor"):
         from qmax.envs import GRIDDED
 

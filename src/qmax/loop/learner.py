@@ -11,13 +11,14 @@ import time
 
 import torch
 
+from qmax.loop.acting import ActingStates
 from qmax.loop.modes import Bootstrap
 from qmax.loop.rows import FitRows
 from qmax.loop.settings import Settings
 from qmax.loop.state import LoopState
 from qmax.method import actor, distill, targets
 from qmax.method.fit import FitResult, fit
-from qmax.method.networks import QNetwork, average
+from qmax.method.networks import QNetwork, average, inputs
 
 
 class Learner:
@@ -102,10 +103,14 @@ class Learner:
             self._remember(self.net)
         return result, time.perf_counter() - t0
 
-    def fit_policy(self, y: torch.Tensor) -> tuple[distill.DistillResult, float]:
+    def fit_policy(
+        self, y: torch.Tensor, acting: ActingStates | None = None
+    ) -> tuple[distill.DistillResult, float]:
         """``policy.distill``: fit the classifier to the best actions of the all-action targets
         ``y`` (A N,) on the fit's split, and with ``policy.actor`` the actor to the classifier's
-        choices there (:attr:`actor_fit`); the classifier's result and the wall seconds."""
+        choices there (:attr:`actor_fit`); the classifier's result and the wall seconds.
+        ``acting`` (``policy.acting_states``): more states and their labels, in the training
+        part of both fits (:mod:`qmax.loop.acting`)."""
         if not self.s.fit.warm_start:
             self.classifier = self.new_network()
             self.actor = self.new_actor() if self.actor is not None else None
@@ -115,8 +120,12 @@ class Learner:
         x_train = fr.x_train.view(n_a, -1, fr.x_train.shape[1])  # (A, train states, d + 1)
         x_val = fr.x_val.view(n_a, -1, fr.x_val.shape[1])
         train_states, val_states = self.split_states()
+        labels_train = labels[train_states]
+        if acting is not None:
+            x_train = torch.cat((x_train, self.state_inputs(acting.states)), 1)
+            labels_train = torch.cat((labels_train, acting.labels))
         result = distill.fit_classifier(
-            self.classifier, x_train, labels[train_states], x_val, labels[val_states],
+            self.classifier, x_train, labels_train, x_val, labels[val_states],
             **self._classifier_fit(self.generator),
         )  # fmt: skip
         if self.actor is not None:  # onto the classifier's choices at the same states
@@ -125,12 +134,24 @@ class Learner:
                 chosen_train = distill.logits(self.classifier, flat, x_train).argmax(1)
                 chosen_val = distill.logits(self.classifier, flat, x_val).argmax(1)
             features = self.actor.inputs(self.states)
+            features_train = features[train_states]
+            if acting is not None:
+                features_train = torch.cat((features_train, self.actor.inputs(acting.states)))
             self.actor_fit = actor.fit_actor(
-                self.actor, features[train_states], chosen_train, features[val_states],
+                self.actor, features_train, chosen_train, features[val_states],
                 chosen_val, **self._classifier_fit(self.generator),
             )  # fmt: skip
         self._remember(self.classifier)
         return result, time.perf_counter() - t0
+
+    def state_inputs(self, states: torch.Tensor) -> torch.Tensor:
+        """The classifier's inputs ``[s, a]`` of every action of ``states`` (M, d), normalised
+        as the fit's: (A, M, d + 1) float32."""
+        n_a, m = self.shape["n_actions"], len(states)
+        x = inputs(states.repeat(n_a, 1), torch.arange(n_a).repeat_interleave(m))
+        if self.fr.normalizer is not None:
+            x = self.fr.normalizer.inputs(x)
+        return x.view(n_a, m, -1)
 
     def cloned_policy(self, s_t: torch.Tensor, a_t: torch.Tensor, stream: torch.Generator):
         """``targets.cloned_policy``: a classifier of Q's shape fitted to the logged actions

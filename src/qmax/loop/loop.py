@@ -7,7 +7,9 @@
 3. the mode's targets ``y_i`` (:mod:`qmax.loop.modes`) and ``policy_value = mean(r_t + gamma v_i)``;
 4. the success rate of ``pi_i`` on the environment's equations (with a simulator),
    ``model_survival`` (where logged) and the diagnostics (:mod:`qmax.loop.diagnostics`);
-5. ``Q_{i+1}`` fitted to ``y_i`` (skipped after the last iteration: it would not be evaluated).
+5. ``Q_{i+1}`` fitted to ``y_i`` (skipped after the last iteration: it would not be evaluated),
+   and with ``policy.distill`` the policy ``C_{i+1}`` to the best actions of ``y_i`` (with
+   ``policy.acting_states`` also at states where ``pi_i`` acts: :mod:`qmax.loop.acting`).
 
 Every iteration's numbers go to ``on_iteration`` with the state needed to continue from
 iteration ``i + 1`` (None after the last), so a caller can log and checkpoint without this
@@ -30,6 +32,7 @@ from qmax.choices import probe_iterations
 from qmax.data import Transitions, episode_starts
 from qmax.envs import Env
 from qmax.loop import diagnostics, modes, reuse
+from qmax.loop.acting import acting_states
 from qmax.loop.learner import Learner
 from qmax.loop.rows import fit_rows, probe_transitions
 from qmax.loop.settings import Settings
@@ -270,8 +273,17 @@ def run_loop(
         last = i + 1 == s.iterations
         if not last:
             fit_result, fit_seconds = learner.fit_to(y)  # Q_{i+1}
-            if s.policy.distill:  # C_{i+1}: the best actions of y_i
-                distilled, distill_seconds = learner.fit_policy(y)
+            acting = None
+            if s.policy.acting_states:  # where pi_i acts, labelled with its improvement
+                t0 = time.perf_counter()
+                acting = walked.once(
+                    "acting", acting_states, model, pnet, data.s_t, s.policy.acting_states,
+                    n_a, s.horizon, s.gamma, s.backend, s.seed,
+                )  # fmt: skip
+                metrics["acting_changed"] = acting.changed
+                metrics["time_acting_s"] = time.perf_counter() - t0
+            if s.policy.distill:  # C_{i+1}: the best actions of y_i (and acting's labels)
+                distilled, distill_seconds = learner.fit_policy(y, acting)
             y_prev = y if s.all_actions else None
         if survival is not None and ev.survival_starts is not None:
             metrics["model_survival_starts"] = float(survival_starts.shape[0])

@@ -76,6 +76,8 @@ class PolicySettings:
     distill: bool
     patience: int  # the classifier's (the actor's) early stopping
     actor: bool = False
+    # policy.acting_states: M states where pi_i acts join the policy's fit (qmax.loop.acting)
+    acting_states: int | None = None
 
 
 @dataclass(frozen=True)
@@ -143,7 +145,12 @@ class Settings:
                 select_gamma=cfg.rollout.gamma if e.select_gamma is None else e.select_gamma,
             ),
             max_rule=MaxRuleSettings(str(cfg.targets.max), cfg.targets.window, cfg.targets.decay),
-            policy=PolicySettings(cfg.policy.distill, cfg.policy.patience, bool(cfg.policy.actor)),
+            policy=PolicySettings(
+                cfg.policy.distill,
+                cfg.policy.patience,
+                bool(cfg.policy.actor),
+                cfg.policy.acting_states,
+            ),
         )
 
 
