@@ -99,17 +99,27 @@ SMALL = (
 )  # fmt: skip
 
 
-@pytest.mark.parametrize("actor", [False, True])
-def test_a_run_with_acting_states_is_deterministic_and_resumes_exactly(tmp_path, actor):
+LEARNED = ("dynamics=learned", "dynamics.max_epochs=5", "dynamics.members=2",
+           "dynamics.angles=sincos")  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    ("actor", "dynamics"),
+    [(False, ()), (True, ()), (True, LEARNED)],
+    ids=["grid", "actor", "learned"],
+)
+def test_a_run_with_acting_states_is_deterministic_and_resumes_exactly(tmp_path, actor, dynamics):
     """Twice and resumed from its state after iteration 1: the same numbers and checkpoints, to
     the bit (the acting states' draws are the same every iteration, so nothing of them travels
-    in the resume state); and the states change the policy's fit."""
+    in the resume state; on a learned model their rollouts draw from its stream, which does),
+    on the equations and on a learned model; and the states change the policy's fit."""
     from conftest import untimed
     from qmax import data, loop
     from qmax.models import builders
 
     d = data.load_or_collect(PENDULUM, tmp_path, 600, 0)
-    cfg = typed_config(*SMALL, *(("policy.actor=true",) if actor else ()))
+    actor_args = ("policy.actor=true",) if actor else ()
+    cfg = typed_config(*SMALL, *actor_args, *dynamics)
 
     def run(cfg=cfg, on_iteration=None, resume=None):
         s = loop.Settings.of(cfg)
@@ -126,7 +136,7 @@ def test_a_run_with_acting_states_is_deterministic_and_resumes_exactly(tmp_path,
         assert all(torch.equal(a.q_state[k], b.q_state[k]) for k in a.q_state)
     assert all("acting_changed" in r.metrics for r in full[:-1])
     assert "acting_changed" not in full[-1].metrics  # no fit after the last iteration
-    without = run(cfg=typed_config(*SMALL[:-1], *(("policy.actor=true",) if actor else ())))
+    without = run(cfg=typed_config(*SMALL[:-1], *actor_args, *dynamics))
     pi_0 = {k: v for k, v in untimed(full[0].metrics).items() if k != "acting_changed"}
     assert untimed(without[0].metrics) == pi_0  # pi_0 is fitted before any acting state
     assert any(
