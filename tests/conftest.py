@@ -89,6 +89,20 @@ def untimed(metrics: dict[str, float]) -> dict[str, float]:
     return {k: v for k, v in metrics.items() if not k.startswith("time_")}
 
 
+def same_and_resumed(run, after: int = 1):
+    """``run(on_iteration=None, resume=None)`` (a loop's results) twice and resumed from its
+    state after iteration ``after``: asserts the same metrics (but the times) and checkpoints,
+    to the bit; returns the first run's results."""
+    full = run()
+    states = []
+    again = run(on_iteration=lambda r, s: states.append(s))
+    resumed = run(resume=states[after])
+    for a, b in [*zip(full, again, strict=True), *zip(full[after + 1 :], resumed, strict=True)]:
+        assert a.iteration == b.iteration and untimed(a.metrics) == untimed(b.metrics)
+        assert all(torch.equal(a.q_state[k], b.q_state[k]) for k in a.q_state)
+    return full
+
+
 @pytest.fixture(scope="module")
 def small_cartpole_data(tmp_path_factory):
     """1,500 random-policy cart-pole transitions."""

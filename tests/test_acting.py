@@ -113,7 +113,7 @@ def test_a_run_with_acting_states_is_deterministic_and_resumes_exactly(tmp_path,
     the bit (the acting states' draws are the same every iteration, so nothing of them travels
     in the resume state; on a learned model their rollouts draw from its stream, which does),
     on the equations and on a learned model; and the states change the policy's fit."""
-    from conftest import untimed
+    from conftest import same_and_resumed, untimed
     from qmax import data, loop
     from qmax.models import builders
 
@@ -127,13 +127,7 @@ def test_a_run_with_acting_states_is_deterministic_and_resumes_exactly(tmp_path,
         return loop.run_loop(d, s, env=PENDULUM, model=model, on_iteration=on_iteration,
                              resume=resume)  # fmt: skip
 
-    full = run()
-    states = []
-    again = run(on_iteration=lambda r, s: states.append(s))
-    resumed = run(resume=states[1])
-    for a, b in [*zip(full, again, strict=True), *zip(full[2:], resumed, strict=True)]:
-        assert a.iteration == b.iteration and untimed(a.metrics) == untimed(b.metrics)
-        assert all(torch.equal(a.q_state[k], b.q_state[k]) for k in a.q_state)
+    full = same_and_resumed(run)
     assert all("acting_changed" in r.metrics for r in full[:-1])
     assert "acting_changed" not in full[-1].metrics  # no fit after the last iteration
     without = run(cfg=typed_config(*SMALL[:-1], *actor_args, *dynamics))

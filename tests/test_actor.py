@@ -290,7 +290,7 @@ def test_same_config_same_numbers_and_resume_is_exact(tmp_path, dynamics):
     """An actor's run, twice and resumed from its state after iteration 1: the same numbers and
     checkpoints, to the bit (its parameters and fit travel in the resume state), on the
     equations and on a learned model (its compiled kernels with the actor's policy)."""
-    from conftest import untimed
+    from conftest import same_and_resumed
     from qmax import data, loop
     from qmax.models import builders
 
@@ -311,13 +311,7 @@ def test_same_config_same_numbers_and_resume_is_exact(tmp_path, dynamics):
         return loop.run_loop(d, s, env=PENDULUM, model=model, on_iteration=on_iteration,
                              resume=resume)  # fmt: skip
 
-    full = run()
-    states = []
-    again = run(on_iteration=lambda r, s: states.append(s))
-    resumed = run(resume=states[1])
-    for a, b in [*zip(full, again, strict=True), *zip(full[2:], resumed, strict=True)]:
-        assert a.iteration == b.iteration and untimed(a.metrics) == untimed(b.metrics)
-        assert all(torch.equal(a.q_state[k], b.q_state[k]) for k in a.q_state)
+    full = same_and_resumed(run)
     assert HALF_KEY in full[-1].q_state and "actor_val_mse" in full[-1].metrics
     if dynamics == "learned":  # its checks against the equations ran
         assert "policy_value_true" in full[-1].metrics
