@@ -3,7 +3,7 @@ improvement, for the distilled policy's fit.
 
 The distilled policy is fitted at the dataset's states, but a working policy spends most of its
 steps where the data hardly are: the pendulum's random data hold 29 of their 20,000 states
-upright and still, where a swing-up controller spends the last three quarters of its episode.
+upright and still, where a working swing-up controller spends most of its episode.
 There the classifier is barely constrained, and a policy can settle holding the pendulum still
 off the top although its own targets say how to do better. So each iteration ``M`` more states
 join the fit:
