@@ -9,8 +9,19 @@ checkpoint's success and the best in hindsight (with its step).
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 from mlflow.tracking import MlflowClient
+
+
+def regime(tags: dict, params: dict) -> str:
+    """The data regime of a scored peer run: its export folder's (``peers.sh``:
+    ``data/peers/<env>-<regime>/policies/<algorithm>_seed<seed>``), else the dataset's source."""
+    folder = Path(tags.get("peer_folder", ""))
+    env = params.get("env.name", "")
+    if folder.parent.name == "policies" and folder.parent.parent.name.startswith(f"{env}-"):
+        return folder.parent.parent.name[len(env) + 1 :]
+    return tags.get("dataset", params.get("dataset.name", "?"))
 
 
 def main() -> None:
@@ -35,7 +46,7 @@ def main() -> None:
             continue
         best = max(m.value for m in h)
         at = next(m.step for m in h if m.value == best)
-        data = r.data.tags.get("dataset", r.data.params.get("dataset.name", "?"))
+        data = regime(r.data.tags, r.data.params)
         print(f"{r.data.tags['mode']:20s} {r.data.params.get('env.name', '?'):24s} {data:17s} "
               f"{r.data.params.get('seed', '?'):>4s}  {len(h):11d}  {h[-1].value:.3f}   {best:.3f} ({at})")  # fmt: skip
 
