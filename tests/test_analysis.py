@@ -532,6 +532,28 @@ def test_select_by_model_survival(store, tmp_path):
 
 
 @pytest.mark.slow
+def test_select_by_policy_value_select(tmp_path):
+    """--select-by policy_value_select: each run's first iteration of the highest value at the
+    selection's own horizon, and the summary says which rule selected."""
+    uri, sweep = _runs(
+        tmp_path, ("mode=max", "eval.select_horizon=7"), ("mode=baseline", "eval.select_horizon=7")
+    )
+    out = tmp_path / "by_select"
+    proc = _analyze("--tracking-uri", uri, "--sweep", sweep, "--out", str(out), "--no-log",
+                    "--select-by", "policy_value_select")  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    sel = pd.read_csv(out / "selection.csv")
+    table = pd.read_csv(out / "iterations.csv")
+    assert len(sel) == 2 and set(sel["selected_by"]) == {"policy_value_select"}
+    for row in sel.itertuples():
+        run = table[table["run_id"] == row.run_id].sort_values("iteration")
+        assert row.selected_iteration == run.loc[run["policy_value_select"].idxmax(), "iteration"]
+    summary = (out / "summary.md").read_text()
+    assert "## Policy selection (by `policy_value_select`)" in summary
+    assert "`eval.select_horizon`" in summary
+
+
+@pytest.mark.slow
 def test_select_by_model_survival_without_it_says_how_to_log_it(store):
     table = analysis.load_runs(store["uri"], EXPERIMENT).drop(columns="model_survival")
     with pytest.raises(analysis.MissingMetricError, match="eval.survival=true"):

@@ -1,5 +1,6 @@
 """The study's controllers in Gymnasium itself: for every run of a sweep folder, its selected
-iteration (the highest ``policy_value``, ties to the earliest: the run's own selection) exported
+iteration (the highest ``policy_value``, ties to the earliest: the run's own selection; or of
+``--select-by``'s metric) exported
 as a controller (``qmax.interop.export``: it emits the box action), played in ``Pendulum-v1`` or
 ``MountainCarContinuous-v0`` from reset seeds 0..N-1. Prints, per run, the mean return and the
 success by the study's criterion on Gymnasium's own states (the pendulum: upright and still,
@@ -67,6 +68,10 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--tracking-uri", required=True)
     p.add_argument("--sweep", required=True, help="a sweep folder (hydra.sweep.dir)")
     p.add_argument("--episodes", type=int, default=100)
+    p.add_argument(
+        "--select-by", default="policy_value", choices=analysis.SELECT_BY,
+        help="the metric whose highest iteration is played (ties to the earliest)",
+    )  # fmt: skip
     args = p.parse_args(argv)
     client = analysis.open_store(args.tracking_uri)
     runs = sorted(sweep_runs(client, str(Path(args.sweep).resolve())), key=analysis_seed)
@@ -75,7 +80,9 @@ def main(argv: list[str] | None = None) -> None:
     for run in runs:
         if run.info.status != "FINISHED":
             continue
-        controller = export.script(export.from_run(client, run.info.run_id))
+        controller = export.script(
+            export.from_run(client, run.info.run_id, select_by=args.select_by)
+        )
         env_name = run.data.params["env.name"]
         mean_return, success, angle, velocity = play(controller, env_name, args.episodes)
         logged = client.get_metric_history(run.info.run_id, "success_rate")

@@ -6,7 +6,8 @@ once from what was committed.
     python docs/results/continuous/table.py            # prints the markdown tables
 
 qmax: every ``docs/results/continuous/<report>/selection.csv`` (the analysis's per-run selection;
-a run is its overrides less the seed, each (setting, seed) counted once across the reports).
+a run is its overrides less the seed, each (setting, selection rule, seed) counted once across
+the reports).
 Peers: every ``peers-*.txt`` (``peer_runs.py``'s output of a store; each (algorithm, data,
 seed) once). Works: success >= 0.99. Seeds 0-4 and the held-out seeds (5 and above) are
 counted apart, since the actor's design was chosen on seed 4.
@@ -51,7 +52,10 @@ def qmax_runs(root: Path = HERE) -> dict[tuple, dict[int, tuple[float, float]]]:
         with path.open() as f:
             for row in csv.DictReader(f):
                 o = overrides(row["run_name"])
-                key = (o["env"], o["dataset"], dynamics(o), setting(o))
+                name = setting(o)
+                if row.get("selected_by", "policy_value") != "policy_value":
+                    name += f", selected by {row['selected_by']}"
+                key = (o["env"], o["dataset"], dynamics(o), name)
                 seed = int(row["seed"])
                 runs = cells[key]
                 if seed in runs:

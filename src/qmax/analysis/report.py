@@ -46,7 +46,18 @@ from qmax.analysis.store import (
     peer_table,
     probe_rows,
 )
-from qmax.choices import PROJECT_ROOT
+from qmax.choices import PROJECT_ROOT, SELECT_BY
+
+# What each selection rule (qmax.choices.SELECT_BY, analyze.py --select-by) ranks, in the summary
+SELECTION_MEANING = {
+    "policy_value": "the model-based value of π_i on the dataset's states",
+    "model_survival": "the share of the dataset's episode starts from which π_i succeeds on "
+    "the rollout model",
+    "policy_value_select": "the model-based value of π_i from the dataset's episode starts at "
+    "the selection's own horizon and discount, `eval.select_horizon` and `eval.select_gamma`",
+}
+if tuple(SELECTION_MEANING) != SELECT_BY:
+    raise ImportError("qmax.analysis.report.SELECTION_MEANING and qmax.choices.SELECT_BY disagree")
 
 # Settings quoted in the summary (if present).
 QUOTED_PARAMS = (
@@ -192,11 +203,7 @@ def summary_markdown(report_data: dict, selection: Selection) -> str:
             "rollout model from the data's episode starts) in their place."
         )
     by = sel["selected_by"].iloc[0] if len(sel) else "policy_value"
-    meaning = {
-        "policy_value": "the model-based value of π_i on the dataset's states",
-        "model_survival": "the share of the dataset's episode starts from which π_i succeeds on "
-        "the rollout model",
-    }[by]
+    meaning = SELECTION_MEANING[by]
     lines += ["", f"## Policy selection (by `{by}`)", ""]
     lines.append(
         f"For each run the selected policy is the iteration with the highest `{by}` ({meaning}; "
