@@ -11,9 +11,11 @@ model from the data's episode starts over eval.steps steps, one scale for every 
 (qmax.experiment.search). The default space (--space not given) is qmax's own settings:
 optimizer.lr, network.hidden, fit.patience, rollout.horizon, network.average, policy.patience.
 
-The study lives in Optuna's storage (--storage, default sqlite:///<project>/optuna.db): run the
-same command again to continue it; finished trials are kept, an interrupted one is asked again
-and its run continues where it stopped. The trial view: optuna-dashboard on the storage, or the
+The study lives in Optuna's storage (--storage, default sqlite:///<project>/optuna.db; or
+journal:FILE, Optuna's journal, a text file): run the same command again to continue it;
+finished trials are kept, an interrupted one is asked again and its run continues where it
+stopped. --copy-to STORAGE copies the study there and runs nothing (e.g. into a journal to commit
+beside the study's report, and continue on another machine). The trial view: optuna-dashboard on the storage, or the
 MLflow UI filtered by tags.search_study. Exit status 2 with a message for a bad search or config.
 """
 
@@ -41,7 +43,14 @@ def parser() -> argparse.ArgumentParser:
         help="a searched key: KEY=float:LOW:HIGH[:log], KEY=int:LOW:HIGH[:STEP] or "
         "KEY=choice:V1,V2,.. (repeat; default: qmax's own settings)",
     )  # fmt: skip
-    p.add_argument("--storage", default=None, help="Optuna storage URL (default: optuna.db here)")
+    p.add_argument(
+        "--storage", default=None,
+        help="Optuna storage: an RDB URL or journal:FILE (default: sqlite optuna.db here)",
+    )  # fmt: skip
+    p.add_argument(
+        "--copy-to", default=None, metavar="STORAGE",
+        help="copy the study from --storage to STORAGE (e.g. journal:FILE) and run nothing",
+    )  # fmt: skip
     p.add_argument(
         "--objective", default="policy_value_select", choices=("policy_value_select", "policy_value"),
         help="the offline metric whose highest value over the iterations a trial maximises",
@@ -78,6 +87,16 @@ def main(argv: list[str] | None = None) -> int:
         with initialize_config_dir(config_dir=str(PROJECT_ROOT / "conf"), version_base="1.3"):
             return compose(config_name="config", overrides=overrides)
 
+    if args.copy_to:
+        try:
+            n = search.copy_study(
+                args.study, args.storage or search.default_storage(), args.copy_to
+            )
+        except search.SearchError as err:
+            print(f"search: error: {err}", file=sys.stderr)
+            return 2
+        print(f"search {args.study}: {n} trials copied to {args.copy_to}")
+        return 0
     try:
         space = tuple(search.parse_param(i) for i in (args.space or search.DEFAULT_SPACE))
         s = search.SearchSettings(

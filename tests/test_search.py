@@ -77,13 +77,15 @@ def trial_runs(tmp, study: str):
 
 
 @pytest.mark.slow
-def test_trials_are_runs_scored_offline_and_a_finished_study_is_not_run_again(tmp_path):
-    argv = ["--study", "s1", "--trials", "2", "--storage", storage(tmp_path), *SPACE,
+@pytest.mark.parametrize("kind", ["sqlite", "journal"])
+def test_trials_are_runs_scored_offline_and_a_finished_study_is_not_run_again(tmp_path, kind):
+    url = storage(tmp_path) if kind == "sqlite" else f"journal:{tmp_path}/trials.jsonl"
+    argv = ["--study", "s1", "--trials", "2", "--storage", url, *SPACE,
             "--", "experiment=smoke", *where(tmp_path)]  # fmt: skip
     assert cli("search").main(argv) == 0
     client, runs = trial_runs(tmp_path, "s1")
     assert len(runs) == 2 and {r.data.tags["search_trial"] for r in runs} == {"0", "1"}
-    study = optuna.load_study(study_name="s1", storage=storage(tmp_path))
+    study = optuna.load_study(study_name="s1", storage=search.open_storage(url))
     for t in study.trials:
         (run,) = [r for r in runs if r.info.run_id == t.user_attrs["run_id"]]
         history = client.get_metric_history(run.info.run_id, "policy_value_select")
@@ -147,3 +149,47 @@ def test_a_trial_a_kill_left_running_is_failed_and_asked_again_once(tmp_path):
         and study.trials[1].system_attrs["fixed_params"] == trial.params
     )
     assert search.requeue_stale(study) == []  # once
+
+
+def told(study, lrs):
+    for lr in lrs:
+        trial = study.ask()
+        trial.suggest_float("optimizer.lr", 0.001, 0.01, log=True)
+        study.tell(trial, -100.0 * lr)
+
+
+def test_a_study_copied_into_a_journal_file_continues_from_it(tmp_path, capsys):
+    source = storage(tmp_path)
+    told(optuna.create_study(storage=source, study_name="c", direction="maximize"), [1, 2, 3])
+    journal = f"journal:{tmp_path}/c.jsonl"
+    assert cli("search").main(["--study", "c", "--trials", "1", "--storage", source,
+                               "--copy-to", journal]) == 0  # fmt: skip
+    assert "3 trials copied" in capsys.readouterr().out
+    lines = (tmp_path / "c.jsonl").read_text().splitlines()
+    assert lines and all(line.startswith("{") for line in lines)  # a text file, a JSON line each
+    copied = optuna.load_study(study_name="c", storage=search.open_storage(journal))
+    original = optuna.load_study(study_name="c", storage=source)
+    assert [(t.params, t.value, t.state) for t in copied.trials] == [
+        (t.params, t.value, t.state) for t in original.trials
+    ]
+    told(copied, [4])  # it continues there: a fourth trial beside the three
+    again = optuna.load_study(study_name="c", storage=search.open_storage(journal))
+    assert len(again.trials) == 4 and again.best_value == -100.0
+
+
+def test_a_copy_that_would_overwrite_or_has_nothing_to_copy_is_refused(tmp_path, capsys):
+    source = storage(tmp_path)
+    told(optuna.create_study(storage=source, study_name="c"), [1])
+    journal = f"journal:{tmp_path}/c.jsonl"
+    assert cli("search").main(["--study", "c", "--trials", "1", "--storage", source,
+                               "--copy-to", journal]) == 0  # fmt: skip
+    before = (tmp_path / "c.jsonl").read_bytes()
+    assert cli("search").main(["--study", "c", "--trials", "1", "--storage", source,
+                               "--copy-to", journal]) == 2  # fmt: skip
+    assert "already holds a study 'c'" in capsys.readouterr().err
+    assert (tmp_path / "c.jsonl").read_bytes() == before  # left as it was
+    assert cli("search").main(["--study", "d", "--trials", "1", "--storage", source,
+                               "--copy-to", journal]) == 2  # fmt: skip
+    assert "no study 'd'" in capsys.readouterr().err
+    with pytest.raises(search.SearchError, match="does not exist"):
+        search.open_storage(f"journal:{tmp_path}/nowhere/c.jsonl")

@@ -220,8 +220,9 @@ def run_search(
 
     s.check()
     study = optuna.create_study(
-        study_name=s.study, storage=s.storage, direction="maximize", load_if_exists=True
-    )
+        study_name=s.study, storage=open_storage(s.storage), direction="maximize",
+        load_if_exists=True,
+    )  # fmt: skip
     # the sampler's stream continues where the study stands (seeded with the trials so far), so
     # that a continued search asks new values, not its first ones again
     study.sampler = optuna.samplers.TPESampler(seed=s.seed + len(study.get_trials(deepcopy=False)))
@@ -254,6 +255,43 @@ def run_search(
 
 def default_storage() -> str:
     return f"sqlite:///{Path(PROJECT_ROOT) / 'optuna.db'}"
+
+
+JOURNAL = "journal:"  # a storage URL's prefix: Optuna's journal, a text file of its operations
+
+
+def open_storage(url: str):
+    """The Optuna storage of a ``--storage`` value: ``journal:PATH`` is Optuna's journal storage,
+    an append-only text file (one JSON line per operation) that can be committed beside a
+    study's report and continued on another machine; anything else an RDB URL
+    (``sqlite:///optuna.db``), passed to Optuna as it is."""
+    if not url.startswith(JOURNAL):
+        return url
+    from optuna.storages import JournalStorage
+    from optuna.storages.journal import JournalFileBackend
+
+    path = Path(url[len(JOURNAL) :])
+    if not path.name:
+        raise SearchError(f"--storage {url!r}: a journal needs a file path after {JOURNAL!r}")
+    if not path.parent.is_dir():
+        raise SearchError(f"--storage {url!r}: the folder {str(path.parent)!r} does not exist")
+    return JournalStorage(JournalFileBackend(str(path)))
+
+
+def copy_study(study: str, from_url: str, to_url: str) -> int:
+    """Copy ``study`` (its trials, values and attributes) from one storage to another, e.g. from
+    a machine's SQLite file into a journal to commit; refused if the target already holds a
+    study of that name. Returns the number of trials copied."""
+    import optuna
+
+    source, target = open_storage(from_url), open_storage(to_url)
+    names = {s.study_name for s in optuna.get_all_study_summaries(source)}
+    if study not in names:
+        raise SearchError(f"no study {study!r} in {from_url} (it holds {sorted(names)})")
+    if study in {s.study_name for s in optuna.get_all_study_summaries(target)}:
+        raise SearchError(f"{to_url} already holds a study {study!r}: not overwritten")
+    optuna.copy_study(from_study_name=study, from_storage=source, to_storage=target)
+    return len(optuna.load_study(study_name=study, storage=target).trials)
 
 
 def summary_lines(study, objective: str) -> list[str]:
