@@ -7,7 +7,9 @@ once from what was committed.
 
 qmax: every ``docs/results/continuous/<report>/selection.csv`` (the analysis's per-run selection;
 a run is its overrides less the seed, each (setting, selection rule, seed) counted once across
-the reports).
+the reports). Where a report selected by another rule and its ``iterations.csv`` logs
+``policy_value_select``, that rule's selection is read from it too (the highest value, ties to
+the earliest iteration, as the analysis takes it).
 Peers: every ``peers-*.txt`` (``peer_runs.py``'s output of a store; each (algorithm, data,
 seed) once). Works: success >= 0.99. Seeds 0-4 and the held-out seeds (5 and above) are
 counted apart, since the actor's design was chosen on seed 4.
@@ -45,22 +47,51 @@ def dynamics(o: dict[str, str]) -> str:
     return "learned"
 
 
+def by_select_value(iterations: Path) -> list[dict[str, str]]:
+    """Selection rows (run_name, seed, selected_by, selected and final success) of the runs of an
+    ``iterations.csv`` that log ``policy_value_select``: the highest, ties to the earliest."""
+    runs: dict[str, list[dict[str, str]]] = defaultdict(list)
+    with iterations.open() as f:
+        for row in csv.DictReader(f):
+            if row.get("policy_value_select"):
+                runs[row["run_name"]].append(row)
+    out = []
+    for name, rows in runs.items():
+        rows.sort(key=lambda r: int(r["iteration"]))
+        best = max(rows, key=lambda r: (float(r["policy_value_select"]), -int(r["iteration"])))
+        out.append({
+            "run_name": name, "seed": rows[0]["seed"], "selected_by": "policy_value_select",
+            "selected_success": best["success_rate"], "final_success": rows[-1]["success_rate"],
+        })  # fmt: skip
+    return out
+
+
+def selection_rows(report: Path) -> list[dict[str, str]]:
+    """A report's selection rows, and those of ``policy_value_select`` from its iterations where
+    it selected by another rule."""
+    with (report / "selection.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    rules = {r.get("selected_by", "policy_value") for r in rows}
+    if "policy_value_select" not in rules and (report / "iterations.csv").exists():
+        rows += by_select_value(report / "iterations.csv")
+    return rows
+
+
 def qmax_runs(root: Path = HERE) -> dict[tuple, dict[int, tuple[float, float]]]:
     """(env, data, dynamics, setting) -> {seed: (selected success, final success)}."""
     cells: dict[tuple, dict[int, tuple[float, float]]] = defaultdict(dict)
     for path in sorted(root.glob("*/selection.csv")):
-        with path.open() as f:
-            for row in csv.DictReader(f):
-                o = overrides(row["run_name"])
-                name = setting(o)
-                if row.get("selected_by", "policy_value") != "policy_value":
-                    name += f", selected by {row['selected_by']}"
-                key = (o["env"], o["dataset"], dynamics(o), name)
-                seed = int(row["seed"])
-                runs = cells[key]
-                if seed in runs:
-                    raise SystemExit(f"{path}: seed {seed} of {key} is in two reports")
-                runs[seed] = (float(row["selected_success"]), float(row["final_success"]))
+        for row in selection_rows(path.parent):
+            o = overrides(row["run_name"])
+            name = setting(o)
+            if row.get("selected_by", "policy_value") != "policy_value":
+                name += f", selected by {row['selected_by']}"
+            key = (o["env"], o["dataset"], dynamics(o), name)
+            seed = int(row["seed"])
+            runs = cells[key]
+            if seed in runs:
+                raise SystemExit(f"{path}: seed {seed} of {key} is in two reports")
+            runs[seed] = (float(row["selected_success"]), float(row["final_success"]))
     return cells
 
 
