@@ -8,6 +8,7 @@
 #   ... study.sh report    # the trials' report (every trial's selected, final and best success)
 #   ... study.sh seed0     # the preset on the search's run seed 0
 #   BEST="network.hidden=[64] ..." ... study.sh heldout   # the best trial's values and the preset
+#   (BEST_NAME=best13: another trial's values into their own sweep, search-heldout-best13)
 #   ... study.sh heldout-report
 # Resumable: rerun a phase. A fresh machine continues the search from the committed journal:
 #   ... STORAGE=journal:$PWD/docs/results/search/trials.jsonl study.sh search
@@ -49,9 +50,10 @@ case ${1:?usage: study.sh search|copy|report|seed0|heldout|heldout-report} in
     # shellcheck disable=SC2086
     $py src/main.py -m $base "seed=range(10,15)" $select ${BEST:?set BEST: the best trial\'s values} \
       hydra/launcher=basic $where tracking.experiment=qmax-search-heldout \
-      hydra.sweep.dir="$store/multirun/search-heldout-best" ;;
+      hydra.sweep.dir="$store/multirun/search-heldout-${BEST_NAME:-best}" ;;
   heldout-report)
-    for cell in seed0-preset heldout-preset heldout-best; do
+    for cell in seed0-preset heldout-preset heldout-best heldout-best13; do
+      [[ -d $store/multirun/search-$cell ]] || continue
       for rule in policy_value policy_value_select; do
         $py src/analyze.py --experiment qmax-search-heldout --tracking-uri "sqlite:///$store/mlflow.db" \
           --no-log --no-register --sweep "$store/multirun/search-$cell" \

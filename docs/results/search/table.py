@@ -72,14 +72,14 @@ def trial_table() -> list[str]:
         from qmax.analysis.stats import spearman
 
         lines += ["", f"Spearman (objective, selected success) over {len(objective)} trials: "
-                  f"{spearman(objective, success):+.2f}"]  # fmt: skip
+                  f"{spearman(objective, success):+.3f}"]  # fmt: skip
     return lines
 
 
 def heldout_table() -> list[str]:
     lines = ["| runs | selected by | seeds | selected success per run | works | final works |",
              "|---|---|---|---|---|---|"]  # fmt: skip
-    for cell in ("seed0-preset", "heldout-preset", "heldout-best"):
+    for cell in ("seed0-preset", "heldout-preset", "heldout-best", "heldout-best13"):
         for rule in ("policy_value", "policy_value_select"):
             report = HERE / f"{cell}-{rule}"
             if not (report / "selection.csv").exists():
