@@ -43,6 +43,17 @@ def selection(report: Path) -> dict[str, dict[str, str]]:
         return {row["run_id"]: row for row in csv.DictReader(f)}
 
 
+def highest_select_value(iterations: Path) -> dict[str, float]:
+    """run id -> its highest ``policy_value_select`` (the search's objective)."""
+    best: dict[str, float] = {}
+    with iterations.open() as f:
+        for row in csv.DictReader(f):
+            if row.get("policy_value_select"):
+                v = float(row["policy_value_select"])
+                best[row["run_id"]] = max(v, best.get(row["run_id"], v))
+    return best
+
+
 def fmt(v) -> str:
     return f"{v:.4g}" if isinstance(v, float) else str(v)
 
@@ -77,8 +88,9 @@ def trial_table() -> list[str]:
 
 
 def heldout_table() -> list[str]:
-    lines = ["| runs | selected by | seeds | selected success per run | works | final works |",
-             "|---|---|---|---|---|---|"]  # fmt: skip
+    lines = ["| runs | selected by | seeds | selected success per run | works | final works | "
+             "mean success | objective per run |",
+             "|---|---|---|---|---|---|---|---|"]  # fmt: skip
     for cell in ("seed0-preset", "heldout-preset", "heldout-best", "heldout-best13"):
         for rule in ("policy_value", "policy_value_select"):
             report = HERE / f"{cell}-{rule}"
@@ -89,9 +101,14 @@ def heldout_table() -> list[str]:
             fin = [float(r["final_success"]) for r in rows]
             seeds = ", ".join(r["seed"] for r in rows)
             n = len(rows)
+            objective = ""  # the search's objective, where the report selects by it
+            if rule == "policy_value_select":
+                best = highest_select_value(report / "iterations.csv")
+                objective = ", ".join(f"{best[r['run_id']]:.1f}" for r in rows)
             lines.append(
                 f"| {cell} | {rule} | {seeds} | {', '.join(f'{v:.3f}' for v in sel)} | "
-                f"{sum(v >= WORKS for v in sel)} / {n} | {sum(v >= WORKS for v in fin)} / {n} |"
+                f"{sum(v >= WORKS for v in sel)} / {n} | {sum(v >= WORKS for v in fin)} / {n} | "
+                f"{sum(sel) / n:.3f} | {objective} |"
             )
     return lines
 
