@@ -14,9 +14,10 @@ optimizer.lr, network.hidden, fit.patience, rollout.horizon, network.average, po
 The study lives in Optuna's storage (--storage, default sqlite:///<project>/optuna.db; or
 journal:FILE, Optuna's journal, a text file): run the same command again to continue it;
 finished trials are kept, an interrupted one is asked again and its run continues where it
-stopped. --copy-to STORAGE copies the study there and runs nothing (e.g. into a journal to commit
-beside the study's report, and continue on another machine). The trial view: optuna-dashboard on the storage, or the
-MLflow UI filtered by tags.search_study. Exit status 2 with a message for a bad search or config.
+stopped. --copy-to STORAGE copies the study there and runs nothing (e.g. into a journal to
+commit beside the study's report, and continue on another machine; --trials is not needed).
+The trial view: optuna-dashboard on the storage, or the MLflow UI filtered by
+tags.search_study. Exit status 2 with a message for a bad search or config.
 """
 
 from __future__ import annotations
@@ -37,7 +38,9 @@ def parser() -> argparse.ArgumentParser:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )  # fmt: skip
     p.add_argument("--study", required=True, help="the Optuna study's name (and the runs' variant)")
-    p.add_argument("--trials", type=int, required=True, help="complete trials to reach")
+    p.add_argument(
+        "--trials", type=int, default=None, help="complete trials to reach (required to search)"
+    )
     p.add_argument(
         "--space", action="append", default=None, metavar="KEY=SPEC",
         help="a searched key: KEY=float:LOW:HIGH[:log], KEY=int:LOW:HIGH[:STEP] or "
@@ -63,7 +66,10 @@ def parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = parser().parse_args(argv)
+    p = parser()
+    args = p.parse_args(argv)
+    if args.trials is None and not args.copy_to:
+        p.error("--trials is required (the number of complete trials to reach)")
     logging.basicConfig(
         level=logging.INFO, format="[%(asctime)s][%(name)s][%(levelname)s] - %(message)s"
     )

@@ -162,8 +162,7 @@ def test_a_study_copied_into_a_journal_file_continues_from_it(tmp_path, capsys):
     source = storage(tmp_path)
     told(optuna.create_study(storage=source, study_name="c", direction="maximize"), [1, 2, 3])
     journal = f"journal:{tmp_path}/c.jsonl"
-    assert cli("search").main(["--study", "c", "--trials", "1", "--storage", source,
-                               "--copy-to", journal]) == 0  # fmt: skip
+    assert cli("search").main(["--study", "c", "--storage", source, "--copy-to", journal]) == 0
     assert "3 trials copied" in capsys.readouterr().out
     lines = (tmp_path / "c.jsonl").read_text().splitlines()
     assert lines and all(line.startswith("{") for line in lines)  # a text file, a JSON line each
@@ -193,3 +192,9 @@ def test_a_copy_that_would_overwrite_or_has_nothing_to_copy_is_refused(tmp_path,
     assert "no study 'd'" in capsys.readouterr().err
     with pytest.raises(search.SearchError, match="does not exist"):
         search.open_storage(f"journal:{tmp_path}/nowhere/c.jsonl")
+    missing = f"sqlite:///{tmp_path}/none.db"
+    assert cli("search").main(["--study", "c", "--storage", missing, "--copy-to", journal]) == 2
+    assert "nothing to copy" in capsys.readouterr().err
+    assert not (tmp_path / "none.db").exists()  # not created empty
+    with pytest.raises(SystemExit):  # a search needs --trials
+        cli("search").main(["--study", "c", "--storage", source])

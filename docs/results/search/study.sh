@@ -31,8 +31,7 @@ case ${1:?usage: study.sh search|copy|report|seed0|heldout|heldout-report} in
     $py src/search.py --study $study --trials "$trials" --storage "$storage" -- $base seed=0 \
       $where tracking.experiment=qmax-search ;;
   copy)
-    $py src/search.py --study $study --trials 1 --storage "$storage" \
-      --copy-to "journal:$here/trials.jsonl" ;;
+    $py src/search.py --study $study --storage "$storage" --copy-to "journal:$here/trials.jsonl" ;;
   report)
     $py src/analyze.py --experiment qmax-search --tracking-uri "sqlite:///$store/mlflow.db" \
       --no-log --no-register --sweep "$wt/multirun/search-$study" \
