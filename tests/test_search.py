@@ -196,5 +196,9 @@ def test_a_copy_that_would_overwrite_or_has_nothing_to_copy_is_refused(tmp_path,
     assert cli("search").main(["--study", "c", "--storage", missing, "--copy-to", journal]) == 2
     assert "nothing to copy" in capsys.readouterr().err
     assert not (tmp_path / "none.db").exists()  # not created empty
+    gone = f"journal:{tmp_path}/none.jsonl"
+    assert cli("search").main(["--study", "c", "--storage", gone, "--copy-to", source]) == 2
+    assert "nothing to copy" in capsys.readouterr().err
+    assert not (tmp_path / "none.jsonl").exists()
     with pytest.raises(SystemExit):  # a search needs --trials
         cli("search").main(["--study", "c", "--storage", source])

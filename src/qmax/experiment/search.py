@@ -284,9 +284,9 @@ def copy_study(study: str, from_url: str, to_url: str) -> int:
     study of that name. Returns the number of trials copied."""
     import optuna
 
-    sqlite = "sqlite:///"
-    if from_url.startswith(sqlite) and not Path(from_url[len(sqlite) :]).is_file():
-        raise SearchError(f"no storage at {from_url}: nothing to copy")  # (not created empty)
+    for prefix in ("sqlite:///", JOURNAL):  # a file storage that is not there: not created empty
+        if from_url.startswith(prefix) and not Path(from_url[len(prefix) :]).is_file():
+            raise SearchError(f"no storage at {from_url}: nothing to copy")
     source, target = open_storage(from_url), open_storage(to_url)
     names = {s.study_name for s in optuna.get_all_study_summaries(source)}
     if study not in names:
